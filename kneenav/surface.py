@@ -1,0 +1,190 @@
+"""The atlas surface: a triangle mesh with an exact closest-point index built once.
+
+Closest-point queries are ICP's inner loop. kneenav answers them *exactly* (the true
+closest point on the triangle, not the nearest vertex) with libigl's AABB tree, built
+once per Surface and reused by every query; see ``benchmarks/bench_registration.py``
+for the measured comparison with trimesh's proximity query and a nearest-vertex KD-tree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import igl
+import numpy as np
+import trimesh
+
+from .errors import KneenavError
+from .transforms import as_points
+
+__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM"]
+
+#: A whole or distal femur in millimetres is tens to hundreds of mm across; anything
+#: smaller than this is taken to be in metres (or another unit) and refused.
+MIN_EXTENT_MM = 1.0
+
+
+@dataclass(frozen=True)
+class ClosestPoints:
+    """Exact closest points on the surface for a batch of query points (mm)."""
+
+    points: np.ndarray  #: N x 3 closest points on the surface
+    distances: np.ndarray  #: N unsigned distances (mm)
+    triangles: np.ndarray  #: N triangle indices
+    normals: np.ndarray  #: N x 3 outward unit normals of those triangles
+
+
+class Surface:
+    """A validated, watertight-or-not triangle mesh in millimetres with an exact distance index.
+
+    Build it from arrays (``Surface(vertices, faces)``), a trimesh (``Surface.from_mesh``)
+    or a file (``Surface.load``: STL, PLY, OBJ, OFF and the other formats trimesh reads).
+    The AABB tree is built once, in the constructor. Zero-area triangles are dropped when
+    they are at most 1% of the mesh (``drop_degenerate=None``) and refused beyond that;
+    ``True``/``False`` always drops / always refuses.
+    """
+
+    def __init__(
+        self,
+        vertices,
+        faces,
+        *,
+        name: str = "surface",
+        drop_degenerate: bool | None = None,
+        check_units: bool = True,
+    ) -> None:
+        V = np.asarray(vertices, dtype=float)
+        F = np.asarray(faces)
+        if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+            raise KneenavError(f"{name}: mesh has no vertices (vertex array shape {V.shape})")
+        if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+            raise KneenavError(f"{name}: mesh has no triangles (face array shape {F.shape})")
+        if not np.isfinite(V).all():
+            raise KneenavError(
+                f"{name}: {int((~np.isfinite(V).all(axis=1)).sum())} vertices are NaN or inf; "
+                "repair the mesh before using it"
+            )
+        if not np.issubdtype(F.dtype, np.integer):
+            raise KneenavError(f"{name}: face indices must be integers")
+        F = F.astype(np.int64)
+        if F.min() < 0 or F.max() >= len(V):
+            raise KneenavError(f"{name}: faces reference vertices that do not exist")
+        tri = V[F]
+        area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        extent = float(np.ptp(V, axis=0).max())
+        degenerate = area2 <= 1e-12 * max(extent, 1e-300) ** 2
+        n_bad = int(degenerate.sum())
+        if n_bad:
+            # A stray sliver (common in segmented bone meshes) changes no distance query;
+            # many of them mean the mesh is broken.
+            allowed = drop_degenerate if drop_degenerate is not None else n_bad <= 0.01 * len(F)
+            if not allowed:
+                raise KneenavError(
+                    f"{name}: {n_bad} of {len(F)} triangles are degenerate (zero area); "
+                    "repair the mesh or pass drop_degenerate=True to discard them"
+                )
+            F = F[~degenerate]
+            if len(F) == 0:
+                raise KneenavError(f"{name}: every triangle is degenerate")
+        #: number of zero-area triangles discarded on construction
+        self.dropped_degenerate = n_bad
+        if check_units and extent < MIN_EXTENT_MM:
+            raise KneenavError(
+                f"{name}: the mesh is only {extent:.4g} units across; kneenav works in "
+                "millimetres and this looks like metres: scale the vertices by 1000"
+            )
+        self.name = name
+        self.vertices = np.ascontiguousarray(V)
+        self.faces = np.ascontiguousarray(F)
+        self.mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        self.face_normals = np.asarray(self.mesh.face_normals, dtype=float)
+        self._tree = igl.AABB()
+        self._tree.init(self.vertices, self.faces)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_mesh(cls, mesh: trimesh.Trimesh, **kwargs) -> Surface:
+        """Wrap a trimesh.Trimesh."""
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise KneenavError(f"expected a triangle mesh, got {type(mesh).__name__}")
+        return cls(mesh.vertices, mesh.faces, **kwargs)
+
+    @classmethod
+    def load(cls, path, **kwargs) -> Surface:
+        """Read a mesh file (STL/PLY/OBJ/OFF, ...) in millimetres."""
+        from .io import read_mesh
+
+        kwargs.setdefault("name", Path(path).name)
+        return cls.from_mesh(read_mesh(path), **kwargs)
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def bounds(self) -> np.ndarray:
+        """2 x 3 axis-aligned bounding box (mm)."""
+        return np.array([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    @property
+    def extent_mm(self) -> float:
+        """Largest bounding-box side (mm)."""
+        return float(np.ptp(self.vertices, axis=0).max())
+
+    @property
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted outward vertex normals."""
+        return np.asarray(self.mesh.vertex_normals, dtype=float)
+
+    @property
+    def is_watertight(self) -> bool:
+        return bool(self.mesh.is_watertight)
+
+    def __repr__(self) -> str:
+        return f"Surface({self.name!r}, {len(self.vertices)} vertices, {len(self.faces)} faces)"
+
+    # ------------------------------------------------------------------ queries
+    def closest(self, points) -> ClosestPoints:
+        """Exact closest points on the surface for N x 3 query points (mm)."""
+        P = np.ascontiguousarray(as_points(points, name="query points"))
+        sq, tri, C = self._tree.squared_distance(self.vertices, self.faces, P)
+        tri = np.asarray(tri, dtype=np.int64)
+        return ClosestPoints(
+            points=np.asarray(C, dtype=float),
+            distances=np.sqrt(np.maximum(np.asarray(sq, dtype=float), 0.0)),
+            triangles=tri,
+            normals=self.face_normals[tri],
+        )
+
+    def closest_raw(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unchecked fast path for ICP: (squared distances, triangle ids, closest points)."""
+        sq, tri, C = self._tree.squared_distance(self.vertices, self.faces, P)
+        return sq, tri, C
+
+    def signed_distance(self, points) -> np.ndarray:
+        """Signed distance (mm): negative inside the bone, positive outside (pseudonormal test)."""
+        P = as_points(points, name="query points")
+        S, _, _, _ = igl.signed_distance(
+            P, self.vertices, self.faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
+        )
+        return np.asarray(S, dtype=float)
+
+    def sample(self, n: int, rng: np.random.Generator, mask_faces=None) -> np.ndarray:
+        """Area-uniform random points on the surface (optionally only on ``mask_faces``)."""
+        faces = self.faces if mask_faces is None else self.faces[mask_faces]
+        if len(faces) == 0:
+            raise KneenavError("cannot sample: the selected surface region has no triangles")
+        tri = self.vertices[faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        idx = rng.choice(len(faces), size=n, p=area / area.sum())
+        u, v = rng.random(n), rng.random(n)
+        flip = u + v > 1
+        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+        t = tri[idx]
+        return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+    def transformed(self, T) -> Surface:
+        """A new Surface with every vertex mapped through the 4 x 4 transform T."""
+        from .transforms import apply, as_transform
+
+        T = as_transform(T)
+        F = self.faces if np.linalg.det(T[:3, :3]) > 0 else self.faces[:, ::-1]
+        return Surface(apply(T, self.vertices), F, name=self.name, check_units=False)
