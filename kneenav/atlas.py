@@ -85,7 +85,7 @@ def load_atlas(mesh, landmarks=None, *, side: str | None = None, detect: bool = 
 
 
 def load_default_atlas() -> Atlas:
-    """The embedded default atlas: the LHDL CT right femur (CC BY-NC-SA 2.0 BE) and its landmarks."""
+    """The embedded default atlas: the LHDL CT right femur (CC BY-NC-SA 2.0 BE), with landmarks."""
     mesh = data_path(DEFAULT_ATLAS_MESH)
     lm_file = landmarks_path_for(mesh)
     surface = Surface.load(mesh, name="LHDL_CT_femur_r (default atlas)")

@@ -25,13 +25,17 @@ __all__ = ["rigid_icp", "affine_icp", "register", "DEFAULT_TOLERANCE", "DEFAULT_
 #: stop when the RMS falls by less than this fraction of itself in one iteration
 DEFAULT_TOLERANCE = 1e-6
 DEFAULT_MAX_ITERATIONS = 200
+#: ... or by less than this many mm (exact, noise-free data converge towards RMS 0)
+ABS_TOLERANCE_MM = 1e-9
 MODELS = ("rigid", "affine")
 
 
 def _as_surface(surface) -> Surface:
     s = getattr(surface, "surface", surface)  # an atlas carries its Surface
     if not isinstance(s, Surface):
-        raise KneenavError(f"expected a kneenav.Surface to register to, got {type(surface).__name__}")
+        raise KneenavError(
+            f"expected a kneenav.Surface to register to, got {type(surface).__name__}"
+        )
     return s
 
 
@@ -62,6 +66,74 @@ def _select(sq: np.ndarray, trim_fraction, max_distance_mm) -> np.ndarray | None
     return np.flatnonzero(keep)
 
 
+class _Accelerator:
+    """Besl & McKay's accelerated ICP (IEEE PAMI 14:239, 1992, section IV-C).
+
+    The registration state is the position of four reference points (the data centroid
+    and one RMS-radius step along each axis) under the current transform: 12 numbers in
+    mm that fix an affine transform and, projected by Horn, a rigid one. When the last
+    two state steps point the same way (within 10 deg), the state is extrapolated along
+    them to where a line or parabola through the last three RMS values predicts the
+    minimum. The loop evaluates the extrapolated pose and keeps it only if its RMS is
+    lower than the current one, so the RMS stays monotone.
+    """
+
+    MAX_ANGLE_DEG = 10.0
+    MAX_STEP = 25.0
+
+    def __init__(self, P: np.ndarray, model: str) -> None:
+        c = P.mean(axis=0)
+        L = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
+        self.ref = np.vstack([c, c + L * np.eye(3)])
+        self.model = model
+        self.reset()
+
+    def reset(self) -> None:
+        self.q: list[np.ndarray] = []
+        self.d: list[float] = []
+
+    def _state(self, T: np.ndarray) -> np.ndarray:
+        return apply(T, self.ref).ravel()
+
+    def _transform(self, q: np.ndarray) -> np.ndarray:
+        Q = q.reshape(4, 3)
+        if self.model == "rigid":
+            return _horn_unchecked(self.ref, Q, np.full(4, 0.25))
+        A = (Q[1:] - Q[0]).T / np.linalg.norm(self.ref[1] - self.ref[0])
+        T = np.eye(4)
+        T[:3, :3] = A
+        T[:3, 3] = Q[0] - A @ self.ref[0]
+        return T
+
+    def propose(self, T: np.ndarray, d: float) -> np.ndarray | None:
+        self.q.append(self._state(T))
+        self.d.append(d)
+        if len(self.q) < 3:
+            return None
+        self.q, self.d = self.q[-3:], self.d[-3:]
+        dq1 = self.q[2] - self.q[1]
+        dq0 = self.q[1] - self.q[0]
+        n1, n0 = np.linalg.norm(dq1), np.linalg.norm(dq0)
+        if n1 < 1e-12 or n0 < 1e-12:
+            return None
+        if np.dot(dq1, dq0) / (n1 * n0) < np.cos(np.radians(self.MAX_ANGLE_DEG)):
+            return None
+        v = np.array([-(n1 + n0), -n1, 0.0])
+        dd = np.array(self.d)
+        a1, b1 = np.polyfit(v, dd, 1)
+        a2, b2, _ = np.polyfit(v, dd, 2)
+        vmax = self.MAX_STEP * n1
+        v1 = -b1 / a1 if a1 < 0 else np.inf
+        v2 = -b2 / (2 * a2) if a2 > 0 else np.inf
+        if 0 < v2 < v1 < vmax:
+            step = v2
+        elif 0 < v1 < vmax:
+            step = v1
+        else:
+            step = vmax
+        return self._transform(self.q[2] + step * dq1 / n1)
+
+
 def _icp(
     points,
     surface,
@@ -71,6 +143,7 @@ def _icp(
     tolerance: float,
     trim_fraction: float | None,
     max_distance_mm: float | None,
+    accelerate: bool = True,
 ) -> RegistrationResult:
     t0 = time.perf_counter()
     if model not in MODELS:
@@ -85,12 +158,13 @@ def _icp(
     X0 = apply(T0, P)  # rigid stage: points in the start pose; T = D @ T0
     w_all = np.full(n, 1.0 / n)
     solver = AffineSolver(P) if model == "affine" else None
+    acc = _Accelerator(P, model) if accelerate else None
     T = T0
+    sq, _, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
     history: list[float] = []
     converged = False
     used = n
     for k in range(int(max_iterations) + 1):
-        sq, _, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
         sel = _select(sq, trim_fraction, max_distance_mm)
         used = n if sel is None else len(sel)
         if used < min_count:
@@ -101,7 +175,7 @@ def _icp(
             )
         rms = float(np.sqrt(np.mean(sq if sel is None else sq[sel])))
         history.append(rms)
-        if k > 0 and (history[-2] - rms <= tolerance * history[-2] or rms == 0.0):
+        if k > 0 and history[-2] - rms <= max(tolerance * history[-2], ABS_TOLERANCE_MM):
             converged = True
             break
         if k == int(max_iterations):
@@ -111,9 +185,23 @@ def _icp(
                 D = _horn_unchecked(X0, C, w_all)
             else:
                 D = _horn_unchecked(X0[sel], C[sel], np.full(used, 1.0 / used))
-            T = D @ T0
+            T_new = D @ T0
         else:
-            T = solver.solve(C) if sel is None else AffineSolver(P[sel]).solve(C[sel])
+            T_new = solver.solve(C) if sel is None else AffineSolver(P[sel]).solve(C[sel])
+        if acc is not None:
+            r = apply(T_new, P if sel is None else P[sel]) - (C if sel is None else C[sel])
+            T_ext = acc.propose(T_new, float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r)))))
+            if T_ext is not None:
+                sq_e, _, C_e = S.closest_raw(np.ascontiguousarray(apply(T_ext, P)))
+                sel_e = _select(sq_e, trim_fraction, max_distance_mm)
+                m = sq_e if sel_e is None else sq_e[sel_e]
+                if len(m) >= min_count and float(np.sqrt(np.mean(m))) < rms:
+                    T, sq, C = T_ext, sq_e, C_e
+                    acc.reset()
+                    continue
+                acc.reset()  # a failed guess: wait for three fresh steps before the next
+        T = T_new
+        sq, _, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
 
     d_all = np.sqrt(np.maximum(sq, 0.0))
     return RegistrationResult(
@@ -140,6 +228,7 @@ def rigid_icp(
     tolerance: float = DEFAULT_TOLERANCE,
     trim_fraction: float | None = None,
     max_distance_mm: float | None = None,
+    accelerate: bool = True,
 ) -> RegistrationResult:
     """Rigid ICP of digitized points (N x 3, mm) to a surface, each step solved by Horn.
 
@@ -148,10 +237,13 @@ def rigid_icp(
     RMS drops by less than ``tolerance`` (relative) in one iteration or after
     ``max_iterations``. ``trim_fraction`` (keep that fraction of closest pairs) and
     ``max_distance_mm`` reject outliers for partial or noisy digitization; both are off
-    by default, reproducing the published method exactly.
+    by default, reproducing the published method exactly. ``accelerate`` applies Besl &
+    McKay's own extrapolation, which only ever accepts a pose with lower RMS (so the RMS
+    stays monotone and the same minimum is reached in fewer iterations); pass False for
+    plain ICP.
     """
     return _icp(points, surface, init, "rigid", max_iterations, tolerance, trim_fraction,
-                max_distance_mm)
+                max_distance_mm, accelerate)
 
 
 def affine_icp(
@@ -163,6 +255,7 @@ def affine_icp(
     tolerance: float = DEFAULT_TOLERANCE,
     trim_fraction: float | None = None,
     max_distance_mm: float | None = None,
+    accelerate: bool = True,
 ) -> RegistrationResult:
     """Generalised affine ICP: each step is the 12-parameter least-squares affine (QR).
 
@@ -170,7 +263,7 @@ def affine_icp(
     points do not change between iterations. Options as for :func:`rigid_icp`.
     """
     return _icp(points, surface, init, "affine", max_iterations, tolerance, trim_fraction,
-                max_distance_mm)
+                max_distance_mm, accelerate)
 
 
 def register(
