@@ -1,0 +1,42 @@
+"""Shared fixtures: the real femur meshes in ../shared/data/femurs and samples on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneenav import Surface
+
+FEMURS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "femurs"
+
+
+def femur_path(name: str) -> Path:
+    p = FEMURS / name
+    if not p.exists():
+        pytest.skip(f"shared femur mesh {p} not available")
+    return p
+
+
+@pytest.fixture(scope="session")
+def femur_dir() -> Path:
+    return FEMURS
+
+
+@pytest.fixture(scope="session")
+def atlas_surface() -> Surface:
+    return Surface.load(femur_path("LHDL_CT_femur_r.ply"))
+
+
+@pytest.fixture(scope="session")
+def distal_faces(atlas_surface) -> np.ndarray:
+    """Faces of the LHDL femur's distal 60 mm (its knee lies at the low-z end of the scan)."""
+    V = atlas_surface.vertices
+    distal = V[:, 2] < V[:, 2].min() + 60.0
+    return distal[atlas_surface.faces].all(axis=1)
+
+
+@pytest.fixture(scope="session")
+def distal_points(atlas_surface, distal_faces) -> np.ndarray:
+    return atlas_surface.sample(600, np.random.default_rng(1234), distal_faces)

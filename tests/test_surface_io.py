@@ -1,0 +1,89 @@
+"""Surface validation, exact closest points, and file reading."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from kneenav import KneenavError, Surface
+from kneenav.io import read_points, write_points
+
+
+def test_closest_points_are_exact(atlas_surface):
+    rng = np.random.default_rng(0)
+    V = atlas_surface.vertices
+    q = V[rng.choice(len(V), 200)] + rng.normal(scale=3.0, size=(200, 3))
+    cp = atlas_surface.closest(q)
+    ref_pts, ref_d, ref_tri = trimesh.proximity.closest_point(atlas_surface.mesh, q)
+    np.testing.assert_allclose(cp.distances, ref_d, atol=1e-6)
+    np.testing.assert_allclose(cp.points, ref_pts, atol=1e-5)
+    # exact beats nearest vertex: the vertex is farther for most queries
+    vd = np.linalg.norm(V[atlas_surface.mesh.kdtree.query(q)[1]] - q, axis=1)
+    assert (vd >= cp.distances - 1e-9).all() and np.mean(vd - cp.distances) > 0.05
+    np.testing.assert_allclose(np.linalg.norm(cp.normals, axis=1), 1.0, atol=1e-9)
+
+
+def test_signed_distance_inside_outside(atlas_surface):
+    V, N = atlas_surface.vertices[:50], atlas_surface.vertex_normals[:50]
+    out = atlas_surface.signed_distance(V + 2.0 * N)
+    inside = atlas_surface.signed_distance(V - 0.5 * N)
+    assert (out > 1.0).all() and (inside < 0).all()
+
+
+def test_transformed_surface_keeps_orientation(atlas_surface):
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    mirrored = atlas_surface.transformed(M)
+    assert mirrored.mesh.volume > 0
+    np.testing.assert_allclose(mirrored.mesh.volume, atlas_surface.mesh.volume, rtol=1e-9)
+
+
+def test_mesh_errors(tmp_path):
+    box = trimesh.creation.box(extents=[40, 50, 400])
+    with pytest.raises(KneenavError, match="no vertices"):
+        Surface(np.zeros((0, 3)), np.zeros((0, 3), int))
+    with pytest.raises(KneenavError, match="no triangles"):
+        Surface(box.vertices, np.zeros((0, 3), int))
+    V = box.vertices.copy()
+    V[0, 0] = np.nan
+    with pytest.raises(KneenavError, match="NaN"):
+        Surface(V, box.faces)
+    with pytest.raises(KneenavError, match="metres"):
+        Surface(box.vertices / 1000.0, box.faces)
+    F = box.faces.copy()
+    F[:4, 1] = F[:4, 0]  # 4 of 12 triangles collapse
+    with pytest.raises(KneenavError, match="degenerate"):
+        Surface(box.vertices, F)
+    assert Surface(box.vertices, F, drop_degenerate=True).dropped_degenerate == 4
+    with pytest.raises(KneenavError, match="do not exist"):
+        Surface(box.vertices, box.faces + 100)
+    with pytest.raises(KneenavError, match="not found"):
+        Surface.load(tmp_path / "none.stl")
+    broken = tmp_path / "broken.stl"
+    broken.write_text("solid nonsense\n this is not an stl\n")
+    with pytest.raises(KneenavError):
+        Surface.load(broken)
+
+
+def test_real_femur_with_a_sliver_loads(femur_dir):
+    s = Surface.load(femur_dir / "MC22_femur_l.ply")
+    assert s.dropped_degenerate == 1 and 400 < s.extent_mm < 500
+
+
+def test_points_files(tmp_path):
+    pts = np.random.default_rng(0).normal(size=(7, 3)) * 20
+    write_points(tmp_path / "p.csv", pts)
+    np.testing.assert_allclose(read_points(tmp_path / "p.csv"), pts, atol=1e-6)
+    (tmp_path / "p.txt").write_text("# stylus\n1 2 3\n4 5 6\n\n7 8 9\n")
+    assert read_points(tmp_path / "p.txt").shape == (3, 3)
+    (tmp_path / "bad.txt").write_text("1 2 3\n4 5\n")
+    with pytest.raises(KneenavError, match="expected 3 values"):
+        read_points(tmp_path / "bad.txt")
+    (tmp_path / "nan.txt").write_text("1 2 3\nnan 5 6\n")
+    with pytest.raises(KneenavError, match="NaN"):
+        read_points(tmp_path / "nan.txt")
+    (tmp_path / "empty.txt").write_text("x,y,z\n")
+    with pytest.raises(KneenavError, match="no points"):
+        read_points(tmp_path / "empty.txt")
+    with pytest.raises(KneenavError, match="not found"):
+        read_points(tmp_path / "nope.csv")
