@@ -276,15 +276,14 @@ def register(
     """The method's registration: rigid ICP, then (``model="affine"``) affine ICP from it.
 
     Returns the last stage's result; for the affine model its ``rigid_stage`` holds the
-    rigid result. ``options`` are passed to both stages (see :func:`rigid_icp`).
+    rigid result (each stage's ``time_s`` is its own). ``options`` are passed to both stages (see :func:`rigid_icp`).
     """
     if model not in MODELS:
         raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
-    t0 = time.perf_counter()
     rigid = rigid_icp(points, surface, init, **options)
     if model == "rigid":
         return rigid
     aff = affine_icp(points, surface, rigid.transform, **options)
     from dataclasses import replace
 
-    return replace(aff, rigid_stage=rigid, time_s=time.perf_counter() - t0)
+    return replace(aff, rigid_stage=rigid)
