@@ -60,7 +60,7 @@ def test_noise_floor(atlas_surface, distal_faces):
     assert ra.rms <= r.rms + 1e-9 and abs(ra.rms - 0.3) < 0.03
 
 
-@pytest.mark.parametrize("accelerate", [True, False])
+@pytest.mark.parametrize("accelerate", ["plane", "besl-mckay", None])
 @pytest.mark.parametrize("fn", [rigid_icp, affine_icp])
 def test_rms_never_increases(atlas_surface, distal_points, fn, accelerate):
     P = distal_points[::3]

@@ -12,6 +12,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
 from ..surface import Surface
@@ -134,6 +136,66 @@ class _Accelerator:
         return self._transform(self.q[2] + step * dq1 / n1)
 
 
+ACCELERATIONS = ("plane", "besl-mckay", None)
+
+
+def _accel_mode(accelerate) -> str | None:
+    if accelerate is True:
+        return "plane"
+    if accelerate is False or accelerate is None:
+        return None
+    if accelerate not in ACCELERATIONS:
+        raise KneenavError(f"accelerate must be one of {ACCELERATIONS}, got {accelerate!r}")
+    return accelerate
+
+
+def _normal_solve(J: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+    """Least squares by Cholesky of the small normal matrix (a proposal needs no more)."""
+    JtJ = J.T @ J
+    JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
+    try:
+        L = cho_factor(JtJ)
+    except np.linalg.LinAlgError:
+        return None
+    return cho_solve(L, J.T @ r)
+
+
+def _plane_step(T, P, C, N, model: str) -> np.ndarray | None:
+    """A trial pose from the point-to-plane (Chen & Medioni) solution of the same pairs.
+
+    Near the minimum the closest-point distance behaves like the distance to the tangent
+    plane, so this step converges in a handful of iterations where the point-to-point
+    step slides slowly along the bone. It is only a proposal: the loop keeps it only if
+    its exact closest-point RMS is lower than the current one.
+    """
+    X = apply(T, P)
+    if model == "rigid":
+        c0 = X.mean(axis=0)
+        J = np.hstack([np.cross(X - c0, N), N])
+        r = np.einsum("ij,ij->i", C - X, N)
+        sol = _normal_solve(J, r)
+        if sol is None:
+            return None
+        R = Rotation.from_rotvec(sol[:3]).as_matrix()
+        D = np.eye(4)
+        D[:3, :3] = R
+        D[:3, 3] = c0 + sol[3:] - R @ c0
+        return D @ T
+    c0 = P.mean(axis=0)
+    Q = np.hstack([P - c0, np.ones((len(P), 1))])
+    J = (N[:, :, None] * Q[:, None, :]).reshape(len(P), 12)
+    sol = _normal_solve(J, np.einsum("ij,ij->i", C, N))
+    if sol is None:
+        return None
+    M = sol.reshape(3, 4)
+    out = np.eye(4)
+    out[:3, :3] = M[:, :3]
+    out[:3, 3] = M[:, 3] - M[:, :3] @ c0
+    if not np.isfinite(out).all() or np.linalg.det(out[:3, :3]) <= 0:
+        return None
+    return out
+
+
 def _icp(
     points,
     surface,
@@ -143,7 +205,7 @@ def _icp(
     tolerance: float,
     trim_fraction: float | None,
     max_distance_mm: float | None,
-    accelerate: bool = True,
+    accelerate: str | bool | None = "plane",
 ) -> RegistrationResult:
     t0 = time.perf_counter()
     if model not in MODELS:
@@ -158,9 +220,10 @@ def _icp(
     X0 = apply(T0, P)  # rigid stage: points in the start pose; T = D @ T0
     w_all = np.full(n, 1.0 / n)
     solver = AffineSolver(P) if model == "affine" else None
-    acc = _Accelerator(P, model) if accelerate else None
+    mode = _accel_mode(accelerate)
+    acc = _Accelerator(P, model) if mode == "besl-mckay" else None
     T = T0
-    sq, _, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+    sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
     history: list[float] = []
     converged = False
     used = n
@@ -180,28 +243,35 @@ def _icp(
             break
         if k == int(max_iterations):
             break
+        Ps, Cs = (P, C) if sel is None else (P[sel], C[sel])
         if model == "rigid":
             if sel is None:
                 D = _horn_unchecked(X0, C, w_all)
             else:
-                D = _horn_unchecked(X0[sel], C[sel], np.full(used, 1.0 / used))
+                D = _horn_unchecked(X0[sel], Cs, np.full(used, 1.0 / used))
             T_new = D @ T0
         else:
-            T_new = solver.solve(C) if sel is None else AffineSolver(P[sel]).solve(C[sel])
-        if acc is not None:
-            r = apply(T_new, P if sel is None else P[sel]) - (C if sel is None else C[sel])
-            T_ext = acc.propose(T_new, float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r)))))
-            if T_ext is not None:
-                sq_e, _, C_e = S.closest_raw(np.ascontiguousarray(apply(T_ext, P)))
-                sel_e = _select(sq_e, trim_fraction, max_distance_mm)
-                m = sq_e if sel_e is None else sq_e[sel_e]
-                if len(m) >= min_count and float(np.sqrt(np.mean(m))) < rms:
-                    T, sq, C = T_ext, sq_e, C_e
+            T_new = solver.solve(C) if sel is None else AffineSolver(Ps).solve(Cs)
+        T_try = None
+        if mode == "plane":
+            Ns = S.face_normals[tri if sel is None else tri[sel]]
+            T_try = _plane_step(T, Ps, Cs, Ns, model)
+        elif acc is not None:
+            r = apply(T_new, Ps) - Cs
+            T_try = acc.propose(T_new, float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r)))))
+        if T_try is not None:
+            sq_e, tri_e, C_e = S.closest_raw(np.ascontiguousarray(apply(T_try, P)))
+            sel_e = _select(sq_e, trim_fraction, max_distance_mm)
+            m = sq_e if sel_e is None else sq_e[sel_e]
+            if len(m) >= min_count and float(np.sqrt(np.mean(m))) < rms:
+                T, sq, tri, C = T_try, sq_e, tri_e, C_e
+                if acc is not None:
                     acc.reset()
-                    continue
+                continue
+            if acc is not None:
                 acc.reset()  # a failed guess: wait for three fresh steps before the next
         T = T_new
-        sq, _, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+        sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
 
     d_all = np.sqrt(np.maximum(sq, 0.0))
     return RegistrationResult(
@@ -228,7 +298,7 @@ def rigid_icp(
     tolerance: float = DEFAULT_TOLERANCE,
     trim_fraction: float | None = None,
     max_distance_mm: float | None = None,
-    accelerate: bool = True,
+    accelerate: str | bool | None = "plane",
 ) -> RegistrationResult:
     """Rigid ICP of digitized points (N x 3, mm) to a surface, each step solved by Horn.
 
@@ -237,10 +307,17 @@ def rigid_icp(
     RMS drops by less than ``tolerance`` (relative) in one iteration or after
     ``max_iterations``. ``trim_fraction`` (keep that fraction of closest pairs) and
     ``max_distance_mm`` reject outliers for partial or noisy digitization; both are off
-    by default, reproducing the published method exactly. ``accelerate`` applies Besl &
-    McKay's own extrapolation, which only ever accepts a pose with lower RMS (so the RMS
-    stays monotone and the same minimum is reached in fewer iterations); pass False for
-    plain ICP.
+    by default, reproducing the published method exactly.
+
+    ``accelerate`` only changes how fast the same objective (the RMS closest-point
+    distance) is driven down; every accepted pose must lower the exact RMS, so the RMS
+    history is monotone under all three settings:
+
+    * ``"plane"`` (default): each iteration also tries the point-to-plane step of the same
+      correspondences and keeps it if it lowers the RMS, else takes the Horn/QR step;
+      converges in ~5 iterations instead of ~60-200 (``benchmarks/bench_registration.py``);
+    * ``"besl-mckay"``: Besl & McKay's extrapolation of the registration state;
+    * ``None``: plain ICP, every step the closed-form Horn (or QR affine) solution.
     """
     return _icp(points, surface, init, "rigid", max_iterations, tolerance, trim_fraction,
                 max_distance_mm, accelerate)
@@ -255,7 +332,7 @@ def affine_icp(
     tolerance: float = DEFAULT_TOLERANCE,
     trim_fraction: float | None = None,
     max_distance_mm: float | None = None,
-    accelerate: bool = True,
+    accelerate: str | bool | None = "plane",
 ) -> RegistrationResult:
     """Generalised affine ICP: each step is the 12-parameter least-squares affine (QR).
 
@@ -276,7 +353,8 @@ def register(
     """The method's registration: rigid ICP, then (``model="affine"``) affine ICP from it.
 
     Returns the last stage's result; for the affine model its ``rigid_stage`` holds the
-    rigid result (each stage's ``time_s`` is its own). ``options`` are passed to both stages (see :func:`rigid_icp`).
+    rigid result (each stage's ``time_s`` is its own). ``options`` are passed to both
+    stages (see :func:`rigid_icp`).
     """
     if model not in MODELS:
         raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
