@@ -1,0 +1,654 @@
+"""An intraoperative digitization session: landmarks, surface points, hip centre, registration.
+
+Every coordinate a session takes or returns is in the **femur reference marker's frame**
+(mm): stylus tips as the tracker reports them relative to the reference. The registration
+maps that frame into the atlas (``RegistrationResult.transform``: patient -> atlas), so
+anything defined on the atlas reaches the patient through its inverse.
+
+With a ``path`` the session is written (atomically, JSON) after every change and
+:meth:`NavigationSession.open` restores it exactly after a crash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..anatomy.landmarks import FemurLandmarks
+from ..atlas import Atlas
+from ..errors import KneenavError
+from ..io import read_json, write_json_atomic
+from ..registration import RegistrationResult
+from ..registration import register as _register
+from ..transforms import apply, as_points, invert
+from .pivot import PivotResult, pivot_calibration
+from .plan import SurgicalPlan, default_plan, transfer_plan
+
+__all__ = [
+    "NavigationSession",
+    "QualityReport",
+    "RegionQuality",
+    "VerifyResult",
+    "REGIONS",
+    "REQUIRED_REGIONS",
+    "DIGITIZED_LANDMARKS",
+    "SESSION_FORMAT",
+    "MAX_ACCEPT_RMS_MM",
+    "INLIER_DISTANCE_MM",
+    "MIN_INLIER_FRACTION",
+    "MIN_REGION_POINTS",
+    "MIN_REGISTRATION_POINTS",
+    "MIN_REGIONS",
+    "MIN_PLANARITY",
+    "SCALE_RANGE",
+]
+
+SESSION_FORMAT = "kneenav-navigation-session"
+SESSION_FORMAT_VERSION = 1
+
+#: digitization regions a session accepts (the anatomy helper's names plus the distal faces)
+REGIONS = (
+    "anterior",
+    "lateral",
+    "medial",
+    "patellar_groove",
+    "posterior_medial_condyle",
+    "posterior_lateral_condyle",
+    "distal_medial_condyle",
+    "distal_lateral_condyle",
+)
+#: regions the protocol digitizes: a registration missing any of them is rejected
+REQUIRED_REGIONS = (
+    "anterior",
+    "lateral",
+    "medial",
+    "posterior_medial_condyle",
+    "posterior_lateral_condyle",
+)
+#: landmarks digitized with the stylus for the initial alignment (the hip centre comes
+#: from pivoting, or may be given with add_landmark("hip_center", ...))
+DIGITIZED_LANDMARKS = (
+    "knee_center",
+    "medial_epicondyle",
+    "lateral_epicondyle",
+    "medial_posterior_condyle",
+    "lateral_posterior_condyle",
+    "trochlear_groove",
+    "intercondylar_notch",
+)
+LANDMARK_NAMES = DIGITIZED_LANDMARKS + ("hip_center",)
+
+# ----------------------------------------------------------------- quality thresholds
+#: accept only if the RMS closest-point distance is at most this (mm, atlas frame)
+MAX_ACCEPT_RMS_MM = 1.5
+#: a point within this distance of the registered atlas surface is an inlier (mm)
+INLIER_DISTANCE_MM = 3.0
+#: ... and at least this fraction of points must be inliers
+MIN_INLIER_FRACTION = 0.90
+#: a required region with fewer points than this is "thin"
+MIN_REGION_POINTS = 15
+#: register() refuses with fewer points than this in total
+MIN_REGISTRATION_POINTS = 30
+#: at least this many regions must hold MIN_REGION_POINTS points each
+MIN_REGIONS = 3
+#: smallest / largest principal spread of the points below this: nearly coplanar
+MIN_PLANARITY = 0.10
+#: every scale of the affine fit must lie in this range (a femur is not 25% off the atlas)
+SCALE_RANGE = (0.80, 1.25)
+
+
+def _vec3(p, what: str) -> np.ndarray:
+    P = as_points(p, name=what)
+    if P.shape != (1, 3):
+        raise KneenavError(f"{what} must be one point: 3 coordinates (mm); got shape {P.shape}")
+    return P[0]
+
+
+def atlas_fingerprint(atlas: Atlas) -> str:
+    """Short hash of the atlas mesh, so a session is never reopened against another atlas."""
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(atlas.surface.vertices, dtype=float).tobytes())
+    h.update(np.ascontiguousarray(atlas.surface.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RegionQuality:
+    n_points: int
+    rms_mm: float  #: RMS distance to the registered atlas surface (atlas mm)
+    max_mm: float
+
+
+@dataclass(frozen=True)
+class QualityReport:
+    """Whether the registration can be trusted, and why not."""
+
+    accepted: bool
+    reasons: tuple[str, ...]  #: why it was rejected (empty when accepted)
+    warnings: tuple[str, ...]
+    rms_mm: float
+    inlier_fraction: float  #: points within INLIER_DISTANCE_MM of the atlas surface
+    n_points: int
+    converged: bool
+    scales: tuple[float, ...]
+    regions: dict = field(default_factory=dict)  #: region -> RegionQuality
+    missing_regions: tuple[str, ...] = ()
+    thin_regions: tuple[str, ...] = ()
+    degenerate: bool = False
+    planarity: float = float("nan")
+
+    def to_dict(self) -> dict:
+        return {
+            "accepted": self.accepted,
+            "reasons": list(self.reasons),
+            "warnings": list(self.warnings),
+            "rms_mm": self.rms_mm,
+            "inlier_fraction": self.inlier_fraction,
+            "n_points": self.n_points,
+            "converged": self.converged,
+            "scales": list(self.scales),
+            "regions": {k: vars(v) for k, v in self.regions.items()},
+            "missing_regions": list(self.missing_regions),
+            "thin_regions": list(self.thin_regions),
+            "degenerate": self.degenerate,
+            "planarity": self.planarity,
+        }
+
+    def summary(self) -> str:
+        head = "ACCEPT" if self.accepted else "REJECT"
+        s = (
+            f"{head}: RMS {self.rms_mm:.2f} mm, {self.n_points} points, "
+            f"inliers {100 * self.inlier_fraction:.0f}%"
+        )
+        if self.reasons:
+            s += "; " + "; ".join(self.reasons)
+        if self.warnings:
+            s += "; warning: " + "; ".join(self.warnings)
+        return s
+
+
+@dataclass(frozen=True)
+class VerifyResult:
+    """Where a stylus touch falls relative to the registered atlas (patient frame, mm)."""
+
+    point: np.ndarray
+    signed_distance_mm: float  #: + outside the bone, - inside (patient mm)
+    surface_point: np.ndarray  #: closest atlas-surface point, in the patient frame
+    nearest_landmark: str
+    landmark_distance_mm: float
+
+    def summary(self) -> str:
+        where = "outside" if self.signed_distance_mm >= 0 else "inside"
+        return (
+            f"{abs(self.signed_distance_mm):.2f} mm {where} the bone surface; nearest landmark "
+            f"{self.nearest_landmark} at {self.landmark_distance_mm:.1f} mm"
+        )
+
+
+def _mirror_atlas(atlas: Atlas) -> Atlas:
+    """The atlas reflected across its sagittal plane (a right atlas for a left femur)."""
+    lm = atlas.require_landmarks()
+    F = lm.frame()
+    M = F @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ invert(F)
+    return Atlas(
+        surface=atlas.surface.transformed(M),
+        landmarks=lm.transformed(M),
+        name=f"{atlas.name} (mirrored)",
+    )
+
+
+def _pca_planarity(P: np.ndarray) -> float:
+    if len(P) < 4:
+        return 0.0
+    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+
+
+class NavigationSession:
+    """One patient's intraoperative registration to an atlas (reference-marker frame, mm).
+
+    ``NavigationSession(atlas, side, path=None)``; ``model`` is "affine" (rigid, then affine:
+    the method) or "rigid"; ``registration_options`` go to :func:`kneenav.register`.
+    """
+
+    def __init__(
+        self,
+        atlas: Atlas,
+        side: str,
+        path=None,
+        *,
+        model: str = "affine",
+        registration_options: dict | None = None,
+        overwrite: bool = False,
+    ) -> None:
+        if not isinstance(atlas, Atlas):
+            raise KneenavError(f"expected a kneenav Atlas, got {type(atlas).__name__}")
+        if side not in ("left", "right"):
+            raise KneenavError(f"side must be 'left' or 'right', got {side!r}")
+        if model not in ("rigid", "affine"):
+            raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
+        self.source_atlas = atlas
+        lm = atlas.landmarks
+        self.atlas = _mirror_atlas(atlas) if lm is not None and lm.side != side else atlas
+        self.side = side
+        self.model = model
+        self.registration_options = dict(registration_options or {})
+        self.path = None if path is None else Path(path)
+        self.landmarks: dict[str, np.ndarray] = {}
+        self.regions: dict[str, np.ndarray] = {}
+        self.pivot: PivotResult | None = None
+        self.registration: RegistrationResult | None = None
+        self.registration_info: dict = {}
+        self.revision = 0
+        self.events: list[str] = []
+        if self.path is not None:
+            if self.path.exists() and not overwrite:
+                raise KneenavError(
+                    f"session file {self.path} already exists: reopen it with "
+                    "NavigationSession.open (kneenav serve --session FILE) or choose a new file"
+                )
+            self._changed("created")
+
+    # ------------------------------------------------------------------ digitization
+    def add_landmark(self, name: str, point) -> None:
+        """Record a digitized landmark (reference frame, mm); re-digitizing replaces it."""
+        if name not in LANDMARK_NAMES:
+            raise KneenavError(
+                f"unknown landmark {name!r}; digitize one of {', '.join(LANDMARK_NAMES)}"
+            )
+        self.landmarks[name] = _vec3(point, f"landmark {name}")
+        self._changed(f"landmark {name}")
+
+    def add_points(self, region: str, points) -> int:
+        """Append streamed surface points (N x 3, mm) to a digitization region; returns the
+        region's new count. Rejects the whole batch if any point is NaN/inf."""
+        if region not in REGIONS:
+            raise KneenavError(f"unknown region {region!r}; regions are {', '.join(REGIONS)}")
+        P = as_points(points, name=f"points for region {region}")
+        old = self.regions.get(region)
+        self.regions[region] = P.copy() if old is None else np.vstack([old, P])
+        self._changed(f"points {region} +{len(P)}")
+        return len(self.regions[region])
+
+    def clear_region(self, region: str) -> None:
+        if region not in self.regions:
+            raise KneenavError(f"region {region!r} holds no points")
+        del self.regions[region]
+        self._changed(f"clear {region}")
+
+    def reset(self) -> None:
+        """Forget every landmark, point, hip centre and registration (the file is kept)."""
+        self.landmarks.clear()
+        self.regions.clear()
+        self.pivot = None
+        self.registration = None
+        self.registration_info = {}
+        self._changed("reset")
+
+    def points(self) -> np.ndarray:
+        """All digitized surface points, region by region in REGIONS order (N x 3)."""
+        parts = [self.regions[r] for r in REGIONS if r in self.regions]
+        return np.vstack(parts) if parts else np.empty((0, 3))
+
+    @property
+    def n_points(self) -> int:
+        return int(sum(len(v) for v in self.regions.values()))
+
+    # ------------------------------------------------------------------ hip centre
+    def hip_center_from_pivoting(self, femur_poses, **limits) -> PivotResult:
+        """Kinematic hip centre from femur-marker poses (marker -> camera) recorded while the
+        leg is circumducted; stored as the ``hip_center`` landmark (reference frame)."""
+        res = pivot_calibration(femur_poses, **limits)
+        self.pivot = res
+        self.landmarks["hip_center"] = res.hip_center.copy()
+        self._changed(f"pivot rms {res.rms_mm:.2f} mm")
+        return res
+
+    # ------------------------------------------------------------------ alignment
+    def patient_landmarks(self) -> FemurLandmarks:
+        """The digitized landmarks as FemurLandmarks (reference frame).
+
+        Intraoperatively the distal dimensions are measured as the epicondylar width and
+        the trochlear-groove-to-posterior-condyles depth; they are rescaled by the atlas's
+        own ratio of those measures to its ``ml_width_mm`` / ``ap_depth_mm``, so the
+        patient / atlas ratios compare like with like.
+        """
+        missing = [n for n in LANDMARK_NAMES if n not in self.landmarks]
+        if missing:
+            how = ""
+            if "hip_center" in missing:
+                how = " (pivot the leg: 'pivot start' ... 'pivot stop')"
+            raise KneenavError(
+                f"initial alignment needs the landmarks {', '.join(missing)}{how}; digitize them"
+            )
+        L = self.landmarks
+        atlas_lm = self.atlas.require_landmarks()
+        knee, hip = L["knee_center"], L["hip_center"]
+        if np.linalg.norm(hip - knee) < 200.0:
+            raise KneenavError(
+                f"hip centre is only {np.linalg.norm(hip - knee):.0f} mm from the knee centre; "
+                "a femur is 350-550 mm long: check the pivoting and the knee-centre landmark"
+            )
+        kw = {n: L[n] for n in LANDMARK_NAMES}
+        z = (hip - knee) / np.linalg.norm(hip - knee)
+        draft = FemurLandmarks(
+            side=self.side,
+            anatomic_axis_point=knee,
+            anatomic_axis_direction=z,  # not digitized: the mechanical axis stands in
+            ml_width_mm=1.0,
+            ap_depth_mm=1.0,
+            info={"source": "digitized", "anatomic_axis": "mechanical axis stand-in"},
+            **kw,
+        )
+        ml = draft.epicondylar_width_mm * atlas_lm.ml_width_mm / atlas_lm.epicondylar_width_mm
+        ap = _ap_measure(draft) * atlas_lm.ap_depth_mm / _ap_measure(atlas_lm)
+        if not (np.isfinite(ml) and np.isfinite(ap) and ml > 0 and ap > 0):
+            raise KneenavError(
+                "the digitized landmarks give no positive distal width/depth: check the "
+                "epicondyles, posterior condyles and trochlear groove"
+            )
+        from dataclasses import replace
+
+        return replace(draft, ml_width_mm=float(ml), ap_depth_mm=float(ap))
+
+    def initial_alignment(self) -> np.ndarray:
+        """Landmark-based start pose (patient -> atlas, the published protocol): knee centres
+        coincide, mechanical and AP axes align, AP/ML scaled by the distal dimension ratios."""
+        patient = self.patient_landmarks()
+        atlas_lm = self.atlas.require_landmarks()
+        try:
+            from ..evaluation import initial_alignment as _ia
+        except ImportError:
+            _ia = _initial_alignment
+        return np.asarray(_ia(patient, atlas_lm), dtype=float)
+
+    # ------------------------------------------------------------------ registration
+    def register(self) -> RegistrationResult:
+        """Rigid then affine ICP of all points to the atlas. Warm-starts from the previous
+        accepted registration; otherwise (or if the warm start is rejected) starts from
+        :meth:`initial_alignment`."""
+        n = self.n_points
+        if n < MIN_REGISTRATION_POINTS:
+            raise KneenavError(
+                f"registration needs at least {MIN_REGISTRATION_POINTS} surface points, the "
+                f"session has {n}; digitize the regions {', '.join(REQUIRED_REGIONS)}"
+            )
+        P = self.points()
+        prev_ok = self.registration is not None and self.registration_info.get("accepted", False)
+        res, start = None, None
+        if prev_ok:
+            res = self._run(P, self.registration.transform)
+            start = "warm"
+            if not self._assess(res, P).accepted:
+                res = None
+        if res is None:
+            res = self._run(P, self.initial_alignment())
+            start = "landmarks"
+        self.registration = res
+        q = self._assess(res, P)
+        self.registration_info = {"start": start, "n_points": n, "accepted": q.accepted}
+        self._changed(f"register rms {res.rms:.3f} mm ({start})")
+        return res
+
+    def _run(self, P, init) -> RegistrationResult:
+        return _register(P, self.atlas.surface, init, model=self.model, **self.registration_options)
+
+    def atlas_to_patient(self) -> np.ndarray:
+        """4 x 4 atlas -> reference-frame transform (the inverse of the registration)."""
+        return self._require_registration().inverse()
+
+    def _require_registration(self) -> RegistrationResult:
+        if self.registration is None:
+            raise KneenavError("not registered yet: digitize the regions and register first")
+        return self.registration
+
+    # ------------------------------------------------------------------ quality
+    def quality(self) -> QualityReport:
+        """Accept/reject the current registration against the documented thresholds."""
+        if self.registration is None:
+            return QualityReport(
+                accepted=False,
+                reasons=("not registered",),
+                warnings=(),
+                rms_mm=float("nan"),
+                inlier_fraction=0.0,
+                n_points=self.n_points,
+                converged=False,
+                scales=(),
+                missing_regions=tuple(r for r in REQUIRED_REGIONS if r not in self.regions),
+            )
+        q = self._assess(self.registration, self.points())
+        stale = self.n_points - int(self.registration_info.get("n_points", self.n_points))
+        if stale:
+            from dataclasses import replace
+
+            why = f"{stale} points added since the registration: register again"
+            q = replace(q, accepted=False, reasons=q.reasons + (why,))
+        return q
+
+    def _assess(self, res: RegistrationResult, P: np.ndarray) -> QualityReport:
+        reasons, warnings = [], []
+        d = self.atlas.surface.closest(apply(res.transform, P)).distances
+        regions, off = {}, 0
+        for r in REGIONS:
+            if r not in self.regions:
+                continue
+            k = len(self.regions[r])
+            dr = d[off : off + k]
+            off += k
+            if len(dr):
+                regions[r] = RegionQuality(
+                    int(len(dr)), float(np.sqrt(np.mean(dr**2))), float(dr.max())
+                )
+        rms = float(np.sqrt(np.mean(d**2)))
+        inl = float(np.mean(d <= INLIER_DISTANCE_MM))
+        missing = tuple(r for r in REQUIRED_REGIONS if r not in regions)
+        thin = tuple(
+            r for r in REQUIRED_REGIONS if r in regions and regions[r].n_points < MIN_REGION_POINTS
+        )
+        well = [r for r, q in regions.items() if q.n_points >= MIN_REGION_POINTS]
+        planarity = _pca_planarity(P)
+        degenerate = planarity < MIN_PLANARITY or len(well) < 2
+        scales = tuple(float(s) for s in res.scales)
+        if not res.converged:
+            reasons.append(f"ICP did not converge in {res.iterations} iterations")
+        if rms > MAX_ACCEPT_RMS_MM:
+            reasons.append(f"RMS {rms:.2f} mm > {MAX_ACCEPT_RMS_MM} mm")
+        if inl < MIN_INLIER_FRACTION:
+            reasons.append(
+                f"only {100 * inl:.0f}% of points within {INLIER_DISTANCE_MM} mm of the atlas "
+                f"(need {100 * MIN_INLIER_FRACTION:.0f}%)"
+            )
+        if res.inlier_fraction < MIN_INLIER_FRACTION:
+            reasons.append(
+                f"ICP kept only {100 * res.inlier_fraction:.0f}% of points as correspondences"
+            )
+        if missing:
+            reasons.append("missing regions: " + ", ".join(missing))
+        if thin:
+            reasons.append(f"thin regions (< {MIN_REGION_POINTS} points): " + ", ".join(thin))
+        if len(well) < MIN_REGIONS:
+            reasons.append(
+                f"points cover {len(well)} region(s); need at least {MIN_REGIONS} with "
+                f"{MIN_REGION_POINTS}+ points"
+            )
+        if degenerate:
+            msg = (
+                f"degenerate point layout (planarity {planarity:.3f} < {MIN_PLANARITY})"
+                if planarity < MIN_PLANARITY
+                else "degenerate point layout (all points in one region)"
+            )
+            reasons.append(msg + ": the fit is not constrained in every direction")
+        if scales and not (SCALE_RANGE[0] <= min(scales) and max(scales) <= SCALE_RANGE[1]):
+            reasons.append(
+                f"implausible affine scales {', '.join(f'{s:.3f}' for s in scales)} "
+                f"(allowed {SCALE_RANGE[0]}-{SCALE_RANGE[1]})"
+            )
+        for r, q in regions.items():
+            if q.rms_mm > 2 * MAX_ACCEPT_RMS_MM:
+                warnings.append(f"region {r} fits poorly (RMS {q.rms_mm:.2f} mm)")
+        if self.pivot is not None and self.pivot.rms_mm > 5.0:
+            warnings.append(f"pivoting residual {self.pivot.rms_mm:.1f} mm is high")
+        return QualityReport(
+            accepted=not reasons,
+            reasons=tuple(reasons),
+            warnings=tuple(warnings),
+            rms_mm=rms,
+            inlier_fraction=inl,
+            n_points=int(len(P)),
+            converged=bool(res.converged),
+            scales=scales,
+            regions=regions,
+            missing_regions=missing,
+            thin_regions=thin,
+            degenerate=bool(degenerate),
+            planarity=planarity,
+        )
+
+    # ------------------------------------------------------------------ verification
+    def verify(self, point) -> VerifyResult:
+        """Signed distance of a stylus touch from the registered atlas surface and the
+        nearest atlas landmark, all in the patient (reference) frame, mm."""
+        res = self._require_registration()
+        p = _vec3(point, "verification point")
+        pa = res.apply(p[None])
+        S = self.atlas.surface
+        c = S.closest(pa).points
+        sign = 1.0 if S.signed_distance(pa)[0] >= 0 else -1.0
+        Tinv = res.inverse()
+        cp = apply(Tinv, c)[0]
+        dist = sign * float(np.linalg.norm(p - cp))
+        lm = self.atlas.require_landmarks()
+        from ..anatomy.landmarks import POINT_FIELDS
+
+        names = [n for n in POINT_FIELDS if n != "anatomic_axis_point"]
+        L = apply(Tinv, np.array([getattr(lm, n) for n in names]))
+        dl = np.linalg.norm(L - p, axis=1)
+        i = int(np.argmin(dl))
+        return VerifyResult(p, dist, cp, names[i], float(dl[i]))
+
+    # ------------------------------------------------------------------ plan transfer
+    def default_plan(self, depth_mm: float | None = None) -> SurgicalPlan:
+        """The atlas's standard plan (distal resection plane, axes), atlas frame."""
+        return default_plan(self.atlas) if depth_mm is None else default_plan(self.atlas, depth_mm)
+
+    def transfer(self, plan: SurgicalPlan | None = None) -> SurgicalPlan:
+        """Carry an atlas plan (default: :meth:`default_plan`) into the reference frame."""
+        plan = self.default_plan() if plan is None else plan
+        return transfer_plan(plan, self.atlas_to_patient())
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict:
+        from .. import __version__
+
+        return {
+            "format": SESSION_FORMAT,
+            "format_version": SESSION_FORMAT_VERSION,
+            "kneenav_version": __version__,
+            "atlas": {
+                "name": self.source_atlas.name,
+                "fingerprint": atlas_fingerprint(self.source_atlas),
+            },
+            "side": self.side,
+            "model": self.model,
+            "registration_options": self.registration_options,
+            "revision": self.revision,
+            "landmarks": {k: v.tolist() for k, v in self.landmarks.items()},
+            "regions": {k: v.tolist() for k, v in self.regions.items()},
+            "pivot": None if self.pivot is None else self.pivot.to_dict(),
+            "registration": None if self.registration is None else self.registration.to_dict(),
+            "registration_info": dict(self.registration_info),
+            "events": list(self.events[-200:]),
+        }
+
+    def save(self, path=None) -> Path:
+        """Write the session now (atomic replace); ``path`` also becomes the session file."""
+        if path is not None:
+            self.path = Path(path)
+        if self.path is None:
+            raise KneenavError("this session has no file: give save() a path")
+        write_json_atomic(self.path, self.to_dict())
+        return self.path
+
+    def _changed(self, event: str) -> None:
+        self.revision += 1
+        self.events.append(event)
+        if self.path is not None:
+            write_json_atomic(self.path, self.to_dict())
+
+    @classmethod
+    def open(cls, path, atlas: Atlas | None = None) -> NavigationSession:
+        """Reopen a session file (e.g. after a crash) exactly as it was last written.
+
+        ``atlas`` defaults to the embedded default atlas; it must be the atlas the session
+        was recorded with (checked by a hash of the mesh).
+        """
+        p = Path(path)
+        d = read_json(p)
+        if not isinstance(d, dict) or d.get("format") != SESSION_FORMAT:
+            raise KneenavError(f"{p} is not a kneenav navigation session file")
+        if int(d.get("format_version", 0)) > SESSION_FORMAT_VERSION:
+            raise KneenavError(
+                f"{p} was written by kneenav {d.get('kneenav_version')} in a newer session "
+                "format; upgrade kneenav to open it"
+            )
+        if atlas is None:
+            from ..atlas import load_default_atlas
+
+            atlas = load_default_atlas()
+        rec = d.get("atlas", {})
+        if rec.get("fingerprint") != atlas_fingerprint(atlas):
+            raise KneenavError(
+                f"{p} was recorded against atlas {rec.get('name')!r}, not {atlas.name!r} (mesh "
+                "hash differs); reopen it with the same atlas mesh (--atlas MESH)"
+            )
+        try:
+            s = cls(
+                atlas,
+                d["side"],
+                None,
+                model=d.get("model", "affine"),
+                registration_options=d.get("registration_options") or {},
+            )
+            s.landmarks = {k: np.asarray(v, dtype=float) for k, v in d["landmarks"].items()}
+            s.regions = {
+                k: as_points(v, name=f"stored region {k}") for k, v in d["regions"].items()
+            }
+            s.pivot = PivotResult.from_dict(d["pivot"]) if d.get("pivot") else None
+            s.registration = (
+                RegistrationResult.from_dict(d["registration"]) if d.get("registration") else None
+            )
+            s.registration_info = dict(d.get("registration_info") or {})
+            s.revision = int(d["revision"])
+            s.events = list(d.get("events", []))
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, KneenavError):
+                raise
+            raise KneenavError(f"{p} is a damaged session file: {exc!r}") from None
+        s.path = p
+        return s
+
+    def status(self) -> str:
+        regs = ", ".join(f"{r} {len(v)}" for r, v in self.regions.items()) or "none"
+        lms = ", ".join(self.landmarks) or "none"
+        reg = "none" if self.registration is None else f"RMS {self.registration.rms:.2f} mm"
+        return f"landmarks: {lms}; points: {regs}; registration: {reg}"
+
+
+def _ap_measure(lm: FemurLandmarks) -> float:
+    """Trochlear groove to the posterior-condyle midpoint, along the AP axis (mm)."""
+    mid = 0.5 * (lm.medial_posterior_condyle + lm.lateral_posterior_condyle)
+    return float(np.dot(lm.trochlear_groove - mid, lm.ap_axis))
+
+
+def _initial_alignment(patient: FemurLandmarks, atlas: FemurLandmarks) -> np.ndarray:
+    """Private stand-in for kneenav.evaluation.initial_alignment (patient -> atlas):
+    frames coincide (knee centre, mechanical axis, AP axis), ML and AP scaled by the distal
+    width and depth ratios, the proximal direction unscaled."""
+    S = np.diag(
+        [atlas.ml_width_mm / patient.ml_width_mm, atlas.ap_depth_mm / patient.ap_depth_mm, 1.0, 1.0]
+    )
+    return atlas.frame() @ S @ invert(patient.frame())
