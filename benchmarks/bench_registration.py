@@ -1,0 +1,224 @@
+"""Registration speed and accuracy: kneenav vs the peers a user would otherwise pick.
+
+Problem: N points digitized (0.3 mm noise) on the distal femur of the default atlas
+(LHDL CT femur, 35,213 vertices), moved by a known rigid transform, started from the
+method's sensitivity perturbation (15 deg about a random axis through the knee, 10 mm
+along it). Each method runs the same problems; we report the median time over the runs
+and the worst rotation / knee-point error against the known transform, plus ratios to
+kneenav's rigid stage measured in the same process (this machine is noisy).
+
+    python benchmarks/bench_registration.py [--runs 5] [--sizes 200 1000 5000] [--no-peers]
+
+Peers need the ``bench`` extra (open3d, small-gicp); Open3D also needs libusb-1.0-0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+import kneenav
+from kneenav import transforms as tf
+
+
+def distal_sampler(atlas):
+    """Digitization regions of the atlas if the anatomy module provides them, else 60 mm."""
+    surface = atlas.surface
+    try:
+        from kneenav.anatomy.regions import digitization_points
+
+        lm = atlas.require_landmarks()
+
+        def sample(n, rng):
+            return digitization_points(surface, lm, n=n, rng=rng), lm.knee_center
+
+        return sample, "method's digitization regions"
+    except Exception:  # noqa: BLE001 - fall back to a geometric distal cap
+        V = surface.vertices
+        fm = (V[:, 2] < V[:, 2].min() + 60.0)[surface.faces].all(axis=1)
+
+        def sample(n, rng):
+            P = surface.sample(n, rng, fm)
+            return P, P.mean(axis=0)
+
+        return sample, "distal 60 mm of the femur"
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def errors(T_est, T_true, knee):
+    E = T_est @ tf.invert(T_true)
+    return tf.rotation_angle_deg(E), float(np.linalg.norm(tf.apply(E, knee[None])[0] - knee))
+
+
+def peers(atlas):
+    """Peer methods as name -> fn(data, init) -> 4 x 4 (data -> atlas)."""
+    out = {}
+    V = atlas.surface.vertices
+    Nv = atlas.surface.vertex_normals
+    try:
+        import open3d as o3d
+
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(V)))
+        tgt.normals = o3d.utility.Vector3dVector(np.array(Nv))
+        crit = o3d.pipelines.registration.ICPConvergenceCriteria(
+            relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=100)
+
+        def o3d_icp(method):
+            def run(data, init):
+                src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(data)))
+                r = o3d.pipelines.registration.registration_icp(src, tgt, 20.0, init, method,
+                                                                 crit)
+                return np.asarray(r.transformation)
+            return run
+
+        reg = o3d.pipelines.registration
+        out["open3d point-to-point"] = o3d_icp(reg.TransformationEstimationPointToPoint())
+        out["open3d point-to-plane"] = o3d_icp(reg.TransformationEstimationPointToPlane())
+    except Exception as exc:  # noqa: BLE001
+        print(f"(open3d unavailable: {exc})")
+    try:
+        import small_gicp
+
+        tgt_pc, tgt_tree = small_gicp.preprocess_points(V, downsampling_resolution=0.25)
+
+        def sg(kind):
+            def run(data, init):
+                src, _ = small_gicp.preprocess_points(data, downsampling_resolution=0.25)
+                r = small_gicp.align(tgt_pc, src, tgt_tree, init, registration_type=kind,
+                                     max_correspondence_distance=20.0, num_threads=2,
+                                     max_iterations=100)
+                return np.asarray(r.T_target_source)
+            return run
+
+        out["small_gicp point-to-plane"] = sg("PLANE_ICP")
+    except Exception as exc:  # noqa: BLE001
+        print(f"(small_gicp unavailable: {exc})")
+    import trimesh
+
+    def trimesh_icp(data, init):
+        T, _, _ = trimesh.registration.icp(data, atlas.surface.mesh, initial=init,
+                                           threshold=1e-6, max_iterations=60)
+        return T
+
+    out["trimesh icp"] = trimesh_icp
+    return out
+
+
+def bench_engines(atlas, rng, runs):
+    """Closest-point engines, 1,000 queries within a few mm of the surface."""
+    S = atlas.surface
+    q = S.vertices[rng.choice(len(S.vertices), 1000)] + rng.normal(scale=1.0, size=(1000, 3))
+    q = np.ascontiguousarray(q)
+    exact = S.closest(q).distances
+    rows = []
+    ts = [timed(lambda: S.closest_raw(q))[1] for _ in range(runs * 4)]
+    rows.append(("libigl AABB (kneenav.Surface)", statistics.median(ts), 0.0))
+    kd = cKDTree(S.vertices)
+    ts = [timed(lambda: kd.query(q))[1] for _ in range(runs * 4)]
+    d_v = kd.query(q)[0]
+    rows.append(("nearest vertex (scipy cKDTree)", statistics.median(ts),
+                 float(np.mean(d_v - exact))))
+    import trimesh
+
+    ts = [timed(lambda: trimesh.proximity.closest_point(S.mesh, q))[1] for _ in range(2)]
+    rows.append(("trimesh proximity.closest_point", statistics.median(ts), 0.0))
+    try:
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(S.vertices.astype(np.float32)),
+                            o3d.core.Tensor(S.faces.astype(np.uint32)))
+        qt = o3d.core.Tensor(q.astype(np.float32))
+        ts = [timed(lambda: scene.compute_closest_points(qt))[1] for _ in range(runs * 4)]
+        d_o = np.linalg.norm(scene.compute_closest_points(qt)["points"].numpy() - q, axis=1)
+        rows.append(("open3d RaycastingScene (float32)", statistics.median(ts),
+                     float(np.mean(np.abs(d_o - exact)))))
+    except Exception as exc:  # noqa: BLE001
+        print(f"(open3d scene unavailable: {exc})")
+    print("\nClosest-point engines, 1,000 queries (median):")
+    print(f"  {'engine':<36}{'ms':>8}{'mean error mm':>15}")
+    for name, t, err in rows:
+        print(f"  {name:<36}{t * 1e3:>8.2f}{err:>15.3f}")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[200, 1000, 5000])
+    ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--noise", type=float, default=0.3)
+    args = ap.parse_args(argv)
+
+    builds = []
+    for _ in range(5):
+        atlas, t = timed(kneenav.load_default_atlas)
+        builds.append(t)
+    S = atlas.surface
+    t_index = statistics.median(
+        [timed(lambda: kneenav.Surface(S.vertices, S.faces))[1] for _ in range(5)])
+    print(f"atlas: {S}; Surface build incl. AABB index {t_index * 1e3:.0f} ms (median of 5); "
+          f"load_default_atlas {statistics.median(builds) * 1e3:.0f} ms")
+    sampler, where = distal_sampler(atlas)
+    print(f"points: {where}, {args.noise} mm noise; start: 15 deg / 10 mm perturbation; "
+          f"{args.runs} runs per row")
+    rng = np.random.default_rng(2026)
+    bench_engines(atlas, rng, args.runs)
+    peer_fns = {} if args.no_peers else peers(atlas)
+
+    for n in args.sizes:
+        problems = []
+        for run in range(args.runs):
+            r = np.random.default_rng([n, run])
+            P, knee = sampler(n, r)
+            T_true = tf.rotation_about_axis(tf.random_unit_vector(r), 25.0, knee)
+            T_true[:3, 3] += r.uniform(-20, 20, 3)
+            clean = tf.apply(tf.invert(T_true), P)
+            data = clean + r.normal(scale=args.noise, size=P.shape)
+            init = tf.perturbation(r, knee, 15.0, 10.0) @ T_true
+            problems.append((data, init, T_true, knee, P, clean))
+        methods = {
+            "kneenav rigid+affine": lambda d, i: kneenav.register(d, S, i).transform,
+            "kneenav rigid": lambda d, i: kneenav.register(d, S, i, model="rigid").transform,
+            "kneenav rigid, plain ICP": lambda d, i: kneenav.rigid_icp(
+                d, S, i, accelerate=None).transform,
+        }
+        methods.update({k: v for k, v in peer_fns.items()
+                        if not (k == "trimesh icp" and n > 1000)})
+        rows = []
+        for name, fn in methods.items():
+            ts, rot, pos = [], [], []
+            reps = problems if name != "trimesh icp" else problems[:3]
+            for data, init, T_true, knee, P, clean in reps:
+                T, t = timed(lambda fn=fn, data=data, init=init: fn(data, init))
+                ts.append(t)
+                if "affine" in name:  # not rigid: score where the true points land
+                    err_pts = np.linalg.norm(tf.apply(T, clean) - P, axis=1)
+                    rot.append(float("nan"))
+                    pos.append(float(np.sqrt(np.mean(err_pts**2))))
+                else:
+                    a, b = errors(T, T_true, knee)
+                    rot.append(a)
+                    pos.append(b)
+            rows.append((name, statistics.median(ts), rot, pos))
+        base = dict((r[0], r[1]) for r in rows)["kneenav rigid"]
+        print(f"\nN = {n} points")
+        print(f"  {'method':<28}{'median ms':>10}{'x kneenav rigid':>16}"
+              f"{'max rot err deg':>16}{'max knee err mm':>16}")
+        for name, t, rot, pos in rows:
+            rot_s = "   (affine)" if np.isnan(rot).all() else f"{max(rot):.3f}"
+            print(f"  {name:<28}{t * 1e3:>10.1f}{t / base:>16.2f}{rot_s:>16}{max(pos):>16.3f}")
+        print("  (affine row: knee column is the largest RMS distance, over runs, of the "
+              "noise-free points mapped by the affine result from their true atlas positions)")
+
+
+if __name__ == "__main__":
+    main()
