@@ -1,0 +1,80 @@
+"""``kneenav demo``: the main job on the embedded default atlas, end to end.
+
+A surgeon digitizes ~500 points with a tracked stylus on the exposed distal femur of a
+patient (the MRI-derived MC22 right femur: another person than the atlas, with the
+staircase surface of MRI models); kneenav starts from the method's landmark-based initial
+alignment, perturbed as in the sensitivity study (15 deg about a random axis through the
+knee centre, 10 mm along it), registers rigid then affine to the atlas, and reports each
+stage and the target registration error against the patient's own landmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="simulated navigation on the embedded default atlas",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--points", type=int, default=500, help="digitized points (default 500)")
+    p.add_argument("--noise", type=float, default=0.3, help="stylus noise SD, mm (default 0.3)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--navigation", action="store_true",
+                   help="run the whole simulated surgery against the OpenIGTLink server")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.navigation:
+        from ..navigation.demo import run_navigation_demo
+
+        return run_navigation_demo(seed=args.seed)
+
+    from ..anatomy import detect_landmarks
+    from ..anatomy.regions import digitization_points
+    from ..atlas import DEMO_PATIENT_MESH, data_path, load_default_atlas
+    from ..evaluation import initial_alignment, tre
+    from ..evaluation.tre import TRE_FIELDS, TRE_LABELS
+    from ..registration import register
+    from ..surface import Surface
+    from ..transforms import perturbation
+    from .register import print_stage_table
+
+    rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    atlas = load_default_atlas()
+    atlas_lm = atlas.require_landmarks()
+    patient = Surface.load(data_path(DEMO_PATIENT_MESH), name="MC22_femur_r (patient)")
+    patient_lm = detect_landmarks(patient)
+    print(f"atlas   {atlas.surface}  [{atlas_lm.side}]")
+    print(f"patient {patient}  [{patient_lm.side}; landmarks detected automatically]")
+    print(f"set-up {time.perf_counter() - t0:.2f} s")
+
+    pts = digitization_points(patient, patient_lm, n=args.points, noise_mm=args.noise, rng=rng)
+    print(f"\ndigitized {len(pts)} stylus points on the distal femur "
+          f"(anterior, medial, lateral, patellar groove, posterior condyles; "
+          f"{args.noise} mm noise)")
+    init = initial_alignment(patient_lm, atlas_lm)
+    start = init @ perturbation(rng, patient_lm.knee_center, 15.0, 10.0)
+    print("start: landmark-based initial alignment (knee centre, mechanical and AP axes, "
+          "AP/ML scaling), perturbed 15 deg about a random axis through the knee centre "
+          "and 10 mm along it\n")
+
+    result = register(pts, atlas, start, model="affine")
+    print_stage_table(result)
+    total = result.time_s + (result.rigid_stage.time_s if result.rigid_stage else 0.0)
+    print(f"total registration time {total * 1e3:.1f} ms")
+
+    print("\ntarget registration error (atlas estimate - patient truth, atlas frame)")
+    rows = [("start", tre(patient_lm, start, atlas_lm)),
+            ("rigid", tre(patient_lm, result.rigid_stage.transform, atlas_lm)),
+            ("affine", tre(patient_lm, result.transform, atlas_lm))]
+    print(f"  {'measurement':<44}" + "".join(f"{name:>9}" for name, _ in rows))
+    for f in TRE_FIELDS:
+        print(f"  {TRE_LABELS[f]:<44}" + "".join(f"{getattr(t, f):>9.2f}" for _, t in rows))
+    if not result.converged:
+        print("warning: registration stopped at its iteration cap")
+    return 0
