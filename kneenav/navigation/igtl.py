@@ -1,0 +1,523 @@
+"""OpenIGTLink server: a tracker (or PLUS) streams stylus and femur-marker poses, 3D Slicer
+sends commands and shows the registration and the resection plane.
+
+Wire protocol (device names; all coordinates in the femur reference frame, mm):
+
+Received
+  TRANSFORM ``StylusTipToReference``  translation = stylus tip. Added to the current region
+            while collecting; otherwise kept as the tip for ``landmark`` / ``verify``.
+  TRANSFORM ``ReferenceToTracker``    femur marker -> camera pose; recorded while pivoting.
+  POINT     (any device)              each point goes to the region named by its group
+            field, else to the current ``collect`` region; group ``landmark``: the point's
+            name is a landmark name.
+  STRING    (any device)              commands: ``collect <region>``, ``collect stop``,
+            ``landmark <name> [x y z]``, ``pivot start``, ``pivot stop``, ``register``,
+            ``quality``, ``verify``, ``status``, ``reset``, ``save``.
+Sent
+  TRANSFORM ``AtlasToReference``            atlas -> reference (inverse of the registration)
+  TRANSFORM ``DistalResectionToReference``  plane frame: origin on the plane, z = normal
+  POINT     ``HipCenter``                   kinematic hip centre after ``pivot stop``
+  STRING    ``KneenavStatus``               ``ok <command>: <details>``
+  STRING    ``KneenavQuality``              quality report as JSON
+  STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running
+
+pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client
+(or server) a queue that keeps every message, in order.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import socketserver
+import struct
+import threading
+import time
+
+import numpy as np
+import pyigtl
+from pyigtl.comm import OpenIGTLinkBase
+from pyigtl.messages import CRC64, MessageBase
+
+from ..errors import KneenavError
+from .plan import plane_matrix
+from .session import REGIONS, NavigationSession
+
+__all__ = [
+    "NavigationServer",
+    "attach_inbox",
+    "DEFAULT_PORT",
+    "STYLUS",
+    "FEMUR_MARKER",
+    "REGISTRATION",
+    "RESECTION",
+    "HIP_CENTER",
+    "STATUS",
+    "QUALITY",
+    "ERROR",
+    "COMMANDS",
+]
+
+DEFAULT_PORT = 18944
+STYLUS = "StylusTipToReference"
+FEMUR_MARKER = "ReferenceToTracker"
+REGISTRATION = "AtlasToReference"
+RESECTION = "DistalResectionToReference"
+HIP_CENTER = "HipCenter"
+STATUS = "KneenavStatus"
+QUALITY = "KneenavQuality"
+ERROR = "KneenavError"
+COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "status", "reset",
+            "save")
+#: a message body larger than this is refused and the connection closed (cannot resync)
+MAX_BODY_BYTES = 16 * 2**20
+_HEADER = struct.Struct("> H 12s 20s II Q Q")
+
+
+class _Inbox(dict):
+    """pyigtl's per-device 'latest message' dict that also queues every message."""
+
+    def __init__(self, q: queue.Queue):
+        super().__init__()
+        self.queue = q
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.queue.put(value)
+
+
+def attach_inbox(connection: OpenIGTLinkBase) -> queue.Queue:
+    """Make a pyigtl client/server keep every incoming message in a queue (returned)."""
+    q: queue.Queue = queue.Queue()
+    with connection.lock_incoming_messages:
+        connection.incoming_messages = _Inbox(q)
+    return q
+
+
+class _Closed(Exception):
+    pass
+
+
+def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool) -> bytes:
+    buf = b""
+    last = time.monotonic()
+    while len(buf) < n:
+        if stop():
+            raise _Closed
+        try:
+            chunk = sock.recv(n - len(buf))
+        except TimeoutError:
+            if idle_ok and not buf:
+                raise
+            if time.monotonic() - last > 5.0:
+                raise _Closed from None
+            continue
+        except OSError:
+            raise _Closed from None
+        if not chunk:
+            raise _Closed
+        buf += chunk
+        last = time.monotonic()
+    return buf
+
+
+class _Connection:
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.lock = threading.Lock()
+        self.open = True
+
+    def send(self, data: bytes) -> None:
+        with self.lock:
+            if not self.open:
+                return
+            try:
+                self.sock.sendall(data)
+            except OSError:
+                self.open = False
+
+
+class _Handler(socketserver.BaseRequestHandler):
+    def handle(self):  # one thread per client
+        srv: _IGTLServer = self.server
+        conn = _Connection(self.request)
+        srv._add(conn)
+        self.request.settimeout(0.2)
+        stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
+        try:
+            while not stop():
+                try:
+                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True)
+                except TimeoutError:
+                    continue
+                srv._receive(conn, header, lambda n: _recv_exact(self.request, n, stop, False))
+        except _Closed:
+            pass
+        finally:
+            srv._remove(conn)
+
+
+class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
+    """pyigtl's server, made safe for navigation: any thread may create it (no signal
+    handlers), several clients at once (tracker bridge + Slicer), every message is kept in
+    order, replies go straight to every client, disconnects are noticed, malformed or
+    unsupported messages are answered with an error STRING instead of being dropped."""
+
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def __init__(self, host: str, port: int, inbox: queue.Queue):
+        OpenIGTLinkBase.__init__(self)
+        self.host = host
+        socketserver.TCPServer.__init__(self, (host, port), _Handler)
+        self.port = self.server_address[1]
+        self.inbox = inbox
+        self.incoming_messages = _Inbox(inbox)
+        self._conns: set[_Connection] = set()
+        self._conns_lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+
+    def start(self):
+        self._started = True
+        self._thread = threading.Thread(target=self.serve_forever, name="kneenav-igtl", daemon=True)
+        self._thread.start()
+
+    def stop(self):
+        self.communication_thread_stop_requested = True
+        self.shutdown()
+        self.server_close()
+        with self._conns_lock:
+            for c in list(self._conns):
+                c.open = False
+                try:
+                    c.sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def _add(self, conn):
+        with self._conns_lock:
+            self._conns.add(conn)
+        self._connected = True
+
+    def _remove(self, conn):
+        conn.open = False
+        with self._conns_lock:
+            self._conns.discard(conn)
+            self._connected = bool(self._conns)
+
+    def send_message(self, message, wait=True):
+        if not isinstance(message, MessageBase) or not message.is_valid:
+            return False
+        data = message.pack()
+        with self._conns_lock:
+            conns = list(self._conns)
+        for c in conns:
+            c.send(data)
+        return bool(conns)
+
+    def _error(self, conn, text: str) -> None:
+        conn.send(pyigtl.StringMessage(f"error receive: {text}", device_name=ERROR).pack())
+
+    def _receive(self, conn, header: bytes, read) -> None:
+        version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
+        mtype = mtype.decode("utf-8", "replace").rstrip(" \t\r\n\0")
+        dev = dev.decode("utf-8", "replace").rstrip(" \t\r\n\0")
+        if size > MAX_BODY_BYTES:
+            self._error(conn, f"{mtype} message from {dev!r} claims a {size}-byte body (limit "
+                        f"{MAX_BODY_BYTES}); closing the connection: reconnect and resend")
+            conn.open = False
+            return
+        body = read(size) if size else b""
+        if CRC64(body) != crc:
+            self._error(conn, f"{mtype} message from {dev!r} failed its CRC check; dropped")
+            return
+        msg = MessageBase.create_message(mtype)
+        if msg is None:
+            self._error(conn, f"unsupported message type {mtype!r} from {dev!r}; kneenav takes "
+                        "TRANSFORM, POINT and STRING")
+            return
+        fields = {"header_version": version, "message_type": mtype, "device_name": dev,
+                  "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
+        try:
+            msg.unpack(fields, body)
+        except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
+            self._error(conn, f"malformed {mtype} message from {dev!r} ({exc}); dropped")
+            return
+        with self.lock_incoming_messages:
+            self.incoming_messages[dev] = msg
+
+
+def _fmt(p) -> str:
+    return "[" + ", ".join(f"{x:.2f}" for x in np.asarray(p).ravel()) + "]"
+
+
+class NavigationServer:
+    """Serve a :class:`NavigationSession` over OpenIGTLink (see the module doc for the protocol).
+
+    ``port=0`` picks a free port (read ``.port``). Binds to localhost unless ``host`` says
+    otherwise. ``start()`` returns at once (threads); ``serve_forever()`` blocks until
+    ``stop()``. :meth:`handle` is the protocol itself, usable without sockets.
+    """
+
+    def __init__(self, session: NavigationSession, port: int = DEFAULT_PORT,
+                 host: str = "127.0.0.1", log=None) -> None:
+        if not isinstance(session, NavigationSession):
+            raise KneenavError(f"expected a NavigationSession, got {type(session).__name__}")
+        self.session = session
+        self.host = host
+        self.requested_port = int(port)
+        self.log = log
+        self.region: str | None = None
+        self.pivoting = False
+        self.poses: list[np.ndarray] = []
+        self.tip: np.ndarray | None = None
+        self._pending: dict[str, list] = {}
+        self._inbox: queue.Queue = queue.Queue()
+        self._srv: _IGTLServer | None = None
+        self._worker: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def port(self) -> int:
+        return self._srv.port if self._srv is not None else self.requested_port
+
+    def start(self) -> NavigationServer:
+        try:
+            self._srv = _IGTLServer(self.host, self.requested_port, self._inbox)
+        except OSError as exc:
+            raise KneenavError(
+                f"cannot listen on {self.host}:{self.requested_port} ({exc.strerror}); is another "
+                "server running? choose another --port"
+            ) from None
+        self._srv.start()
+        self._stop.clear()
+        self._worker = threading.Thread(target=self._loop, name="kneenav-nav", daemon=True)
+        self._worker.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=5)
+        if self._srv is not None:
+            self._srv.stop()
+
+    def serve_forever(self) -> None:
+        if self._srv is None:
+            self.start()
+        try:
+            while not self._stop.wait(0.5):
+                pass
+        finally:
+            self.stop()
+
+    def __enter__(self):
+        return self.start() if self._srv is None else self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                batch = [self._inbox.get(timeout=0.05)]
+            except queue.Empty:
+                continue
+            while True:
+                try:
+                    batch.append(self._inbox.get_nowait())
+                except queue.Empty:
+                    break
+            replies = []
+            for m in batch:
+                replies += self.handle(m, flush=False)
+            replies += self._flush()
+            for r in replies:
+                self._srv.send_message(r)
+
+    # ------------------------------------------------------------------ protocol
+    def handle(self, message, flush: bool = True) -> list:
+        """Process one received message; return the reply messages. Never raises for bad
+        input: it becomes an error STRING."""
+        out: list = []
+        try:
+            mtype = getattr(message, "message_type", "")
+            dev = getattr(message, "device_name", "")
+            if mtype == "TRANSFORM":
+                out += self._on_transform(dev, np.asarray(message.matrix, dtype=float))
+            elif mtype == "POINT":
+                out += self._on_points(dev, message)
+            elif mtype == "STRING":
+                out += self._flush()
+                out += self._on_command(str(message.string))
+            else:
+                out.append(self._err("receive", f"unsupported message type {mtype!r}"))
+        except KneenavError as exc:
+            out.append(self._err("receive", str(exc)))
+        if flush:
+            out += self._flush()
+        return out
+
+    def _err(self, what: str, text: str):
+        if self.log:
+            self.log(f"error {what}: {text}")
+        return pyigtl.StringMessage(f"error {what}: {text}", device_name=ERROR)
+
+    def _ok(self, what: str, text: str):
+        if self.log:
+            self.log(f"ok {what}: {text}")
+        return pyigtl.StringMessage(f"ok {what}: {text}", device_name=STATUS)
+
+    def _on_transform(self, dev: str, M: np.ndarray) -> list:
+        if M.shape != (4, 4) or not np.isfinite(M).all():
+            return [self._err("receive", f"TRANSFORM {dev!r} contains NaN or inf; ignored")]
+        if dev == STYLUS:
+            self.tip = M[:3, 3].copy()
+            if self.region is not None:
+                self._pending.setdefault(self.region, []).append(self.tip)
+            return []
+        if dev == FEMUR_MARKER:
+            if self.pivoting:
+                self.poses.append(M)
+            return []
+        return [self._err("receive", f"unexpected TRANSFORM device {dev!r}; kneenav takes "
+                          f"{STYLUS!r} and {FEMUR_MARKER!r}")]
+
+    def _on_points(self, dev: str, msg) -> list:
+        out = []
+        P = np.asarray(msg.positions, dtype=float).reshape(-1, 3)
+        groups = list(msg.groups or [""] * len(P))
+        names = list(msg.names or [""] * len(P))
+        for p, g, nm in zip(P, groups, names, strict=False):
+            if not np.isfinite(p).all():
+                out.append(self._err("receive", f"POINT from {dev!r} has NaN/inf; ignored"))
+                continue
+            if g == "landmark":
+                out += self._flush()
+                self.session.add_landmark(nm, p)
+                out.append(self._ok("landmark", f"{nm} at {_fmt(p)}"))
+                continue
+            region = g if g else self.region
+            if region is None:
+                out.append(self._err("receive", "POINT without a region: send 'collect <region>' "
+                                     "first or set the point's group to a region name"))
+                continue
+            if region not in REGIONS:
+                out.append(self._err("receive", f"unknown region {region!r}; regions are "
+                                     f"{', '.join(REGIONS)}"))
+                continue
+            self._pending.setdefault(region, []).append(p)
+        return out
+
+    def _flush(self) -> list:
+        out = []
+        pending, self._pending = self._pending, {}
+        for region, pts in pending.items():
+            try:
+                n = self.session.add_points(region, np.array(pts))
+            except KneenavError as exc:
+                out.append(self._err("collect", str(exc)))
+                continue
+            if self.log:
+                self.log(f"{region}: +{len(pts)} points ({n})")
+        return out
+
+    def _on_command(self, text: str) -> list:
+        words = text.strip().split()
+        if not words:
+            return [self._err("command", f"empty command; commands are {', '.join(COMMANDS)}")]
+        cmd, args = words[0].lower(), words[1:]
+        try:
+            fn = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
+            if fn is None:
+                return [self._err("command", f"unknown command {words[0]!r}; commands are "
+                                  f"{', '.join(COMMANDS)}")]
+            return fn(args)
+        except KneenavError as exc:
+            return [self._err(cmd, str(exc))]
+
+    def _cmd_collect(self, args) -> list:
+        if len(args) != 1:
+            raise KneenavError("usage: collect <region> | collect stop")
+        if args[0] in ("stop", "off", "none"):
+            self.region = None
+            return [self._ok("collect", "stopped")]
+        if args[0] not in REGIONS:
+            raise KneenavError(f"unknown region {args[0]!r}; regions are {', '.join(REGIONS)}")
+        self.region = args[0]
+        n = len(self.session.regions.get(self.region, ()))
+        return [self._ok("collect", f"{self.region} ({n} points so far)")]
+
+    def _cmd_landmark(self, args) -> list:
+        if len(args) not in (1, 4):
+            raise KneenavError("usage: landmark <name> [x y z]")
+        if len(args) == 4:
+            try:
+                p = np.array([float(a) for a in args[1:]])
+            except ValueError:
+                raise KneenavError("landmark coordinates must be numbers (mm)") from None
+        elif self.tip is None:
+            raise KneenavError(f"no stylus tip received yet: stream {STYLUS!r} first")
+        else:
+            p = self.tip
+        self.region = None
+        self.session.add_landmark(args[0], p)
+        return [self._ok("landmark", f"{args[0]} at {_fmt(p)}")]
+
+    def _cmd_pivot(self, args) -> list:
+        if args == ["start"]:
+            self.pivoting, self.poses = True, []
+            return [self._ok("pivot", f"recording {FEMUR_MARKER}: circumduct the leg")]
+        if args == ["stop"]:
+            if not self.pivoting:
+                raise KneenavError("pivot stop without pivot start")
+            self.pivoting = False
+            poses, self.poses = self.poses, []
+            r = self.session.hip_center_from_pivoting(np.array(poses).reshape(-1, 4, 4))
+            return [
+                pyigtl.PointMessage(positions=[r.hip_center.tolist()], names=["hip_center"],
+                                    device_name=HIP_CENTER),
+                self._ok("pivot", f"hip centre {_fmt(r.hip_center)} from {r.n_poses} poses, "
+                         f"RMS {r.rms_mm:.2f} mm, range {r.angular_range_deg:.0f} deg"),
+            ]
+        raise KneenavError("usage: pivot start | pivot stop")
+
+    def _cmd_register(self, args) -> list:
+        self.region = None
+        res = self.session.register()
+        T = self.session.atlas_to_patient()
+        out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
+        plan = self.session.transfer()
+        plane, ap = plan["distal_resection"], plan["ap_axis"].direction
+        out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))
+        q = self.session.quality()
+        out.append(pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY))
+        out.append(self._ok("register", f"{q.summary()} ({res.iterations} iterations, "
+                            f"{1000 * res.time_s:.0f} ms)"))
+        return out
+
+    def _cmd_quality(self, args) -> list:
+        q = self.session.quality()
+        return [pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY),
+                self._ok("quality", q.summary())]
+
+    def _cmd_verify(self, args) -> list:
+        if self.tip is None:
+            raise KneenavError(f"no stylus tip received yet: stream {STYLUS!r} first")
+        return [self._ok("verify", self.session.verify(self.tip).summary())]
+
+    def _cmd_status(self, args) -> list:
+        extra = f"; collecting {self.region}" if self.region else ""
+        return [self._ok("status", self.session.status() + extra)]
+
+    def _cmd_reset(self, args) -> list:
+        self.session.reset()
+        self.region, self.pivoting, self.poses = None, False, []
+        return [self._ok("reset", "session cleared")]
+
+    def _cmd_save(self, args) -> list:
+        if self.session.path is None:
+            raise KneenavError("this session has no file: start the server with --session FILE")
+        return [self._ok("save", str(self.session.save()))]
