@@ -30,9 +30,12 @@ aligned to the estimate) relative to the true axis:
 * knee centre: ``ml`` positive when the estimate is *lateral* of the truth
   (``side_sign * dx``), ``ap`` positive when it is *anterior* (``dy``), mm.
 
-The AP-axis errors use Whiteside's line as digitized (notch -> trochlear groove,
-``ap_axis_raw``), so its sagittal tilt is measured too; in the transverse plane this is
-the same as using the projected AP axis.
+Which AP axis: in the transverse plane, the AP axis as the library defines it
+(``ap_axis``: Whiteside's line projected into the femur's own transverse plane), so a
+varus/valgus or flexion error does not leak into rotation through the sagittal tilt of
+Whiteside's line; in the sagittal plane, Whiteside's line as digitized (notch -> trochlear
+groove, ``ap_axis_raw``), because the projected axis has, by construction, no sagittal
+tilt of its own relative to the mechanical axis.
 """
 
 from __future__ import annotations
@@ -145,7 +148,7 @@ def tre(
         mech_sagittal_deg=sagittal(est.mechanical_axis, truth.mechanical_axis),
         anat_frontal_deg=frontal(est.anatomic_axis_direction, truth.anatomic_axis_direction),
         anat_sagittal_deg=sagittal(est.anatomic_axis_direction, truth.anatomic_axis_direction),
-        ap_transverse_deg=s * signed_plane_angle_deg(truth.ap_axis_raw, est.ap_axis_raw, -z),
+        ap_transverse_deg=s * signed_plane_angle_deg(truth.ap_axis, est.ap_axis, -z),
         ap_sagittal_deg=sagittal(est.ap_axis_raw, truth.ap_axis_raw),
         rms_mm=float("nan") if rms is None else float(rms),
         knee_pd_mm=float(d @ z),
