@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import eigh
-from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
 from ..transforms import as_points
@@ -34,20 +32,40 @@ def horn(source, target, weights=None, scale: bool = False) -> np.ndarray:
     if a.shape != b.shape:
         raise KneenavError(f"source and target must pair up: shapes {a.shape} and {b.shape}")
     w = _weights(weights, len(a))
+    check_not_collinear(a, w)
     return _horn_unchecked(a, b, w, scale)
 
 
-def _horn_unchecked(a: np.ndarray, b: np.ndarray, w: np.ndarray, scale: bool = False):
-    ca = w @ a
-    cb = w @ b
-    A = a - ca
-    B = b - cb
+def check_not_collinear(a: np.ndarray, w: np.ndarray | None = None) -> None:
+    """Raise KneenavError when the points lie on one line (rotation about it undetermined)."""
+    w = np.full(len(a), 1.0 / len(a)) if w is None else w
+    A = a - w @ a
     sv = np.linalg.svd(A * np.sqrt(w)[:, None], compute_uv=False)
     if sv[1] <= 1e-9 * max(sv[0], 1e-300):
         raise KneenavError(
             "the points are collinear (or coincide), so a rotation about their line is "
             "undetermined; digitize points spread over the surface"
         )
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (w, x, y, z) (Horn 1987, eq. 4)."""
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (y * x + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (z * x - w * y), 2 * (z * y + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def _horn_unchecked(a: np.ndarray, b: np.ndarray, w: np.ndarray, scale: bool = False):
+    """Horn's solution without input checks (ICP's inner loop checks once, up front)."""
+    ca = w @ a
+    cb = w @ b
+    A = a - ca
+    B = b - cb
     S = (A * w[:, None]).T @ B  # S[i, j] = sum w a_i b_j
     Sxx, Sxy, Sxz = S[0]
     Syx, Syy, Syz = S[1]
@@ -60,9 +78,8 @@ def _horn_unchecked(a: np.ndarray, b: np.ndarray, w: np.ndarray, scale: bool = F
             [Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz],
         ]
     )
-    _, vecs = eigh(N)
-    q = vecs[:, -1]  # (w, x, y, z), eigenvalues ascending
-    R = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    _, vecs = np.linalg.eigh(N)
+    R = _quat_to_matrix(vecs[:, -1])  # eigenvalues ascending: the last is the largest
     s = 1.0
     if scale:
         s = float(np.sum(w * np.einsum("ij,ij->i", B, A @ R.T)) / np.sum(w * (A * A).sum(1)))

@@ -19,13 +19,13 @@ from ..errors import KneenavError
 from ..surface import Surface
 from ..transforms import apply, as_points, as_transform
 from .affine import AffineSolver
-from .horn import _horn_unchecked
+from .horn import _horn_unchecked, check_not_collinear
 from .result import RegistrationResult
 
 __all__ = ["rigid_icp", "affine_icp", "register", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS"]
 
 #: stop when the RMS falls by less than this fraction of itself in one iteration
-DEFAULT_TOLERANCE = 1e-6
+DEFAULT_TOLERANCE = 1e-5
 DEFAULT_MAX_ITERATIONS = 200
 #: ... or by less than this many mm (exact, noise-free data converge towards RMS 0)
 ABS_TOLERANCE_MM = 1e-9
@@ -206,7 +206,13 @@ def _icp(
     trim_fraction: float | None,
     max_distance_mm: float | None,
     accelerate: str | bool | None = "plane",
-) -> RegistrationResult:
+    start_query: tuple | None = None,
+) -> tuple[RegistrationResult, tuple]:
+    """The ICP loop; also returns the last closest-point query (valid at the result).
+
+    ``start_query`` is a closest-point query already made at ``init`` (register() hands
+    the rigid stage's last one to the affine stage instead of repeating it).
+    """
     t0 = time.perf_counter()
     if model not in MODELS:
         raise KneenavError(f"model must be one of {MODELS}, got {model!r}")
@@ -217,13 +223,17 @@ def _icp(
     _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm)
     n = len(P)
 
+    if model == "rigid" and start_query is None:
+        check_not_collinear(P)
     X0 = apply(T0, P)  # rigid stage: points in the start pose; T = D @ T0
     w_all = np.full(n, 1.0 / n)
     solver = AffineSolver(P) if model == "affine" else None
     mode = _accel_mode(accelerate)
     acc = _Accelerator(P, model) if mode == "besl-mckay" else None
     T = T0
-    sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+    if start_query is None:
+        start_query = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+    sq, tri, C = start_query
     history: list[float] = []
     converged = False
     used = n
@@ -274,7 +284,7 @@ def _icp(
         sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
 
     d_all = np.sqrt(np.maximum(sq, 0.0))
-    return RegistrationResult(
+    result = RegistrationResult(
         transform=T,
         rms=history[-1],
         iterations=len(history) - 1,
@@ -287,6 +297,7 @@ def _icp(
         max_distance_mm=float(d_all.max()),
         time_s=time.perf_counter() - t0,
     )
+    return result, (sq, tri, C)
 
 
 def rigid_icp(
@@ -320,7 +331,7 @@ def rigid_icp(
     * ``None``: plain ICP, every step the closed-form Horn (or QR affine) solution.
     """
     return _icp(points, surface, init, "rigid", max_iterations, tolerance, trim_fraction,
-                max_distance_mm, accelerate)
+                max_distance_mm, accelerate)[0]
 
 
 def affine_icp(
@@ -340,7 +351,7 @@ def affine_icp(
     points do not change between iterations. Options as for :func:`rigid_icp`.
     """
     return _icp(points, surface, init, "affine", max_iterations, tolerance, trim_fraction,
-                max_distance_mm, accelerate)
+                max_distance_mm, accelerate)[0]
 
 
 def register(
@@ -358,10 +369,19 @@ def register(
     """
     if model not in MODELS:
         raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
-    rigid = rigid_icp(points, surface, init, **options)
+    opts = dict(max_iterations=DEFAULT_MAX_ITERATIONS, tolerance=DEFAULT_TOLERANCE,
+                trim_fraction=None, max_distance_mm=None, accelerate="plane")
+    unknown = set(options) - set(opts)
+    if unknown:
+        raise KneenavError(f"unknown registration option(s) {sorted(unknown)}; "
+                           f"known: {sorted(opts)}")
+    opts.update(options)
+    args = [opts[k] for k in ("max_iterations", "tolerance", "trim_fraction",
+                              "max_distance_mm", "accelerate")]
+    rigid, query = _icp(points, surface, init, "rigid", *args)
     if model == "rigid":
         return rigid
-    aff = affine_icp(points, surface, rigid.transform, **options)
+    aff, _ = _icp(points, surface, rigid.transform, "affine", *args, start_query=query)
     from dataclasses import replace
 
     return replace(aff, rigid_stage=rigid)
