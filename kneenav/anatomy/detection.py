@@ -59,7 +59,7 @@ from ..errors import KneenavError
 from ..surface import Surface
 from .landmarks import SIDES, FemurLandmarks
 
-__all__ = ["detect_landmarks", "fit_sphere", "detect_side", "MIN_FEMUR_LENGTH_MM"]
+__all__ = ["detect_landmarks", "fit_sphere", "detect_side", "measurements", "MIN_FEMUR_LENGTH_MM"]
 
 #: shortest bone accepted as a whole femur (adult femora are 350-550 mm)
 MIN_FEMUR_LENGTH_MM = 250.0
@@ -499,14 +499,14 @@ def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks
     ze = float(lm.to_frame(epi_mid[None])[0, 2])
     low = Fp[:, 2] < ze + 10.0
     ml_w, ap_d = float(np.ptp(Fp[low, 0])), float(np.ptp(Fp[low, 1]))
-    info.update(_measurements(lm))
+    info.update(measurements(lm))
     from dataclasses import replace
 
     lm = replace(lm, ml_width_mm=ml_w, ap_depth_mm=ap_d, info=info)
     return lm
 
 
-def _measurements(lm: FemurLandmarks) -> dict:
+def measurements(lm: FemurLandmarks) -> dict:
     """Derived clinical measurements (mm, deg) of a landmark set."""
     z = lm.mechanical_axis
 

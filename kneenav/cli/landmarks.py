@@ -1,0 +1,52 @@
+"""``kneenav landmarks MESH``: detect femoral landmarks, print measurements, save/plot them."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..anatomy.detection import detect_landmarks, measurements
+from ..surface import Surface
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "landmarks",
+        help="detect femoral landmarks on a whole-femur mesh",
+        description="Detect hip/knee centres, epicondyles, posterior condyles, trochlear "
+        "groove, notch and the anatomic axis on a whole femur mesh (mm, any pose).",
+    )
+    p.add_argument("mesh", help="femur surface mesh (STL/PLY/OBJ/OFF), mm")
+    p.add_argument("--side", choices=("left", "right"), help="expected side (checked)")
+    p.add_argument("--out", help="write landmarks: .json, .csv or .mrk.json (3D Slicer)")
+    p.add_argument("--plot", help="write a PNG with anterior, lateral and distal views")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    surface = Surface.load(args.mesh)
+    lm = detect_landmarks(surface, side=args.side)
+    m = measurements(lm)
+    rows = [
+        ("side", lm.side),
+        ("femoral head radius", f"{lm.info['head_radius_mm']:.1f} mm"),
+        ("head sphere-fit residual (RMS)", f"{lm.info['head_fit_rms_mm']:.2f} mm"),
+        ("mechanical axis length", f"{m['mechanical_axis_length_mm']:.1f} mm"),
+        ("distal ML width", f"{lm.ml_width_mm:.1f} mm"),
+        ("distal AP depth", f"{lm.ap_depth_mm:.1f} mm"),
+        ("epicondylar width", f"{m['epicondylar_width_mm']:.1f} mm"),
+        ("mechanical-anatomic angle", f"{m['mechanical_anatomic_angle_deg']:.1f} deg"),
+        ("AP axis vs epicondylar axis", f"{m['ap_vs_epicondylar_angle_deg']:.1f} deg"),
+        ("posterior condylar angle", f"{m['posterior_condylar_angle_deg']:.1f} deg"),
+    ]
+    print(f"{surface.name}:")
+    for k, v in rows:
+        print(f"  {k:32s} {v}")
+    if args.out:
+        from ..anatomy.files import write_landmarks
+
+        print(f"landmarks written to {write_landmarks(lm, args.out)}")
+    if args.plot:
+        from ..anatomy.plot import plot_landmarks
+
+        print(f"plot written to {plot_landmarks(surface, lm, args.plot, title=surface.name)}")
+    return 0
