@@ -390,6 +390,7 @@ class NavigationSession:
         self.registration = res
         q = self._assess(res, P)
         self.registration_info = {"start": start, "n_points": n, "accepted": q.accepted}
+        self._quality = (self.revision + 1, q)
         self._changed(f"register rms {res.rms:.3f} mm ({start})")
         return res
 
@@ -420,7 +421,11 @@ class NavigationSession:
                 scales=(),
                 missing_regions=tuple(r for r in REQUIRED_REGIONS if r not in self.regions),
             )
-        q = self._assess(self.registration, self.points())
+        cached = getattr(self, "_quality", None)
+        if cached is not None and cached[0] == self.revision:
+            q = cached[1]
+        else:
+            q = self._assess(self.registration, self.points())
         stale = self.n_points - int(self.registration_info.get("n_points", self.n_points))
         if stale:
             from dataclasses import replace

@@ -1,0 +1,62 @@
+"""``kneenav serve``: the OpenIGTLink navigation server for trackers and 3D Slicer."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve",
+        help="run the OpenIGTLink navigation server (trackers, 3D Slicer)",
+        description=(
+            "Serve a navigation session over OpenIGTLink. Receives StylusTipToReference and "
+            "ReferenceToTracker TRANSFORMs, POINTs and STRING commands (collect <region>, "
+            "landmark <name>, pivot start|stop, register, quality, verify, status, reset, "
+            "save); sends AtlasToReference and DistalResectionToReference TRANSFORMs and "
+            "KneenavStatus / KneenavQuality / KneenavError STRINGs. Coordinates: femur "
+            "reference frame, mm."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--port", type=int, default=18944, help="TCP port (0: any free port)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to bind (default localhost only; 0.0.0.0 exposes it)")
+    p.add_argument("--atlas", metavar="MESH", help="atlas femur mesh (default: embedded atlas)")
+    p.add_argument("--side", choices=("left", "right"),
+                   help="operated side (default: the session's, else the atlas's)")
+    p.add_argument("--session", metavar="FILE",
+                   help="session file: reopened if it exists, else created; written after "
+                        "every change")
+    p.add_argument("--model", choices=("affine", "rigid"), default="affine")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..atlas import load_atlas, load_default_atlas
+    from ..errors import KneenavError
+    from ..navigation.igtl import NavigationServer
+    from ..navigation.session import NavigationSession
+
+    if not 0 <= args.port <= 65535:
+        raise KneenavError(f"--port must be 0-65535, got {args.port}")
+    atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
+    if atlas.landmarks is None:
+        from ..anatomy.detection import detect_landmarks
+
+        atlas = type(atlas)(atlas.surface, detect_landmarks(atlas.surface), atlas.name)
+    path = Path(args.session) if args.session else None
+    if path is not None and path.exists():
+        session = NavigationSession.open(path, atlas)
+        if args.side and args.side != session.side:
+            raise KneenavError(f"{path} is a {session.side} session; --side {args.side} conflicts")
+        print(f"reopened {path} (revision {session.revision}): {session.status()}")
+    else:
+        side = args.side or atlas.landmarks.side
+        session = NavigationSession(atlas, side, path, model=args.model)
+    server = NavigationServer(session, port=args.port, host=args.host, log=print).start()
+    print(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
+          f"{session.side} femur); Ctrl-C to stop")
+    server.serve_forever()
+    return 0
