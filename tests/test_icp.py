@@ -138,3 +138,14 @@ def test_input_errors(atlas_surface, distal_points):
         rigid_icp(P + [0, 0, 500.0], atlas_surface, max_distance_mm=1.0)
     with pytest.raises(KneenavError, match="Surface"):
         register(P, "LHDL_CT_femur_r.ply")
+
+
+def test_rigid_stage_from_a_scaled_start_is_itself_rigid(atlas_surface, distal_points):
+    knee = distal_points.mean(0)
+    S = np.diag([1.08, 0.95, 1.0, 1.0])
+    init = tf.perturbation(np.random.default_rng(4), knee, 10, 5) @ S
+    r = rigid_icp(distal_points, atlas_surface, init)
+    assert not r.is_rigid  # the start scaled AP/ML, and the whole transform keeps that
+    assert tf.is_rigid(r.update)
+    np.testing.assert_allclose(r.update_scales, 1.0, atol=1e-9)
+    np.testing.assert_allclose(r.transform, r.update @ init, atol=1e-9)

@@ -54,17 +54,20 @@ def stage_rows(result: RegistrationResult) -> list[tuple]:
     stages = [result.rigid_stage, result] if result.rigid_stage is not None else [result]
     return [
         (r.model, r.rms, r.iterations, r.converged, r.time_s * 1e3,
-         " ".join(f"{s:.4f}" for s in r.scales), r.max_shear)
+         " ".join(f"{s:.4f}" for s in r.update_scales), " ".join(f"{s:.4f}" for s in r.scales))
         for r in stages
     ]
 
 
 def print_stage_table(result: RegistrationResult, out=print) -> None:
     out(f"{'stage':<8}{'RMS mm':>9}{'iter':>6}{'conv':>6}{'time ms':>9}  "
-        f"{'scales (singular values)':<26}{'shear':>8}")
-    for model, rms, it, conv, ms, scales, shear in stage_rows(result):
+        f"{'scales of this stage':<24}{'scales of the whole transform':<30}")
+    for model, rms, it, conv, ms, step, total in stage_rows(result):
         out(f"{model:<8}{rms:>9.3f}{it:>6d}{('yes' if conv else 'NO'):>6}{ms:>9.1f}  "
-            f"{scales:<26}{shear:>8.4f}")
+            f"{step:<24}{total:<30}")
+    last = result
+    out(f"affine shear (largest off-diagonal of the stretch): {last.max_shear:.4f}"
+        if last.model == "affine" else "rigid: rotation and translation only")
 
 
 def run(args: argparse.Namespace) -> int:

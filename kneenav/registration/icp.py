@@ -296,6 +296,7 @@ def _icp(
         p95_distance_mm=float(np.percentile(d_all, 95)),
         max_distance_mm=float(d_all.max()),
         time_s=time.perf_counter() - t0,
+        init=T0,
     )
     return result, (sq, tri, C)
 

@@ -37,10 +37,26 @@ class RegistrationResult:
     p95_distance_mm: float = float("nan")
     max_distance_mm: float = float("nan")
     time_s: float = 0.0
+    #: the start pose this stage began from (identity when none was given)
+    init: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
     #: for ``register``: the rigid stage that seeded the affine stage
     rigid_stage: RegistrationResult | None = field(default=None, repr=False)
 
     # ------------------------------------------------------------ derived
+    @property
+    def update(self) -> np.ndarray:
+        """What this stage itself did: ``transform @ inverse(init)``.
+
+        For a rigid stage this is always a proper rigid motion, even when ``init`` (e.g. the
+        landmark-based initial alignment, which scales AP and ML) is not.
+        """
+        return self.transform @ invert(self.init)
+
+    @property
+    def update_scales(self) -> np.ndarray:
+        """Singular values of the stage's own linear step (1, 1, 1 for a rigid stage)."""
+        return linear_singular_values(self.update)
+
     @property
     def scales(self) -> np.ndarray:
         """Singular values of the linear part (largest first): 1, 1, 1 for a rigid fit."""
@@ -64,7 +80,7 @@ class RegistrationResult:
 
     @property
     def is_rigid(self) -> bool:
-        """True when the transform is a proper rotation plus translation."""
+        """True when the whole transform is a proper rotation plus translation."""
         return is_rigid(self.transform)
 
     @property
@@ -94,6 +110,7 @@ class RegistrationResult:
             "max_distance_mm": self.max_distance_mm,
             "time_s": self.time_s,
             "scales": self.scales.tolist(),
+            "init": self.init.tolist(),
         }
         if self.rigid_stage is not None:
             d["rigid_stage"] = self.rigid_stage.to_dict()
@@ -114,6 +131,7 @@ class RegistrationResult:
                 p95_distance_mm=float(d.get("p95_distance_mm", "nan")),
                 max_distance_mm=float(d.get("max_distance_mm", "nan")),
                 time_s=float(d.get("time_s", 0.0)),
+                init=as_transform(d["init"]) if "init" in d else np.eye(4),
                 rigid_stage=cls.from_dict(d["rigid_stage"]) if d.get("rigid_stage") else None,
             )
         except (KeyError, TypeError, ValueError) as exc:
