@@ -1,0 +1,243 @@
+"""Navigation units: pivot calibration, plan transfer through affine transforms,
+session persistence, quality rejection and error paths (no sockets)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from kneenav import KneenavError
+from kneenav import transforms as tf
+from kneenav.navigation import (
+    NavigationSession,
+    PlanAxis,
+    PlanPlane,
+    PlanPoint,
+    SurgicalPlan,
+    pivot_calibration,
+    transfer_plan,
+)
+from kneenav.navigation import demo as sim
+
+HIP = np.array([12.0, -40.0, 430.0])
+
+
+# ------------------------------------------------------------------ pivoting
+def test_pivot_exact_recovers_hip_center():
+    P = sim.circumduction_poses(HIP, 60, 25.0, 0.0, np.random.default_rng(1))
+    r = pivot_calibration(P)
+    assert np.linalg.norm(r.hip_center - HIP) < 1e-6
+    assert r.rms_mm < 1e-6 and r.n_poses == 60 and r.angular_range_deg > 20
+
+
+def test_pivot_noisy_within_2mm():
+    for seed in range(3):
+        P = sim.circumduction_poses(HIP, 300, 25.0, 0.3, np.random.default_rng(seed))
+        r = pivot_calibration(P)
+        assert np.linalg.norm(r.hip_center - HIP) < 2.0, seed
+        assert 0.5 < r.rms_mm < 10
+
+
+def test_pivot_degenerate_motion_errors():
+    rng = np.random.default_rng(2)
+    with pytest.raises(KneenavError, match="single axis"):
+        pivot_calibration(sim.circumduction_poses(HIP, 100, 30.0, 0.0, rng, single_axis=True))
+    with pytest.raises(KneenavError, match="circumduct the leg through a wider cone"):
+        pivot_calibration(sim.circumduction_poses(HIP, 100, 5.0, 0.0, rng))
+    with pytest.raises(KneenavError, match="at least 10"):
+        pivot_calibration(sim.circumduction_poses(HIP, 5, 25.0, 0.0, rng))
+    bad = sim.circumduction_poses(HIP, 50, 25.0, 0.0, rng)
+    bad[3, 0, 0] = np.nan
+    with pytest.raises(KneenavError, match="NaN"):
+        pivot_calibration(bad)
+    bad = sim.circumduction_poses(HIP, 50, 25.0, 0.0, rng)
+    bad[:, :3, :3] *= 2.0
+    with pytest.raises(KneenavError, match="not rigid"):
+        pivot_calibration(bad)
+    with pytest.raises(KneenavError, match=r"shape \(n, 4, 4\)"):
+        pivot_calibration(np.zeros((10, 3, 3)))
+
+
+# ------------------------------------------------------------------ plan transfer
+def test_plane_transfer_through_affine_uses_inverse_transpose():
+    rng = np.random.default_rng(3)
+    A = np.diag([1.15, 0.9, 1.05]) + 0.08 * rng.normal(size=(3, 3))
+    T = tf.from_rotation_translation(A, [5.0, -3.0, 20.0])
+    plane = PlanPlane("cut", [1.0, 2.0, 3.0], [0.2, 0.3, 0.93])
+    axis = PlanAxis("ap", [0.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    plan = SurgicalPlan((plane, axis, PlanPoint("k", [1.0, 1.0, 1.0])))
+    out = transfer_plan(plan, T)
+    # points of the atlas plane must land on the transferred plane
+    u = np.cross(plane.normal, [1.0, 0, 0])
+    v = np.cross(plane.normal, u)
+    on = plane.point + rng.normal(size=(20, 1)) * u + rng.normal(size=(20, 1)) * v
+    assert np.abs(out["cut"].signed_distance(tf.apply(T, on))).max() < 1e-9
+    # mapping the normal like a direction would be wrong under this shear
+    naive = tf.apply_direction(T, plane.normal[None])[0]
+    assert np.abs((tf.apply(T, on) - out["cut"].point) @ naive).max() > 0.1
+    assert np.allclose(out["ap"].direction, tf.apply_direction(T, [[0, 1, 0]])[0])
+    assert np.allclose(out["k"].point, tf.apply(T, [[1.0, 1.0, 1.0]])[0])
+    assert out.frame == "patient"
+    assert SurgicalPlan.from_dict(json.loads(json.dumps(out.to_dict()))).names == out.names
+
+
+def test_plan_errors():
+    with pytest.raises(KneenavError, match="unique"):
+        SurgicalPlan((PlanPoint("a", [0, 0, 0]), PlanPoint("a", [1, 0, 0])))
+    with pytest.raises(KneenavError, match="non-zero"):
+        PlanPlane("p", [0, 0, 0], [0, 0, 0])
+    with pytest.raises(KneenavError, match="finite"):
+        PlanPoint("p", [np.nan, 0, 0])
+    with pytest.raises(KneenavError, match="no item"):
+        SurgicalPlan(())["x"]
+
+
+# ------------------------------------------------------------------ sessions
+@pytest.fixture(scope="module")
+def atlas():
+    return sim.demo_atlas()
+
+
+@pytest.fixture(scope="module")
+def patient():
+    return sim.simulated_patient(7)
+
+
+def _fill(s, patient, rng, regions=None):
+    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+    s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
+    for n, p in sim.digitize_landmarks(patient, 1.0, rng).items():
+        s.add_landmark(n, p)
+    for r, P in sim.digitize_regions(patient, regions, 0.3, rng, use_anatomy=False).items():
+        s.add_points(r, P)
+
+
+def test_resection_plane_is_9mm_above_the_most_distal_condyle(atlas):
+    lm = atlas.landmarks
+    s = NavigationSession(atlas, "right")
+    plane = s.default_plan()["distal_resection"]
+    assert np.allclose(plane.normal, lm.mechanical_axis)
+    h = (atlas.surface.vertices - plane.point) @ plane.normal
+    assert h.min() == pytest.approx(-9.0, abs=1e-9)
+
+
+def test_persistence_round_trip_and_crash_reopen(tmp_path, atlas, patient):
+    rng = np.random.default_rng(0)
+    f = tmp_path / "s.json"
+    s = NavigationSession(atlas, "right", f)
+    _fill(s, patient, rng)
+    s.register()
+    d = json.loads(f.read_text())  # written after every change, no explicit save
+    assert d["kneenav_version"] and d["revision"] == s.revision
+    r = NavigationSession.open(f, atlas)
+    assert r.to_dict() == s.to_dict()
+    assert np.array_equal(r.points(), s.points())
+    assert np.array_equal(r.registration.transform, s.registration.transform)
+    assert r.quality().to_dict() == s.quality().to_dict()
+    with pytest.raises(KneenavError, match="already exists"):
+        NavigationSession(atlas, "right", f)
+    other = sim.Atlas(atlas.surface.transformed(tf.rotation_about_axis([0, 0, 1], 1.0)),
+                      atlas.landmarks, "other")
+    with pytest.raises(KneenavError, match="atlas"):
+        NavigationSession.open(f, other)
+    f.write_text("{not json")
+    with pytest.raises(KneenavError, match="not valid JSON"):
+        NavigationSession.open(f, atlas)
+    f.write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(KneenavError, match="not a kneenav navigation session"):
+        NavigationSession.open(f, atlas)
+
+
+def test_register_quality_verify_transfer(atlas, patient):
+    rng = np.random.default_rng(1)
+    s = NavigationSession(atlas, "right")
+    assert not s.quality().accepted and s.quality().reasons == ("not registered",)
+    _fill(s, patient, rng)
+    res = s.register()
+    q = s.quality()
+    assert q.accepted, q.summary()
+    assert res.rms < 1.0 and q.inlier_fraction > 0.95
+    assert set(q.regions) == set(sim.DEMO_REGIONS)
+    # warm start when points are added
+    s.add_points("anterior", sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng,
+                                                   use_anatomy=False)["anterior"])
+    assert not s.quality().accepted and "register again" in s.quality().reasons[-1]
+    s.register()
+    assert s.registration_info["start"] == "warm" and s.quality().accepted
+    # verify: a point on the bone is ~0 mm away, one 5 mm off the surface is ~+5 mm
+    lat = patient.to_reference(patient.landmarks.lateral_epicondyle[None])[0]
+    v = s.verify(lat)
+    assert abs(v.signed_distance_mm) < 3.0 and v.nearest_landmark == "lateral_epicondyle"
+    T = s.atlas_to_patient()
+    c = atlas.surface.closest(s.registration.apply(lat[None]))
+    out = tf.apply(T, c.points + 5.0 * c.normals)[0]
+    assert s.verify(out).signed_distance_mm == pytest.approx(5.0, abs=0.6)
+    # transfer: the distal resection plane in the patient, near the truth (a distal-only
+    # affine fit to another femur carries the mechanical axis to within a few degrees)
+    plane = s.transfer()["distal_resection"]
+    truth = tf.apply_direction(patient.mesh_to_reference, patient.landmarks.mechanical_axis[None])
+    assert np.degrees(np.arccos(np.clip(plane.normal @ truth[0], -1, 1))) < 5.0
+
+
+def test_quality_rejects_one_region_and_thin_regions(atlas, patient):
+    rng = np.random.default_rng(2)
+    s = NavigationSession(atlas, "right")
+    _fill(s, patient, rng, {"anterior": 200})
+    s.register()
+    q = s.quality()
+    assert not q.accepted and q.degenerate
+    assert "missing regions" in " ".join(q.reasons) and "1 region" in " ".join(q.reasons)
+    s2 = NavigationSession(atlas, "right")
+    _fill(s2, patient, rng, {"anterior": 100, "medial": 100, "lateral": 100,
+                             "posterior_medial_condyle": 5, "posterior_lateral_condyle": 100})
+    s2.register()
+    q2 = s2.quality()
+    assert not q2.accepted and q2.thin_regions == ("posterior_medial_condyle",)
+
+
+def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
+    rng = np.random.default_rng(3)
+    s = NavigationSession(atlas, "right", registration_options={"max_iterations": 1})
+    _fill(s, patient, rng)
+    s.register()
+    q = s.quality()
+    assert not q.accepted and any("did not converge" in r for r in q.reasons)
+    # a low RMS on points that mostly miss the bone must not pass
+    s3 = NavigationSession(atlas, "right", registration_options={"trim_fraction": 0.3})
+    _fill(s3, patient, rng)
+    s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
+    s3.register()
+    q3 = s3.quality()
+    assert not q3.accepted
+    assert any("correspondences" in r or "within" in r for r in q3.reasons)
+
+
+def test_session_error_paths(atlas):
+    s = NavigationSession(atlas, "right")
+    with pytest.raises(KneenavError, match="unknown region"):
+        s.add_points("tibia", np.zeros((3, 3)))
+    with pytest.raises(KneenavError, match="NaN"):
+        s.add_points("anterior", [[0, 0, np.nan]])
+    with pytest.raises(KneenavError, match="shape"):
+        s.add_points("anterior", np.zeros((3, 2)))
+    with pytest.raises(KneenavError, match="unknown landmark"):
+        s.add_landmark("nose", [0, 0, 0])
+    with pytest.raises(KneenavError, match="one point"):
+        s.add_landmark("knee_center", np.zeros((2, 3)))
+    with pytest.raises(KneenavError, match="at least 30"):
+        s.register()
+    s.add_points("anterior", np.random.default_rng(0).normal(size=(40, 3)))
+    with pytest.raises(KneenavError, match="needs the landmarks"):
+        s.register()
+    with pytest.raises(KneenavError, match="not registered"):
+        s.verify([0, 0, 0])
+    with pytest.raises(KneenavError, match="not registered"):
+        s.transfer()
+    with pytest.raises(KneenavError, match="no file"):
+        s.save()
+    with pytest.raises(KneenavError, match="side"):
+        NavigationSession(atlas, "up")
+    s.reset()
+    assert s.n_points == 0 and not s.landmarks
