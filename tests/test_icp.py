@@ -149,3 +149,17 @@ def test_rigid_stage_from_a_scaled_start_is_itself_rigid(atlas_surface, distal_p
     assert tf.is_rigid(r.update)
     np.testing.assert_allclose(r.update_scales, 1.0, atol=1e-9)
     np.testing.assert_allclose(r.transform, r.update @ init, atol=1e-9)
+
+
+def test_mirrored_start_registers_and_stays_mirrored(atlas_surface, distal_points):
+    """A left patient registered to a right atlas through a reflecting initial alignment."""
+    knee = distal_points.mean(0)
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    M[0, 3] = 2 * knee[0]  # reflect across the plane x = knee_x
+    data = tf.apply(M, distal_points)  # the "left" femur's points
+    init = tf.perturbation(np.random.default_rng(8), knee, 10, 5) @ M
+    for accelerate in ("plane", None):
+        r = register(data, atlas_surface, init, accelerate=accelerate)
+        assert np.linalg.det(r.transform[:3, :3]) < 0
+        assert r.rms < 0.01 and tf.is_rigid(r.rigid_stage.update)
+        assert np.abs(r.apply(data) - distal_points).max() < 0.05

@@ -191,7 +191,8 @@ def _plane_step(T, P, C, N, model: str) -> np.ndarray | None:
     out = np.eye(4)
     out[:3, :3] = M[:, :3]
     out[:3, 3] = M[:, 3] - M[:, :3] @ c0
-    if not np.isfinite(out).all() or np.linalg.det(out[:3, :3]) <= 0:
+    # a trial may not flip handedness (a mirrored contralateral start stays mirrored)
+    if not np.isfinite(out).all() or np.linalg.det(out[:3, :3]) * np.linalg.det(T[:3, :3]) <= 0:
         return None
     return out
 
