@@ -3,6 +3,43 @@
 Layering: may import evaluation and below; never navigation or cli.
 """
 
+from .manifest import ManifestEntry, read_manifest
 from .reference import reference_landmarks
+from .runner import (
+    CohortJob,
+    CohortStudy,
+    PatientAtlasStudy,
+    cohort_study,
+    load_entry,
+    patient_as_atlas_study,
+)
+from .synthetic import (
+    PARAMETER_SD,
+    SyntheticFemur,
+    base_femurs,
+    deform_landmarks,
+    deform_points,
+    draw_parameters,
+    synthetic_cohort,
+    write_cohort,
+)
 
-__all__ = ["reference_landmarks"]
+__all__ = [
+    "CohortJob",
+    "CohortStudy",
+    "ManifestEntry",
+    "PARAMETER_SD",
+    "PatientAtlasStudy",
+    "SyntheticFemur",
+    "base_femurs",
+    "cohort_study",
+    "deform_landmarks",
+    "deform_points",
+    "draw_parameters",
+    "load_entry",
+    "patient_as_atlas_study",
+    "read_manifest",
+    "reference_landmarks",
+    "synthetic_cohort",
+    "write_cohort",
+]

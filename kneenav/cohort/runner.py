@@ -1,0 +1,234 @@
+"""Cohort and patient-as-atlas studies (the published Figure 2 / t- and F-test analyses).
+
+Cohort study: for every manifest patient, load or detect its landmarks, digitize the
+method's regions (``n_points`` samples, or every region vertex with ``all_vertices=True``
+as the published study did), start from the published initial alignment, register rigid
+then affine to the atlas and compute the TRE. One record per (atlas, patient), persisted
+as it completes (JSONL store; re-runs skip finished patients). The patient's points are
+drawn from ``SeedSequence(seed, (id_key(patient), POINTS_STREAM))``, the same points
+whichever atlas they are registered to.
+
+Patient as atlas: patient k (its mesh and landmarks) becomes the atlas; every other
+patient is registered to it and to the default atlas; per measurement a two-sample t-test
+compares the means (significance 0.01) and an F-test the variances (significance 0.02).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..anatomy.landmarks import FemurLandmarks
+from ..atlas import Atlas
+from ..errors import KneenavError
+from ..evaluation import (
+    F_TEST_ALPHA,
+    T_TEST_ALPHA,
+    TRE_FIELDS,
+    MeshData,
+    ResultStore,
+    compare_atlases,
+    derive_seed,
+    digitize,
+    initial_alignment,
+    records_frame,
+    run_jobs,
+    summary_table,
+    tre,
+)
+from ..evaluation.sensitivity import POINTS_STREAM
+from ..registration import register
+from ..surface import Surface
+from .manifest import ManifestEntry
+
+__all__ = ["CohortJob", "CohortStudy", "PatientAtlasStudy", "cohort_study",
+           "patient_as_atlas_study", "load_entry"]
+
+
+def load_entry(entry: ManifestEntry) -> tuple[Surface, FemurLandmarks]:
+    """A manifest patient's surface and landmarks (read if listed, else detected)."""
+    surface = Surface.load(entry.mesh, name=entry.id)
+    if entry.landmarks is not None:
+        from ..anatomy.files import read_landmarks
+
+        lm = read_landmarks(entry.landmarks)
+        if entry.side is not None and lm.side != entry.side:
+            raise KneenavError(
+                f"patient {entry.id}: landmark file says {lm.side}, manifest says {entry.side}")
+    else:
+        from ..anatomy import detect_landmarks
+
+        lm = detect_landmarks(surface, side=entry.side)
+    return surface, lm
+
+
+@dataclass(frozen=True, eq=False)
+class CohortJob:
+    """Register one manifest patient to one atlas (picklable; runs anywhere)."""
+
+    entry: ManifestEntry
+    atlas_id: str
+    atlas_mesh: MeshData
+    atlas_landmarks: FemurLandmarks
+    seed: int
+    n_points: int = 1000
+    all_vertices: bool = False
+    noise_mm: float = 0.0
+    model: str = "affine"
+    options: dict = field(default_factory=dict)
+    n_records: int = 1
+
+    def __call__(self) -> list[dict]:
+        surface, lm = load_entry(self.entry)
+        rng = np.random.default_rng(derive_seed(self.seed, self.entry.id, POINTS_STREAM))
+        P = digitize(surface, lm, self.n_points, rng, noise_mm=self.noise_mm,
+                     all_vertices=self.all_vertices)
+        init = initial_alignment(lm, self.atlas_landmarks)
+        res = register(P, self.atlas_mesh.surface(), init, model=self.model, **self.options)
+        e = tre(lm, res.transform, self.atlas_landmarks, rms=res.rms)
+        rigid = res.rigid_stage
+        return [{
+            "key": f"cohort/{self.atlas_id}/{self.entry.id}",
+            "study": "cohort",
+            "patient": self.entry.id,
+            "atlas": self.atlas_id,
+            "side": lm.side,
+            **e.as_dict(),
+            "rigid_rms_mm": float(rigid.rms) if rigid is not None else float("nan"),
+            "iterations": int(res.iterations + (rigid.iterations if rigid else 0)),
+            "converged": bool(res.converged and (rigid is None or rigid.converged)),
+            "n_points": int(len(P)),
+            "time_s": float(res.time_s),
+            "transform": res.transform.tolist(),
+        }]
+
+
+@dataclass(frozen=True, eq=False)
+class CohortStudy:
+    """Per-patient TRE records against one or more atlases, and their summary."""
+
+    results: pd.DataFrame
+    summary: pd.DataFrame
+
+    def save(self, out_dir, stem: str = "cohort") -> dict[str, Path]:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {"csv": out / f"{stem}_results.csv", "parquet": out / f"{stem}_results.parquet",
+                 "summary": out / f"{stem}_summary.csv"}
+        self.results.to_csv(paths["csv"], index=False)
+        self.results.to_parquet(paths["parquet"], index=False)
+        self.summary.to_csv(paths["summary"])
+        return paths
+
+
+def _atlas_id(atlas) -> str:
+    return str(getattr(atlas, "name", "atlas"))
+
+
+def cohort_study(
+    entries: list[ManifestEntry],
+    atlases,
+    *,
+    seed: int = 0,
+    n_points: int = 1000,
+    all_vertices: bool = False,
+    noise_mm: float = 0.0,
+    model: str = "affine",
+    store=None,
+    workers: int | None = None,
+    scheduler=None,
+    progress: bool = True,
+    exclude: dict | None = None,
+    **registration_options,
+) -> CohortStudy:
+    """Register every manifest patient to each atlas (an Atlas or a list of them).
+
+    ``exclude``: ``{atlas_id: {patient ids}}`` to skip (e.g. the patient serving as atlas).
+    Summary: mean, SD, min, max, count per measurement and atlas.
+    """
+    atlases = [atlases] if isinstance(atlases, Atlas) or hasattr(atlases, "surface") else list(
+        atlases)
+    if store is not None and not isinstance(store, ResultStore):
+        store = ResultStore(store)
+    exclude = exclude or {}
+    jobs, wanted = [], set()
+    for a in atlases:
+        aid = _atlas_id(a)
+        alm = a.landmarks
+        if alm is None:
+            raise KneenavError(f"atlas {aid!r} has no landmarks")
+        mesh = MeshData.from_surface(a.surface)
+        for e in entries:
+            if e.id in exclude.get(aid, ()):
+                continue
+            key = f"cohort/{aid}/{e.id}"
+            wanted.add(key)
+            if store is not None and key in store:
+                continue
+            jobs.append(CohortJob(e, aid, mesh, alm, int(seed), int(n_points), all_vertices,
+                                  float(noise_mm), model, dict(registration_options)))
+    records = run_jobs(jobs, store, workers=workers, scheduler=scheduler, progress=progress,
+                       desc="cohort registrations")
+    if store is not None:
+        records = [r for r in store.records() if r["key"] in wanted]
+    df = records_frame(records)
+    return CohortStudy(results=df, summary=summary_table(df, by="atlas") if len(df) else df)
+
+
+@dataclass(frozen=True, eq=False)
+class PatientAtlasStudy:
+    """Default atlas vs patient-as-atlas over the same patients, with t- and F-tests."""
+
+    results: pd.DataFrame
+    comparison: pd.DataFrame
+    default_atlas: str
+    patient_atlas: str
+
+    def save(self, out_dir) -> dict[str, Path]:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {"csv": out / "patient_atlas_results.csv",
+                 "parquet": out / "patient_atlas_results.parquet",
+                 "comparison": out / "patient_atlas_comparison.csv",
+                 "table": out / "patient_atlas_comparison.txt"}
+        self.results.to_csv(paths["csv"], index=False)
+        self.results.to_parquet(paths["parquet"], index=False)
+        self.comparison.to_csv(paths["comparison"])
+        paths["table"].write_text(self.format_table() + "\n")
+        return paths
+
+    def format_table(self) -> str:
+        with pd.option_context("display.width", 200, "display.max_columns", 30,
+                               "display.float_format", "{:.4g}".format):
+            return (f"{self.default_atlas} vs {self.patient_atlas} as atlas "
+                    f"(t-test alpha {T_TEST_ALPHA}, F-test alpha {F_TEST_ALPHA})\n"
+                    + self.comparison.to_string())
+
+
+def patient_as_atlas_study(
+    entries: list[ManifestEntry],
+    patient_id: str,
+    default_atlas: Atlas,
+    **kwargs,
+) -> PatientAtlasStudy:
+    """Make ``patient_id`` the atlas, register all others to it and to ``default_atlas``.
+
+    Keyword arguments as for :func:`cohort_study`.
+    """
+    chosen = [e for e in entries if e.id == patient_id]
+    if not chosen:
+        raise KneenavError(f"patient {patient_id!r} is not in the manifest "
+                           f"(ids: {[e.id for e in entries][:20]})")
+    surface, lm = load_entry(chosen[0])
+    patient_atlas = Atlas(surface, lm, f"patient-{patient_id}")
+    others = [e for e in entries if e.id != patient_id]
+    study = cohort_study(others, [default_atlas, patient_atlas], **kwargs)
+    df = study.results
+    da, pa = _atlas_id(default_atlas), patient_atlas.name
+    a = df[df["atlas"] == da].set_index("patient").sort_index()
+    b = df[df["atlas"] == pa].set_index("patient").sort_index()
+    comp = compare_atlases(a, b, TRE_FIELDS, names=("default", "patient"))
+    return PatientAtlasStudy(df, comp, da, pa)
