@@ -305,7 +305,7 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print) -> in
             out(_last_string(client.command("verify")) + " (touching the lateral epicondyle)")
             plane = session.transfer()["distal_resection"]
             out(f"distal resection plane in the reference frame: point {np.round(plane.point, 1)}"
-                f", normal {np.round(plane.normal, 3)} (sent as DistalResectionToReference)")
+                f", normal {np.round(plane.normal, 3)} (sent as ResectionToReference)")
             out(_last_string(client.command("save")))
             out("demo " + ("succeeded" if ok else "FAILED"))
             return 0 if ok else 1

@@ -15,7 +15,7 @@ Received
             ``quality``, ``verify``, ``status``, ``reset``, ``save``.
 Sent
   TRANSFORM ``AtlasToReference``            atlas -> reference (inverse of the registration)
-  TRANSFORM ``DistalResectionToReference``  plane frame: origin on the plane, z = normal
+  TRANSFORM ``ResectionToReference``  plane frame: origin on the plane, z = normal
   POINT     ``HipCenter``                   kinematic hip centre after ``pivot stop``
   STRING    ``KneenavStatus``               ``ok <command>: <details>``
   STRING    ``KneenavQuality``              quality report as JSON
@@ -63,9 +63,10 @@ DEFAULT_PORT = 18944
 STYLUS = "StylusTipToReference"
 FEMUR_MARKER = "ReferenceToTracker"
 REGISTRATION = "AtlasToReference"
-RESECTION = "DistalResectionToReference"
+RESECTION = "ResectionToReference"
 HIP_CENTER = "HipCenter"
 STATUS = "KneenavStatus"
+#: (device names are at most 20 bytes on the wire)
 QUALITY = "KneenavQuality"
 ERROR = "KneenavError"
 COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "status", "reset",
