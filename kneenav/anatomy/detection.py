@@ -239,8 +239,8 @@ def name_of(surface: Surface) -> str:
 def _main_mesh(surface: Surface) -> trimesh.Trimesh:
     mesh = surface.mesh
     n_open = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
-    if n_open > max(30, 0.001 * len(mesh.faces)):
-        # a few open edges come from dropped zero-area slivers; a cut bone has a long rim
+    if n_open > 3 * surface.dropped_degenerate + 20:
+        # dropped zero-area slivers leave a few open edges each; a cut bone has a long rim
         raise KneenavError(
             f"{name_of(surface)}: the femur surface is open ({n_open} boundary edges); landmark "
             "detection needs a closed whole-femur mesh: fill the holes first"
