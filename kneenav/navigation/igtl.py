@@ -278,6 +278,7 @@ class NavigationServer:
         self._srv: _IGTLServer | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
+        self._send_now = None  # set while serving: replies that must not wait for the batch
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -293,6 +294,7 @@ class NavigationServer:
                 "server running? choose another --port"
             ) from None
         self._srv.start()
+        self._send_now = self._srv.send_message
         self._stop.clear()
         self._worker = threading.Thread(target=self._loop, name="kneenav-nav", daemon=True)
         self._worker.start()
@@ -490,6 +492,8 @@ class NavigationServer:
         res = self.session.register()
         T = self.session.atlas_to_patient()
         out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
+        if self._send_now is not None:  # the registration goes out first, at once
+            self._send_now(out.pop())
         plan = self.session.transfer()
         plane, ap = plan["distal_resection"], plan["ap_axis"].direction
         out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))

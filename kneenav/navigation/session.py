@@ -562,7 +562,11 @@ class NavigationSession:
             "registration_options": self.registration_options,
             "revision": self.revision,
             "landmarks": {k: v.tolist() for k, v in self.landmarks.items()},
-            "regions": {k: v.tolist() for k, v in self.regions.items()},
+            # one string of exact float reprs per region: compact, lossless, fast to write
+            "regions": {
+                k: {"n": len(v), "xyz": " ".join(map(repr, v.ravel().tolist()))}
+                for k, v in self.regions.items()
+            },
             "pivot": None if self.pivot is None else self.pivot.to_dict(),
             "registration": None if self.registration is None else self.registration.to_dict(),
             "registration_info": dict(self.registration_info),
@@ -619,9 +623,7 @@ class NavigationSession:
                 registration_options=d.get("registration_options") or {},
             )
             s.landmarks = {k: np.asarray(v, dtype=float) for k, v in d["landmarks"].items()}
-            s.regions = {
-                k: as_points(v, name=f"stored region {k}") for k, v in d["regions"].items()
-            }
+            s.regions = {k: _read_region(k, v) for k, v in d["regions"].items()}
             s.pivot = PivotResult.from_dict(d["pivot"]) if d.get("pivot") else None
             s.registration = (
                 RegistrationResult.from_dict(d["registration"]) if d.get("registration") else None
@@ -641,6 +643,15 @@ class NavigationSession:
         lms = ", ".join(self.landmarks) or "none"
         reg = "none" if self.registration is None else f"RMS {self.registration.rms:.2f} mm"
         return f"landmarks: {lms}; points: {regs}; registration: {reg}"
+
+
+def _read_region(name: str, rec) -> np.ndarray:
+    if isinstance(rec, dict):
+        P = np.array(rec["xyz"].split(), dtype=float).reshape(-1, 3)
+        if len(P) != int(rec["n"]):
+            raise KneenavError(f"stored region {name} holds {len(P)} points, not {rec['n']}")
+        return as_points(P, name=f"stored region {name}")
+    return as_points(rec, name=f"stored region {name}")
 
 
 def _ap_measure(lm: FemurLandmarks) -> float:
