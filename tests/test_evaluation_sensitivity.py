@@ -8,8 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kneenav import Surface
-from kneenav.atlas import Atlas
+from kneenav.atlas import Atlas, load_default_atlas
 from kneenav.cohort.reference import reference_landmarks
 from kneenav.evaluation import (
     TRE_FIELDS,
@@ -29,8 +28,10 @@ def atlas():
     p = FEMURS / "LHDL_CT_femur_r.ply"
     if not p.exists():
         pytest.skip("shared femurs not available")
-    s = Surface.load(p)
-    return Atlas(s, reference_landmarks(s, "right"), "LHDL")
+    a = load_default_atlas()
+    if a.landmarks is None:  # landmark file not shipped: coarse geometric landmarks
+        a = Atlas(a.surface, reference_landmarks(a.surface, "right"), a.name)
+    return a
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import pytest
 
 from kneenav import Surface
 from kneenav.anatomy.landmarks import FemurLandmarks
+from kneenav.atlas import load_default_atlas
 from kneenav.cohort.reference import reference_landmarks
 from kneenav.errors import KneenavError
 from kneenav.evaluation import (
@@ -31,8 +32,8 @@ def right_atlas():
     p = FEMURS / "LHDL_CT_femur_r.ply"
     if not p.exists():
         pytest.skip("shared femurs not available")
-    s = Surface.load(p)
-    return s, reference_landmarks(s, "right")
+    a = load_default_atlas()
+    return a.surface, a.landmarks or reference_landmarks(a.surface, "right")
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,9 @@ axis through the knee centre and translate it ``translation_mm`` (10 mm) along t
 (:func:`kneenav.transforms.perturbation`), register rigid then affine
 (:func:`kneenav.registration.register`) and record the TRE. The summary is the SD of each
 measurement per patient; the study table is the largest SD over patients (Table 1;
-published largest SD 0.46 deg).
+published largest SD 0.46 deg). Trials that end in a worse ICP local minimum (final RMS
+above 1.5 x the patient's median + 0.1 mm) are flagged ``local_minimum``; Table 1 is also
+given without them.
 
 Reproducibility: trial ``k`` of patient ``p`` draws its perturbation from
 ``SeedSequence(seed, spawn_key=(id_key(p), k))`` and the patient's digitized points
@@ -101,6 +103,8 @@ class SensitivityStudy:
     trials: pd.DataFrame
     sd: pd.DataFrame
     table: pd.Series
+    #: Table 1 over the trials *not* flagged ``local_minimum`` (see sensitivity_study)
+    table_without_local_minima: pd.Series | None = None
 
     def save(self, out_dir) -> dict[str, Path]:
         """Write trials (CSV + Parquet), per-patient SD and Table 1 (CSV) into ``out_dir``."""
@@ -115,7 +119,10 @@ class SensitivityStudy:
         self.trials.to_csv(paths["trials_csv"], index=False)
         self.trials.to_parquet(paths["trials_parquet"], index=False)
         self.sd.to_csv(paths["sd_csv"])
-        self.table.to_frame().to_csv(paths["table_csv"])
+        t = self.table.to_frame()
+        if self.table_without_local_minima is not None:
+            t["largest SD without local minima"] = self.table_without_local_minima
+        t.to_csv(paths["table_csv"])
         return paths
 
 
@@ -212,5 +219,11 @@ def sensitivity_study(
                   for k in range(int(trials))}
         records = [r for r in store.records() if r["key"] in wanted]
     df = records_frame(records)
+    # a trial whose final RMS exceeds 1.5 x its patient's median (+0.1 mm) ended in a
+    # different, worse local minimum of ICP: flagged, kept in Table 1 (as published)
+    med = df.groupby("patient")["rms_mm"].transform("median")
+    df["local_minimum"] = df["rms_mm"] > 1.5 * med + 0.1
     sd, table = sensitivity_table(df)
-    return SensitivityStudy(trials=df, sd=sd, table=table)
+    ok = df[~df["local_minimum"]]
+    _, table_ok = sensitivity_table(ok) if len(ok) else (None, None)
+    return SensitivityStudy(trials=df, sd=sd, table=table, table_without_local_minima=table_ok)

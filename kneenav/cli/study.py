@@ -1,0 +1,117 @@
+"""``kneenav study sensitivity|cohort|patient-atlas|synthetic ... --out DIR``.
+
+Every registration is appended to ``DIR/results.jsonl`` as it finishes; re-running the
+same command continues an interrupted study. ``--scheduler tcp://host:8786`` sends the work
+to a dask.distributed cluster instead of local processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--atlas", type=Path, help="atlas mesh (default: the embedded LHDL atlas)")
+    p.add_argument("--atlas-landmarks", type=Path, help="atlas landmark file")
+    p.add_argument("--points", type=int, default=1000, help="digitized points (default 1000)")
+    p.add_argument("--all-vertices", action="store_true",
+                   help="use every region vertex instead of --points samples (published)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None, help="local processes (default: cores)")
+    p.add_argument("--scheduler", default=None, help="dask.distributed scheduler ADDRESS")
+    p.add_argument("--tolerance", type=float, default=None, help="ICP relative RMS tolerance")
+    p.add_argument("--no-progress", action="store_true")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--manifest", type=Path, help="cohort CSV: id, mesh[, landmarks][, side]")
+    src.add_argument("--synthetic", type=int, metavar="N",
+                     help="use an N-femur synthetic cohort (written to OUT/cohort)")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("study", help="TRE studies: sensitivity, cohort, patient-as-atlas")
+    sub = p.add_subparsers(dest="study", metavar="STUDY", required=True)
+    s = sub.add_parser("sensitivity", help="100-trial initial-pose sensitivity study (Table 1)")
+    _common(s)
+    s.add_argument("--trials", type=int, default=100)
+    s.add_argument("--rotation-deg", type=float, default=15.0)
+    s.add_argument("--translation-mm", type=float, default=10.0)
+    s.set_defaults(func=run)
+    c = sub.add_parser("cohort", help="register a cohort to the atlas (Figure 2)")
+    _common(c)
+    c.set_defaults(func=run)
+    a = sub.add_parser("patient-atlas", help="patient k as the atlas vs the default atlas")
+    _common(a)
+    a.add_argument("--patient", required=True, help="id of the patient used as atlas")
+    a.set_defaults(func=run)
+
+
+def _atlas(args):
+    from ..atlas import load_atlas, load_default_atlas
+    from ..errors import KneenavError
+
+    atlas = load_atlas(args.atlas, args.atlas_landmarks) if args.atlas else load_default_atlas()
+    if atlas.landmarks is None:
+        raise KneenavError("the atlas has no landmarks: pass --atlas-landmarks")
+    return atlas
+
+
+def _entries(args):
+    from ..cohort import read_manifest, synthetic_cohort, write_cohort
+
+    if args.manifest:
+        return read_manifest(args.manifest)
+    manifest = args.out / "cohort" / "manifest.csv"
+    if not manifest.exists():
+        write_cohort(synthetic_cohort(args.synthetic, args.seed), manifest.parent)
+    return read_manifest(manifest)
+
+
+def run(args) -> int:
+    import pandas as pd
+
+    from ..evaluation.plots import tre_figure
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    opts = {} if args.tolerance is None else {"tolerance": args.tolerance}
+    kw = dict(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
+              progress=not args.no_progress, store=args.out / "results.jsonl", **opts)
+    atlas = _atlas(args)
+    entries = _entries(args)
+    with pd.option_context("display.width", 200, "display.float_format", "{:.3f}".format):
+        if args.study == "sensitivity":
+            from ..atlas import Atlas
+            from ..cohort import load_entry
+            from ..evaluation import sensitivity_study
+
+            patients = {}
+            for e in entries:
+                s, lm = load_entry(e)
+                patients[e.id] = Atlas(s, lm, e.id)
+            r = sensitivity_study(patients, atlas, trials=args.trials,
+                                  rotation_deg=args.rotation_deg,
+                                  translation_mm=args.translation_mm, n_points=args.points,
+                                  all_vertices=args.all_vertices, **kw)
+            paths = r.save(args.out)
+            print("Table 1: largest SD over patients")
+            print(r.table.to_string())
+        elif args.study == "cohort":
+            from ..cohort import cohort_study
+
+            r = cohort_study(entries, atlas, n_points=args.points,
+                             all_vertices=args.all_vertices, **kw)
+            paths = r.save(args.out)
+            tre_figure(r.results, args.out / "figure2.png")
+            print(r.summary.T.to_string())
+        else:
+            from ..cohort import patient_as_atlas_study
+
+            r = patient_as_atlas_study(entries, args.patient, atlas, n_points=args.points,
+                                       all_vertices=args.all_vertices, **kw)
+            paths = r.save(args.out)
+            tre_figure(r.results, args.out / "figure2.png")
+            print(r.format_table())
+    for k, v in paths.items():
+        print(f"wrote {k}: {v}")
+    return 0
