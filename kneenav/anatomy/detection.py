@@ -229,7 +229,16 @@ def _dip(xs, prof, xc: float, half: float, crest: float):
     lmax, rmax = np.nanmax(sm[left]), np.nanmax(sm[right])
     if not (np.isfinite(lmax) and np.isfinite(rmax)):
         return None
-    return float(min(lmax, rmax) - sm[k]), float(xs[k]), float(prof[k])
+    # sub-bin location: vertex of the parabola through the smoothed minimum and its
+    # neighbours, so the dip (and Whiteside's line) is not quantised to the 1 mm bins
+    x_k, y_k = float(xs[k]), float(prof[k])
+    if 0 < k < len(sm) - 1 and np.isfinite(sm[k - 1 : k + 2]).all():
+        a, b, c = sm[k - 1], sm[k], sm[k + 1]
+        curv = a - 2.0 * b + c
+        if curv > 1e-12:
+            off = float(np.clip(0.5 * (a - c) / curv, -0.5, 0.5))
+            x_k += off * float(xs[1] - xs[0])
+    return float(min(lmax, rmax) - sm[k]), x_k, y_k
 
 
 def name_of(surface: Surface) -> str:
