@@ -65,8 +65,7 @@ def run(args: argparse.Namespace) -> int:
 
     result = register(pts, atlas, start, model="affine")
     print_stage_table(result)
-    total = result.time_s + (result.rigid_stage.time_s if result.rigid_stage else 0.0)
-    print(f"total registration time {total * 1e3:.1f} ms")
+    print(f"total registration time {result.total_time_s * 1e3:.1f} ms")
 
     print("\ntarget registration error (atlas estimate - patient truth, atlas frame)")
     rows = [("start", tre(patient_lm, start, atlas_lm)),

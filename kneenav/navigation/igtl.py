@@ -499,8 +499,8 @@ class NavigationServer:
         out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))
         q = self.session.quality()
         out.append(pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY))
-        out.append(self._ok("register", f"{q.summary()} ({res.iterations} iterations, "
-                            f"{1000 * res.time_s:.0f} ms)"))
+        out.append(self._ok("register", f"{q.summary()} ({res.total_iterations} iterations, "
+                            f"{1000 * res.total_time_s:.0f} ms)"))
         return out
 
     def _cmd_quality(self, args) -> list:

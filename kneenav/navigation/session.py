@@ -20,6 +20,7 @@ import numpy as np
 from ..anatomy.landmarks import FemurLandmarks
 from ..atlas import Atlas
 from ..errors import KneenavError
+from ..evaluation.alignment import initial_alignment
 from ..io import read_json, write_json_atomic
 from ..registration import RegistrationResult
 from ..registration import register as _register
@@ -359,11 +360,7 @@ class NavigationSession:
         coincide, mechanical and AP axes align, AP/ML scaled by the distal dimension ratios."""
         patient = self.patient_landmarks()
         atlas_lm = self.atlas.require_landmarks()
-        try:
-            from ..evaluation import initial_alignment as _ia
-        except ImportError:
-            _ia = _initial_alignment
-        return np.asarray(_ia(patient, atlas_lm), dtype=float)
+        return np.asarray(initial_alignment(patient, atlas_lm), dtype=float)
 
     # ------------------------------------------------------------------ registration
     def register(self) -> RegistrationResult:
@@ -659,12 +656,3 @@ def _ap_measure(lm: FemurLandmarks) -> float:
     mid = 0.5 * (lm.medial_posterior_condyle + lm.lateral_posterior_condyle)
     return float(np.dot(lm.trochlear_groove - mid, lm.ap_axis))
 
-
-def _initial_alignment(patient: FemurLandmarks, atlas: FemurLandmarks) -> np.ndarray:
-    """Private stand-in for kneenav.evaluation.initial_alignment (patient -> atlas):
-    frames coincide (knee centre, mechanical axis, AP axis), ML and AP scaled by the distal
-    width and depth ratios, the proximal direction unscaled."""
-    S = np.diag(
-        [atlas.ml_width_mm / patient.ml_width_mm, atlas.ap_depth_mm / patient.ap_depth_mm, 1.0, 1.0]
-    )
-    return atlas.frame() @ S @ invert(patient.frame())

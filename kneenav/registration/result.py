@@ -84,6 +84,17 @@ class RegistrationResult:
         return is_rigid(self.transform)
 
     @property
+    def total_time_s(self) -> float:
+        """Wall time of this stage plus the rigid stage that seeded it (s)."""
+        return self.time_s + (self.rigid_stage.time_s if self.rigid_stage is not None else 0.0)
+
+    @property
+    def total_iterations(self) -> int:
+        """Iterations of this stage plus those of the rigid stage that seeded it."""
+        prev = self.rigid_stage.iterations if self.rigid_stage is not None else 0
+        return self.iterations + prev
+
+    @property
     def inlier_fraction(self) -> float:
         return self.n_correspondences / self.n_points if self.n_points else 0.0
 
