@@ -160,12 +160,23 @@ class Surface:
         return sq, tri, C
 
     def signed_distance(self, points) -> np.ndarray:
-        """Signed distance (mm): negative inside the bone, positive outside (pseudonormal test)."""
+        """Signed distance (mm): negative inside the bone, positive outside.
+
+        Uses the prebuilt index: the sign comes from the closest triangle's normal, and
+        from the generalised winding number where the closest point lies on an edge or
+        vertex whose neighbouring normals disagree.
+        """
         P = as_points(points, name="query points")
-        S, _, _, _ = igl.signed_distance(
-            P, self.vertices, self.faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
-        )
-        return np.asarray(S, dtype=float)
+        cp = self.closest(P)
+        v = P - cp.points
+        dot = np.einsum("ij,ij->i", v, cp.normals)
+        sign = np.where(dot >= 0.0, 1.0, -1.0)
+        ambiguous = np.abs(dot) < 0.5 * cp.distances
+        if ambiguous.any():
+            w = igl.fast_winding_number(self.vertices, self.faces,
+                                        np.ascontiguousarray(P[ambiguous]))
+            sign[ambiguous] = np.where(np.asarray(w) > 0.5, -1.0, 1.0)
+        return sign * cp.distances
 
     def sample(self, n: int, rng: np.random.Generator, mask_faces=None) -> np.ndarray:
         """Area-uniform random points on the surface (optionally only on ``mask_faces``)."""

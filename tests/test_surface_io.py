@@ -31,6 +31,17 @@ def test_signed_distance_inside_outside(atlas_surface):
     assert (out > 1.0).all() and (inside < 0).all()
 
 
+def test_signed_distance_matches_libigl_pseudonormal(atlas_surface):
+    import igl
+
+    rng = np.random.default_rng(4)
+    V = atlas_surface.vertices
+    q = V[rng.choice(len(V), 300)] + rng.normal(scale=1.5, size=(300, 3))
+    ref, _, _, _ = igl.signed_distance(q, V, atlas_surface.faces,
+                                       sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    np.testing.assert_allclose(atlas_surface.signed_distance(q), ref, atol=1e-6)
+
+
 def test_transformed_surface_keeps_orientation(atlas_surface):
     M = np.diag([-1.0, 1.0, 1.0, 1.0])
     mirrored = atlas_surface.transformed(M)
