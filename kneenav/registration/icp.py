@@ -84,9 +84,7 @@ class _Accelerator:
     MAX_STEP = 25.0
 
     def __init__(self, P: np.ndarray, model: str) -> None:
-        c = P.mean(axis=0)
-        L = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
-        self.ref = np.vstack([c, c + L * np.eye(3)])
+        self.ref = _reference_points(P)
         self.model = model
         self.reset()
 
@@ -147,6 +145,24 @@ def _accel_mode(accelerate) -> str | None:
     if accelerate not in ACCELERATIONS:
         raise KneenavError(f"accelerate must be one of {ACCELERATIONS}, got {accelerate!r}")
     return accelerate
+
+
+#: point-to-plane trials start once a closed-form step moves the points less than this
+#: (RMS, mm): far from the optimum the method's own steps choose the basin
+PLANE_SWITCH_MM = 1.0
+
+
+def _reference_points(P: np.ndarray) -> np.ndarray:
+    """Centroid and one RMS radius along each axis: four points that track a transform."""
+    c = P.mean(axis=0)
+    L = float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))) or 1.0
+    return np.vstack([c, c + L * np.eye(3)])
+
+
+def _step_mm(T_a: np.ndarray, T_b: np.ndarray, ref: np.ndarray) -> float:
+    """RMS displacement (mm) of the reference points between two poses."""
+    d = apply(T_a, ref) - apply(T_b, ref)
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
 def _normal_solve(J: np.ndarray, r: np.ndarray) -> np.ndarray | None:
@@ -231,6 +247,7 @@ def _icp(
     solver = AffineSolver(P) if model == "affine" else None
     mode = _accel_mode(accelerate)
     acc = _Accelerator(P, model) if mode == "besl-mckay" else None
+    acc_ref = _reference_points(P)
     T = T0
     if start_query is None:
         start_query = S.closest_raw(np.ascontiguousarray(apply(T, P)))
@@ -264,7 +281,7 @@ def _icp(
         else:
             T_new = solver.solve(C) if sel is None else AffineSolver(Ps).solve(Cs)
         T_try = None
-        if mode == "plane":
+        if mode == "plane" and _step_mm(T, T_new, acc_ref) < PLANE_SWITCH_MM:
             Ns = S.face_normals[tri if sel is None else tri[sel]]
             T_try = _plane_step(T, Ps, Cs, Ns, model)
         elif acc is not None:
@@ -326,9 +343,13 @@ def rigid_icp(
     distance) is driven down; every accepted pose must lower the exact RMS, so the RMS
     history is monotone under all three settings:
 
-    * ``"plane"`` (default): each iteration also tries the point-to-plane step of the same
-      correspondences and keeps it if it lowers the RMS, else takes the Horn/QR step;
-      converges in ~5 iterations instead of ~60-200 (``benchmarks/bench_registration.py``);
+    * ``"plane"`` (default): once the closed-form steps move the points by less than
+      ``PLANE_SWITCH_MM``, each iteration also tries the point-to-plane step of the same
+      correspondences and keeps it if it lowers the RMS, else takes the Horn/QR step.
+      Far from the optimum the method's own steps choose the basin (on 300 sensitivity
+      trials of a synthetic cohort it lands in exactly the same minima as plain ICP),
+      then the sliding along the bone that makes plain ICP take 60-200 iterations is
+      finished in a few (``benchmarks/bench_registration.py``);
     * ``"besl-mckay"``: Besl & McKay's extrapolation of the registration state;
     * ``None``: plain ICP, every step the closed-form Horn (or QR affine) solution.
     """
