@@ -9,7 +9,6 @@ import pandas as pd
 import pytest
 
 from kneenav.atlas import Atlas, load_default_atlas
-from kneenav.cohort.reference import reference_landmarks
 from kneenav.evaluation import (
     TRE_FIELDS,
     ResultStore,
@@ -29,8 +28,7 @@ def atlas():
     if not p.exists():
         pytest.skip("shared femurs not available")
     a = load_default_atlas()
-    if a.landmarks is None:  # landmark file not shipped: coarse geometric landmarks
-        a = Atlas(a.surface, reference_landmarks(a.surface, "right"), a.name)
+    a.require_landmarks()
     return a
 
 

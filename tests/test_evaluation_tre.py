@@ -11,7 +11,6 @@ import pytest
 from kneenav import Surface
 from kneenav.anatomy.landmarks import FemurLandmarks
 from kneenav.atlas import load_default_atlas
-from kneenav.cohort.reference import reference_landmarks
 from kneenav.errors import KneenavError
 from kneenav.evaluation import (
     TRE_FIELDS,
@@ -33,7 +32,7 @@ def right_atlas():
     if not p.exists():
         pytest.skip("shared femurs not available")
     a = load_default_atlas()
-    return a.surface, a.landmarks or reference_landmarks(a.surface, "right")
+    return a.surface, a.require_landmarks()
 
 
 @pytest.fixture(scope="module")

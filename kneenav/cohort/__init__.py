@@ -4,7 +4,6 @@ Layering: may import evaluation and below; never navigation or cli.
 """
 
 from .manifest import ManifestEntry, read_manifest
-from .reference import reference_landmarks
 from .runner import (
     CohortJob,
     CohortStudy,
@@ -39,7 +38,6 @@ __all__ = [
     "load_entry",
     "patient_as_atlas_study",
     "read_manifest",
-    "reference_landmarks",
     "synthetic_cohort",
     "write_cohort",
 ]

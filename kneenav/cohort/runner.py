@@ -101,7 +101,7 @@ class CohortJob:
             "iterations": int(res.iterations + (rigid.iterations if rigid else 0)),
             "converged": bool(res.converged and (rigid is None or rigid.converged)),
             "n_points": int(len(P)),
-            "time_s": float(res.time_s),
+            "time_s": float(res.total_time_s),
             "transform": res.transform.tolist(),
         }]
 

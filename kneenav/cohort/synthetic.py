@@ -163,15 +163,9 @@ def deform_landmarks(base: FemurLandmarks, params: dict) -> FemurLandmarks:
 
 
 def _landmarks_for(surface: Surface, side: str) -> FemurLandmarks:
-    try:
-        from ..anatomy import detect_landmarks
-    except ImportError:  # pragma: no cover - anatomy always ships it now
-        detect_landmarks = None
-    if detect_landmarks is not None:
-        return detect_landmarks(surface, side=side)
-    from .reference import reference_landmarks
+    from ..anatomy import detect_landmarks
 
-    return reference_landmarks(surface, side)
+    return detect_landmarks(surface, side=side)
 
 
 def base_femurs(directory=None) -> list[tuple[str, Surface, FemurLandmarks]]:

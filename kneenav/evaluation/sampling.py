@@ -1,8 +1,6 @@
-"""Digitization points on a patient femur: the method's regions, with a documented fallback."""
+"""Digitization points on a patient femur: the method's regions with the study defaults."""
 
 from __future__ import annotations
-
-import warnings
 
 import numpy as np
 
@@ -28,35 +26,14 @@ def digitize(
 ) -> np.ndarray:
     """N x 3 digitized points (mm, patient coordinates) on the method's distal regions.
 
-    Uses :func:`kneenav.anatomy.regions.digitization_points`. Where that module is not
-    installed, falls back (with a warning) to area-uniform samples of the distal femur:
-    every triangle whose centroid lies between 30 mm distal and 60 mm proximal of the
-    knee centre along the mechanical axis (all of its vertices when ``all_vertices``).
+    :func:`kneenav.anatomy.regions.digitization_points` with the study defaults;
+    ``rng`` is required unless every region vertex is taken without noise.
     """
-    rng = np.random.default_rng() if rng is None else rng
-    try:
-        from ..anatomy.regions import digitization_points
-    except ImportError:
-        digitization_points = None
-    if digitization_points is not None:
-        kw = {} if regions is None else {"regions": regions}
-        return np.asarray(
-            digitization_points(surface, landmarks, n=n, noise_mm=noise_mm, rng=rng,
-                                all_vertices=all_vertices, **kw),
-            dtype=float,
-        )
-    warnings.warn(
-        "kneenav.anatomy.regions is not available: sampling the whole distal femur instead "
-        "of the published digitization regions",
-        RuntimeWarning,
-        stacklevel=2,
+    from ..anatomy.regions import digitization_points
+
+    kw = {} if regions is None else {"regions": regions}
+    return np.asarray(
+        digitization_points(surface, landmarks, n=n, noise_mm=noise_mm, rng=rng,
+                            all_vertices=all_vertices, **kw),
+        dtype=float,
     )
-    zc = landmarks.to_frame(surface.vertices[surface.faces].mean(axis=1))[:, 2]
-    mask = (zc > -30.0) & (zc < 60.0)
-    if all_vertices:
-        P = surface.vertices[np.unique(surface.faces[mask])]
-    else:
-        P = surface.sample(n, rng, mask)
-    if noise_mm > 0:
-        P = P + rng.normal(scale=noise_mm, size=P.shape)
-    return P

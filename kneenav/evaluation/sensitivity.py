@@ -89,7 +89,7 @@ class SensitivityJob:
                 "iterations": int(res.iterations + (rigid.iterations if rigid else 0)),
                 "converged": bool(res.converged and (rigid is None or rigid.converged)),
                 "n_points": int(len(self.points)),
-                "time_s": float(res.time_s),
+                "time_s": float(res.total_time_s),
                 "perturbation": D.tolist(),
                 "transform": res.transform.tolist(),
             })
