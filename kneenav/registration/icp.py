@@ -149,7 +149,7 @@ def _accel_mode(accelerate) -> str | None:
 
 #: point-to-plane trials start once a closed-form step moves the points less than this
 #: (RMS, mm): far from the optimum the method's own steps choose the basin
-PLANE_SWITCH_MM = 1.0
+PLANE_SWITCH_MM = 2.0
 
 
 def _reference_points(P: np.ndarray) -> np.ndarray:
