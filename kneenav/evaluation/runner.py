@@ -26,6 +26,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..errors import KneenavError
 from ..surface import Surface
@@ -74,7 +75,10 @@ def derive_seed(seed: int, *parts) -> np.random.SeedSequence:
 
 
 def _call(job):
-    return job()
+    # one registration per core: nested BLAS threads in every worker oversubscribe the
+    # cores and halve the throughput (measured: 92 -> 41 ms per registration on 2 cores)
+    with threadpool_limits(1):
+        return job()
 
 
 def _progress(total: int, desc: str, enabled: bool):
