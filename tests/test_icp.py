@@ -112,6 +112,48 @@ def test_result_round_trip_and_inverse(atlas_surface, distal_points, tmp_path):
         RegistrationResult.from_json(tmp_path / "missing.json")
 
 
+@pytest.mark.parametrize("accelerate", ["plane", "besl-mckay", None])
+@pytest.mark.parametrize("rejection", [{}, {"trim_fraction": 0.9}, {"max_distance_mm": 3.0}])
+def test_rms_never_increases_from_a_scaled_start(atlas_surface, distal_points, accelerate,
+                                                 rejection):
+    """The method's initial alignment scales ML/AP: the rigid stage must still descend."""
+    P = distal_points[::2]
+    knee = P.mean(axis=0)
+    S = np.diag([1.08, 0.95, 1.0, 1.0])
+    for trial in range(3):
+        rng = np.random.default_rng(400 + trial)
+        init = tf.perturbation(rng, knee, 12.0, 6.0) @ S
+        r = rigid_icp(P, atlas_surface, init, accelerate=accelerate, max_iterations=300,
+                      **rejection)
+        h = np.array(r.rms_history)
+        assert (np.diff(h) <= 1e-12).all(), (trial, np.diff(h).max())
+        assert r.rms == h[-1] and tf.is_rigid(r.update)
+        if accelerate is not None:  # accelerated: as good as plain ICP run to convergence
+            plain = rigid_icp(P, atlas_surface, init, accelerate=None, max_iterations=300,
+                              **rejection)
+            assert r.rms <= plain.rms + 0.02
+
+
+def test_points_in_metres_are_refused(atlas_surface, distal_points):
+    with pytest.raises(KneenavError, match="metres"):
+        register(distal_points / 1000.0, atlas_surface)
+    with pytest.raises(KneenavError, match="different units"):
+        register(distal_points * 1000.0, atlas_surface)
+
+
+def test_degenerate_affine_is_refused():
+    """A cloud above a flat plate: the affine could flatten it onto the plate, RMS ~0."""
+    import trimesh
+
+    from kneenav import Surface
+
+    plate = trimesh.creation.box(extents=[300.0, 300.0, 40.0])
+    surface = Surface(plate.vertices, plate.faces)
+    cloud = np.random.default_rng(0).uniform([-20, -20, 30], [20, 20, 60], size=(200, 3))
+    with pytest.raises(KneenavError, match="degenerated"):
+        affine_icp(cloud, surface)
+
+
 def test_input_errors(atlas_surface, distal_points):
     P = distal_points
     bad = P.copy()

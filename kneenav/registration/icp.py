@@ -16,8 +16,8 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
-from ..surface import Surface
-from ..transforms import apply, as_points, as_transform
+from ..surface import MIN_EXTENT_MM, Surface
+from ..transforms import apply, as_points, as_transform, invert, linear_singular_values
 from .affine import AffineSolver
 from .horn import _horn_unchecked, check_not_collinear
 from .result import RegistrationResult
@@ -39,6 +39,28 @@ def _as_surface(surface) -> Surface:
             f"expected a kneenav.Surface to register to, got {type(surface).__name__}"
         )
     return s
+
+
+#: an affine stage that stretches the points beyond this range (singular values of its own
+#: step) has not found an anatomical fit: it is refused rather than reported with a tiny RMS
+AFFINE_SCALE_RANGE = (0.5, 2.0)
+#: points spanning more than this multiple of the surface are in the wrong units
+MAX_EXTENT_RATIO = 20.0
+
+
+def _check_units(P: np.ndarray, S: Surface) -> None:
+    """Refuse points whose size says they are not in millimetres."""
+    extent = float(np.ptp(P, axis=0).max())
+    if extent < MIN_EXTENT_MM:
+        raise KneenavError(
+            f"the digitized points span only {extent:.4g} units; kneenav works in millimetres "
+            "and this looks like metres: multiply the points by 1000"
+        )
+    if extent > MAX_EXTENT_RATIO * S.extent_mm:
+        raise KneenavError(
+            f"the digitized points span {extent:.4g} units but the surface only "
+            f"{S.extent_mm:.4g} mm: points and surface are in different units"
+        )
 
 
 def _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm):
@@ -83,8 +105,10 @@ class _Accelerator:
     MAX_ANGLE_DEG = 10.0
     MAX_STEP = 25.0
 
-    def __init__(self, P: np.ndarray, model: str) -> None:
+    def __init__(self, P: np.ndarray, model: str, T0: np.ndarray) -> None:
         self.ref = _reference_points(P)
+        self.ref0 = apply(T0, self.ref)  # rigid guesses are D @ T0, like the Horn steps
+        self.T0 = T0
         self.model = model
         self.reset()
 
@@ -98,7 +122,7 @@ class _Accelerator:
     def _transform(self, q: np.ndarray) -> np.ndarray:
         Q = q.reshape(4, 3)
         if self.model == "rigid":
-            return _horn_unchecked(self.ref, Q, np.full(4, 0.25))
+            return _horn_unchecked(self.ref0, Q, np.full(4, 0.25)) @ self.T0
         A = (Q[1:] - Q[0]).T / np.linalg.norm(self.ref[1] - self.ref[0])
         T = np.eye(4)
         T[:3, :3] = A
@@ -239,6 +263,7 @@ def _icp(
     T0 = np.eye(4) if init is None else as_transform(init, name="initial transform")
     _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm)
     n = len(P)
+    _check_units(P, S)
 
     if model == "rigid" and start_query is None:
         check_not_collinear(P)
@@ -246,7 +271,7 @@ def _icp(
     w_all = np.full(n, 1.0 / n)
     solver = AffineSolver(P) if model == "affine" else None
     mode = _accel_mode(accelerate)
-    acc = _Accelerator(P, model) if mode == "besl-mckay" else None
+    acc = _Accelerator(P, model, T0) if mode == "besl-mckay" else None
     acc_ref = _reference_points(P)
     T = T0
     if start_query is None:
@@ -255,6 +280,7 @@ def _icp(
     history: list[float] = []
     converged = False
     used = n
+    prev = None  # (T, query, used) of the last recorded pose
     for k in range(int(max_iterations) + 1):
         sel = _select(sq, trim_fraction, max_distance_mm)
         used = n if sel is None else len(sel)
@@ -265,10 +291,17 @@ def _icp(
                 "max_distance_mm / trim_fraction are too strict"
             )
         rms = float(np.sqrt(np.mean(sq if sel is None else sq[sel])))
+        if prev is not None and rms > history[-1]:
+            # only possible when rejection changes the kept pairs: never return a pose that
+            # is worse than one already reached; stop at the better one
+            T, (sq, tri, C), used = prev
+            converged = True
+            break
         history.append(rms)
         if k > 0 and history[-2] - rms <= max(tolerance * history[-2], ABS_TOLERANCE_MM):
             converged = True
             break
+        prev = (T, (sq, tri, C), used)
         if k == int(max_iterations):
             break
         Ps, Cs = (P, C) if sel is None else (P[sel], C[sel])
@@ -301,6 +334,15 @@ def _icp(
         T = T_new
         sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
 
+    if model == "affine":
+        sv = linear_singular_values(T @ invert(T0))
+        if sv[-1] < AFFINE_SCALE_RANGE[0] or sv[0] > AFFINE_SCALE_RANGE[1]:
+            raise KneenavError(
+                f"affine ICP degenerated: it scaled the points by {np.round(sv, 3).tolist()} "
+                f"(outside {AFFINE_SCALE_RANGE}), so they do not constrain an affine map "
+                "(too few regions, nearly flat, or in the wrong units); digitize the missing "
+                "regions or use model='rigid'"
+            )
     d_all = np.sqrt(np.maximum(sq, 0.0))
     result = RegistrationResult(
         transform=T,
