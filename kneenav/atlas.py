@@ -89,5 +89,7 @@ def load_default_atlas() -> Atlas:
     mesh = data_path(DEFAULT_ATLAS_MESH)
     lm_file = landmarks_path_for(mesh)
     surface = Surface.load(mesh, name="LHDL_CT_femur_r (default atlas)")
-    lm = _read_landmarks(lm_file) if lm_file.exists() else None
-    return Atlas(surface=surface, landmarks=lm, name="LHDL_CT_femur_r")
+    if not lm_file.exists():
+        raise KneenavError(f"the default atlas's landmark file {lm_file.name} is missing from "
+                           "the installation; reinstall kneenav")
+    return Atlas(surface=surface, landmarks=_read_landmarks(lm_file), name="LHDL_CT_femur_r")

@@ -9,7 +9,7 @@ from ..errors import KneenavError
 from ..surface import Surface
 from .landmarks import FemurLandmarks
 
-__all__ = ["mirror", "reflection"]
+__all__ = ["mirror", "reflection", "sagittal_reflection"]
 
 
 def reflection(point, normal) -> np.ndarray:
@@ -23,6 +23,15 @@ def reflection(point, normal) -> np.ndarray:
     T[:3, :3] -= 2.0 * np.outer(n, n)
     T[:3, 3] = 2.0 * np.dot(np.asarray(point, dtype=float), n) * n
     return T
+
+
+def sagittal_reflection(landmarks: FemurLandmarks) -> np.ndarray:
+    """4 x 4 reflection across the femur's sagittal plane through its knee centre.
+
+    Maps a femur onto its contralateral mirror image in its own mesh coordinates; the knee
+    centre, mechanical axis and AP axis stay where they are.
+    """
+    return reflection(landmarks.knee_center, landmarks.sagittal_normal)
 
 
 def mirror(
@@ -47,7 +56,7 @@ def mirror(
     if plane is not None:
         T = reflection(*plane)
     elif landmarks is not None:
-        T = reflection(landmarks.knee_center, landmarks.sagittal_normal)
+        T = sagittal_reflection(landmarks)
     else:
         T = reflection((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
     out = surface.transformed(T)  # flips the face winding for det < 0

@@ -13,7 +13,7 @@ import sys
 
 from ..errors import KneenavError
 
-#: sub-command modules, in help order; a module that is not there yet is skipped
+#: sub-command modules, in help order
 COMMANDS = ("demo", "register", "landmarks", "study", "serve")
 
 
@@ -27,13 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"kneenav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__name__}.{name}":
-                continue
-            raise
-        mod.add_parser(sub)
+        importlib.import_module(f"{__name__}.{name}").add_parser(sub)
     return parser
 
 

@@ -58,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
           f"(anterior, medial, lateral, patellar groove, posterior condyles; "
           f"{args.noise} mm noise)")
     init = initial_alignment(patient_lm, atlas_lm)
-    start = init @ perturbation(rng, patient_lm.knee_center, 15.0, 10.0)
+    # as the sensitivity study: rotate/translate about the knee centre after the alignment
+    start = perturbation(rng, atlas_lm.knee_center, 15.0, 10.0) @ init
     print("start: landmark-based initial alignment (knee centre, mechanical and AP axes, "
           "AP/ML scaling), perturbed 15 deg about a random axis through the knee centre "
           "and 10 mm along it\n")

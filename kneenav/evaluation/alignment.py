@@ -19,19 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.mirror import sagittal_reflection as mirror_transform
 from ..errors import KneenavError
 
 __all__ = ["initial_alignment", "mirror_transform"]
-
-
-def mirror_transform(landmarks: FemurLandmarks) -> np.ndarray:
-    """4 x 4 reflection across the femur's sagittal plane through its knee centre.
-
-    Maps the femur onto its contralateral mirror image (frame x -> -x) in its own mesh
-    coordinates; knee centre, mechanical axis and AP axis are unchanged.
-    """
-    F = landmarks.frame()
-    return F @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ np.linalg.inv(F)
 
 
 def initial_alignment(
