@@ -23,10 +23,10 @@ follows: the anatomic axis direction as an extra control point ``anatomic_axis_p
 100 mm proximal along the axis; side, ML width and AP depth as ``key=value`` pairs in the
 markup's ``description`` (and in the hip-centre point's description). A hand-made Slicer
 file may omit all of these: then the axis direction falls back to the mechanical axis
-(``anatomic_axis_point`` to the hip centre), the side is recomputed from the handedness
-of (medial, anterior, proximal) given by the epicondyles, the Whiteside line and the
-mechanical axis, and ML width / AP depth are approximated by the epicondylar width and
-the trochlear-groove-to-posterior-condyle distance along the AP axis.
+(``anatomic_axis_point``, if absent, to the hip-knee midpoint), the side is recomputed
+from the handedness of (medial, anterior, proximal) given by the epicondyles, the
+Whiteside line and the mechanical axis, and ML width / AP depth are approximated by the
+epicondylar width and the trochlear-groove-to-posterior-condyle distance along the AP axis.
 """
 
 from __future__ import annotations
