@@ -20,7 +20,15 @@ region                         bounds (mm, frame) and outward normal
                                normal . posterior > 0.6
 ``posterior_lateral_condyle``  within 12 mm of the lateral posterior condyle,
                                normal . posterior > 0.6
+``distal_medial_condyle``      weight-bearing distal face of the medial condyle:
+                               u <= -5, -20 <= y < 10, z <= 0, normal . distal > 0.8
+``distal_lateral_condyle``     the same on the lateral condyle: u >= 5
 =============================  ==========================================================
+
+``ALL_REGIONS`` (the first six) is the published protocol and the default everywhere;
+the distal condyle faces are ``EXTRA_REGIONS``, digitized intraoperatively when the knee
+is flexed. Every function here accepts any name in ``REGIONS = ALL_REGIONS +
+EXTRA_REGIONS``.
 """
 
 from __future__ import annotations
@@ -36,6 +44,8 @@ from .landmarks import FemurLandmarks
 
 __all__ = [
     "ALL_REGIONS",
+    "EXTRA_REGIONS",
+    "REGIONS",
     "digitization_points",
     "region_face_mask",
     "region_areas",
@@ -49,6 +59,13 @@ ALL_REGIONS = (
     "posterior_medial_condyle",
     "posterior_lateral_condyle",
 )
+#: regions selectable by name but not in the published default set
+EXTRA_REGIONS = (
+    "distal_medial_condyle",
+    "distal_lateral_condyle",
+)
+#: every region name the functions here accept
+REGIONS = ALL_REGIONS + EXTRA_REGIONS
 
 _CACHE: dict = {}
 
@@ -74,8 +91,10 @@ def _face_frame(surface: Surface, landmarks: FemurLandmarks):
 
 def region_face_mask(surface: Surface, landmarks: FemurLandmarks, region: str) -> np.ndarray:
     """Boolean mask over ``surface.faces`` of the faces in the named region (module table)."""
-    if region not in ALL_REGIONS:
-        raise KneenavError(f"unknown digitization region {region!r}; choose from {ALL_REGIONS}")
+    if region not in REGIONS:
+        raise KneenavError(
+            f"unknown digitization region {region!r}; choose from {', '.join(REGIONS)}"
+        )
     C, N = _face_frame(surface, landmarks)
     u, y, z = C[:, 0], C[:, 1], C[:, 2]
     if region == "anterior":
@@ -86,6 +105,9 @@ def region_face_mask(surface: Surface, landmarks: FemurLandmarks, region: str) -
     elif region in ("lateral", "medial"):
         s = 1.0 if region == "lateral" else -1.0
         m = (s * u >= 25) & (z >= -20) & (z <= 25) & (np.abs(y) <= 25) & (s * N[:, 0] > 0.6)
+    elif region in ("distal_lateral_condyle", "distal_medial_condyle"):
+        s = 1.0 if region == "distal_lateral_condyle" else -1.0
+        m = (s * u >= 5) & (y >= -20) & (y < 10) & (z <= 0) & (N[:, 2] < -0.8)
     else:
         p = (landmarks.medial_posterior_condyle if region == "posterior_medial_condyle"
              else landmarks.lateral_posterior_condyle)
