@@ -54,9 +54,9 @@ def run_once(n: int, seed: int) -> tuple[float, float]:
         srv = NavigationServer(s, port=0).start()
         c = sim._Client(srv.port)
         try:
-            pts = sim.digitize_regions(patient, _regions(n), 0.3, rng, use_anatomy=False)
+            pts = sim.digitize_regions(patient, _regions(n), 0.3, rng)
             cold = _stream_and_register(c, pts)
-            more = sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng, use_anatomy=False)
+            more = sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng)
             warm = _stream_and_register(c, more)
             c.wait(("KneenavStatus", "KneenavError"))
         finally:

@@ -70,7 +70,7 @@ def test_simulated_surgery_over_igtl_survives_a_crash(tmp_path):
         for name, p in sim.digitize_landmarks(patient, 1.0, rng).items():
             client.stylus([p])
             assert _strings(client.command(f"landmark {name}"), "KneenavStatus")
-        pts = sim.digitize_regions(patient, sim.DEMO_REGIONS, 0.3, rng, use_anatomy=False)
+        pts = sim.digitize_regions(patient, sim.DEMO_REGIONS, 0.3, rng)
         assert sum(len(P) for P in pts.values()) == 1000
         names = list(pts)
         for region in names[:4]:
@@ -100,7 +100,7 @@ def test_simulated_surgery_over_igtl_survives_a_crash(tmp_path):
         assert q["accepted"], q
         allp = np.vstack(list(pts.values()))
         d = atlas.surface.closest(sim.apply(np.linalg.inv(T), allp)).distances
-        assert np.sqrt(np.mean(d**2)) < 1.0
+        assert np.sqrt(np.mean(d**2)) < 1.25  # inter-subject RMS on the anatomy regions
         assert _strings(client.command("save"), "KneenavStatus")
     finally:
         if client is not None:

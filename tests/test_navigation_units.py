@@ -110,7 +110,7 @@ def _fill(s, patient, rng, regions=None):
     s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
     for n, p in sim.digitize_landmarks(patient, 1.0, rng).items():
         s.add_landmark(n, p)
-    for r, P in sim.digitize_regions(patient, regions, 0.3, rng, use_anatomy=False).items():
+    for r, P in sim.digitize_regions(patient, regions, 0.3, rng).items():
         s.add_points(r, P)
 
 
@@ -158,11 +158,12 @@ def test_register_quality_verify_transfer(atlas, patient):
     res = s.register()
     q = s.quality()
     assert q.accepted, q.summary()
-    assert res.rms < 1.0 and q.inlier_fraction > 0.95
+    # atlas LHDL vs patient MC22 on the anatomy regions: 1.04-1.13 mm RMS over seeds 0-11
+    # (the anterior shaft region fits worst, ~1.6 mm: inter-subject shape, not noise)
+    assert res.rms < 1.25 and q.inlier_fraction > 0.95
     assert set(q.regions) == set(sim.DEMO_REGIONS)
     # warm start when points are added
-    s.add_points("anterior", sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng,
-                                                   use_anatomy=False)["anterior"])
+    s.add_points("anterior", sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng)["anterior"])
     assert not s.quality().accepted and "register again" in s.quality().reasons[-1]
     s.register()
     assert s.registration_info["start"] == "warm" and s.quality().accepted
@@ -175,10 +176,12 @@ def test_register_quality_verify_transfer(atlas, patient):
     out = tf.apply(T, c.points + 5.0 * c.normals)[0]
     assert s.verify(out).signed_distance_mm == pytest.approx(5.0, abs=0.6)
     # transfer: the distal resection plane in the patient, near the truth (a distal-only
-    # affine fit to another femur carries the mechanical axis to within a few degrees)
+    # affine fit to another femur carries the mechanical axis to within a few degrees:
+    # 4.5-5.7 deg over seeds 0-12 with the anatomy regions, whose anterior region is the
+    # shaft 30-60 mm above the knee centre)
     plane = s.transfer()["distal_resection"]
     truth = tf.apply_direction(patient.mesh_to_reference, patient.landmarks.mechanical_axis[None])
-    assert np.degrees(np.arccos(np.clip(plane.normal @ truth[0], -1, 1))) < 5.0
+    assert np.degrees(np.arccos(np.clip(plane.normal @ truth[0], -1, 1))) < 6.5
 
 
 def test_quality_rejects_one_region_and_thin_regions(atlas, patient):

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..anatomy.regions import digitization_points
 from ..atlas import DEFAULT_ATLAS_MESH, DEMO_PATIENT_MESH, Atlas, data_path
 from ..errors import KneenavError
 from ..registration import horn
@@ -100,58 +101,18 @@ def digitize_landmarks(patient: SimulatedPatient, noise_mm: float = 1.0, rng=Non
     }
 
 
-def _region_mask(surface: Surface, lm, region: str) -> np.ndarray:
-    """Faces of a digitization region, from the landmark frame (private stand-in for
-    kneenav.anatomy.regions)."""
-    F = lm.frame()
-    c = lm.to_frame(surface.vertices[surface.faces].mean(axis=1))
-    n = surface.face_normals @ F[:3, :3]
-    lat = lm.side_sign
-    x, z = c[:, 0] * lat, c[:, 2]  # x: + lateral
-    nx, ny, nz = n[:, 0] * lat, n[:, 1], n[:, 2]
-    tg = lm.to_frame(lm.trochlear_groove[None])[0]
-    near_groove = np.linalg.norm(c - tg, axis=1) < 12.0
-    masks = {
-        "anterior": (z > 20) & (z < 45) & (ny > 0.6),
-        "patellar_groove": near_groove & (ny > 0.2),
-        "medial": (x < 0) & (nx < -0.6) & (z > -15) & (z < 35),
-        "lateral": (x > 0) & (nx > 0.6) & (z > -15) & (z < 35),
-        "posterior_medial_condyle": (x < 0) & (ny < -0.6) & (z < 25),
-        "posterior_lateral_condyle": (x > 0) & (ny < -0.6) & (z < 25),
-        "distal_medial_condyle": (x < 0) & (nz < -0.7) & (z < 0),
-        "distal_lateral_condyle": (x > 0) & (nz < -0.7) & (z < 0),
-    }
-    if region not in masks:
-        raise KneenavError(f"no simulated region {region!r}")
-    return masks[region]
-
-
 def digitize_regions(
-    patient: SimulatedPatient, regions: dict | None = None, noise_mm: float = 0.3, rng=None,
-    use_anatomy: bool = True,
+    patient: SimulatedPatient, regions: dict | None = None, noise_mm: float = 0.3, rng=None
 ) -> dict:
-    """Simulated stylus points per region (reference frame): ``regions`` maps name -> count.
-    ``use_anatomy``: take kneenav.anatomy.regions where available, else the stand-in masks."""
+    """Simulated stylus points per region (reference frame): ``regions`` maps a
+    :mod:`kneenav.anatomy.regions` name -> point count, sampled area-uniformly on that
+    region of the patient mesh with isotropic ``noise_mm`` noise."""
     rng = np.random.default_rng(0) if rng is None else rng
     regions = DEMO_REGIONS if regions is None else regions
     out = {}
     for name, n in regions.items():
-        P = None
-        try:
-            if not use_anatomy:
-                raise ImportError
-            # the anatomy package's digitization regions, when available
-            from ..anatomy.regions import digitization_points
-
-            r = digitization_points(patient.surface, patient.landmarks, regions=[name], n=n,
-                                    noise_mm=noise_mm, rng=rng)
-            P = np.asarray(r[name] if isinstance(r, dict) else r, dtype=float).reshape(-1, 3)
-        except (ImportError, KneenavError, KeyError, TypeError):
-            P = None
-        if P is None or len(P) == 0:
-            mask = _region_mask(patient.surface, patient.landmarks, name)
-            P = patient.surface.sample(n, rng, mask)
-            P = P + rng.normal(0, noise_mm, P.shape)
+        P = digitization_points(patient.surface, patient.landmarks, regions=[name], n=n,
+                                noise_mm=noise_mm, rng=rng)
         out[name] = patient.to_reference(P)
     return out
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.regions import REGIONS as ANATOMY_REGIONS
 from ..atlas import Atlas
 from ..errors import KneenavError
 from ..evaluation.alignment import initial_alignment
@@ -50,17 +51,9 @@ __all__ = [
 SESSION_FORMAT = "kneenav-navigation-session"
 SESSION_FORMAT_VERSION = 1
 
-#: digitization regions a session accepts (the anatomy helper's names plus the distal faces)
-REGIONS = (
-    "anterior",
-    "lateral",
-    "medial",
-    "patellar_groove",
-    "posterior_medial_condyle",
-    "posterior_lateral_condyle",
-    "distal_medial_condyle",
-    "distal_lateral_condyle",
-)
+#: digitization regions a session accepts: every :mod:`kneenav.anatomy.regions` name (the
+#: published ALL_REGIONS plus the distal condyle faces)
+REGIONS = ANATOMY_REGIONS
 #: regions the protocol digitizes: a registration missing any of them is rejected
 REQUIRED_REGIONS = (
     "anterior",
