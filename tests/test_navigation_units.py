@@ -10,6 +10,7 @@ import pytest
 
 from kneenav import KneenavError
 from kneenav import transforms as tf
+from kneenav.anatomy.mirror import mirror
 from kneenav.navigation import (
     NavigationSession,
     PlanAxis,
@@ -215,6 +216,26 @@ def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
     q3 = s3.quality()
     assert not q3.accepted
     assert any("correspondences" in r or "within" in r for r in q3.reasons)
+
+
+def _left_femur(patient):
+    """The simulated right femur mirrored into a left one, in the same tracker pose."""
+    surface, lm, _ = mirror(patient.surface, patient.landmarks)
+    return sim.SimulatedPatient(surface, lm, patient.mesh_to_reference)
+
+
+def test_left_session_mirrors_the_atlas_and_registers_a_left_femur(atlas, patient):
+    s = NavigationSession(atlas, "left")
+    ms, mlm, _ = mirror(atlas.surface, atlas.landmarks)
+    assert s.atlas.landmarks.side == "left" and s.source_atlas is atlas
+    assert np.array_equal(s.atlas.surface.vertices, ms.vertices)
+    assert np.array_equal(s.atlas.surface.faces, ms.faces)
+    assert np.allclose(s.atlas.landmarks.lateral_epicondyle, mlm.lateral_epicondyle)
+    _fill(s, _left_femur(patient), np.random.default_rng(5))
+    assert s.patient_landmarks().side == "left"
+    s.register()
+    q = s.quality()
+    assert q.accepted, q.summary()
 
 
 def test_session_error_paths(atlas):

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.mirror import mirror
 from ..anatomy.regions import REGIONS as ANATOMY_REGIONS
 from ..atlas import Atlas
 from ..errors import KneenavError
@@ -25,7 +26,7 @@ from ..evaluation.alignment import initial_alignment
 from ..io import read_json, write_json_atomic
 from ..registration import RegistrationResult
 from ..registration import register as _register
-from ..transforms import apply, as_points, invert
+from ..transforms import apply, as_points
 from .pivot import PivotResult, pivot_calibration
 from .plan import SurgicalPlan, default_plan, transfer_plan
 
@@ -183,15 +184,9 @@ class VerifyResult:
 
 
 def _mirror_atlas(atlas: Atlas) -> Atlas:
-    """The atlas reflected across its sagittal plane (a right atlas for a left femur)."""
-    lm = atlas.require_landmarks()
-    F = lm.frame()
-    M = F @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ invert(F)
-    return Atlas(
-        surface=atlas.surface.transformed(M),
-        landmarks=lm.transformed(M),
-        name=f"{atlas.name} (mirrored)",
-    )
+    """The atlas reflected across its own sagittal plane (a right atlas for a left femur)."""
+    surface, lm, _ = mirror(atlas.surface, atlas.require_landmarks())
+    return Atlas(surface=surface, landmarks=lm, name=f"{atlas.name} (mirrored)")
 
 
 def _pca_planarity(P: np.ndarray) -> float:
