@@ -224,6 +224,26 @@ def _left_femur(patient):
     return sim.SimulatedPatient(surface, lm, patient.mesh_to_reference)
 
 
+def test_session_refuses_the_other_sides_femur(atlas, patient):
+    rng = np.random.default_rng(4)
+    s = NavigationSession(atlas, "left")
+    _fill(s, patient, rng)  # a right femur
+    msg = "digitized landmarks are of a right femur but the session is for a left one"
+    with pytest.raises(KneenavError, match=msg):
+        s.patient_landmarks()
+    with pytest.raises(KneenavError, match=msg):
+        s.register()  # refused before any ICP, not by a misleading RMS
+    assert s.registration is None
+    left = _left_femur(patient)
+    assert left.landmarks.side == "left"
+    s2 = NavigationSession(atlas, "right")
+    for n, p in sim.digitize_landmarks(left, 1.0, rng).items():
+        s2.add_landmark(n, p)
+    s2.add_landmark("hip_center", left.to_reference(left.landmarks.hip_center[None])[0])
+    with pytest.raises(KneenavError, match="of a left femur but the session is for a right one"):
+        s2.patient_landmarks()
+
+
 def test_left_session_mirrors_the_atlas_and_registers_a_left_femur(atlas, patient):
     s = NavigationSession(atlas, "left")
     ms, mlm, _ = mirror(atlas.surface, atlas.landmarks)

@@ -332,6 +332,7 @@ class NavigationSession:
             info={"source": "digitized", "anatomic_axis": "mechanical axis stand-in"},
             **kw,
         )
+        self._check_side(draft)
         ml = draft.epicondylar_width_mm * atlas_lm.ml_width_mm / atlas_lm.epicondylar_width_mm
         ap = _ap_measure(draft) * atlas_lm.ap_depth_mm / _ap_measure(atlas_lm)
         if not (np.isfinite(ml) and np.isfinite(ap) and ml > 0 and ap > 0):
@@ -342,6 +343,23 @@ class NavigationSession:
         from dataclasses import replace
 
         return replace(draft, ml_width_mm=float(ml), ap_depth_mm=float(ap))
+
+    def _check_side(self, lm: FemurLandmarks) -> None:
+        """Refuse landmarks of the other side's femur: in the frame of the hip centre, knee
+        centre and AP axis (x toward the patient's right) the lateral epicondyle lies to the
+        right of the medial one on a right femur, to the left on a left one."""
+        x = lm.frame()[:3, 0]
+        d = float(np.dot(lm.lateral_epicondyle - lm.medial_epicondyle, x))
+        side = "right" if d > 0 else "left"
+        if side != self.side:
+            raise KneenavError(
+                f"digitized landmarks are of a {side} femur but the session is for a "
+                f"{self.side} one: the lateral epicondyle lies {abs(d):.0f} mm to the "
+                f"patient's {side} of the medial epicondyle (frame from the hip centre, knee "
+                f"centre and AP axis); start a {side} session (kneenav serve --side {side}) "
+                "if that is the operated side, else re-digitize the epicondyles (swapped?) "
+                "and the trochlear groove / intercondylar notch"
+            )
 
     def initial_alignment(self) -> np.ndarray:
         """Landmark-based start pose (patient -> atlas, the published protocol): knee centres
