@@ -258,6 +258,24 @@ def test_left_session_mirrors_the_atlas_and_registers_a_left_femur(atlas, patien
     assert q.accepted, q.summary()
 
 
+def test_ap_measure_matches_the_anatomy_files_definition(atlas):
+    from dataclasses import replace
+
+    from kneenav.anatomy import files
+    from kneenav.anatomy.landmarks import POINT_FIELDS
+    from kneenav.navigation.session import _ap_measure
+
+    lm = atlas.landmarks
+    # make the condyles clearly unequal in AP: the lateral one 6 mm more posterior
+    lm = replace(lm, lateral_posterior_condyle=lm.lateral_posterior_condyle - 6.0 * lm.ap_axis)
+    y = lm.to_frame(np.array([lm.trochlear_groove, lm.medial_posterior_condyle,
+                              lm.lateral_posterior_condyle]))[:, 1]
+    assert _ap_measure(lm) == pytest.approx(y[0] - y[2], abs=1e-9)  # not the midpoint
+    doc = {"markups": [{"coordinateSystem": "LPS", "controlPoints": [
+        {"label": n, "position": getattr(lm, n).tolist()} for n in POINT_FIELDS]}]}
+    assert files._from_slicer(doc).ap_depth_mm == pytest.approx(_ap_measure(lm), abs=1e-9)
+
+
 def test_session_error_paths(atlas):
     s = NavigationSession(atlas, "right")
     with pytest.raises(KneenavError, match="unknown region"):

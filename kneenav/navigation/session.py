@@ -658,7 +658,11 @@ def _read_region(name: str, rec) -> np.ndarray:
 
 
 def _ap_measure(lm: FemurLandmarks) -> float:
-    """Trochlear groove to the posterior-condyle midpoint, along the AP axis (mm)."""
-    mid = 0.5 * (lm.medial_posterior_condyle + lm.lateral_posterior_condyle)
-    return float(np.dot(lm.trochlear_groove - mid, lm.ap_axis))
+    """Trochlear groove to the *most posterior* posterior condyle, along the AP axis (mm).
 
+    The same approximation :mod:`kneenav.anatomy.files` makes for a Slicer markups file
+    without ``ap_depth_mm``; like the detector's AP extent it reaches the most posterior bone.
+    """
+    y = np.array([lm.trochlear_groove, lm.medial_posterior_condyle,
+                  lm.lateral_posterior_condyle]) @ lm.ap_axis
+    return float(y[0] - y[1:].min())
