@@ -17,6 +17,7 @@ from kneenav.navigation import (
     PlanPlane,
     PlanPoint,
     SurgicalPlan,
+    default_plan,
     pivot_calibration,
     transfer_plan,
 )
@@ -82,6 +83,39 @@ def test_plane_transfer_through_affine_uses_inverse_transpose():
     assert np.allclose(out["k"].point, tf.apply(T, [[1.0, 1.0, 1.0]])[0])
     assert out.frame == "patient"
     assert SurgicalPlan.from_dict(json.loads(json.dumps(out.to_dict()))).names == out.names
+
+
+def test_resection_depth_stays_in_patient_mm_through_an_affine(atlas):
+    plan = default_plan(atlas)
+    cut = plan["distal_resection"]
+    V = atlas.surface.vertices
+    assert np.allclose(cut.anchor, V[np.argmin(V @ cut.normal)])  # the most distal point
+    rng = np.random.default_rng(8)
+    R = tf.rotation_about_axis([0.3, -0.5, 0.8], 40.0)[:3, :3]
+    for A in (1.1 * R, R @ np.diag([1.1, 0.95, 1.08]) + 0.05 * rng.normal(size=(3, 3))):
+        T = tf.from_rotation_translation(A, [30.0, -12.0, 150.0])
+        out = transfer_plan(plan, T)["distal_resection"]
+        a = tf.apply(T, cut.anchor[None])[0]
+        assert np.allclose(out.anchor, a) and out.depth_mm == 9.0
+        # the implant thickness: 9 mm proximal from the mapped distal-most point, not 9 x 1.1
+        assert out.signed_distance(a[None])[0] == pytest.approx(-9.0, abs=0.01)
+        assert np.allclose(out.normal, tf.apply_normal(T, cut.normal[None])[0])
+        # the plane point stays on the mapped mechanical axis
+        k = tf.apply(T, atlas.landmarks.knee_center[None])[0]
+        ax = tf.apply_direction(T, atlas.landmarks.mechanical_axis[None])[0]
+        off = out.point - k
+        assert np.linalg.norm(off - (off @ ax) * ax) < 1e-6
+        # transferring back gives the atlas plane (its point may slide within it under a
+        # shear); the plan survives JSON
+        back = transfer_plan(transfer_plan(plan, T), np.linalg.inv(T))["distal_resection"]
+        assert np.allclose(back.normal, cut.normal) and np.allclose(back.anchor, cut.anchor)
+        assert abs(back.signed_distance(cut.point[None])[0]) < 1e-9
+        rt = SurgicalPlan.from_dict(json.loads(json.dumps(transfer_plan(plan, T).to_dict())))
+        assert np.allclose(rt["distal_resection"].anchor, a)
+    with pytest.raises(KneenavError, match="both anchor and depth_mm"):
+        PlanPlane("p", [0, 0, 9], [0, 0, 1], anchor=[0, 0, 0])
+    with pytest.raises(KneenavError, match="not depth_mm"):
+        PlanPlane("p", [0, 0, 5], [0, 0, 1], anchor=[0, 0, 0], depth_mm=9.0)
 
 
 def test_plan_errors():

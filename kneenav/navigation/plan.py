@@ -5,6 +5,12 @@ normal), all in atlas coordinates (mm). ``transfer_plan(plan, T)`` maps it throu
 atlas -> patient transform: points as points, axis directions by the linear part, plane
 normals by the *inverse transpose* of the linear part -- under an affine (scaling,
 shearing) transform that is what keeps a mapped plane's points on the mapped plane.
+
+A plane may instead be *anchored*: defined as ``depth_mm`` along its normal from an
+``anchor`` point. The distal resection is one: its depth is the implant's thickness,
+proximal to the most distal condyle point, and must stay that many millimetres in the
+patient however the atlas is stretched. Transfer maps the anchor as a point and the normal
+by the inverse transpose, then places the plane ``depth_mm`` from the mapped anchor.
 """
 
 from __future__ import annotations
@@ -84,27 +90,52 @@ class PlanAxis:
 
 @dataclass(frozen=True, eq=False)
 class PlanPlane:
-    """A plane through ``point`` with unit ``normal`` (e.g. a resection plane)."""
+    """A plane through ``point`` with unit ``normal`` (e.g. a resection plane).
+
+    Anchored (``anchor`` and ``depth_mm`` given): the plane lies ``depth_mm`` along the
+    normal from ``anchor`` (the point must agree), and :func:`transfer_plan` keeps that depth
+    in millimetres instead of stretching it with the transform.
+    """
 
     name: str
     point: np.ndarray
     normal: np.ndarray
+    anchor: np.ndarray | None = None
+    depth_mm: float | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "point", _vec3(self.point, f"plan plane {self.name!r} point"))
-        object.__setattr__(self, "normal", _unit3(self.normal, f"plan plane {self.name!r} normal"))
+        what = f"plan plane {self.name!r}"
+        object.__setattr__(self, "point", _vec3(self.point, f"{what} point"))
+        object.__setattr__(self, "normal", _unit3(self.normal, f"{what} normal"))
+        if (self.anchor is None) != (self.depth_mm is None):
+            raise KneenavError(f"{what}: give both anchor and depth_mm, or neither")
+        if self.anchor is not None:
+            object.__setattr__(self, "anchor", _vec3(self.anchor, f"{what} anchor"))
+            d = float(self.depth_mm)
+            if not np.isfinite(d):
+                raise KneenavError(f"{what}: depth_mm must be a finite number (mm), got {d}")
+            object.__setattr__(self, "depth_mm", d)
+            off = float((self.point - self.anchor) @ self.normal) - d
+            if abs(off) > 1e-6 * max(1.0, float(np.linalg.norm(self.point - self.anchor))):
+                raise KneenavError(
+                    f"{what}: its point lies {d + off:.6g} mm from the anchor along the "
+                    f"normal, not depth_mm={d:.6g}; move the point onto the plane"
+                )
 
     def signed_distance(self, points) -> np.ndarray:
         """Signed distance (mm) of points from the plane, positive on the normal's side."""
         return (np.asarray(points, dtype=float) - self.point) @ self.normal
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "kind": "plane",
             "name": self.name,
             "point": self.point.tolist(),
             "normal": self.normal.tolist(),
         }
+        if self.anchor is not None:
+            d["anchor"], d["depth_mm"] = self.anchor.tolist(), self.depth_mm
+        return d
 
 
 PlanItem = PlanPoint | PlanAxis | PlanPlane
@@ -154,7 +185,8 @@ class SurgicalPlan:
                 elif kind == "axis":
                     items.append(PlanAxis(it["name"], it["point"], it["direction"]))
                 elif kind == "plane":
-                    items.append(PlanPlane(it["name"], it["point"], it["normal"]))
+                    items.append(PlanPlane(it["name"], it["point"], it["normal"],
+                                           it.get("anchor"), it.get("depth_mm")))
                 else:
                     raise KneenavError(f"unknown plan item kind {kind!r} (point, axis, plane)")
             return cls(tuple(items), frame=str(d.get("frame", "atlas")))
@@ -166,7 +198,10 @@ def transfer_plan(plan: SurgicalPlan, T, *, frame: str = "patient") -> SurgicalP
     """Carry every plan item through the 4 x 4 ``T`` (rigid or affine).
 
     Points map as points, axis directions by the linear part (renormalised), plane normals
-    by the inverse transpose of the linear part (renormalised).
+    by the inverse transpose of the linear part (renormalised). An anchored plane keeps its
+    ``depth_mm``: it is placed that far along the mapped normal from the mapped anchor, its
+    point where the mapped line (atlas point, atlas normal) meets it -- for the distal
+    resection, on the mapped mechanical axis. Every other plane maps exactly.
     """
     if not isinstance(plan, SurgicalPlan):
         raise KneenavError(f"expected a SurgicalPlan, got {type(plan).__name__}")
@@ -178,8 +213,15 @@ def transfer_plan(plan: SurgicalPlan, T, *, frame: str = "patient") -> SurgicalP
             out.append(PlanPoint(it.name, p))
         elif isinstance(it, PlanAxis):
             out.append(PlanAxis(it.name, p, apply_direction(T, it.direction[None])[0]))
-        else:
+        elif it.anchor is None:
             out.append(PlanPlane(it.name, p, apply_normal(T, it.normal[None])[0]))
+        else:
+            n = apply_normal(T, it.normal[None])[0]
+            a = apply(T, it.anchor[None])[0]
+            q = a + it.depth_mm * n  # on the plane, depth_mm (patient mm) from the anchor
+            u = apply_direction(T, it.normal[None])[0]  # the normal line through the point
+            p = p + ((q - p) @ n) / (u @ n) * u  # u . n > 0 for any invertible T
+            out.append(PlanPlane(it.name, p, n, a, it.depth_mm))
     return SurgicalPlan(tuple(out), frame=frame)
 
 
@@ -188,16 +230,19 @@ def distal_resection_plane(
 ) -> PlanPlane:
     """Distal femoral resection: perpendicular to the mechanical axis, ``depth_mm`` proximal
     to the most distal point of the condyles (atlas coordinates). The normal points proximally
-    and the plane point lies on the mechanical axis."""
+    and the plane point lies on the mechanical axis; the plane is anchored at that most distal
+    point, so a transfer keeps the depth in millimetres (the implant's thickness)."""
     if not (np.isfinite(depth_mm) and 0 <= depth_mm <= 30):
         raise KneenavError(f"distal resection depth must be 0-30 mm, got {depth_mm}")
     z = landmarks.mechanical_axis
     V = getattr(surface, "vertices", None)
     if V is None:
         raise KneenavError("distal_resection_plane needs the atlas Surface")
-    h = (np.asarray(V) - landmarks.knee_center) @ z
-    most_distal = float(h.min())
-    return PlanPlane(name, landmarks.knee_center + (most_distal + depth_mm) * z, z)
+    V = np.asarray(V, dtype=float)
+    h = (V - landmarks.knee_center) @ z
+    i = int(np.argmin(h))
+    return PlanPlane(name, landmarks.knee_center + (h[i] + depth_mm) * z, z,
+                     anchor=V[i], depth_mm=float(depth_mm))
 
 
 def default_plan(atlas, depth_mm: float = DISTAL_RESECTION_MM) -> SurgicalPlan:
