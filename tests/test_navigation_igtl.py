@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pyigtl
@@ -161,7 +162,7 @@ def test_every_wire_error_is_answered_and_the_server_keeps_running(server):
         assert "pivot stop without pivot start" in err("pivot stop")
         assert "usage" in err("pivot sideways")
         assert "at least 30" in err("register")
-        assert "not registered" in err("verify 0") or "no stylus tip" in err("verify")
+        assert "no stylus tip" in err("verify")  # no StylusTipToReference received yet
         c.command("pivot start")
         r = c.command("pivot stop")
         assert "at least 10" in _strings(r, "KneenavError")[-1]
@@ -177,6 +178,8 @@ def test_every_wire_error_is_answered_and_the_server_keeps_running(server):
         assert "unknown region" in c.wait(("KneenavError",))[-1].string
         c.send([pyigtl.TransformMessage(np.eye(4), device_name="Needle")])
         assert "unexpected TRANSFORM" in c.wait(("KneenavError",))[-1].string
+        c.stylus([[1.0, 2.0, 3.0]])  # a tip now, but no registration
+        assert "not registered" in err("verify")
         # POINT messages with a region group are collected; landmark group sets a landmark
         c.send([pyigtl.PointMessage(positions=np.zeros((3, 3)) + 1.0, groups="anterior",
                                     device_name="Stylus"),
@@ -199,6 +202,80 @@ def test_every_wire_error_is_answered_and_the_server_keeps_running(server):
         assert "ok save" in _strings(c.command("save"), "KneenavStatus")[-1]
     finally:
         c.close()
+
+
+def test_internal_errors_are_answered_and_the_server_keeps_serving(server, monkeypatch):
+    c = sim._Client(server.port)
+    try:
+        # an exception escaping handle() ends one worker pass, not the server
+        real = server.handle
+        calls = []
+
+        def boom(message, flush=True):
+            if not calls:
+                calls.append(message)
+                raise RuntimeError("injected")
+            return real(message, flush)
+
+        monkeypatch.setattr(server, "handle", boom)
+        c.send([pyigtl.StringMessage("status", device_name="Cmd")])
+        e = c.wait(("KneenavError",))[-1].string
+        assert e.startswith("error server: internal error RuntimeError: injected"), e
+        assert "ok status" in _strings(c.command("status"), "KneenavStatus")[-1]
+        # the session file cannot be written while points are flushed: answered, not fatal
+        def disk_full(region, points):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(server.session, "add_points", disk_full)
+        c.send([pyigtl.PointMessage(positions=[[1.0, 2.0, 3.0]], groups="anterior",
+                                    device_name="Stylus")])
+        e = c.wait(("KneenavError",))[-1].string
+        assert "error collect anterior (1 points): internal error OSError" in e, e
+        monkeypatch.undo()
+        assert "ok status" in _strings(c.command("status"), "KneenavStatus")[-1]
+    finally:
+        c.close()
+
+
+def _msg(mtype, **kw):
+    return SimpleNamespace(message_type=mtype, device_name=kw.pop("device_name", "Dev"), **kw)
+
+
+def test_handle_answers_malformed_messages_without_raising():
+    srv = NavigationServer(NavigationSession(sim.demo_atlas(), "right"))
+    # the confirmed trigger: positions that are not N x 3 (ValueError from reshape before)
+    r = srv.handle(_msg("POINT", positions=[[1.0, 2.0]], groups="anterior", names=None))
+    assert [m.device_name for m in r] == ["KneenavError"]
+    assert "positions must be N x 3" in r[0].string and "(1, 2)" in r[0].string
+    r = srv.handle(_msg("POINT", positions=[[1, 2, 3], [4, 5]], groups=None, names=None))
+    assert "not numbers" in r[0].string
+    r = srv.handle(_msg("POINT", positions=np.zeros((2, 3)), groups=["anterior"], names=None))
+    assert "1 items for 2 points" in r[0].string
+    # a string group applies to every point (not one character per point)
+    assert srv.handle(_msg("POINT", positions=np.ones((4, 3)), groups="medial", names=None)) == []
+    assert len(srv.session.regions["medial"]) == 4
+    # a non-4x4 TRANSFORM is a shape error, a NaN one a NaN error
+    r = srv.handle(_msg("TRANSFORM", device_name="StylusTipToReference", matrix=np.eye(3)))
+    assert "must be a 4 x 4 matrix, got shape (3, 3)" in r[0].string
+    assert "NaN" not in r[0].string
+    M = np.eye(4)
+    M[1, 3] = np.inf
+    r = srv.handle(_msg("TRANSFORM", device_name="StylusTipToReference", matrix=M))
+    assert "contains NaN or inf" in r[0].string
+    # anything unexpected becomes an error STRING; the traceback goes to the log
+    logged = []
+    srv.log = logged.append
+    class Bad:
+        message_type = "TRANSFORM"
+        device_name = "StylusTipToReference"
+
+        @property
+        def matrix(self):
+            raise RuntimeError("broken message object")
+
+    r = srv.handle(Bad())
+    assert r[-1].string.startswith("error receive: internal error RuntimeError: broken")
+    assert any("Traceback" in t and "broken message object" in t for t in logged)
 
 
 def test_server_binds_localhost_and_refuses_a_busy_port(server):

@@ -19,7 +19,9 @@ Sent
   POINT     ``HipCenter``                   kinematic hip centre after ``pivot stop``
   STRING    ``KneenavStatus``               ``ok <command>: <details>``
   STRING    ``KneenavQuality``              quality report as JSON
-  STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running
+  STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running,
+                                            also after an internal error (traceback in its log)
+
 
 pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client
 (or server) a queue that keeps every message, in order.
@@ -28,12 +30,14 @@ pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import socket
 import socketserver
 import struct
 import threading
 import time
+import traceback
 
 import numpy as np
 import pyigtl
@@ -74,6 +78,7 @@ COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "st
 #: a message body larger than this is refused and the connection closed (cannot resync)
 MAX_BODY_BYTES = 16 * 2**20
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
+_logger = logging.getLogger(__name__)
 
 
 class _Inbox(dict):
@@ -249,6 +254,19 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
             self.incoming_messages[dev] = msg
 
 
+def _per_point(value, n: int, what: str) -> list:
+    """A POINT field (names, groups): one string for all points, or one per point."""
+    if not value:
+        return [""] * n
+    if isinstance(value, str):
+        return [value] * n
+    v = [str(x) for x in value]
+    if len(v) != n:
+        raise KneenavError(f"{what} lists {len(v)} items for {n} points; give one per point "
+                           "or a single string; ignored")
+    return v
+
+
 def _fmt(p) -> str:
     return "[" + ", ".join(f"{x:.2f}" for x in np.asarray(p).ravel()) + "]"
 
@@ -325,31 +343,41 @@ class NavigationServer:
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                batch = [self._inbox.get(timeout=0.05)]
-            except queue.Empty:
-                continue
-            while True:
+                self._pass()
+            except Exception as exc:  # never let one bad pass end the server
                 try:
-                    batch.append(self._inbox.get_nowait())
-                except queue.Empty:
-                    break
-            replies = []
-            for m in batch:
-                replies += self.handle(m, flush=False)
-            replies += self._flush()
-            for r in replies:
-                self._srv.send_message(r)
+                    self._srv.send_message(self._internal("server", exc))
+                except Exception:
+                    _logger.exception("kneenav navigation server: cannot send an error reply")
+
+    def _pass(self) -> None:
+        """One pass of the worker: handle every queued message, then send the replies."""
+        try:
+            batch = [self._inbox.get(timeout=0.05)]
+        except queue.Empty:
+            return
+        while True:
+            try:
+                batch.append(self._inbox.get_nowait())
+            except queue.Empty:
+                break
+        replies = []
+        for m in batch:
+            replies += self.handle(m, flush=False)
+        replies += self._flush()
+        for r in replies:
+            self._srv.send_message(r)
 
     # ------------------------------------------------------------------ protocol
     def handle(self, message, flush: bool = True) -> list:
-        """Process one received message; return the reply messages. Never raises for bad
-        input: it becomes an error STRING."""
+        """Process one received message; return the reply messages. Never raises: bad input
+        becomes an error STRING, and so does an internal error (its traceback logged)."""
         out: list = []
         try:
             mtype = getattr(message, "message_type", "")
             dev = getattr(message, "device_name", "")
             if mtype == "TRANSFORM":
-                out += self._on_transform(dev, np.asarray(message.matrix, dtype=float))
+                out += self._on_transform(dev, message.matrix)
             elif mtype == "POINT":
                 out += self._on_points(dev, message)
             elif mtype == "STRING":
@@ -357,11 +385,26 @@ class NavigationServer:
                 out += self._on_command(str(message.string))
             else:
                 out.append(self._err("receive", f"unsupported message type {mtype!r}"))
+            if flush:
+                out += self._flush()
         except KneenavError as exc:
             out.append(self._err("receive", str(exc)))
-        if flush:
-            out += self._flush()
+        except Exception as exc:
+            out.append(self._internal("receive", exc))
         return out
+
+    def _internal(self, what: str, exc: BaseException):
+        """Log an unexpected exception's traceback; the error STRING that answers it."""
+        tb = "".join(traceback.format_exception(exc)).rstrip()
+        if self.log:
+            self.log(f"internal error in {what}:\n{tb}")
+        else:
+            _logger.error("kneenav navigation server: internal error in %s:\n%s", what, tb)
+        return pyigtl.StringMessage(
+            f"error {what}: internal error {type(exc).__name__}: {exc}; the message was dropped "
+            "and the server keeps running (traceback in the server log)",
+            device_name=ERROR,
+        )
 
     def _err(self, what: str, text: str):
         if self.log:
@@ -373,8 +416,16 @@ class NavigationServer:
             self.log(f"ok {what}: {text}")
         return pyigtl.StringMessage(f"ok {what}: {text}", device_name=STATUS)
 
-    def _on_transform(self, dev: str, M: np.ndarray) -> list:
-        if M.shape != (4, 4) or not np.isfinite(M).all():
+    def _on_transform(self, dev: str, matrix) -> list:
+        try:
+            M = np.asarray(matrix, dtype=float)
+        except (TypeError, ValueError):
+            M = None
+        if M is None or M.shape != (4, 4):
+            shape = "not a numeric array" if M is None else f"shape {M.shape}"
+            return [self._err("receive", f"TRANSFORM {dev!r} must be a 4 x 4 matrix, got "
+                              f"{shape}; ignored")]
+        if not np.isfinite(M).all():
             return [self._err("receive", f"TRANSFORM {dev!r} contains NaN or inf; ignored")]
         if dev == STYLUS:
             self.tip = M[:3, 3].copy()
@@ -390,16 +441,29 @@ class NavigationServer:
 
     def _on_points(self, dev: str, msg) -> list:
         out = []
-        P = np.asarray(msg.positions, dtype=float).reshape(-1, 3)
-        groups = list(msg.groups or [""] * len(P))
-        names = list(msg.names or [""] * len(P))
-        for p, g, nm in zip(P, groups, names, strict=False):
+        try:
+            P = np.asarray(msg.positions, dtype=float)
+        except (TypeError, ValueError):
+            raise KneenavError(f"POINT from {dev!r}: positions are not numbers (mm); "
+                               "ignored") from None
+        if P.shape == (3,):
+            P = P[None]
+        if P.ndim != 2 or P.shape[1] != 3 or len(P) == 0:
+            raise KneenavError(f"POINT from {dev!r}: positions must be N x 3 coordinates (mm), "
+                               f"got shape {P.shape}; ignored")
+        groups = _per_point(msg.groups, len(P), f"POINT from {dev!r}: groups")
+        names = _per_point(msg.names, len(P), f"POINT from {dev!r}: names")
+        for p, g, nm in zip(P, groups, names, strict=True):
             if not np.isfinite(p).all():
                 out.append(self._err("receive", f"POINT from {dev!r} has NaN/inf; ignored"))
                 continue
             if g == "landmark":
                 out += self._flush()
-                self.session.add_landmark(nm, p)
+                try:
+                    self.session.add_landmark(nm, p)
+                except KneenavError as exc:  # the other points of the message still count
+                    out.append(self._err("landmark", str(exc)))
+                    continue
                 out.append(self._ok("landmark", f"{nm} at {_fmt(p)}"))
                 continue
             region = g if g else self.region
@@ -423,6 +487,9 @@ class NavigationServer:
             except KneenavError as exc:
                 out.append(self._err("collect", str(exc)))
                 continue
+            except Exception as exc:  # e.g. the session file cannot be written
+                out.append(self._internal(f"collect {region} ({len(pts)} points)", exc))
+                continue
             if self.log:
                 self.log(f"{region}: +{len(pts)} points ({n})")
         return out
@@ -440,6 +507,8 @@ class NavigationServer:
             return fn(args)
         except KneenavError as exc:
             return [self._err(cmd, str(exc))]
+        except Exception as exc:
+            return [self._internal(cmd, exc)]
 
     def _cmd_collect(self, args) -> list:
         if len(args) != 1:
