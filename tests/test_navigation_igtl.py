@@ -278,6 +278,38 @@ def test_handle_answers_malformed_messages_without_raising():
     assert any("Traceback" in t and "broken message object" in t for t in logged)
 
 
+def _session_with_points(regions):
+    patient = sim.simulated_patient(5)
+    rng = np.random.default_rng(5)
+    s = NavigationSession(sim.demo_atlas(), "right")
+    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+    s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
+    for n, p in sim.digitize_landmarks(patient, 1.0, rng).items():
+        s.add_landmark(n, p)
+    for r, P in sim.digitize_regions(patient, regions, 0.3, rng).items():
+        s.add_points(r, P)
+    return s
+
+
+def test_register_sends_transforms_only_when_accepted():
+    regions = dict(sim.DEMO_REGIONS)
+    del regions["posterior_lateral_condyle"]  # a required region: the fit is good but rejected
+    srv = NavigationServer(_session_with_points(regions))
+    r = srv.handle(_msg("STRING", string="register"))
+    assert [m.device_name for m in r] == ["KneenavQuality", "KneenavError"]
+    q = json.loads(r[0].string)
+    assert not q["accepted"] and q["missing_regions"] == ["posterior_lateral_condyle"]
+    assert r[1].string.startswith("error register: registration rejected, no transforms sent")
+    assert "missing regions: posterior_lateral_condyle" in r[1].string
+    # accepted: the registration first, then the resection plane, quality and status
+    srv = NavigationServer(_session_with_points(sim.DEMO_REGIONS))
+    r = srv.handle(_msg("STRING", string="register"))
+    assert [m.device_name for m in r] == ["AtlasToReference", "ResectionToReference",
+                                          "KneenavQuality", "KneenavStatus"]
+    assert json.loads(r[2].string)["accepted"]
+    assert np.allclose(r[0].matrix, srv.session.atlas_to_patient())
+
+
 def test_server_binds_localhost_and_refuses_a_busy_port(server):
     assert server._srv.server_address[0] == "127.0.0.1"
     other = NavigationServer(server.session, port=server.port)

@@ -22,6 +22,9 @@ Sent
   STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running,
                                             also after an internal error (traceback in its log)
 
+``register`` sends the two TRANSFORMs only when the registration is accepted (the
+registration first, at once); a rejected one sends ``KneenavQuality`` and a ``KneenavError``
+with the reasons, and no transforms.
 
 pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client
 (or server) a queue that keeps every message, in order.
@@ -559,6 +562,12 @@ class NavigationServer:
     def _cmd_register(self, args) -> list:
         self.region = None
         res = self.session.register()
+        q = self.session.quality()  # assessed inside register(): no extra work here
+        how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
+        quality = pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY)
+        if not q.accepted:  # never show a rejected registration as a live transform
+            return [quality, self._err("register", f"registration rejected, no transforms "
+                                       f"sent: {q.summary()} {how}")]
         T = self.session.atlas_to_patient()
         out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
         if self._send_now is not None:  # the registration goes out first, at once
@@ -566,10 +575,8 @@ class NavigationServer:
         plan = self.session.transfer()
         plane, ap = plan["distal_resection"], plan["ap_axis"].direction
         out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))
-        q = self.session.quality()
-        out.append(pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY))
-        out.append(self._ok("register", f"{q.summary()} ({res.total_iterations} iterations, "
-                            f"{1000 * res.total_time_s:.0f} ms)"))
+        out.append(quality)
+        out.append(self._ok("register", f"{q.summary()} {how}"))
         return out
 
     def _cmd_quality(self, args) -> list:
