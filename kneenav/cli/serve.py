@@ -14,7 +14,8 @@ def add_parser(subparsers) -> None:
             "Serve a navigation session over OpenIGTLink. Receives StylusTipToReference and "
             "ReferenceToTracker TRANSFORMs, POINTs and STRING commands (collect <region>, "
             "landmark <name>, pivot start|stop, register, quality, verify, status, reset, "
-            "save); sends AtlasToReference and ResectionToReference TRANSFORMs and "
+            "save); sends AtlasToReference and ResectionToReference TRANSFORMs (only for an "
+            "accepted registration) and "
             "KneenavStatus / KneenavQuality / KneenavError STRINGs. Coordinates: femur "
             "reference frame, mm."
         ),

@@ -264,9 +264,13 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print) -> in
             tip = patient.to_reference(patient.landmarks.lateral_epicondyle[None])[0]
             client.stylus([tip])
             out(_last_string(client.command("verify")) + " (touching the lateral epicondyle)")
-            plane = session.transfer()["distal_resection"]
-            out(f"distal resection plane in the reference frame: point {np.round(plane.point, 1)}"
-                f", normal {np.round(plane.normal, 3)} (sent as ResectionToReference)")
+            if ok:
+                plane = session.transfer()["distal_resection"]
+                out(f"distal resection plane in the reference frame: point "
+                    f"{np.round(plane.point, 1)}, normal {np.round(plane.normal, 3)} (sent as "
+                    "ResectionToReference)")
+            else:
+                out("registration rejected: no AtlasToReference / ResectionToReference sent")
             out(_last_string(client.command("save")))
             out("demo " + ("succeeded" if ok else "FAILED"))
             return 0 if ok else 1
