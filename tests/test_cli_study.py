@@ -46,3 +46,39 @@ def test_study_errors(tmp_path, capsys):
     assert main(["study", "cohort", "--manifest", str(tmp_path / "none.csv"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
+    out = tmp_path / "c"
+    base = ["study", "cohort", "--points", "200", "--workers", "1", "--no-progress",
+            "--out", str(out)]
+    assert main(base + ["--synthetic", "2"]) == 0
+    text = capsys.readouterr().out
+    # the summary: one block per atlas, measurements as rows, statistics as columns
+    lines = text.splitlines()
+    i = next(i for i, ln in enumerate(lines) if ln.startswith("atlas "))
+    assert lines[i + 1].split() == ["mean", "SD", "min", "max", "n"]
+    assert lines[i + 2].split()[0] == "knee_ml_mm" and len(lines[i + 2].split()) == 6
+    # another cohort size or seed in the same folder: refused, nothing overwritten
+    for extra in (["--synthetic", "3"], ["--synthetic", "2", "--seed", "1"]):
+        assert main(base + extra) == 2
+        assert "another configuration" in capsys.readouterr().err
+    # same cohort (via its manifest), other study settings: refused as well
+    manifest = str(out / "cohort" / "manifest.csv")
+    for extra in (["--tolerance", "1e-4"], ["--seed", "1"], ["--all-vertices"]):
+        assert main(base + ["--manifest", manifest] + extra) == 2
+        assert "another configuration" in capsys.readouterr().err
+    before = _lines(out / "results.jsonl")
+    assert main(base + ["--manifest", manifest]) == 0  # the same settings resume
+    assert _lines(out / "results.jsonl") == before
+
+
+def test_sensitivity_prints_both_table1_columns(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["study", "sensitivity", "--synthetic", "1", "--trials", "2", "--points",
+                 "200", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "all trials" in text and "excluding trials in a worse local minimum" in text
+    assert "trials ended in a worse ICP local minimum; flagged when final RMS" in text
+    t = pd.read_csv(out / "sensitivity_table1.csv", index_col=0)
+    assert t.loc["trials in a worse local minimum"].iloc[0] == 0

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
 
 from kneenav.atlas import Atlas, load_default_atlas
+from kneenav.errors import KneenavError
 from kneenav.evaluation import (
     TRE_FIELDS,
     ResultStore,
@@ -16,17 +15,19 @@ from kneenav.evaluation import (
     digitize,
     sensitivity_study,
 )
+from kneenav.evaluation.sensitivity import (
+    ALL_TRIALS,
+    LOCAL_MINIMUM_RULE,
+    WITHOUT_LOCAL_MINIMA,
+    SensitivityStudy,
+)
 from kneenav.transforms import compose, rotation_about_axis
-
-FEMURS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "femurs"
-pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
 
 @pytest.fixture(scope="module")
-def atlas():
-    p = FEMURS / "LHDL_CT_femur_r.ply"
-    if not p.exists():
-        pytest.skip("shared femurs not available")
+def atlas(femur_dir):
+    if not (femur_dir / "LHDL_CT_femur_r.ply").exists():
+        pytest.skip(f"shared femurs not available in {femur_dir}")
     a = load_default_atlas()
     a.require_landmarks()
     return a
@@ -108,3 +109,100 @@ def test_dask_and_process_pool_equal_local(atlas, patients):
             dask = sensitivity_study(patients, atlas, scheduler=client, **kw)
     pd.testing.assert_frame_equal(_det(pool.trials), _det(local.trials))
     pd.testing.assert_frame_equal(_det(dask.trials), _det(local.trials))
+
+
+def test_resume_refuses_another_configuration(atlas, patients, tmp_path):
+    kw = dict(trials=2, n_points=150, seed=5, workers=1, progress=False)
+    store = tmp_path / "r.jsonl"
+    first = sensitivity_study(patients, atlas, store=store, **kw)
+    recs = ResultStore(store).records()
+    assert len({r["fingerprint"] for r in recs}) == 2  # one configuration per patient
+    for change in (dict(seed=6), dict(n_points=160), dict(all_vertices=True),
+                   dict(tolerance=1e-4), dict(rotation_deg=10.0), dict(translation_mm=5.0),
+                   dict(model="rigid")):
+        with pytest.raises(KneenavError, match="another configuration.*new --out"):
+            sensitivity_study(patients, atlas, store=store, **{**kw, **change})
+    moved = Atlas(atlas.surface.transformed(np.diag([1.01, 1.0, 1.0, 1.0])),
+                  atlas.landmarks, atlas.name)  # same atlas name, another mesh
+    with pytest.raises(KneenavError, match="another configuration"):
+        sensitivity_study(patients, moved, store=store, **kw)
+    p0 = patients["p0"]
+    shifted = {**patients, "p0": Atlas(p0.surface, p0.landmarks.transformed(
+        compose(rotation_about_axis([0, 0, 1], 1.0, p0.landmarks.knee_center))), "p0")}
+    with pytest.raises(KneenavError, match="another configuration"):
+        sensitivity_study(shifted, atlas, store=store, **kw)  # same patient, other landmarks
+    # identical settings: nothing recomputed, identical results; more trials extend
+    again = sensitivity_study(patients, atlas, store=store, **kw)
+    pd.testing.assert_frame_equal(again.trials, first.trials)
+    more = sensitivity_study(patients, atlas, store=store, **{**kw, "trials": 3})
+    assert len(more.trials) == 6
+
+
+def _fake_study() -> SensitivityStudy:
+    rows = []
+    for pid in ("a", "b"):
+        for k in range(6):
+            bad = pid == "b" and k == 5
+            rows.append({"patient": pid, "trial": k, "rms_mm": 4.0 if bad else 1.0 + 0.01 * k,
+                         "rigid_rms_mm": 4.5 if bad else 1.1, "failure": None,
+                         **{f: (30.0 if bad else 0.1 * k) for f in TRE_FIELDS}})
+    rows[4].update(rms_mm=float("nan"), rigid_rms_mm=4.4, failure="affine ICP degenerated",
+                   **dict.fromkeys(TRE_FIELDS, float("nan")))
+    df = pd.DataFrame(rows)
+    from kneenav.evaluation.sensitivity import flag_local_minima
+    from kneenav.evaluation.stats import sensitivity_table
+
+    df["local_minimum"] = flag_local_minima(df)
+    sd, table = sensitivity_table(df)
+    _, ok = sensitivity_table(df[~df["local_minimum"]])
+    return SensitivityStudy(df, sd, table, ok)
+
+
+def test_table1_shows_both_columns_with_count_and_rule(tmp_path):
+    s = _fake_study()
+    # the refused trial is flagged by its rigid RMS, the other by its final RMS
+    assert s.trials["local_minimum"].tolist() == [False] * 4 + [True] + [False] * 6 + [True]
+    assert s.n_local_minima == 2 and s.n_refused == 1
+    paths = s.save(tmp_path)
+    t = pd.read_csv(paths["table_csv"], index_col=0)
+    assert t.columns[0] == ALL_TRIALS
+    assert t.columns[1].startswith(WITHOUT_LOCAL_MINIMA) and LOCAL_MINIMUM_RULE in t.columns[1]
+    assert t.loc["trials"].tolist() == [12, 10]
+    assert t.loc["trials in a worse local minimum"].tolist() == [2, 0]
+    assert t.loc["mech_frontal_deg", ALL_TRIALS] > 10 > t.loc["mech_frontal_deg"].iloc[1]
+    text = s.format_table()
+    assert "2 of 12 trials ended in a worse ICP local minimum" in text
+    assert LOCAL_MINIMUM_RULE in text and ALL_TRIALS in text and WITHOUT_LOCAL_MINIMA in text
+    assert "1 trials were refused" in text
+    assert paths["table_txt"].read_text().strip() == text
+
+
+def test_refused_registration_is_a_recorded_trial(atlas, patients, monkeypatch):
+    """A trial whose registration refuses its fit is kept (failure, rigid RMS), not fatal."""
+    import kneenav.evaluation.sensitivity as sens
+
+    real = sens.register
+    calls = {"n": 0}
+
+    def flaky(points, surface, init, model="affine", **kw):
+        if model == "affine":
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise KneenavError("affine ICP degenerated: test")
+        return real(points, surface, init, model=model, **kw)
+
+    monkeypatch.setattr(sens, "register", flaky)
+    r = sensitivity_study({"p0": patients["p0"]}, atlas, trials=3, n_points=150, seed=5,
+                          workers=1, progress=False)
+    row = r.trials.iloc[1]
+    assert row["failure"] == "affine ICP degenerated: test"
+    assert np.isnan(row["mech_frontal_deg"]) and np.isfinite(row["rigid_rms_mm"])
+    assert r.n_refused == 1 and r.trials["failure"].isna().sum() == 2
+    # every trial refused: the settings are wrong, not the trials
+    def refuse(*a, **k):
+        raise KneenavError("points in metres")
+
+    monkeypatch.setattr(sens, "register", refuse)
+    with pytest.raises(KneenavError, match="every registration of patient 'p0'.*metres"):
+        sensitivity_study({"p0": patients["p0"]}, atlas, trials=2, n_points=150, seed=5,
+                          workers=1, progress=False)

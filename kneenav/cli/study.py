@@ -26,7 +26,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--manifest", type=Path, help="cohort CSV: id, mesh[, landmarks][, side]")
     src.add_argument("--synthetic", type=int, metavar="N",
-                     help="use an N-femur synthetic cohort (written to OUT/cohort)")
+                     help="use an N-femur synthetic cohort drawn with --seed (written to "
+                     "OUT/cohort; reused only for the same N and seed)")
+    p.add_argument("--femurs", type=Path, default=None,
+                   help="folder of the shared base femurs for --synthetic "
+                   "(default: shared/data/femurs beside the repository)")
 
 
 def add_parser(subparsers) -> None:
@@ -58,14 +62,12 @@ def _atlas(args):
 
 
 def _entries(args):
-    from ..cohort import read_manifest, synthetic_cohort, write_cohort
+    from ..cohort import FEMURS, read_manifest, synthetic_manifest
 
     if args.manifest:
         return read_manifest(args.manifest)
-    manifest = args.out / "cohort" / "manifest.csv"
-    if not manifest.exists():
-        write_cohort(synthetic_cohort(args.synthetic, args.seed), manifest.parent)
-    return read_manifest(manifest)
+    return read_manifest(synthetic_manifest(args.out / "cohort", args.synthetic, args.seed,
+                                            directory=args.femurs or FEMURS))
 
 
 def run(args) -> int:
@@ -94,8 +96,7 @@ def run(args) -> int:
                                   translation_mm=args.translation_mm, n_points=args.points,
                                   all_vertices=args.all_vertices, **kw)
             paths = r.save(args.out)
-            print("Table 1: largest SD over patients")
-            print(r.table.to_string())
+            print(r.format_table())
         elif args.study == "cohort":
             from ..cohort import cohort_study
 
@@ -103,7 +104,8 @@ def run(args) -> int:
                              all_vertices=args.all_vertices, **kw)
             paths = r.save(args.out)
             tre_figure(r.results, args.out / "figure2.png")
-            print(r.summary.T.to_string())
+            print("Cohort study: TRE per measurement (estimate - truth)")
+            print(r.format_summary())
         else:
             from ..cohort import patient_as_atlas_study
 

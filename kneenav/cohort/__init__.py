@@ -5,6 +5,7 @@ Layering: may import evaluation and below; never navigation or cli.
 
 from .manifest import ManifestEntry, read_manifest
 from .runner import (
+    AtlasData,
     CohortJob,
     CohortStudy,
     PatientAtlasStudy,
@@ -13,6 +14,7 @@ from .runner import (
     patient_as_atlas_study,
 )
 from .synthetic import (
+    FEMURS,
     PARAMETER_SD,
     SyntheticFemur,
     base_femurs,
@@ -20,11 +22,14 @@ from .synthetic import (
     deform_points,
     draw_parameters,
     synthetic_cohort,
+    synthetic_manifest,
     write_cohort,
 )
 
 __all__ = [
+    "AtlasData",
     "CohortJob",
+    "FEMURS",
     "CohortStudy",
     "ManifestEntry",
     "PARAMETER_SD",
@@ -39,5 +44,6 @@ __all__ = [
     "patient_as_atlas_study",
     "read_manifest",
     "synthetic_cohort",
+    "synthetic_manifest",
     "write_cohort",
 ]

@@ -39,71 +39,91 @@ from ..evaluation import (
     summary_table,
     tre,
 )
+from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, registration_record
 from ..evaluation.sensitivity import POINTS_STREAM
 from ..registration import register
 from ..surface import Surface
 from .manifest import ManifestEntry
 
-__all__ = ["CohortJob", "CohortStudy", "PatientAtlasStudy", "cohort_study",
+__all__ = ["AtlasData", "CohortJob", "CohortStudy", "PatientAtlasStudy", "cohort_study",
            "patient_as_atlas_study", "load_entry"]
+
+
+def _landmarks_file(entry: ManifestEntry) -> FemurLandmarks | None:
+    if entry.landmarks is None:
+        return None
+    from ..anatomy.files import read_landmarks
+
+    lm = read_landmarks(entry.landmarks)
+    if entry.side is not None and lm.side != entry.side:
+        raise KneenavError(
+            f"patient {entry.id}: landmark file says {lm.side}, manifest says {entry.side}")
+    return lm
 
 
 def load_entry(entry: ManifestEntry) -> tuple[Surface, FemurLandmarks]:
     """A manifest patient's surface and landmarks (read if listed, else detected)."""
     surface = Surface.load(entry.mesh, name=entry.id)
-    if entry.landmarks is not None:
-        from ..anatomy.files import read_landmarks
-
-        lm = read_landmarks(entry.landmarks)
-        if entry.side is not None and lm.side != entry.side:
-            raise KneenavError(
-                f"patient {entry.id}: landmark file says {lm.side}, manifest says {entry.side}")
-    else:
+    lm = _landmarks_file(entry)
+    if lm is None:
         from ..anatomy import detect_landmarks
 
         lm = detect_landmarks(surface, side=entry.side)
     return surface, lm
 
 
+@dataclass(frozen=True)
+class AtlasData:
+    """One atlas as a job needs it: id, mesh, landmarks, and the record fingerprint."""
+
+    id: str
+    mesh: MeshData
+    landmarks: FemurLandmarks
+    fingerprint: str
+
+
 @dataclass(frozen=True, eq=False)
 class CohortJob:
-    """Register one manifest patient to one atlas (picklable; runs anywhere)."""
+    """Register one manifest patient to one or more atlases (picklable; runs anywhere).
+
+    The patient's landmarks (``landmarks``; detected here, once, when None) and digitized
+    points are the same for every atlas.
+    """
 
     entry: ManifestEntry
-    atlas_id: str
-    atlas_mesh: MeshData
-    atlas_landmarks: FemurLandmarks
+    mesh: MeshData
+    landmarks: FemurLandmarks | None
+    atlases: tuple[AtlasData, ...]
     seed: int
     n_points: int = 1000
     all_vertices: bool = False
     noise_mm: float = 0.0
     model: str = "affine"
     options: dict = field(default_factory=dict)
-    n_records: int = 1
+
+    @property
+    def n_records(self) -> int:
+        return len(self.atlases)
 
     def __call__(self) -> list[dict]:
-        surface, lm = load_entry(self.entry)
+        surface = self.mesh.surface(cache=False)
+        lm = self.landmarks
+        if lm is None:
+            from ..anatomy import detect_landmarks
+
+            lm = detect_landmarks(surface, side=self.entry.side)
         rng = np.random.default_rng(derive_seed(self.seed, self.entry.id, POINTS_STREAM))
         P = digitize(surface, lm, self.n_points, rng, noise_mm=self.noise_mm,
                      all_vertices=self.all_vertices)
-        init = initial_alignment(lm, self.atlas_landmarks)
-        res = register(P, self.atlas_mesh.surface(), init, model=self.model, **self.options)
-        e = tre(lm, res.transform, self.atlas_landmarks, rms=res.rms)
-        rigid = res.rigid_stage
-        return [{
-            "key": f"cohort/{self.atlas_id}/{self.entry.id}",
-            "study": "cohort",
-            "patient": self.entry.id,
-            "atlas": self.atlas_id,
-            "side": lm.side,
-            **e.as_dict(),
-            "rigid_rms_mm": float(rigid.rms) if rigid is not None else float("nan"),
-            "iterations": int(res.iterations + (rigid.iterations if rigid else 0)),
-            "converged": bool(res.converged and (rigid is None or rigid.converged)),
-            "n_points": int(len(P)),
-            "time_s": float(res.total_time_s),
-            "transform": res.transform.tolist(),
-        }]
+        out = []
+        for a in self.atlases:
+            init = initial_alignment(lm, a.landmarks)
+            res = register(P, a.mesh.surface(), init, model=self.model, **self.options)
+            e = tre(lm, res.transform, a.landmarks, rms=res.rms)
+            out.append(registration_record(
+                f"cohort/{a.id}/{self.entry.id}", "cohort", self.entry.id, a.id, res, e,
+                len(P), a.fingerprint, side=lm.side))
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,14 +133,37 @@ class CohortStudy:
     results: pd.DataFrame
     summary: pd.DataFrame
 
+    def summary_blocks(self) -> dict[str, pd.DataFrame]:
+        """Per atlas: rows = measurements, columns = mean, SD, min, max, n."""
+        out = {}
+        if self.results.empty:
+            return out
+        for aid, g in self.results.groupby("atlas", sort=False):
+            t = summary_table(g)
+            t.columns = ["mean", "SD", "min", "max", "n"]
+            t["n"] = t["n"].astype(int)
+            out[str(aid)] = t
+        return out
+
+    def format_summary(self, float_format: str = "{:.3f}") -> str:
+        """The summary as readable text: one table per atlas (see :meth:`summary_blocks`)."""
+        blocks = []
+        for aid, t in self.summary_blocks().items():
+            n = int(t["n"].max()) if len(t) else 0
+            blocks.append(f"atlas {aid} ({n} patients)\n"
+                          + t.to_string(float_format=float_format.format))
+        return "\n\n".join(blocks) if blocks else "(no results)"
+
     def save(self, out_dir, stem: str = "cohort") -> dict[str, Path]:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         paths = {"csv": out / f"{stem}_results.csv", "parquet": out / f"{stem}_results.parquet",
-                 "summary": out / f"{stem}_summary.csv"}
+                 "summary": out / f"{stem}_summary.csv",
+                 "summary_txt": out / f"{stem}_summary.txt"}
         self.results.to_csv(paths["csv"], index=False)
         self.results.to_parquet(paths["parquet"], index=False)
         self.summary.to_csv(paths["summary"])
+        paths["summary_txt"].write_text(self.format_summary() + "\n")
         return paths
 
 
@@ -154,22 +197,37 @@ def cohort_study(
     if store is not None and not isinstance(store, ResultStore):
         store = ResultStore(store)
     exclude = exclude or {}
-    jobs, wanted = [], set()
+    options = dict(registration_options)
+    config = dict(study="cohort", seed=int(seed),
+                  n_points=None if all_vertices else int(n_points),
+                  all_vertices=bool(all_vertices), noise_mm=float(noise_mm), options=options,
+                  model=model)
+    atlas_data = []
     for a in atlases:
         aid = _atlas_id(a)
-        alm = a.landmarks
-        if alm is None:
+        if a.landmarks is None:
             raise KneenavError(f"atlas {aid!r} has no landmarks")
-        mesh = MeshData.from_surface(a.surface)
-        for e in entries:
+        atlas_data.append((aid, MeshData.from_surface(a.surface), a.landmarks,
+                           landmarks_hash(a.landmarks)))
+    jobs, wanted = [], set()
+    for e in entries:
+        mesh = MeshData.from_surface(Surface.load(e.mesh, name=e.id))
+        lm = _landmarks_file(e)
+        # landmarks detected (in the job) are a function of the mesh and the side
+        lm_hash = landmarks_hash(lm) if lm is not None else f"detected/{e.side}"
+        todo = []
+        for aid, amesh, alm, alm_hash in atlas_data:
             if e.id in exclude.get(aid, ()):
                 continue
             key = f"cohort/{aid}/{e.id}"
             wanted.add(key)
-            if store is not None and key in store:
-                continue
-            jobs.append(CohortJob(e, aid, mesh, alm, int(seed), int(n_points), all_vertices,
-                                  float(noise_mm), model, dict(registration_options)))
+            fp = fingerprint(**config, atlas_mesh=amesh.key, atlas_landmarks=alm_hash,
+                             patient_mesh=mesh.key, patient_landmarks=lm_hash)
+            if not check_resumable(store, key, fp):
+                todo.append(AtlasData(aid, amesh, alm, fp))
+        if todo:
+            jobs.append(CohortJob(e, mesh, lm, tuple(todo), int(seed), int(n_points),
+                                  bool(all_vertices), float(noise_mm), model, options))
     records = run_jobs(jobs, store, workers=workers, scheduler=scheduler, progress=progress,
                        desc="cohort registrations")
     if store is not None:

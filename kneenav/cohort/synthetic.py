@@ -57,10 +57,16 @@ __all__ = [
     "draw_parameters",
     "base_femurs",
     "write_cohort",
+    "synthetic_manifest",
     "PARAMETER_SD",
+    "FEMURS",
 ]
 
+#: the shared real femurs (LHDL CT right, MC22 right and left): ``shared/data/femurs``
+#: beside the repository; pass ``directory=`` to :func:`base_femurs` to use another copy
 FEMURS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "femurs"
+#: written beside manifest.csv by :func:`write_cohort`: what made the cohort (n, seed)
+COHORT_INFO = "cohort.json"
 BASES = (("LHDL_CT_femur_r", "right"), ("MC22_femur_r", "right"), ("MC22_femur_l", "left"))
 
 #: SD of each deformation parameter (units in the name); see the module docstring
@@ -168,10 +174,17 @@ def _landmarks_for(surface: Surface, side: str) -> FemurLandmarks:
     return detect_landmarks(surface, side=side)
 
 
-def base_femurs(directory=None) -> list[tuple[str, Surface, FemurLandmarks]]:
+def base_femurs(directory=FEMURS) -> list[tuple[str, Surface, FemurLandmarks]]:
     """The shared real femurs with their landmarks (landmark file beside the mesh, if any,
-    else :func:`kneenav.anatomy.detect_landmarks`)."""
-    d = Path(directory) if directory is not None else FEMURS
+    else :func:`kneenav.anatomy.detect_landmarks`), from ``directory`` (default
+    :data:`FEMURS`)."""
+    d = FEMURS if directory is None else Path(directory)
+    if not d.is_dir():
+        raise KneenavError(
+            f"the base femur folder {d} does not exist; pass directory= (or --femurs) "
+            "pointing at the shared femurs (LHDL_CT_femur_r.ply, MC22_femur_r.ply, "
+            "MC22_femur_l.ply)"
+        )
     out = []
     for stem, side in BASES:
         p = d / f"{stem}.ply"
@@ -200,18 +213,19 @@ def synthetic_cohort(
     *,
     bases=None,
     prefix: str = "P",
+    directory=FEMURS,
 ) -> list[SyntheticFemur]:
     """``n`` synthetic femurs ``P01, P02, ...`` (see the module docstring).
 
     Femur i derives from base ``i % len(bases)``, mirrored on odd rounds
     (``(i // len(bases)) % 2 == 1``). ``rng`` (Generator or seed) draws the parameters in
     femur order, so a cohort is reproducible from its seed. ``bases``: a list of
-    ``(name, Surface, FemurLandmarks)``; default :func:`base_femurs`.
+    ``(name, Surface, FemurLandmarks)``; default :func:`base_femurs` of ``directory``.
     """
     if int(n) < 1:
         raise KneenavError("a cohort needs at least one femur")
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    bases = list(bases) if bases is not None else base_femurs()
+    bases = list(bases) if bases is not None else base_femurs(directory)
     width = max(2, len(str(int(n))))
     out = []
     for i in range(int(n)):
@@ -229,8 +243,9 @@ def synthetic_cohort(
     return out
 
 
-def write_cohort(cohort, out_dir) -> Path:
-    """Write meshes (PLY), landmark files and ``manifest.csv`` (+ ``parameters.csv``)."""
+def write_cohort(cohort, out_dir, *, seed=None) -> Path:
+    """Write meshes (PLY), landmark files and ``manifest.csv`` (+ ``parameters.csv``, and
+    ``cohort.json`` with the cohort's size and ``seed``)."""
     import pandas as pd
 
     from ..anatomy.files import write_landmarks
@@ -250,4 +265,35 @@ def write_cohort(cohort, out_dir) -> Path:
     pd.DataFrame(prows).to_csv(out / "parameters.csv", index=False)
     (out / "README.json").write_text(json.dumps(
         {"what": "kneenav synthetic cohort", "parameter_sd": PARAMETER_SD}, indent=2))
+    (out / COHORT_INFO).write_text(json.dumps(
+        {"n": len(rows), "seed": None if seed is None else int(seed)}, indent=2))
     return out / "manifest.csv"
+
+
+def synthetic_manifest(out_dir, n: int, seed: int, *, directory=FEMURS) -> Path:
+    """``out_dir/manifest.csv`` of an ``n``-femur synthetic cohort drawn with ``seed``.
+
+    Written when absent; an existing cohort is reused only when its ``cohort.json`` says
+    it has the same ``n`` and ``seed`` (else :class:`KneenavError`).
+    """
+    out = Path(out_dir)
+    manifest = out / "manifest.csv"
+    info_path = out / COHORT_INFO
+    if manifest.exists():
+        info = None
+        if info_path.exists():
+            try:
+                info = json.loads(info_path.read_text())
+            except json.JSONDecodeError:
+                info = None
+        want = {"n": int(n), "seed": int(seed)}
+        have = None if not isinstance(info, dict) else {k: info.get(k) for k in want}
+        if have != want:
+            said = "an unknown size and seed" if have is None else (
+                f"n={have['n']}, seed={have['seed']}")
+            raise KneenavError(
+                f"{out} holds a synthetic cohort of another configuration ({said}; this run: "
+                f"n={n}, seed={seed}): use a new --out or the same settings"
+            )
+        return manifest
+    return write_cohort(synthetic_cohort(n, seed, directory=directory), out, seed=seed)

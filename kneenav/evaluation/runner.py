@@ -15,11 +15,18 @@ records are already in the store, so a re-run continues where it stopped.
 
 Meshes travel to workers as :class:`MeshData` (vertex and face arrays with a content
 key); each worker process builds the exact-distance index once per mesh and caches it.
+
+Every record carries a configuration ``fingerprint`` (:func:`fingerprint`: a short hash of
+everything that determines its numbers: seed, points, noise, registration options,
+perturbation, model, atlas mesh and landmarks, patient mesh and landmarks);
+:func:`check_resumable` refuses to reuse a stored record whose key matches but whose
+fingerprint does not. :func:`registration_record` is the one builder of result records.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -31,8 +38,18 @@ from threadpoolctl import threadpool_limits
 from ..errors import KneenavError
 from ..surface import Surface
 from .store import ResultStore
+from .tre import TRE_FIELDS
 
-__all__ = ["MeshData", "run_jobs", "derive_seed", "id_key"]
+__all__ = [
+    "MeshData",
+    "run_jobs",
+    "derive_seed",
+    "id_key",
+    "fingerprint",
+    "landmarks_hash",
+    "check_resumable",
+    "registration_record",
+]
 
 _SURFACES: dict[str, Surface] = {}
 
@@ -53,10 +70,13 @@ class MeshData:
         h.update(np.ascontiguousarray(surface.faces).tobytes())
         return cls(surface.vertices, surface.faces, surface.name, h.hexdigest())
 
-    def surface(self) -> Surface:
+    def surface(self, cache: bool = True) -> Surface:
+        """The Surface (cached per process by ``key`` unless ``cache=False``)."""
         s = _SURFACES.get(self.key)
         if s is None:
             s = Surface(self.vertices, self.faces, name=self.name, check_units=False)
+            if not cache:
+                return s
             if len(_SURFACES) > 32:
                 _SURFACES.clear()
             _SURFACES[self.key] = s
@@ -72,6 +92,79 @@ def derive_seed(seed: int, *parts) -> np.random.SeedSequence:
     """Deterministic SeedSequence from a study seed and ids/indices (strings are hashed)."""
     key = tuple(id_key(p) if isinstance(p, str) else int(p) for p in parts)
     return np.random.SeedSequence(int(seed), spawn_key=key)
+
+
+def landmarks_hash(landmarks) -> str:
+    """SHA-1 of a :class:`FemurLandmarks`' side, points and dimensions (not ``info``)."""
+    d = landmarks.to_dict()
+    d.pop("info", None)
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+def points_hash(points) -> str:
+    """SHA-1 of an N x 3 point array (float64 bytes)."""
+    return hashlib.sha1(np.ascontiguousarray(points, dtype=float).tobytes()).hexdigest()
+
+
+def fingerprint(**parts) -> str:
+    """A short (16 hex digit) hash of a study configuration given as JSON-able keywords.
+
+    Floats hash by their exact value; keyword order does not matter.
+    """
+    text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def check_resumable(store: ResultStore | None, key: str, fp: str) -> bool:
+    """True when ``store`` already holds ``key`` computed with configuration ``fp``.
+
+    A stored record with that key but another fingerprint raises :class:`KneenavError`:
+    the folder holds results of another configuration and must not be mixed with these.
+    """
+    if store is None or key not in store:
+        return False
+    old = store.get(key).get("fingerprint")
+    if old != fp:
+        raise KneenavError(
+            f"{store.path} holds results of another configuration for {key!r} "
+            f"(fingerprint {old or 'missing'}, this run {fp}): seed, points, noise, "
+            "registration options, perturbation, model, atlas or patient differ; use a new "
+            "--out (a new store) or re-run with the same settings"
+        )
+    return True
+
+
+def registration_record(key: str, study: str, patient: str, atlas: str, result, error,
+                        n_points: int, fp: str, *, failure: str | None = None,
+                        rigid_rms_mm: float = float("nan"), **extra) -> dict:
+    """The result record of one registration: the one builder every study uses.
+
+    ``result``: the RegistrationResult of :func:`kneenav.registration.register`, ``error``
+    its :class:`~kneenav.evaluation.tre.TRE`; ``iterations`` / ``time_s`` are both stages'
+    totals (``total_iterations``, ``total_time_s``) and ``converged`` is True only when
+    every stage converged. A registration that refused its result (``result=None``,
+    ``failure`` = its message) gets NaN errors and ``rigid_rms_mm`` as given. ``extra``
+    fields (trial, side, perturbation, ...) are stored as well.
+    """
+    nan = float("nan")
+    if result is None:
+        vals = {**dict.fromkeys(TRE_FIELDS, nan), "rms_mm": nan, "knee_pd_mm": nan,
+                "rigid_rms_mm": float(rigid_rms_mm), "iterations": 0, "converged": False,
+                "time_s": nan, "transform": None}
+    else:
+        rigid = result.rigid_stage
+        vals = {
+            **error.as_dict(),
+            "rigid_rms_mm": float(rigid.rms) if rigid is not None else nan,
+            "iterations": int(result.total_iterations),
+            "converged": bool(result.converged and (rigid is None or rigid.converged)),
+            "time_s": float(result.total_time_s),
+            "transform": result.transform.tolist(),
+        }
+    transform = vals.pop("transform")
+    return {"key": key, "study": study, "patient": patient, "atlas": atlas, **extra, **vals,
+            "failure": failure, "n_points": int(n_points), "fingerprint": fp,
+            "transform": transform}
 
 
 def _call(job):

@@ -30,20 +30,56 @@ from ..errors import KneenavError
 from ..registration import register
 from ..transforms import perturbation
 from .alignment import initial_alignment
-from .runner import MeshData, derive_seed, run_jobs
+from .runner import (
+    MeshData,
+    check_resumable,
+    derive_seed,
+    fingerprint,
+    landmarks_hash,
+    points_hash,
+    registration_record,
+    run_jobs,
+)
 from .sampling import digitize
 from .stats import sensitivity_table
 from .store import ResultStore
 from .tre import TRE_FIELDS, tre
 
 __all__ = ["SensitivityStudy", "SensitivityJob", "sensitivity_study", "POINTS_STREAM",
-           "records_frame"]
+           "records_frame", "flag_local_minima", "LOCAL_MINIMUM_RULE", "trial_key"]
 
 #: spawn-key index of the per-patient point-sampling stream (trial indices are below it)
 POINTS_STREAM = 2**32
 
 #: record columns that vary run to run (timing); everything else is reproducible
 NONDETERMINISTIC = ("time_s",)
+
+#: how a trial is flagged as ending in a worse ICP local minimum (see flag_local_minima)
+LOCAL_MINIMUM_FACTOR, LOCAL_MINIMUM_MARGIN_MM = 1.5, 0.1
+LOCAL_MINIMUM_RULE = (
+    f"final RMS > {LOCAL_MINIMUM_FACTOR:g} x the patient's median RMS + "
+    f"{LOCAL_MINIMUM_MARGIN_MM:g} mm, taking the rigid stage's RMS for a refused registration"
+)
+ALL_TRIALS = "all trials"
+WITHOUT_LOCAL_MINIMA = "excluding trials in a worse local minimum"
+
+
+def trial_key(atlas_id: str, patient_id: str, k: int) -> str:
+    return f"sensitivity/{atlas_id}/{patient_id}/{int(k)}"
+
+
+def flag_local_minima(trials: pd.DataFrame) -> pd.Series:
+    """True for trials that ended in a worse ICP local minimum (:data:`LOCAL_MINIMUM_RULE`).
+
+    Such trials converge to a distinct minimum (on the synthetic cohort: rotated ~33 deg
+    about the transepicondylar axis, RMS 3.5-4.8 mm against 1.1-1.5 mm; plain ICP lands in
+    the same minima), so they are a property of the method's regions, not noise.
+    """
+    rms = trials["rms_mm"].astype(float)
+    if "rigid_rms_mm" in trials.columns:
+        rms = rms.fillna(trials["rigid_rms_mm"].astype(float))
+    med = rms.groupby(trials["patient"]).transform("median")
+    return rms > LOCAL_MINIMUM_FACTOR * med + LOCAL_MINIMUM_MARGIN_MM
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +99,7 @@ class SensitivityJob:
     translation_mm: float
     model: str = "affine"
     options: dict = field(default_factory=dict)
+    fingerprint: str = ""
 
     @property
     def n_records(self) -> int:
@@ -75,30 +112,45 @@ class SensitivityJob:
         for k in self.trials:
             rng = np.random.default_rng(derive_seed(self.seed, self.patient_id, k))
             D = perturbation(rng, center, self.rotation_deg, self.translation_mm)
-            res = register(self.points, surface, D @ self.init, model=self.model, **self.options)
+            key = trial_key(self.atlas_id, self.patient_id, k)
+            try:
+                res = register(self.points, surface, D @ self.init, model=self.model,
+                               **self.options)
+            except KneenavError as exc:
+                # the registration refused its own result (e.g. a degenerate affine fit
+                # from a far-off rigid minimum): a trial outcome, kept, flagged, reported
+                out.append(registration_record(
+                    key, "sensitivity", self.patient_id, self.atlas_id, None, None,
+                    len(self.points), self.fingerprint, failure=str(exc),
+                    rigid_rms_mm=self._rigid_rms(surface, D), trial=int(k),
+                    perturbation=D.tolist()))
+                continue
             e = tre(self.patient_landmarks, res.transform, self.atlas_landmarks, rms=res.rms)
-            rigid = res.rigid_stage
-            out.append({
-                "key": f"sensitivity/{self.atlas_id}/{self.patient_id}/{k}",
-                "study": "sensitivity",
-                "patient": self.patient_id,
-                "atlas": self.atlas_id,
-                "trial": int(k),
-                **e.as_dict(),
-                "rigid_rms_mm": float(rigid.rms) if rigid is not None else float("nan"),
-                "iterations": int(res.iterations + (rigid.iterations if rigid else 0)),
-                "converged": bool(res.converged and (rigid is None or rigid.converged)),
-                "n_points": int(len(self.points)),
-                "time_s": float(res.total_time_s),
-                "perturbation": D.tolist(),
-                "transform": res.transform.tolist(),
-            })
+            out.append(registration_record(
+                key, "sensitivity", self.patient_id, self.atlas_id, res, e, len(self.points),
+                self.fingerprint, trial=int(k), perturbation=D.tolist()))
         return out
+
+    def _rigid_rms(self, surface, D) -> float:
+        """Final RMS of the rigid stage alone (the same deterministic first stage)."""
+        if self.model == "rigid":
+            return float("nan")
+        try:
+            return float(register(self.points, surface, D @ self.init, model="rigid",
+                                  **self.options).rms)
+        except KneenavError:
+            return float("nan")
 
 
 @dataclass(frozen=True, eq=False)
 class SensitivityStudy:
-    """Sensitivity-study results: one row per trial, SD per patient, largest SD (Table 1)."""
+    """Sensitivity-study results: one row per trial, SD per patient, largest SD (Table 1).
+
+    ``trials["local_minimum"]`` flags the trials that ended in a worse ICP local minimum
+    (:data:`LOCAL_MINIMUM_RULE`); ``trials["failure"]`` holds the message of a trial whose
+    registration refused its result (no TRE; such trials are flagged by their rigid RMS).
+    Table 1 is given over all trials (as published) and without the flagged ones.
+    """
 
     trials: pd.DataFrame
     sd: pd.DataFrame
@@ -106,8 +158,50 @@ class SensitivityStudy:
     #: Table 1 over the trials *not* flagged ``local_minimum`` (see sensitivity_study)
     table_without_local_minima: pd.Series | None = None
 
+    @property
+    def n_local_minima(self) -> int:
+        return int(self.trials["local_minimum"].sum())
+
+    @property
+    def n_refused(self) -> int:
+        if "failure" not in self.trials.columns:
+            return 0
+        return int(self.trials["failure"].notna().sum())
+
+    def table1(self) -> pd.DataFrame:
+        """Table 1 with both columns, plus the trial counts of each as the last rows."""
+        t = pd.DataFrame({ALL_TRIALS: self.table})
+        t[WITHOUT_LOCAL_MINIMA] = (self.table_without_local_minima
+                                   if self.table_without_local_minima is not None
+                                   else float("nan"))
+        n, m = len(self.trials), self.n_local_minima
+        t.loc["trials"] = [n, n - m]
+        t.loc["trials in a worse local minimum"] = [m, 0]
+        t.loc["trials refused by the registration"] = [
+            self.n_refused, int((self.trials.get("failure", pd.Series(dtype=object)).notna()
+                                 & ~self.trials["local_minimum"]).sum())]
+        t.index.name = "largest SD over patients"
+        return t
+
+    def format_table(self, float_format: str = "{:.4f}") -> str:
+        """Table 1 as text, with the local-minimum count and the rule that flags them."""
+        t = self.table1()
+        body = t.iloc[:-3].copy()
+        lines = [
+            f"Table 1: largest SD over patients ({self.trials['patient'].nunique()} patients, "
+            f"{len(self.trials)} trials)",
+            f"{self.n_local_minima} of {len(self.trials)} trials ended in a worse ICP local "
+            f"minimum; flagged when {LOCAL_MINIMUM_RULE}",
+        ]
+        if self.n_refused:
+            lines.append(f"{self.n_refused} trials were refused by the registration (no TRE; "
+                         "see the trials' 'failure' column)")
+        with pd.option_context("display.width", 200, "display.max_columns", 10):
+            lines.append(body.to_string(float_format=float_format.format))
+        return "\n".join(lines)
+
     def save(self, out_dir) -> dict[str, Path]:
-        """Write trials (CSV + Parquet), per-patient SD and Table 1 (CSV) into ``out_dir``."""
+        """Write trials (CSV + Parquet), per-patient SD and Table 1 (CSV + text)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         paths = {
@@ -115,18 +209,20 @@ class SensitivityStudy:
             "trials_parquet": out / "sensitivity_trials.parquet",
             "sd_csv": out / "sensitivity_sd_per_patient.csv",
             "table_csv": out / "sensitivity_table1.csv",
+            "table_txt": out / "sensitivity_table1.txt",
         }
         self.trials.to_csv(paths["trials_csv"], index=False)
         self.trials.to_parquet(paths["trials_parquet"], index=False)
         self.sd.to_csv(paths["sd_csv"])
-        t = self.table.to_frame()
-        if self.table_without_local_minima is not None:
-            t["largest SD without local minima"] = self.table_without_local_minima
+        t = self.table1()
+        t.columns = [ALL_TRIALS, f"{WITHOUT_LOCAL_MINIMA} ({LOCAL_MINIMUM_RULE})"]
         t.to_csv(paths["table_csv"])
+        paths["table_txt"].write_text(self.format_table() + "\n")
         return paths
 
 
-def records_frame(records, drop=("perturbation", "transform", "key")) -> pd.DataFrame:
+def records_frame(records, drop=("perturbation", "transform", "key", "fingerprint")
+                  ) -> pd.DataFrame:
     """Records -> DataFrame sorted by (atlas, patient, trial), bulky columns dropped."""
     df = pd.DataFrame.from_records(list(records))
     if df.empty:
@@ -192,6 +288,8 @@ def sensitivity_study(
     mesh = MeshData.from_surface(atlas.surface)
     if store is not None and not isinstance(store, ResultStore):
         store = ResultStore(store)
+    options = dict(registration_options)
+    chunk = max(1, int(chunk_size))
     jobs = []
     for pid, p in patients.items():
         pid = str(pid)
@@ -199,30 +297,46 @@ def sensitivity_study(
         if plm is None:
             raise KneenavError(f"patient {pid!r} has no landmarks: load or detect them first")
         P = pts.get(pid)
+        given = P is not None
         if P is None:
             prng = np.random.default_rng(derive_seed(seed, pid, POINTS_STREAM))
             P = digitize(p.surface, plm, n_points, prng, all_vertices=all_vertices)
         P = np.asarray(P, float)
+        fp = fingerprint(
+            study="sensitivity", seed=int(seed),
+            points=points_hash(P) if given else None,
+            n_points=None if given or all_vertices else int(n_points),
+            all_vertices=None if given else bool(all_vertices), noise_mm=0.0,
+            options=options, rotation_deg=float(rotation_deg),
+            translation_mm=float(translation_mm), model=model,
+            atlas_mesh=mesh.key, atlas_landmarks=landmarks_hash(atlas_lm),
+            patient_mesh=MeshData.from_surface(p.surface).key,
+            patient_landmarks=landmarks_hash(plm),
+        )
         init = initial_alignment(plm, atlas_lm)
         todo = [k for k in range(int(trials))
-                if store is None or f"sensitivity/{atlas_id}/{pid}/{k}" not in store]
-        for i in range(0, len(todo), max(1, int(chunk_size))):
+                if not check_resumable(store, trial_key(atlas_id, pid, k), fp)]
+        for i in range(0, len(todo), chunk):
             jobs.append(SensitivityJob(
-                pid, atlas_id, P, plm, mesh, atlas_lm, init,
-                tuple(todo[i:i + chunk_size]), int(seed), float(rotation_deg),
-                float(translation_mm), model, dict(registration_options),
+                pid, atlas_id, P, plm, mesh, atlas_lm, init, tuple(todo[i:i + chunk]),
+                int(seed), float(rotation_deg), float(translation_mm), model, options, fp,
             ))
     records = run_jobs(jobs, store, workers=workers, scheduler=scheduler, progress=progress,
                        desc=f"sensitivity vs {atlas_id}")
     if store is not None:
-        wanted = {f"sensitivity/{atlas_id}/{pid}/{k}" for pid in patients
-                  for k in range(int(trials))}
+        wanted = {trial_key(atlas_id, pid, k) for pid in patients for k in range(int(trials))}
         records = [r for r in store.records() if r["key"] in wanted]
     df = records_frame(records)
+    if "failure" in df.columns:
+        refused = df.groupby("patient")["failure"].apply(lambda f: f.notna().all())
+        if refused.any():
+            pid = refused[refused].index[0]
+            msg = df.loc[df["patient"] == pid, "failure"].iloc[0]
+            raise KneenavError(f"every registration of patient {pid!r} was refused: {msg}")
     # a trial whose final RMS exceeds 1.5 x its patient's median (+0.1 mm) ended in a
-    # different, worse local minimum of ICP: flagged, kept in Table 1 (as published)
-    med = df.groupby("patient")["rms_mm"].transform("median")
-    df["local_minimum"] = df["rms_mm"] > 1.5 * med + 0.1
+    # different, worse local minimum of ICP: flagged, kept in Table 1 (as published) and
+    # reported next to a Table 1 without them
+    df["local_minimum"] = flag_local_minima(df)
     sd, table = sensitivity_table(df)
     ok = df[~df["local_minimum"]]
     _, table_ok = sensitivity_table(ok) if len(ok) else (None, None)

@@ -4,7 +4,9 @@ One JSON object per line, each written with a single ``write`` of the complete l
 flushed and ``fsync``-ed before the next. An interrupted write (Ctrl-C, power loss) can
 only leave an incomplete *last* line; opening the store drops it (truncating the file to
 the last complete line), so the file is never corrupt and a re-run redoes only that one
-record. Records are keyed by their ``key`` field; a key already present is skipped.
+record. Records are keyed by their ``key`` field; a key already present is skipped. Studies also
+store a configuration ``fingerprint`` in every record and refuse to resume from records of
+another configuration (:func:`kneenav.evaluation.runner.check_resumable`).
 Floats round-trip exactly (Python's shortest repr), so results re-read from the store
 equal the computed ones bit for bit.
 """
@@ -66,6 +68,10 @@ class ResultStore:
 
     def __contains__(self, key: str) -> bool:
         return key in self._records
+
+    def get(self, key: str, default=None) -> dict | None:
+        """The stored record with ``key`` (``default`` when there is none)."""
+        return self._records.get(str(key), default)
 
     def __len__(self) -> int:
         return len(self._records)
