@@ -11,9 +11,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import warnings
-
-import pandas as pd
 
 from kneenav.atlas import Atlas, load_default_atlas
 from kneenav.cohort import synthetic_cohort
@@ -29,7 +26,6 @@ def main(argv=None) -> int:
     ap.add_argument("--tolerance", type=float, default=None)
     ap.add_argument("--seed", type=int, default=2024)
     args = ap.parse_args(argv)
-    warnings.simplefilter("ignore", RuntimeWarning)
     atlas = load_default_atlas()
     t = time.perf_counter()
     cohort = synthetic_cohort(args.patients, args.seed)
@@ -44,10 +40,8 @@ def main(argv=None) -> int:
     print(f"\n{n} registrations ({args.patients} patients x {args.trials} trials x "
           f"{args.points} points) in {wall:.1f} s wall; per registration median "
           f"{r.trials.time_s.median() * 1e3:.1f} ms (rigid + affine), "
-          f"{int(r.trials.local_minimum.sum())} trials in a worse local minimum")
-    pd.set_option("display.float_format", "{:.4f}".format)
-    print(pd.DataFrame({"largest SD": r.table,
-                        "without local minima": r.table_without_local_minima}).to_string())
+          f"{r.n_local_minima} trials in a worse local minimum")
+    print(r.format_table())
     return 0
 
 

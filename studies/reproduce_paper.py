@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import warnings
 from pathlib import Path
 
 import pandas as pd
@@ -29,8 +28,7 @@ from kneenav.cohort import (
     load_entry,
     patient_as_atlas_study,
     read_manifest,
-    synthetic_cohort,
-    write_cohort,
+    synthetic_manifest,
 )
 from kneenav.evaluation import sensitivity_study
 from kneenav.evaluation.plots import tre_figure
@@ -47,14 +45,10 @@ def main(argv=None) -> int:
     ap.add_argument("--all-vertices", action="store_true",
                     help="cohort studies use every region vertex (as published)")
     args = ap.parse_args(argv)
-    warnings.simplefilter("ignore", RuntimeWarning)
     n, trials, points = (13, 10, 300) if args.quick else (15, 100, 1000)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    manifest = out / "cohort" / "manifest.csv"
-    if not manifest.exists():
-        write_cohort(synthetic_cohort(n, args.seed), manifest.parent)
-    entries = read_manifest(manifest)
+    entries = read_manifest(synthetic_manifest(out / "cohort", n, args.seed))
     atlas = load_default_atlas()
     kw = dict(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
               store=out / "results.jsonl")
@@ -69,18 +63,15 @@ def main(argv=None) -> int:
         patients[e.id] = Atlas(s, lm, e.id)
     sens = sensitivity_study(patients, atlas, trials=trials, n_points=points, **kw)
     sens.save(out / "sensitivity")
-    print(f"\n== Sensitivity study ({len(patients)} patients x {trials} trials, {points} "
-          f"points): largest SD over patients (Table 1)")
-    print(pd.DataFrame({"largest SD": sens.table,
-                        "without local minima": sens.table_without_local_minima}).to_string())
-    print(f"trials ending in a worse ICP local minimum: {int(sens.trials.local_minimum.sum())}")
+    print(f"\n== Sensitivity study ({points} points per patient)")
+    print(sens.format_table())
 
     cohort = cohort_study(entries, atlas, n_points=points, all_vertices=args.all_vertices, **kw)
     cohort.save(out / "cohort_study")
     tre_figure(cohort.results, out / "cohort_study" / "figure2_default_atlas.png",
                title="TRE, default atlas")
-    print("\n== Cohort study, default atlas: summary")
-    print(cohort.summary.T.to_string())
+    print("\n== Cohort study, default atlas: TRE per measurement (estimate - truth)")
+    print(cohort.format_summary())
 
     pa = patient_as_atlas_study(entries, "P12", atlas, n_points=points,
                                 all_vertices=args.all_vertices, **kw)
