@@ -381,17 +381,18 @@ class NavigationSession:
             )
         P = self.points()
         prev_ok = self.registration is not None and self.registration_info.get("accepted", False)
-        res, start = None, None
+        res, start, q = None, None, None
         if prev_ok:
             res = self._run(P, self.registration.transform)
             start = "warm"
-            if not self._assess(res, P).accepted:
+            q = self._assess(res, P)
+            if not q.accepted:
                 res = None
         if res is None:
             res = self._run(P, self.initial_alignment())
             start = "landmarks"
+            q = self._assess(res, P)
         self.registration = res
-        q = self._assess(res, P)
         self.registration_info = {"start": start, "n_points": n, "accepted": q.accepted}
         self._quality = (self.revision + 1, q)
         self._changed(f"register rms {res.rms:.3f} mm ({start})")
