@@ -22,6 +22,7 @@ from kneenav.navigation import (
     transfer_plan,
 )
 from kneenav.navigation import demo as sim
+from kneenav.navigation.session import MAX_ACCEPT_RMS_MM
 
 HIP = np.array([12.0, -40.0, 430.0])
 
@@ -223,9 +224,15 @@ def test_quality_rejects_one_region_and_thin_regions(atlas, patient):
     rng = np.random.default_rng(2)
     s = NavigationSession(atlas, "right")
     _fill(s, patient, rng, {"anterior": 200})
+    with pytest.raises(KneenavError, match="affine ICP degenerated"):
+        s.register()  # the affine fit refuses one region itself
+    assert s.registration is None and not s.quality().accepted
+    # a rigid fit of one region runs, with a low RMS, and the quality report rejects it
+    s = NavigationSession(atlas, "right", model="rigid")
+    _fill(s, patient, rng, {"anterior": 200})
     s.register()
     q = s.quality()
-    assert not q.accepted and q.degenerate
+    assert not q.accepted and q.degenerate and q.rms_mm < MAX_ACCEPT_RMS_MM
     assert "missing regions" in " ".join(q.reasons) and "1 region" in " ".join(q.reasons)
     s2 = NavigationSession(atlas, "right")
     _fill(s2, patient, rng, {"anterior": 100, "medial": 100, "lateral": 100,
@@ -242,14 +249,22 @@ def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
     s.register()
     q = s.quality()
     assert not q.accepted and any("did not converge" in r for r in q.reasons)
-    # a low RMS on points that mostly miss the bone must not pass
+    # points that mostly miss the bone: the affine fit refuses them; a rigid fit that
+    # trims them away (ICP keeps 30%) must not pass either
     s3 = NavigationSession(atlas, "right", registration_options={"trim_fraction": 0.3})
+    _fill(s3, patient, rng)
+    s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
+    with pytest.raises(KneenavError, match="affine ICP degenerated"):
+        s3.register()
+    s3 = NavigationSession(atlas, "right", model="rigid",
+                           registration_options={"trim_fraction": 0.3})
     _fill(s3, patient, rng)
     s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
     s3.register()
     q3 = s3.quality()
     assert not q3.accepted
-    assert any("correspondences" in r or "within" in r for r in q3.reasons)
+    assert any("ICP kept only 30% of points as correspondences" in r for r in q3.reasons)
+    assert any(r.startswith("only ") and "within 3.0 mm" in r for r in q3.reasons)
 
 
 def _left_femur(patient):
