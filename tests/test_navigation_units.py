@@ -249,6 +249,10 @@ def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
     s.register()
     q = s.quality()
     assert not q.accepted and any("did not converge" in r for r in q.reasons)
+    # a rejected registration never guides a cut or a verification touch
+    for use in (s.transfer, s.atlas_to_patient, lambda: s.verify(patient.landmarks.knee_center)):
+        with pytest.raises(KneenavError, match="not accepted.*did not converge"):
+            use()
     # points that mostly miss the bone: the affine fit refuses them; a rigid fit that
     # trims them away (ICP keeps 30%) must not pass either
     s3 = NavigationSession(atlas, "right", registration_options={"trim_fraction": 0.3})

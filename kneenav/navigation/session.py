@@ -406,8 +406,16 @@ class NavigationSession:
         return self._require_registration().inverse()
 
     def _require_registration(self) -> RegistrationResult:
+        """The current registration, refused unless :meth:`quality` accepts it: a rejected
+        or stale registration must never guide a cut or a verification touch."""
         if self.registration is None:
             raise KneenavError("not registered yet: digitize the regions and register first")
+        q = self.quality()
+        if not q.accepted:
+            raise KneenavError(
+                "the current registration is not accepted (" + "; ".join(q.reasons) + "): "
+                "fix that and register again before using it"
+            )
         return self.registration
 
     # ------------------------------------------------------------------ quality
