@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.landmarks import POINT_FIELDS, FemurLandmarks
 from ..anatomy.mirror import mirror
 from ..anatomy.regions import REGIONS as ANATOMY_REGIONS
 from ..atlas import Atlas
@@ -65,14 +65,8 @@ REQUIRED_REGIONS = (
 )
 #: landmarks digitized with the stylus for the initial alignment (the hip centre comes
 #: from pivoting, or may be given with add_landmark("hip_center", ...))
-DIGITIZED_LANDMARKS = (
-    "knee_center",
-    "medial_epicondyle",
-    "lateral_epicondyle",
-    "medial_posterior_condyle",
-    "lateral_posterior_condyle",
-    "trochlear_groove",
-    "intercondylar_notch",
+DIGITIZED_LANDMARKS = tuple(
+    n for n in POINT_FIELDS if n not in ("hip_center", "anatomic_axis_point")
 )
 LANDMARK_NAMES = DIGITIZED_LANDMARKS + ("hip_center",)
 
@@ -539,8 +533,6 @@ class NavigationSession:
         cp = apply(Tinv, c)[0]
         dist = sign * float(np.linalg.norm(p - cp))
         lm = self.atlas.require_landmarks()
-        from ..anatomy.landmarks import POINT_FIELDS
-
         names = [n for n in POINT_FIELDS if n != "anatomic_axis_point"]
         L = apply(Tinv, np.array([getattr(lm, n) for n in names]))
         dl = np.linalg.norm(L - p, axis=1)
