@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from .errors import KneenavError
 
 __all__ = [
+    "as_point",
     "as_points",
     "as_transform",
     "apply",
@@ -53,6 +54,20 @@ def as_points(points, *, name: str = "points", min_count: int = 1) -> np.ndarray
     if p.shape[0] < min_count:
         raise KneenavError(f"{name}: need at least {min_count} points, got {p.shape[0]}")
     return p
+
+
+def as_point(v, *, name: str = "point") -> np.ndarray:
+    """Validate one point (or direction) of 3 finite coordinates in mm; returns shape (3,)."""
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise KneenavError(f"{name} must be 3 finite coordinates (mm); got {v!r}") from None
+    if a.size != 3:
+        raise KneenavError(f"{name} must be one point: 3 coordinates (mm); got shape {a.shape}")
+    a = a.reshape(3)
+    if not np.isfinite(a).all():
+        raise KneenavError(f"{name} must be 3 finite coordinates (mm), not NaN or inf; got {v!r}")
+    return a
 
 
 def as_transform(T, *, name: str = "transform") -> np.ndarray:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from ..errors import KneenavError
-from ..transforms import apply, apply_direction, as_transform
+from ..transforms import apply, apply_direction, as_point, as_transform
 
 __all__ = ["FemurLandmarks", "POINT_FIELDS", "SIDES"]
 
@@ -50,10 +50,7 @@ def _unit(v) -> np.ndarray:
 
 
 def _vec(v, name) -> np.ndarray:
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.shape != (3,) or not np.isfinite(a).all():
-        raise KneenavError(f"landmark {name} must be 3 finite coordinates (mm); got {v!r}")
-    return a
+    return as_point(v, name=f"landmark {name}")
 
 
 @dataclass(frozen=True, eq=False)

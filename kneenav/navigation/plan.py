@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import KneenavError
-from ..transforms import apply, apply_direction, apply_normal, as_transform
+from ..transforms import apply, apply_direction, apply_normal, as_point, as_transform
 
 __all__ = [
     "PlanPoint",
@@ -39,10 +39,7 @@ DISTAL_RESECTION_MM = 9.0
 
 
 def _vec3(v, what: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.shape != (3,) or not np.isfinite(a).all():
-        raise KneenavError(f"{what} must be 3 finite numbers (mm); got {v!r}")
-    return a
+    return as_point(v, name=what)
 
 
 def _unit3(v, what: str) -> np.ndarray:

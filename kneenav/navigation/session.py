@@ -26,7 +26,7 @@ from ..evaluation.alignment import initial_alignment
 from ..io import read_json, write_json_atomic
 from ..registration import RegistrationResult
 from ..registration import register as _register
-from ..transforms import apply, as_points
+from ..transforms import apply, as_point, as_points
 from .pivot import PivotResult, pivot_calibration
 from .plan import SurgicalPlan, default_plan, transfer_plan
 
@@ -87,13 +87,6 @@ MIN_REGIONS = 3
 MIN_PLANARITY = 0.10
 #: every scale of the affine fit must lie in this range (a femur is not 25% off the atlas)
 SCALE_RANGE = (0.80, 1.25)
-
-
-def _vec3(p, what: str) -> np.ndarray:
-    P = as_points(p, name=what)
-    if P.shape != (1, 3):
-        raise KneenavError(f"{what} must be one point: 3 coordinates (mm); got shape {P.shape}")
-    return P[0]
 
 
 def atlas_fingerprint(atlas: Atlas) -> str:
@@ -242,7 +235,7 @@ class NavigationSession:
             raise KneenavError(
                 f"unknown landmark {name!r}; digitize one of {', '.join(LANDMARK_NAMES)}"
             )
-        self.landmarks[name] = _vec3(point, f"landmark {name}")
+        self.landmarks[name] = as_point(point, name=f"landmark {name}")
         self._changed(f"landmark {name}")
 
     def add_points(self, region: str, points) -> int:
@@ -524,7 +517,7 @@ class NavigationSession:
         """Signed distance of a stylus touch from the registered atlas surface and the
         nearest atlas landmark, all in the patient (reference) frame, mm."""
         res = self._require_registration()
-        p = _vec3(point, "verification point")
+        p = as_point(point, name="verification point")
         pa = res.apply(p[None])
         S = self.atlas.surface
         c = S.closest(pa).points
