@@ -282,12 +282,7 @@ def _session_with_points(regions):
     patient = sim.simulated_patient(5)
     rng = np.random.default_rng(5)
     s = NavigationSession(sim.demo_atlas(), "right")
-    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
-    s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
-    for n, p in sim.digitize_landmarks(patient, 1.0, rng).items():
-        s.add_landmark(n, p)
-    for r, P in sim.digitize_regions(patient, regions, 0.3, rng).items():
-        s.add_points(r, P)
+    sim.simulate_digitization(s, patient, rng, regions)
     return s
 
 

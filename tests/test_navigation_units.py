@@ -142,12 +142,7 @@ def patient():
 
 
 def _fill(s, patient, rng, regions=None):
-    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
-    s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
-    for n, p in sim.digitize_landmarks(patient, 1.0, rng).items():
-        s.add_landmark(n, p)
-    for r, P in sim.digitize_regions(patient, regions, 0.3, rng).items():
-        s.add_points(r, P)
+    sim.simulate_digitization(s, patient, rng, regions)
 
 
 def test_resection_plane_is_9mm_above_the_most_distal_condyle(atlas):

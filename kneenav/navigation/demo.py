@@ -23,6 +23,7 @@ from ..transforms import apply, from_rotation_translation
 from .session import DIGITIZED_LANDMARKS
 
 __all__ = [
+    "simulate_digitization",
     "SimulatedPatient",
     "simulated_patient",
     "demo_atlas",
@@ -115,6 +116,19 @@ def digitize_regions(
                                 noise_mm=noise_mm, rng=rng)
         out[name] = patient.to_reference(P)
     return out
+
+
+def simulate_digitization(session, patient: SimulatedPatient, rng, regions: dict | None = None,
+                          landmark_noise_mm: float = 1.0, point_noise_mm: float = 0.3,
+                          pivot_poses: int = 200) -> None:
+    """Fill a session as a surgeon would: pivoting (25 deg cone, 0.3 mm marker noise), the
+    digitized landmarks, then stylus points per region (see :func:`digitize_regions`)."""
+    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+    session.hip_center_from_pivoting(circumduction_poses(hip, pivot_poses, 25.0, 0.3, rng))
+    for n, p in digitize_landmarks(patient, landmark_noise_mm, rng).items():
+        session.add_landmark(n, p)
+    for r, P in digitize_regions(patient, regions, point_noise_mm, rng).items():
+        session.add_points(r, P)
 
 
 _FIDUCIALS = np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 0.0], [0.0, 40.0, 0.0], [0.0, 0.0, 30.0]])

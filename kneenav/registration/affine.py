@@ -19,7 +19,8 @@ class AffineSolver:
 
     In affine ICP the data points never change, only their correspondences do, so the
     factorisation is reused by every iteration: each solve costs one Q^T C product and
-    a 4 x 4 triangular solve.
+    a 4 x 4 triangular solve. (With trimming or a distance limit the kept points change,
+    and ICP refactors that subset each iteration: a 4-column QR, tens of microseconds.)
     """
 
     def __init__(self, points: np.ndarray, weights: np.ndarray | None = None) -> None:

@@ -413,7 +413,8 @@ def affine_icp(
     """Generalised affine ICP: each step is the 12-parameter least-squares affine (QR).
 
     The QR factorisation of the design matrix is computed once per call, since the data
-    points do not change between iterations. Options as for :func:`rigid_icp`.
+    points do not change between iterations (per iteration only for the kept subset when
+    ``trim_fraction``/``max_distance_mm`` reject pairs). Options as for :func:`rigid_icp`.
     """
     return _icp(points, surface, init, "affine", max_iterations, tolerance, trim_fraction,
                 max_distance_mm, accelerate)[0]
