@@ -10,26 +10,24 @@ generalisation keeps this property).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
-from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
 from ..surface import MIN_EXTENT_MM, Surface
-from ..transforms import apply, as_points, as_transform, invert, linear_singular_values
-from .affine import AffineSolver
-from .horn import _horn_unchecked, check_not_collinear
+from ..transforms import apply, as_points, as_transform, linear_singular_values
+from .models import AFFINE, RIGID, Fitter, RegistrationModel, get_model
 from .result import RegistrationResult
 
-__all__ = ["rigid_icp", "affine_icp", "register", "DEFAULT_TOLERANCE", "DEFAULT_MAX_ITERATIONS"]
+__all__ = ["icp", "rigid_icp", "affine_icp", "register", "next_stage", "DEFAULT_TOLERANCE",
+           "DEFAULT_MAX_ITERATIONS"]
 
 #: stop when the RMS falls by less than this fraction of itself in one iteration
 DEFAULT_TOLERANCE = 1e-5
 DEFAULT_MAX_ITERATIONS = 200
 #: ... or by less than this many mm (exact, noise-free data converge towards RMS 0)
 ABS_TOLERANCE_MM = 1e-9
-MODELS = ("rigid", "affine")
 
 
 def _as_surface(surface) -> Surface:
@@ -41,20 +39,28 @@ def _as_surface(surface) -> Surface:
     return s
 
 
-#: an affine stage that stretches the points beyond this range (singular values of its own
-#: step) has not found an anatomical fit: it is refused rather than reported with a tiny RMS
-AFFINE_SCALE_RANGE = (0.5, 2.0)
 #: points spanning more than this multiple of the surface are in the wrong units
 MAX_EXTENT_RATIO = 20.0
+#: digitized points must span at least this (mm): a smaller patch cannot fix a femur's pose,
+#: and points in cm or inches (a distal femur then spans 3-9 units) are caught here
+MIN_POINTS_EXTENT_MM = 20.0
+#: a start pose must not scale the points by more than this factor either way
+MAX_INIT_SCALE = 2.0
 
 
 def _check_units(P: np.ndarray, S: Surface) -> None:
-    """Refuse points whose size says they are not in millimetres."""
+    """Refuse points whose size says they are not in millimetres (or cover too small a patch)."""
     extent = float(np.ptp(P, axis=0).max())
     if extent < MIN_EXTENT_MM:
         raise KneenavError(
             f"the digitized points span only {extent:.4g} units; kneenav works in millimetres "
             "and this looks like metres: multiply the points by 1000"
+        )
+    if extent < MIN_POINTS_EXTENT_MM:
+        raise KneenavError(
+            f"the digitized points span only {extent:.3g} units: points in millimetres must "
+            f"cover at least {MIN_POINTS_EXTENT_MM:.0f} mm of bone to fix its pose. Points in "
+            "cm or inches? Convert them to mm (x10 or x25.4); else digitize a wider area"
         )
     if extent > MAX_EXTENT_RATIO * S.extent_mm:
         raise KneenavError(
@@ -63,15 +69,49 @@ def _check_units(P: np.ndarray, S: Surface) -> None:
         )
 
 
-def _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm):
-    if int(max_iterations) < 1:
-        raise KneenavError("max_iterations must be at least 1")
-    if not (np.isfinite(tolerance) and tolerance >= 0):
-        raise KneenavError("tolerance must be a non-negative relative RMS change")
-    if trim_fraction is not None and not (0.1 <= trim_fraction <= 1.0):
-        raise KneenavError("trim_fraction must lie in [0.1, 1] (fraction of points kept)")
-    if max_distance_mm is not None and not (max_distance_mm > 0):
-        raise KneenavError("max_distance_mm must be a positive distance in mm")
+def _check_init(T0: np.ndarray) -> None:
+    sv = linear_singular_values(T0)
+    if sv[-1] < 1.0 / MAX_INIT_SCALE or sv[0] > MAX_INIT_SCALE:
+        raise KneenavError(
+            f"the start pose scales the points by {np.round(sv, 4).tolist()}: a start must be "
+            f"a pose in mm (scales within 1/{MAX_INIT_SCALE:g}-{MAX_INIT_SCALE:g}, as the "
+            "landmark alignment's AP/ML ratios are); a start in other units would collapse "
+            "the points onto the surface with a meaningless small RMS"
+        )
+
+
+def _is_real(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+def _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm) -> int:
+    """Validate the ICP options; returns max_iterations as an int."""
+    if not (isinstance(max_iterations, (int, np.integer)) and not isinstance(max_iterations, bool)
+            or (_is_real(max_iterations) and np.isfinite(max_iterations)
+                and float(max_iterations).is_integer())):
+        raise KneenavError(
+            f"max_iterations must be a whole number of iterations, got {max_iterations!r}"
+        )
+    if int(max_iterations) < 1 or int(max_iterations) > 100_000:
+        raise KneenavError(f"max_iterations must lie in 1-100000, got {max_iterations!r}")
+    if not (_is_real(tolerance) and np.isfinite(tolerance) and tolerance >= 0):
+        raise KneenavError(
+            f"tolerance must be a non-negative relative RMS change, got {tolerance!r}"
+        )
+    if trim_fraction is not None and not (
+        _is_real(trim_fraction) and 0.1 <= trim_fraction <= 1.0
+    ):
+        raise KneenavError(
+            f"trim_fraction must be None or a number in [0.1, 1] (fraction of points kept), "
+            f"got {trim_fraction!r}"
+        )
+    if max_distance_mm is not None and not (
+        _is_real(max_distance_mm) and np.isfinite(max_distance_mm) and max_distance_mm > 0
+    ):
+        raise KneenavError(
+            f"max_distance_mm must be None or a positive distance in mm, got {max_distance_mm!r}"
+        )
+    return int(max_iterations)
 
 
 def _select(sq: np.ndarray, trim_fraction, max_distance_mm) -> np.ndarray | None:
@@ -95,42 +135,27 @@ class _Accelerator:
 
     The registration state is the position of four reference points (the data centroid
     and one RMS-radius step along each axis) under the current transform: 12 numbers in
-    mm that fix an affine transform and, projected by Horn, a rigid one. When the last
-    two state steps point the same way (within 10 deg), the state is extrapolated along
-    them to where a line or parabola through the last three RMS values predicts the
-    minimum. The loop evaluates the extrapolated pose and keeps it only if its RMS is
-    lower than the current one, so the RMS stays monotone.
+    mm that fix an affine transform and, projected by the model's fitter, a rigid one.
+    When the last two state steps point the same way (within 10 deg), the state is
+    extrapolated along them to where a line or parabola through the last three RMS values
+    predicts the minimum. The loop evaluates the extrapolated pose and keeps it only if its
+    RMS is lower than the current one, so the RMS stays monotone.
     """
 
     MAX_ANGLE_DEG = 10.0
     MAX_STEP = 25.0
 
-    def __init__(self, P: np.ndarray, model: str, T0: np.ndarray) -> None:
+    def __init__(self, P: np.ndarray, fitter: Fitter) -> None:
         self.ref = _reference_points(P)
-        self.ref0 = apply(T0, self.ref)  # rigid guesses are D @ T0, like the Horn steps
-        self.T0 = T0
-        self.model = model
+        self.fitter = fitter
         self.reset()
 
     def reset(self) -> None:
         self.q: list[np.ndarray] = []
         self.d: list[float] = []
 
-    def _state(self, T: np.ndarray) -> np.ndarray:
-        return apply(T, self.ref).ravel()
-
-    def _transform(self, q: np.ndarray) -> np.ndarray:
-        Q = q.reshape(4, 3)
-        if self.model == "rigid":
-            return _horn_unchecked(self.ref0, Q, np.full(4, 0.25)) @ self.T0
-        A = (Q[1:] - Q[0]).T / np.linalg.norm(self.ref[1] - self.ref[0])
-        T = np.eye(4)
-        T[:3, :3] = A
-        T[:3, 3] = Q[0] - A @ self.ref[0]
-        return T
-
     def propose(self, T: np.ndarray, d: float) -> np.ndarray | None:
-        self.q.append(self._state(T))
+        self.q.append(apply(T, self.ref).ravel())
         self.d.append(d)
         if len(self.q) < 3:
             return None
@@ -155,7 +180,8 @@ class _Accelerator:
             step = v1
         else:
             step = vmax
-        return self._transform(self.q[2] + step * dq1 / n1)
+        Q = (self.q[2] + step * dq1 / n1).reshape(4, 3)
+        return self.fitter.from_reference(self.ref, Q)
 
 
 ACCELERATIONS = ("plane", "besl-mckay", None)
@@ -166,14 +192,18 @@ def _accel_mode(accelerate) -> str | None:
         return "plane"
     if accelerate is False or accelerate is None:
         return None
-    if accelerate not in ACCELERATIONS:
+    if not isinstance(accelerate, str) or accelerate not in ACCELERATIONS:
         raise KneenavError(f"accelerate must be one of {ACCELERATIONS}, got {accelerate!r}")
     return accelerate
 
 
 #: point-to-plane trials start once a closed-form step moves the points less than this
-#: (RMS, mm): far from the optimum the method's own steps choose the basin
+#: (RMS, mm) ...
 PLANE_SWITCH_MM = 2.0
+#: ... and a trial is kept only if it moves the points by at most this much (RMS, mm): far
+#: from the optimum the method's own steps choose the basin (an unbounded plane step rotated
+#: one protocol start 11 deg into a false basin)
+PLANE_MAX_MOVE_MM = 2.0
 
 
 def _reference_points(P: np.ndarray) -> np.ndarray:
@@ -189,59 +219,23 @@ def _step_mm(T_a: np.ndarray, T_b: np.ndarray, ref: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def _normal_solve(J: np.ndarray, r: np.ndarray) -> np.ndarray | None:
-    """Least squares by Cholesky of the small normal matrix (a proposal needs no more)."""
-    JtJ = J.T @ J
-    JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
+def _check_kept(model: RegistrationModel, P: np.ndarray, sel: np.ndarray, n: int) -> None:
+    """Rejection may keep a degenerate subset (a line, a plane) that fits anything."""
     try:
-        L = cho_factor(JtJ)
-    except np.linalg.LinAlgError:
-        return None
-    return cho_solve(L, J.T @ r)
-
-
-def _plane_step(T, P, C, N, model: str) -> np.ndarray | None:
-    """A trial pose from the point-to-plane (Chen & Medioni) solution of the same pairs.
-
-    Near the minimum the closest-point distance behaves like the distance to the tangent
-    plane, so this step converges in a handful of iterations where the point-to-point
-    step slides slowly along the bone. It is only a proposal: the loop keeps it only if
-    its exact closest-point RMS is lower than the current one.
-    """
-    X = apply(T, P)
-    if model == "rigid":
-        c0 = X.mean(axis=0)
-        J = np.hstack([np.cross(X - c0, N), N])
-        r = np.einsum("ij,ij->i", C - X, N)
-        sol = _normal_solve(J, r)
-        if sol is None:
-            return None
-        R = Rotation.from_rotvec(sol[:3]).as_matrix()
-        D = np.eye(4)
-        D[:3, :3] = R
-        D[:3, 3] = c0 + sol[3:] - R @ c0
-        return D @ T
-    c0 = P.mean(axis=0)
-    Q = np.hstack([P - c0, np.ones((len(P), 1))])
-    J = (N[:, :, None] * Q[:, None, :]).reshape(len(P), 12)
-    sol = _normal_solve(J, np.einsum("ij,ij->i", C, N))
-    if sol is None:
-        return None
-    M = sol.reshape(3, 4)
-    out = np.eye(4)
-    out[:3, :3] = M[:, :3]
-    out[:3, 3] = M[:, 3] - M[:, :3] @ c0
-    # a trial may not flip handedness (a mirrored contralateral start stays mirrored)
-    if not np.isfinite(out).all() or np.linalg.det(out[:3, :3]) * np.linalg.det(T[:3, :3]) <= 0:
-        return None
-    return out
+        model.check_points(P[sel])
+    except KneenavError as exc:
+        raise KneenavError(
+            f"the {len(sel)} of {n} points kept by trim_fraction / max_distance_mm cannot "
+            f"constrain a {model.name} fit ({exc}); relax the rejection or digitize more "
+            "regions"
+        ) from None
 
 
 def _icp(
     points,
     surface,
     init,
-    model: str,
+    model,
     max_iterations: int,
     tolerance: float,
     trim_fraction: float | None,
@@ -252,26 +246,22 @@ def _icp(
     """The ICP loop; also returns the last closest-point query (valid at the result).
 
     ``start_query`` is a closest-point query already made at ``init`` (register() hands
-    the rigid stage's last one to the affine stage instead of repeating it).
+    the rigid stage's last one to the next stage instead of repeating it).
     """
     t0 = time.perf_counter()
-    if model not in MODELS:
-        raise KneenavError(f"model must be one of {MODELS}, got {model!r}")
-    min_count = 3 if model == "rigid" else 4
-    P = as_points(points, name="digitized points", min_count=min_count)
+    M = get_model(model)
+    P = as_points(points, name="digitized points", min_count=M.min_points)
     S = _as_surface(surface)
     T0 = np.eye(4) if init is None else as_transform(init, name="initial transform")
-    _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm)
+    max_iterations = _check_options(max_iterations, tolerance, trim_fraction, max_distance_mm)
     n = len(P)
     _check_units(P, S)
-
-    if model == "rigid" and start_query is None:
-        check_not_collinear(P)
-    X0 = apply(T0, P)  # rigid stage: points in the start pose; T = D @ T0
-    w_all = np.full(n, 1.0 / n)
-    solver = AffineSolver(P) if model == "affine" else None
+    _check_init(T0)
     mode = _accel_mode(accelerate)
-    acc = _Accelerator(P, model, T0) if mode == "besl-mckay" else None
+    if start_query is None or not M.rigid:
+        M.check_points(P)
+    fitter = M.fitter(P, T0)
+    acc = _Accelerator(P, fitter) if mode == "besl-mckay" else None
     acc_ref = _reference_points(P)
     T = T0
     if start_query is None:
@@ -281,15 +271,17 @@ def _icp(
     converged = False
     used = n
     prev = None  # (T, query, used) of the last recorded pose
-    for k in range(int(max_iterations) + 1):
+    for k in range(max_iterations + 1):
         sel = _select(sq, trim_fraction, max_distance_mm)
         used = n if sel is None else len(sel)
-        if used < min_count:
+        if used < M.min_points:
             raise KneenavError(
                 f"only {used} of {n} points found a surface correspondence within the "
-                f"rejection limits (need {min_count}); the start pose is too far off or "
+                f"rejection limits (need {M.min_points}); the start pose is too far off or "
                 "max_distance_mm / trim_fraction are too strict"
             )
+        if sel is not None:
+            _check_kept(M, P, sel, n)
         rms = float(np.sqrt(np.mean(sq if sel is None else sq[sel])))
         if prev is not None and rms > history[-1]:
             # only possible when rejection changes the kept pairs: never return a pose that
@@ -302,29 +294,25 @@ def _icp(
             converged = True
             break
         prev = (T, (sq, tri, C), used)
-        if k == int(max_iterations):
+        if k == max_iterations:
             break
-        Ps, Cs = (P, C) if sel is None else (P[sel], C[sel])
-        if model == "rigid":
-            if sel is None:
-                D = _horn_unchecked(X0, C, w_all)
-            else:
-                D = _horn_unchecked(X0[sel], Cs, np.full(used, 1.0 / used))
-            T_new = D @ T0
-        else:
-            T_new = solver.solve(C) if sel is None else AffineSolver(Ps).solve(Cs)
+        N = S.face_normals[tri]
+        T_new = fitter.fit(C, N, sel)
         T_try = None
         if mode == "plane" and _step_mm(T, T_new, acc_ref) < PLANE_SWITCH_MM:
-            Ns = S.face_normals[tri if sel is None else tri[sel]]
-            T_try = _plane_step(T, Ps, Cs, Ns, model)
+            T_try = (fitter.plane_step(T, P, C, N) if sel is None
+                     else fitter.plane_step(T, P[sel], C[sel], N[sel]))
+            if T_try is not None and _step_mm(T, T_try, acc_ref) > PLANE_MAX_MOVE_MM:
+                T_try = None
         elif acc is not None:
-            r = apply(T_new, Ps) - Cs
-            T_try = acc.propose(T_new, float(np.sqrt(np.mean(np.einsum("ij,ij->i", r, r)))))
+            r = apply(T_new, P) - C
+            d = np.einsum("ij,ij->i", r, r)
+            T_try = acc.propose(T_new, float(np.sqrt(np.mean(d if sel is None else d[sel]))))
         if T_try is not None:
             sq_e, tri_e, C_e = S.closest_raw(np.ascontiguousarray(apply(T_try, P)))
             sel_e = _select(sq_e, trim_fraction, max_distance_mm)
             m = sq_e if sel_e is None else sq_e[sel_e]
-            if len(m) >= min_count and float(np.sqrt(np.mean(m))) < rms:
+            if len(m) >= M.min_points and float(np.sqrt(np.mean(m))) < rms:
                 T, sq, tri, C = T_try, sq_e, tri_e, C_e
                 if acc is not None:
                     acc.reset()
@@ -334,15 +322,7 @@ def _icp(
         T = T_new
         sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
 
-    if model == "affine":
-        sv = linear_singular_values(T @ invert(T0))
-        if sv[-1] < AFFINE_SCALE_RANGE[0] or sv[0] > AFFINE_SCALE_RANGE[1]:
-            raise KneenavError(
-                f"affine ICP degenerated: it scaled the points by {np.round(sv, 3).tolist()} "
-                f"(outside {AFFINE_SCALE_RANGE}), so they do not constrain an affine map "
-                "(too few regions, nearly flat, or in the wrong units); digitize the missing "
-                "regions or use model='rigid'"
-            )
+    M.check_result(T, T0)
     d_all = np.sqrt(np.maximum(sq, 0.0))
     result = RegistrationResult(
         transform=T,
@@ -350,7 +330,7 @@ def _icp(
         iterations=len(history) - 1,
         converged=converged,
         rms_history=tuple(history),
-        model=model,
+        model=M.name,
         n_points=n,
         n_correspondences=used,
         p95_distance_mm=float(np.percentile(d_all, 95)),
@@ -359,6 +339,30 @@ def _icp(
         init=T0,
     )
     return result, (sq, tri, C)
+
+
+_OPTIONS = ("max_iterations", "tolerance", "trim_fraction", "max_distance_mm", "accelerate")
+
+
+def _options(options: dict) -> list:
+    opts = dict(max_iterations=DEFAULT_MAX_ITERATIONS, tolerance=DEFAULT_TOLERANCE,
+                trim_fraction=None, max_distance_mm=None, accelerate="plane")
+    unknown = set(options) - set(opts)
+    if unknown:
+        raise KneenavError(f"unknown registration option(s) {sorted(unknown)}; "
+                           f"known: {sorted(opts)}")
+    opts.update(options)
+    return [opts[k] for k in _OPTIONS]
+
+
+def icp(points, surface, init=None, model="rigid", **options) -> RegistrationResult:
+    """ICP of digitized points (N x 3, mm) to a surface with any registration model.
+
+    ``model`` is a name in :data:`~kneenav.registration.models.MODELS` or a
+    :class:`~kneenav.registration.models.RegistrationModel`; ``init`` (4 x 4, points ->
+    surface) is the start pose. Options as for :func:`rigid_icp`.
+    """
+    return _icp(points, surface, init, model, *_options(options))[0]
 
 
 def rigid_icp(
@@ -387,15 +391,13 @@ def rigid_icp(
 
     * ``"plane"`` (default): once the closed-form steps move the points by less than
       ``PLANE_SWITCH_MM``, each iteration also tries the point-to-plane step of the same
-      correspondences and keeps it if it lowers the RMS, else takes the Horn/QR step.
-      Far from the optimum the method's own steps choose the basin (on 300 sensitivity
-      trials of a synthetic cohort it lands in exactly the same minima as plain ICP),
-      then the sliding along the bone that makes plain ICP take 60-200 iterations is
-      finished in a few (``benchmarks/bench_registration.py``);
+      correspondences and keeps it if it moves the points by at most ``PLANE_MAX_MOVE_MM``
+      and lowers the RMS, else takes the Horn/QR step. Far from the optimum the method's
+      own steps choose the basin;
     * ``"besl-mckay"``: Besl & McKay's extrapolation of the registration state;
     * ``None``: plain ICP, every step the closed-form Horn (or QR affine) solution.
     """
-    return _icp(points, surface, init, "rigid", max_iterations, tolerance, trim_fraction,
+    return _icp(points, surface, init, RIGID, max_iterations, tolerance, trim_fraction,
                 max_distance_mm, accelerate)[0]
 
 
@@ -416,7 +418,7 @@ def affine_icp(
     points do not change between iterations (per iteration only for the kept subset when
     ``trim_fraction``/``max_distance_mm`` reject pairs). Options as for :func:`rigid_icp`.
     """
-    return _icp(points, surface, init, "affine", max_iterations, tolerance, trim_fraction,
+    return _icp(points, surface, init, AFFINE, max_iterations, tolerance, trim_fraction,
                 max_distance_mm, accelerate)[0]
 
 
@@ -424,30 +426,29 @@ def register(
     points,
     surface,
     init=None,
-    model: str = "affine",
+    model="affine",
     **options,
 ) -> RegistrationResult:
-    """The method's registration: rigid ICP, then (``model="affine"``) affine ICP from it.
+    """The staged registration: rigid ICP, then (for a non-rigid ``model``) that model's ICP
+    from the rigid result.
 
-    Returns the last stage's result; for the affine model its ``rigid_stage`` holds the
+    Returns the last stage's result; for a non-rigid model its ``rigid_stage`` holds the
     rigid result (each stage's ``time_s`` is its own). ``options`` are passed to both
-    stages (see :func:`rigid_icp`).
+    stages (see :func:`rigid_icp`). For the method's whole workflow (alignment, verdict),
+    see :mod:`kneenav.method`.
     """
-    if model not in MODELS:
-        raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
-    opts = dict(max_iterations=DEFAULT_MAX_ITERATIONS, tolerance=DEFAULT_TOLERANCE,
-                trim_fraction=None, max_distance_mm=None, accelerate="plane")
-    unknown = set(options) - set(opts)
-    if unknown:
-        raise KneenavError(f"unknown registration option(s) {sorted(unknown)}; "
-                           f"known: {sorted(opts)}")
-    opts.update(options)
-    args = [opts[k] for k in ("max_iterations", "tolerance", "trim_fraction",
-                              "max_distance_mm", "accelerate")]
-    rigid, query = _icp(points, surface, init, "rigid", *args)
-    if model == "rigid":
-        return rigid
-    aff, _ = _icp(points, surface, rigid.transform, "affine", *args, start_query=query)
-    from dataclasses import replace
+    M = get_model(model)
+    args = _options(options)
+    rigid, query = _icp(points, surface, init, RIGID, *args)
+    if M.rigid:
+        return rigid if M is RIGID else _icp(points, surface, rigid.transform, M, *args,
+                                             start_query=query)[0]
+    return next_stage(points, surface, rigid, M, query=query, **options)
 
-    return replace(aff, rigid_stage=rigid)
+
+def next_stage(points, surface, rigid: RegistrationResult, model="affine", *,
+               query: tuple | None = None, **options) -> RegistrationResult:
+    """The non-rigid stage started from a finished rigid stage (kept as ``rigid_stage``)."""
+    M = get_model(model)
+    res, _ = _icp(points, surface, rigid.transform, M, *_options(options), start_query=query)
+    return replace(res, rigid_stage=rigid)
