@@ -219,9 +219,15 @@ def test_quality_rejects_one_region_and_thin_regions(atlas, patient):
     rng = np.random.default_rng(2)
     s = NavigationSession(atlas, "right")
     _fill(s, patient, rng, {"anterior": 200})
-    with pytest.raises(KneenavError, match="affine ICP degenerated"):
-        s.register()  # the affine fit refuses one region itself
-    assert s.registration is None and not s.quality().accepted
+    s.register()  # the affine fit refuses one region itself: a refused stage, a rejection
+    m = s.method_result
+    assert m.stage("affine").status == "refused" and m.stage("rigid").status == "done"
+    assert "affine ICP degenerated" in m.stage("affine").reason
+    assert s.registration is m.rigid  # the refused affine keeps its rigid stage
+    q = s.quality()
+    assert not q.accepted and any("affine stage refused" in r for r in q.reasons)
+    with pytest.raises(KneenavError, match="not accepted.*affine stage refused"):
+        s.transfer()
     # a rigid fit of one region runs, with a low RMS, and the quality report rejects it
     s = NavigationSession(atlas, "right", model="rigid")
     _fill(s, patient, rng, {"anterior": 200})
@@ -253,8 +259,9 @@ def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
     s3 = NavigationSession(atlas, "right", registration_options={"trim_fraction": 0.3})
     _fill(s3, patient, rng)
     s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
-    with pytest.raises(KneenavError, match="affine ICP degenerated"):
-        s3.register()
+    s3.register()
+    assert s3.method_result.stage("affine").status == "refused"
+    assert not s3.quality().accepted
     s3 = NavigationSession(atlas, "right", model="rigid",
                            registration_options={"trim_fraction": 0.3})
     _fill(s3, patient, rng)
@@ -276,7 +283,7 @@ def test_session_refuses_the_other_sides_femur(atlas, patient):
     rng = np.random.default_rng(4)
     s = NavigationSession(atlas, "left")
     _fill(s, patient, rng)  # a right femur
-    msg = "digitized landmarks are of a right femur but the session is for a left one"
+    msg = "digitized landmarks say left but their geometry is a right femur"
     with pytest.raises(KneenavError, match=msg):
         s.patient_landmarks()
     with pytest.raises(KneenavError, match=msg):
@@ -288,22 +295,32 @@ def test_session_refuses_the_other_sides_femur(atlas, patient):
     for n, p in sim.digitize_landmarks(left, 1.0, rng).items():
         s2.add_landmark(n, p)
     s2.add_landmark("hip_center", left.to_reference(left.landmarks.hip_center[None])[0])
-    with pytest.raises(KneenavError, match="of a left femur but the session is for a right one"):
+    with pytest.raises(KneenavError, match="say right but their geometry is a left femur"):
         s2.patient_landmarks()
 
 
-def test_left_session_mirrors_the_atlas_and_registers_a_left_femur(atlas, patient):
+def test_left_session_mirrors_the_patient_and_refers_to_the_shipped_atlas(atlas, patient):
+    """One left/right strategy (issue 8.7): the patient is mirrored, never the atlas, so
+    AtlasToReference carries the *shipped* right atlas onto a left patient."""
     s = NavigationSession(atlas, "left")
-    ms, mlm, _ = mirror(atlas.surface, atlas.landmarks)
-    assert s.atlas.landmarks.side == "left" and s.source_atlas is atlas
-    assert np.array_equal(s.atlas.surface.vertices, ms.vertices)
-    assert np.array_equal(s.atlas.surface.faces, ms.faces)
-    assert np.allclose(s.atlas.landmarks.lateral_epicondyle, mlm.lateral_epicondyle)
-    _fill(s, _left_femur(patient), np.random.default_rng(5))
+    assert s.atlas is atlas and s.atlas.landmarks.side == "right"
+    left = _left_femur(patient)
+    _fill(s, left, np.random.default_rng(5))
     assert s.patient_landmarks().side == "left"
     s.register()
     q = s.quality()
     assert q.accepted, q.summary()
+    assert s.method_result.mirrored and s.registration_info["mirrored"]
+    T = s.atlas_to_patient()
+    assert np.linalg.det(T[:3, :3]) < 0  # includes the mirroring
+    assert tf.is_rigid(s.registration.rigid_stage.update if s.registration.rigid_stage
+                       else s.registration.update)
+    # the shipped atlas's lateral epicondyle lands on the left patient's lateral epicondyle
+    truth = left.to_reference(left.landmarks.lateral_epicondyle[None])[0]
+    est = tf.apply(T, atlas.landmarks.lateral_epicondyle[None])[0]
+    assert np.linalg.norm(est - truth) < 8.0
+    wrong = tf.apply(T, atlas.landmarks.medial_epicondyle[None])[0]
+    assert np.linalg.norm(wrong - truth) > 40.0
 
 
 def test_ap_measure_matches_the_anatomy_files_definition(atlas):
@@ -311,7 +328,7 @@ def test_ap_measure_matches_the_anatomy_files_definition(atlas):
 
     from kneenav.anatomy import files
     from kneenav.anatomy.landmarks import POINT_FIELDS
-    from kneenav.navigation.session import _ap_measure
+    from kneenav.method.alignment import _ap_measure
 
     lm = atlas.landmarks
     # make the condyles clearly unequal in AP: the lateral one 6 mm more posterior
@@ -351,3 +368,25 @@ def test_session_error_paths(atlas):
         NavigationSession(atlas, "up")
     s.reset()
     assert s.n_points == 0 and not s.landmarks
+
+
+def test_redigitizing_a_region_with_as_many_points_makes_the_registration_stale(atlas, patient):
+    """Issue 8.6: staleness is judged by content (points and landmarks), not point count."""
+    rng = np.random.default_rng(11)
+    s = NavigationSession(atlas, "right")
+    _fill(s, patient, rng)
+    s.register()
+    assert s.quality().accepted
+    n = len(s.regions["anterior"])
+    s.clear_region("anterior")
+    again = sim.digitization_points(patient.surface, patient.landmarks, regions=("anterior",),
+                                    n=n, noise_mm=0.3, rng=rng)
+    s.add_points("anterior", patient.to_reference(again))
+    assert len(s.regions["anterior"]) == n
+    q = s.quality()
+    assert not q.accepted and any("changed since the registration" in r for r in q.reasons)
+    with pytest.raises(KneenavError, match="changed since the registration"):
+        s.transfer()
+    s.add_landmark("knee_center", s.landmarks["knee_center"] + 0.5)
+    s.register()
+    assert s.quality().accepted

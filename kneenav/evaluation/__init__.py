@@ -4,7 +4,7 @@ Layering: may import anatomy, atlas, registration, surface, transforms, io and e
 never cohort, navigation or cli.
 """
 
-from .alignment import initial_alignment, mirror_transform
+from ..method.alignment import initial_alignment, mirror_transform
 from .runner import MeshData, derive_seed, id_key, run_jobs
 from .sampling import digitize
 from .sensitivity import SensitivityJob, SensitivityStudy, records_frame, sensitivity_study

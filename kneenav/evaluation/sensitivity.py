@@ -27,9 +27,9 @@ import pandas as pd
 
 from ..anatomy.landmarks import FemurLandmarks
 from ..errors import KneenavError
+from ..method.alignment import initial_alignment
 from ..registration import register
 from ..transforms import perturbation
-from .alignment import initial_alignment
 from .runner import (
     MeshData,
     check_resumable,

@@ -12,20 +12,28 @@ With a ``path`` the session is written (atomically, JSON) after every change and
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..anatomy.landmarks import POINT_FIELDS, FemurLandmarks
-from ..anatomy.mirror import mirror
 from ..anatomy.regions import REGIONS as ANATOMY_REGIONS
 from ..atlas import Atlas
 from ..errors import KneenavError
-from ..evaluation.alignment import initial_alignment
 from ..io import read_json, write_json_atomic
+from ..method import (
+    DEFAULT_POLICY,
+    PROTOCOL_REGIONS,
+    QualityPolicy,
+    RegionQuality,
+    assess,
+    digitized_landmarks,
+    initial_alignment,
+    run_method,
+)
+from ..method import Verdict as QualityReport
 from ..registration import RegistrationResult
-from ..registration import register as _register
 from ..transforms import apply, as_point, as_points
 from .pivot import PivotResult, pivot_calibration
 from .plan import SurgicalPlan, default_plan, transfer_plan
@@ -56,13 +64,7 @@ SESSION_FORMAT_VERSION = 1
 #: published ALL_REGIONS plus the distal condyle faces)
 REGIONS = ANATOMY_REGIONS
 #: regions the protocol digitizes: a registration missing any of them is rejected
-REQUIRED_REGIONS = (
-    "anterior",
-    "lateral",
-    "medial",
-    "posterior_medial_condyle",
-    "posterior_lateral_condyle",
-)
+REQUIRED_REGIONS = PROTOCOL_REGIONS
 #: landmarks digitized with the stylus for the initial alignment (the hip centre comes
 #: from pivoting, or may be given with add_landmark("hip_center", ...))
 DIGITIZED_LANDMARKS = tuple(
@@ -70,23 +72,15 @@ DIGITIZED_LANDMARKS = tuple(
 )
 LANDMARK_NAMES = DIGITIZED_LANDMARKS + ("hip_center",)
 
-# ----------------------------------------------------------------- quality thresholds
-#: accept only if the RMS closest-point distance is at most this (mm, atlas frame)
-MAX_ACCEPT_RMS_MM = 1.5
-#: a point within this distance of the registered atlas surface is an inlier (mm)
-INLIER_DISTANCE_MM = 3.0
-#: ... and at least this fraction of points must be inliers
-MIN_INLIER_FRACTION = 0.90
-#: a required region with fewer points than this is "thin"
-MIN_REGION_POINTS = 15
-#: register() refuses with fewer points than this in total
-MIN_REGISTRATION_POINTS = 30
-#: at least this many regions must hold MIN_REGION_POINTS points each
-MIN_REGIONS = 3
-#: smallest / largest principal spread of the points below this: nearly coplanar
-MIN_PLANARITY = 0.10
-#: every scale of the affine fit must lie in this range (a femur is not 25% off the atlas)
-SCALE_RANGE = (0.80, 1.25)
+# ------------------------------------- quality thresholds: the method's default policy
+MAX_ACCEPT_RMS_MM = DEFAULT_POLICY.max_rms_mm
+INLIER_DISTANCE_MM = DEFAULT_POLICY.inlier_distance_mm
+MIN_INLIER_FRACTION = DEFAULT_POLICY.min_inlier_fraction
+MIN_REGION_POINTS = DEFAULT_POLICY.min_region_points
+MIN_REGISTRATION_POINTS = DEFAULT_POLICY.min_points
+MIN_REGIONS = DEFAULT_POLICY.min_regions
+MIN_PLANARITY = DEFAULT_POLICY.min_planarity
+SCALE_RANGE = DEFAULT_POLICY.scale_range
 
 
 def atlas_fingerprint(atlas: Atlas) -> str:
@@ -95,61 +89,6 @@ def atlas_fingerprint(atlas: Atlas) -> str:
     h.update(np.ascontiguousarray(atlas.surface.vertices, dtype=float).tobytes())
     h.update(np.ascontiguousarray(atlas.surface.faces, dtype=np.int64).tobytes())
     return h.hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class RegionQuality:
-    n_points: int
-    rms_mm: float  #: RMS distance to the registered atlas surface (atlas mm)
-    max_mm: float
-
-
-@dataclass(frozen=True)
-class QualityReport:
-    """Whether the registration can be trusted, and why not."""
-
-    accepted: bool
-    reasons: tuple[str, ...]  #: why it was rejected (empty when accepted)
-    warnings: tuple[str, ...]
-    rms_mm: float
-    inlier_fraction: float  #: points within INLIER_DISTANCE_MM of the atlas surface
-    n_points: int
-    converged: bool
-    scales: tuple[float, ...]
-    regions: dict = field(default_factory=dict)  #: region -> RegionQuality
-    missing_regions: tuple[str, ...] = ()
-    thin_regions: tuple[str, ...] = ()
-    degenerate: bool = False
-    planarity: float = float("nan")
-
-    def to_dict(self) -> dict:
-        return {
-            "accepted": self.accepted,
-            "reasons": list(self.reasons),
-            "warnings": list(self.warnings),
-            "rms_mm": self.rms_mm,
-            "inlier_fraction": self.inlier_fraction,
-            "n_points": self.n_points,
-            "converged": self.converged,
-            "scales": list(self.scales),
-            "regions": {k: vars(v) for k, v in self.regions.items()},
-            "missing_regions": list(self.missing_regions),
-            "thin_regions": list(self.thin_regions),
-            "degenerate": self.degenerate,
-            "planarity": self.planarity,
-        }
-
-    def summary(self) -> str:
-        head = "ACCEPT" if self.accepted else "REJECT"
-        s = (
-            f"{head}: RMS {self.rms_mm:.2f} mm, {self.n_points} points, "
-            f"inliers {100 * self.inlier_fraction:.0f}%"
-        )
-        if self.reasons:
-            s += "; " + "; ".join(self.reasons)
-        if self.warnings:
-            s += "; warning: " + "; ".join(self.warnings)
-        return s
 
 
 @dataclass(frozen=True)
@@ -170,24 +109,13 @@ class VerifyResult:
         )
 
 
-def _mirror_atlas(atlas: Atlas) -> Atlas:
-    """The atlas reflected across its own sagittal plane (a right atlas for a left femur)."""
-    surface, lm, _ = mirror(atlas.surface, atlas.require_landmarks())
-    return Atlas(surface=surface, landmarks=lm, name=f"{atlas.name} (mirrored)")
-
-
-def _pca_planarity(P: np.ndarray) -> float:
-    if len(P) < 4:
-        return 0.0
-    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
-    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
-
-
 class NavigationSession:
     """One patient's intraoperative registration to an atlas (reference-marker frame, mm).
 
     ``NavigationSession(atlas, side, path=None)``; ``model`` is "affine" (rigid, then affine:
-    the method) or "rigid"; ``registration_options`` go to :func:`kneenav.register`.
+    the method) or "rigid"; ``registration_options`` go to every ICP stage; ``policy`` judges
+    every registration (:class:`kneenav.method.QualityPolicy`). Transforms refer to the
+    atlas as given (a left patient on a right atlas is mirrored onto it, never the atlas).
     """
 
     def __init__(
@@ -199,6 +127,7 @@ class NavigationSession:
         model: str = "affine",
         registration_options: dict | None = None,
         overwrite: bool = False,
+        policy: QualityPolicy = DEFAULT_POLICY,
     ) -> None:
         if not isinstance(atlas, Atlas):
             raise KneenavError(f"expected a kneenav Atlas, got {type(atlas).__name__}")
@@ -207,8 +136,8 @@ class NavigationSession:
         if model not in ("rigid", "affine"):
             raise KneenavError(f"model must be 'rigid' or 'affine', got {model!r}")
         self.source_atlas = atlas
-        lm = atlas.landmarks
-        self.atlas = _mirror_atlas(atlas) if lm is not None and lm.side != side else atlas
+        self.atlas = atlas  # never mirrored: the method mirrors a patient of the other side
+        self.policy = policy
         self.side = side
         self.model = model
         self.registration_options = dict(registration_options or {})
@@ -285,111 +214,72 @@ class NavigationSession:
 
     # ------------------------------------------------------------------ alignment
     def patient_landmarks(self) -> FemurLandmarks:
-        """The digitized landmarks as FemurLandmarks (reference frame).
-
-        Intraoperatively the distal dimensions are measured as the epicondylar width and
-        the trochlear-groove-to-posterior-condyles depth; they are rescaled by the atlas's
-        own ratio of those measures to its ``ml_width_mm`` / ``ap_depth_mm``, so the
-        patient / atlas ratios compare like with like.
-        """
-        missing = [n for n in LANDMARK_NAMES if n not in self.landmarks]
-        if missing:
-            how = ""
-            if "hip_center" in missing:
-                how = " (pivot the leg: 'pivot start' ... 'pivot stop')"
-            raise KneenavError(
-                f"initial alignment needs the landmarks {', '.join(missing)}{how}; digitize them"
-            )
-        L = self.landmarks
-        atlas_lm = self.atlas.require_landmarks()
-        knee, hip = L["knee_center"], L["hip_center"]
-        if np.linalg.norm(hip - knee) < 200.0:
-            raise KneenavError(
-                f"hip centre is only {np.linalg.norm(hip - knee):.0f} mm from the knee centre; "
-                "a femur is 350-550 mm long: check the pivoting and the knee-centre landmark"
-            )
-        kw = {n: L[n] for n in LANDMARK_NAMES}
-        z = (hip - knee) / np.linalg.norm(hip - knee)
-        draft = FemurLandmarks(
-            side=self.side,
-            anatomic_axis_point=knee,
-            anatomic_axis_direction=z,  # not digitized: the mechanical axis stands in
-            ml_width_mm=1.0,
-            ap_depth_mm=1.0,
-            info={"source": "digitized", "anatomic_axis": "mechanical axis stand-in"},
-            **kw,
-        )
-        self._check_side(draft)
-        ml = draft.epicondylar_width_mm * atlas_lm.ml_width_mm / atlas_lm.epicondylar_width_mm
-        ap = _ap_measure(draft) * atlas_lm.ap_depth_mm / _ap_measure(atlas_lm)
-        if not (np.isfinite(ml) and np.isfinite(ap) and ml > 0 and ap > 0):
-            raise KneenavError(
-                "the digitized landmarks give no positive distal width/depth: check the "
-                "epicondyles, posterior condyles and trochlear groove"
-            )
-        from dataclasses import replace
-
-        return replace(draft, ml_width_mm=float(ml), ap_depth_mm=float(ap))
-
-    def _check_side(self, lm: FemurLandmarks) -> None:
-        """Refuse landmarks of the other side's femur: in the frame of the hip centre, knee
-        centre and AP axis (x toward the patient's right) the lateral epicondyle lies to the
-        right of the medial one on a right femur, to the left on a left one."""
-        x = lm.frame()[:3, 0]
-        d = float(np.dot(lm.lateral_epicondyle - lm.medial_epicondyle, x))
-        side = "right" if d > 0 else "left"
-        if side != self.side:
-            raise KneenavError(
-                f"digitized landmarks are of a {side} femur but the session is for a "
-                f"{self.side} one: the lateral epicondyle lies {abs(d):.0f} mm to the "
-                f"patient's {side} of the medial epicondyle (frame from the hip centre, knee "
-                f"centre and AP axis); start a {side} session (kneenav serve --side {side}) "
-                "if that is the operated side, else re-digitize the epicondyles (swapped?) "
-                "and the trochlear groove / intercondylar notch"
-            )
+        """The digitized landmarks as FemurLandmarks (reference frame); see
+        :func:`kneenav.method.digitized_landmarks` (side checked against the geometry)."""
+        return digitized_landmarks(self.landmarks, self.side, self.atlas.require_landmarks())
 
     def initial_alignment(self) -> np.ndarray:
         """Landmark-based start pose (patient -> atlas, the published protocol): knee centres
-        coincide, mechanical and AP axes align, AP/ML scaled by the distal dimension ratios."""
+        coincide, mechanical and AP axes align, AP/ML scaled by the distal dimension ratios;
+        a patient of the other side than the atlas is mirrored onto it."""
         patient = self.patient_landmarks()
-        atlas_lm = self.atlas.require_landmarks()
-        return np.asarray(initial_alignment(patient, atlas_lm), dtype=float)
+        return np.asarray(initial_alignment(patient, self.atlas.require_landmarks()), float)
 
     # ------------------------------------------------------------------ registration
     def register(self) -> RegistrationResult:
-        """Rigid then affine ICP of all points to the atlas. Warm-starts from the previous
-        accepted registration; otherwise (or if the warm start is rejected) starts from
-        :meth:`initial_alignment`."""
+        """The method (:func:`kneenav.method.run_method`) on all points. Warm-starts from the
+        previous accepted registration; otherwise (or if the warm start is rejected) starts
+        from the digitized landmarks' initial alignment."""
         n = self.n_points
-        if n < MIN_REGISTRATION_POINTS:
+        if n < self.policy.min_points:
             raise KneenavError(
-                f"registration needs at least {MIN_REGISTRATION_POINTS} surface points, the "
+                f"registration needs at least {self.policy.min_points} surface points, the "
                 f"session has {n}; digitize the regions {', '.join(REQUIRED_REGIONS)}"
             )
-        P = self.points()
+        P, labels = self.points(), self._labels()
         prev_ok = self.registration is not None and self.registration_info.get("accepted", False)
-        res, start, q = None, None, None
+        m = None
         if prev_ok:
-            res = self._run(P, self.registration.transform)
-            start = "warm"
-            q = self._assess(res, P)
-            if not q.accepted:
-                res = None
-        if res is None:
-            res = self._run(P, self.initial_alignment())
-            start = "landmarks"
-            q = self._assess(res, P)
-        self.registration = res
-        self.registration_info = {"start": start, "n_points": n, "accepted": q.accepted}
-        self._quality = (self.revision + 1, q)
-        self._changed(f"register rms {res.rms:.3f} mm ({start})")
-        return res
+            m = self._run(P, labels, init=self.registration.transform, start_source="warm")
+            if not m.accepted:
+                m = None
+        if m is None:
+            m = self._run(P, labels, landmarks=self.patient_landmarks())
+        self.method_result = m
+        self.registration = m.registration
+        self.registration_info = {
+            "start": m.start_source, "n_points": n, "accepted": m.accepted,
+            "data": self._data_hash(), "stages": {s.name: s.status for s in m.stages},
+            "mirrored": m.mirrored,
+        }
+        self._quality = (self._data_hash(), m.verdict)
+        self._changed(f"register rms {m.registration.rms:.3f} mm ({m.start_source}, "
+                      f"{m.verdict.status})")
+        return m.registration
 
-    def _run(self, P, init) -> RegistrationResult:
-        return _register(P, self.atlas.surface, init, model=self.model, **self.registration_options)
+    def _run(self, P, labels, **start):
+        return run_method(P, self.atlas, labels=labels, model=self.model, policy=self.policy,
+                          **start, **self.registration_options)
+
+    def _labels(self) -> np.ndarray:
+        return np.concatenate([[r] * len(self.regions[r]) for r in REGIONS if r in self.regions])
+
+    def _data_hash(self) -> str:
+        """Hash of everything a registration depends on: points (region by region) and
+        landmarks. Re-digitizing a region with as many points changes it."""
+        h = hashlib.sha1()
+        for r in REGIONS:
+            if r in self.regions:
+                h.update(r.encode())
+                h.update(np.ascontiguousarray(self.regions[r], dtype=float).tobytes())
+        for k in sorted(self.landmarks):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(self.landmarks[k], dtype=float).tobytes())
+        return h.hexdigest()
 
     def atlas_to_patient(self) -> np.ndarray:
-        """4 x 4 atlas -> reference-frame transform (the inverse of the registration)."""
+        """4 x 4 shipped atlas -> reference-frame transform (the inverse of the registration;
+        for a patient of the other side it includes the mirroring, det < 0)."""
         return self._require_registration().inverse()
 
     def _require_registration(self) -> RegistrationResult:
@@ -407,7 +297,8 @@ class NavigationSession:
 
     # ------------------------------------------------------------------ quality
     def quality(self) -> QualityReport:
-        """Accept/reject the current registration against the documented thresholds."""
+        """Accept/reject the current registration by the session's policy; a registration
+        made before the points or landmarks last changed is stale, hence rejected."""
         if self.registration is None:
             return QualityReport(
                 accepted=False,
@@ -420,97 +311,26 @@ class NavigationSession:
                 scales=(),
                 missing_regions=tuple(r for r in REQUIRED_REGIONS if r not in self.regions),
             )
+        data = self._data_hash()
         cached = getattr(self, "_quality", None)
-        if cached is not None and cached[0] == self.revision:
+        if cached is not None and cached[0] == data:
             q = cached[1]
         else:
-            q = self._assess(self.registration, self.points())
-        stale = self.n_points - int(self.registration_info.get("n_points", self.n_points))
-        if stale:
-            from dataclasses import replace
-
-            why = f"{stale} points added since the registration: register again"
-            q = replace(q, accepted=False, reasons=q.reasons + (why,))
-        return q
-
-    def _assess(self, res: RegistrationResult, P: np.ndarray) -> QualityReport:
-        reasons, warnings = [], []
-        d = self.atlas.surface.closest(apply(res.transform, P)).distances
-        regions, off = {}, 0
-        for r in REGIONS:
-            if r not in self.regions:
-                continue
-            k = len(self.regions[r])
-            dr = d[off : off + k]
-            off += k
-            if len(dr):
-                regions[r] = RegionQuality(
-                    int(len(dr)), float(np.sqrt(np.mean(dr**2))), float(dr.max())
-                )
-        rms = float(np.sqrt(np.mean(d**2)))
-        inl = float(np.mean(d <= INLIER_DISTANCE_MM))
-        missing = tuple(r for r in REQUIRED_REGIONS if r not in regions)
-        thin = tuple(
-            r for r in REQUIRED_REGIONS if r in regions and regions[r].n_points < MIN_REGION_POINTS
-        )
-        well = [r for r, q in regions.items() if q.n_points >= MIN_REGION_POINTS]
-        planarity = _pca_planarity(P)
-        degenerate = planarity < MIN_PLANARITY or len(well) < 2
-        scales = tuple(float(s) for s in res.scales)
-        if not res.converged:
-            reasons.append(f"ICP did not converge in {res.iterations} iterations")
-        if rms > MAX_ACCEPT_RMS_MM:
-            reasons.append(f"RMS {rms:.2f} mm > {MAX_ACCEPT_RMS_MM} mm")
-        if inl < MIN_INLIER_FRACTION:
-            reasons.append(
-                f"only {100 * inl:.0f}% of points within {INLIER_DISTANCE_MM} mm of the atlas "
-                f"(need {100 * MIN_INLIER_FRACTION:.0f}%)"
-            )
-        if res.inlier_fraction < MIN_INLIER_FRACTION:
-            reasons.append(
-                f"ICP kept only {100 * res.inlier_fraction:.0f}% of points as correspondences"
-            )
-        if missing:
-            reasons.append("missing regions: " + ", ".join(missing))
-        if thin:
-            reasons.append(f"thin regions (< {MIN_REGION_POINTS} points): " + ", ".join(thin))
-        if len(well) < MIN_REGIONS:
-            reasons.append(
-                f"points cover {len(well)} region(s); need at least {MIN_REGIONS} with "
-                f"{MIN_REGION_POINTS}+ points"
-            )
-        if degenerate:
-            msg = (
-                f"degenerate point layout (planarity {planarity:.3f} < {MIN_PLANARITY})"
-                if planarity < MIN_PLANARITY
-                else "degenerate point layout (all points in one region)"
-            )
-            reasons.append(msg + ": the fit is not constrained in every direction")
-        if scales and not (SCALE_RANGE[0] <= min(scales) and max(scales) <= SCALE_RANGE[1]):
-            reasons.append(
-                f"implausible affine scales {', '.join(f'{s:.3f}' for s in scales)} "
-                f"(allowed {SCALE_RANGE[0]}-{SCALE_RANGE[1]})"
-            )
-        for r, q in regions.items():
-            if q.rms_mm > 2 * MAX_ACCEPT_RMS_MM:
-                warnings.append(f"region {r} fits poorly (RMS {q.rms_mm:.2f} mm)")
+            q = assess(self.registration, self.points(), self.atlas.surface,
+                       labels=self._labels() if self.regions else None, policy=self.policy,
+                       has_start=self.registration_info.get("start", "given") != "none")
+            stages = self.registration_info.get("stages", {})
+            refused = [k for k, v in stages.items() if v == "refused"]
+            if refused:
+                q = q.rejected(f"{', '.join(refused)} stage refused")
+            if not self.registration_info.get("accepted", True) and q.accepted:
+                q = q.rejected("rejected when it was made")
+        if self.registration_info.get("data", data) != data:
+            q = q.rejected("points or landmarks changed since the registration: register again")
         if self.pivot is not None and self.pivot.rms_mm > 5.0:
-            warnings.append(f"pivoting residual {self.pivot.rms_mm:.1f} mm is high")
-        return QualityReport(
-            accepted=not reasons,
-            reasons=tuple(reasons),
-            warnings=tuple(warnings),
-            rms_mm=rms,
-            inlier_fraction=inl,
-            n_points=int(len(P)),
-            converged=bool(res.converged),
-            scales=scales,
-            regions=regions,
-            missing_regions=missing,
-            thin_regions=thin,
-            degenerate=bool(degenerate),
-            planarity=planarity,
-        )
+            q = replace(q, warnings=q.warnings
+                        + (f"pivoting residual {self.pivot.rms_mm:.1f} mm is high",))
+        return q
 
     # ------------------------------------------------------------------ verification
     def verify(self, point) -> VerifyResult:
@@ -649,14 +469,3 @@ def _read_region(name: str, rec) -> np.ndarray:
             raise KneenavError(f"stored region {name} holds {len(P)} points, not {rec['n']}")
         return as_points(P, name=f"stored region {name}")
     return as_points(rec, name=f"stored region {name}")
-
-
-def _ap_measure(lm: FemurLandmarks) -> float:
-    """Trochlear groove to the *most posterior* posterior condyle, along the AP axis (mm).
-
-    The same approximation :mod:`kneenav.anatomy.files` makes for a Slicer markups file
-    without ``ap_depth_mm``; like the detector's AP extent it reaches the most posterior bone.
-    """
-    y = np.array([lm.trochlear_groove, lm.medial_posterior_condyle,
-                  lm.lateral_posterior_condyle]) @ lm.ap_axis
-    return float(y[0] - y[1:].min())

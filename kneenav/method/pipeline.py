@@ -1,0 +1,199 @@
+"""The method, assembled once: start pose -> rigid ICP -> basin check -> affine ICP -> verdict.
+
+Navigation, the studies and the command line all call :func:`run_method`; none assembles
+the stages itself. The result records every stage with a status (``done``, ``refused``
+with the reason, or ``skipped``): a refused affine stage keeps its rigid stage, and the
+verdict is then a rejection naming the refusal.
+
+Left and right, one strategy everywhere: the **patient is mirrored** onto the atlas (the
+initial alignment reflects a left patient across its own sagittal plane when the atlas is
+right, and vice versa), so every transform refers to the atlas *as shipped*: ``transform``
+maps patient points (the tracker's reference frame or the scan's LPS coordinates, mm) into
+the shipped atlas's coordinates, and its inverse carries the shipped atlas mesh, its
+landmarks and its plan into the patient. For a mirrored patient the transform has a
+negative determinant; every rigid stage's own update is still a proper rigid motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..anatomy.landmarks import FemurLandmarks
+from ..errors import KneenavError
+from ..registration import RegistrationResult, get_model, next_stage, rigid_icp
+from ..transforms import as_points, as_transform, invert
+from .alignment import initial_alignment
+from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, check_basin
+from .verdict import DEFAULT_POLICY, QualityPolicy, Verdict, assess
+
+__all__ = ["Stage", "MethodResult", "run_method", "START_SOURCES"]
+
+#: how a start pose was obtained
+START_SOURCES = ("landmarks", "given", "warm", "none")
+
+
+@dataclass(frozen=True, eq=False)
+class Stage:
+    """One stage of the method: ``done`` (with its result), ``refused`` (with the reason)
+    or ``skipped``."""
+
+    name: str
+    status: str
+    result: RegistrationResult | None = None
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "status": self.status, "reason": self.reason,
+                "result": None if self.result is None else self.result.to_dict()}
+
+
+@dataclass(frozen=True, eq=False)
+class MethodResult:
+    """The method's outcome for one set of digitized points.
+
+    ``registration`` is the last stage that finished (the affine stage, or the rigid one
+    when the affine stage was refused); ``patient_to_atlas`` its transform (patient points
+    -> shipped atlas coordinates, mm); ``verdict`` says whether it may be used.
+    """
+
+    atlas_name: str
+    start: np.ndarray
+    start_source: str
+    mirrored: bool
+    stages: tuple[Stage, ...]
+    verdict: Verdict
+    basin: BasinCheck | None = None
+    policy: QualityPolicy = field(default=DEFAULT_POLICY, repr=False)
+
+    @property
+    def accepted(self) -> bool:
+        return self.verdict.accepted
+
+    def stage(self, name: str) -> Stage:
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KneenavError(f"no stage {name!r}; stages are {[s.name for s in self.stages]}")
+
+    @property
+    def rigid(self) -> RegistrationResult:
+        return self.stages[0].result
+
+    @property
+    def registration(self) -> RegistrationResult:
+        done = [s.result for s in self.stages if s.status == "done"]
+        return done[-1]
+
+    @property
+    def refused(self) -> Stage | None:
+        """The first refused stage, if any."""
+        return next((s for s in self.stages if s.status == "refused"), None)
+
+    @property
+    def patient_to_atlas(self) -> np.ndarray:
+        return self.registration.transform
+
+    @property
+    def atlas_to_patient(self) -> np.ndarray:
+        return invert(self.registration.transform)
+
+    @property
+    def total_time_s(self) -> float:
+        t = sum(s.result.time_s for s in self.stages if s.result is not None)
+        return t + (self.basin.time_s if self.basin is not None else 0.0)
+
+    def to_dict(self) -> dict:
+        return {
+            "convention": "transform maps patient points (mm; LPS for scans) into the "
+                          "shipped atlas's coordinates; its inverse is atlas_to_patient",
+            "atlas": self.atlas_name,
+            "verdict": self.verdict.to_dict(),
+            "transform": self.patient_to_atlas.tolist(),
+            "start_source": self.start_source,
+            "start": self.start.tolist(),
+            "mirrored": self.mirrored,
+            "stages": [s.to_dict() for s in self.stages],
+            "basin": None if self.basin is None else self.basin.to_dict(),
+            "policy": self.policy.to_dict(),
+        }
+
+
+def _atlas_parts(atlas):
+    surface = getattr(atlas, "surface", None)
+    if surface is None:
+        raise KneenavError(f"expected a kneenav Atlas (surface + landmarks), got "
+                           f"{type(atlas).__name__}")
+    return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
+
+
+def run_method(
+    points,
+    atlas,
+    *,
+    landmarks: FemurLandmarks | None = None,
+    init=None,
+    start_source: str | None = None,
+    labels=None,
+    model="affine",
+    policy: QualityPolicy = DEFAULT_POLICY,
+    basin: BasinSearch | None = DEFAULT_BASIN_SEARCH,
+    **options,
+) -> MethodResult:
+    """Register digitized ``points`` (N x 3, mm, patient frame) to ``atlas`` by the method.
+
+    Start: the initial alignment from the patient's ``landmarks`` (same frame as the
+    points; a patient of the other side is mirrored), or ``init`` (4 x 4, patient ->
+    atlas; ``start_source`` "given" or "warm"), or neither (identity: the verdict rejects
+    it). ``labels``: the region of each point (enables the layout checks). ``model``: the
+    stage after rigid ("affine", the method; "rigid" to stop after the first; or any
+    :class:`~kneenav.registration.RegistrationModel`). ``basin``: the restart search
+    (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``options`` go to
+    every ICP stage (see :func:`kneenav.registration.rigid_icp`).
+
+    Raises :class:`KneenavError` for user mistakes (bad points, start, units, options);
+    a stage that refuses its own outcome is recorded, and the verdict rejects.
+    """
+    surface, atlas_lm, atlas_name = _atlas_parts(atlas)
+    M = get_model(model)
+    P = as_points(points, name="digitized points", min_count=3)
+    if labels is not None and len(labels) != len(P):
+        raise KneenavError(f"{len(labels)} region labels for {len(P)} points")
+    mirrored = False
+    if landmarks is not None:
+        if init is not None:
+            raise KneenavError("give either patient landmarks or a start pose, not both")
+        if atlas_lm is None:
+            raise KneenavError("the atlas has no landmarks: a landmark start needs them")
+        start = np.asarray(initial_alignment(landmarks, atlas_lm), dtype=float)
+        source = "landmarks"
+        mirrored = landmarks.side != atlas_lm.side
+    elif init is not None:
+        start = as_transform(init, name="start pose")
+        source = start_source or "given"
+    else:
+        start = np.eye(4)
+        source = "none"
+    if source not in START_SOURCES:
+        raise KneenavError(f"start_source must be one of {START_SOURCES}, got {source!r}")
+
+    rigid = rigid_icp(P, surface, start, **options)
+    report = None
+    if basin is not None and atlas_lm is not None:
+        rigid, report = check_basin(P, surface, rigid, atlas_lm, basin, **options)
+    stages = [Stage("rigid", "done", rigid)]
+    refusal = None
+    if M.name != "rigid":
+        try:
+            stages.append(Stage(M.name, "done", next_stage(P, surface, rigid, M, **options)))
+        except KneenavError as exc:
+            refusal = str(exc)
+            stages.append(Stage(M.name, "refused", None, refusal))
+    final = [s.result for s in stages if s.status == "done"][-1]
+    verdict = assess(final, P, surface, labels=labels, policy=policy,
+                     has_start=source != "none")
+    if refusal is not None:
+        verdict = verdict.rejected(f"{M.name} stage refused: {refusal}")
+    return MethodResult(atlas_name, start, source, mirrored, tuple(stages), verdict, report,
+                        policy)
