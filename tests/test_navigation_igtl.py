@@ -84,8 +84,8 @@ def test_simulated_surgery_over_igtl_survives_a_crash(tmp_path):
         client = None
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
-        before = NavigationSession.open(f, atlas)
-        assert before.n_points == sum(len(pts[r]) for r in names[:4])
+        with NavigationSession.open(f, atlas) as before:  # holds the file until closed
+            assert before.n_points == sum(len(pts[r]) for r in names[:4])
         proc = _start_cli(port, f)
         client = sim._Client(port)
         status = _strings(client.command("status"), "KneenavStatus")[-1]

@@ -22,6 +22,7 @@ from kneenav.navigation import (
     transfer_plan,
 )
 from kneenav.navigation import demo as sim
+from kneenav.navigation.journal import load_state
 from kneenav.navigation.session import MAX_ACCEPT_RMS_MM
 
 HIP = np.array([12.0, -40.0, 430.0])
@@ -160,7 +161,7 @@ def test_persistence_round_trip_and_crash_reopen(tmp_path, atlas, patient):
     s = NavigationSession(atlas, "right", f)
     _fill(s, patient, rng)
     s.register()
-    d = json.loads(f.read_text())  # written after every change, no explicit save
+    d = load_state(f)  # journaled after every change, no explicit save
     assert d["kneenav_version"] and d["revision"] == s.revision
     r = NavigationSession.open(f, atlas)
     assert r.to_dict() == s.to_dict()

@@ -26,8 +26,15 @@ Sent
 registration first, at once); a rejected one sends ``KneenavQuality`` and a ``KneenavError``
 with the reasons, and no transforms.
 
-pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client
-(or server) a queue that keeps every message, in order.
+Every STRING the server sends is plain ASCII (other characters as ``\\xe9``-style escapes,
+long echoes shortened): pyigtl cannot encode non-ASCII text, and a reply that cannot be packed
+would be lost together with the rest of its batch. The server keeps no per-device state
+(any number of device names costs no memory), takes at most :data:`MAX_CLIENTS` connections
+and :data:`MAX_QUEUED` unprocessed messages (then reading a socket waits: TCP backpressure).
+
+pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client a
+queue that keeps every message, in order (and remembers the latest message of at most
+:data:`MAX_DEVICES` device names).
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ import struct
 import threading
 import time
 import traceback
+from collections import OrderedDict
 
 import numpy as np
 import pyigtl
@@ -80,19 +88,50 @@ COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "st
             "save")
 #: a message body larger than this is refused and the connection closed (cannot resync)
 MAX_BODY_BYTES = 16 * 2**20
+#: message types the server unpacks; any other type's body is skipped unread
+ACCEPTED_TYPES = ("TRANSFORM", "POINT", "STRING")
+#: simultaneous client connections (tracker bridge, Slicer, ...); more are refused
+MAX_CLIENTS = 16
+#: received messages waiting for the worker; beyond this the receiving threads wait
+MAX_QUEUED = 20_000
+#: latest-message-per-device entries an :func:`attach_inbox` inbox remembers
+MAX_DEVICES = 256
+#: longest text (characters) echoed back in a STRING reply
+MAX_ECHO_CHARS = 4000
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 _logger = logging.getLogger(__name__)
 
 
-class _Inbox(dict):
-    """pyigtl's per-device 'latest message' dict that also queues every message."""
+def safe_text(text, limit: int = MAX_ECHO_CHARS) -> str:
+    """``text`` as printable ASCII that pyigtl can always pack: non-ASCII characters and
+    control characters become backslash escapes, and a long text is shortened."""
+    text = str(text)
+    if len(text) > limit:
+        text = f"{text[:limit]}... ({len(text)} characters)"
+    out = text.encode("ascii", "backslashreplace").decode("ascii")
+    if any(c < " " and c not in "\n\t" for c in out):
+        out = "".join(c if c >= " " or c in "\n\t" else f"\\x{ord(c):02x}" for c in out)
+    return out
 
-    def __init__(self, q: queue.Queue):
+
+def _string(text: str, device: str, limit: int = MAX_ECHO_CHARS) -> pyigtl.StringMessage:
+    return pyigtl.StringMessage(safe_text(text, limit), device_name=device)
+
+
+class _Inbox(OrderedDict):
+    """pyigtl's per-device 'latest message' dict that also queues every message; it keeps
+    the latest message of at most ``max_devices`` device names (least recent dropped)."""
+
+    def __init__(self, q: queue.Queue, max_devices: int = MAX_DEVICES):
         super().__init__()
         self.queue = q
+        self.max_devices = max_devices
 
     def __setitem__(self, key, value):
         super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.max_devices:
+            self.popitem(last=False)
         self.queue.put(value)
 
 
@@ -108,7 +147,8 @@ class _Closed(Exception):
     pass
 
 
-def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool) -> bytes:
+def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
+                timeout_s: float = 5.0) -> bytes:
     buf = b""
     last = time.monotonic()
     while len(buf) < n:
@@ -119,7 +159,7 @@ def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool) -> bytes:
         except TimeoutError:
             if idle_ok and not buf:
                 raise
-            if time.monotonic() - last > 5.0:
+            if time.monotonic() - last > timeout_s:
                 raise _Closed from None
             continue
         except OSError:
@@ -151,18 +191,26 @@ class _Handler(socketserver.BaseRequestHandler):
     def handle(self):  # one thread per client
         srv: _IGTLServer = self.server
         conn = _Connection(self.request)
-        srv._add(conn)
+        if not srv._add(conn):
+            srv._error(conn, f"the server already serves {MAX_CLIENTS} clients; closing this "
+                       "connection: close another client first")
+            return
         self.request.settimeout(0.2)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
+        timeout = srv.body_timeout_s
         try:
             while not stop():
                 try:
-                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True)
+                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True,
+                                         timeout)
                 except TimeoutError:
                     continue
-                srv._receive(conn, header, lambda n: _recv_exact(self.request, n, stop, False))
+                srv._receive(conn, header,
+                             lambda n: _recv_exact(self.request, n, stop, False, timeout))
         except _Closed:
             pass
+        except Exception:  # never let one connection's failure pass silently
+            _logger.exception("kneenav navigation server: connection handler failed")
         finally:
             srv._remove(conn)
 
@@ -175,6 +223,8 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
 
     daemon_threads = True
     allow_reuse_address = True
+    #: a message whose body stalls this long (s) closes its connection (cannot resync)
+    body_timeout_s = 5.0
 
     def __init__(self, host: str, port: int, inbox: queue.Queue):
         OpenIGTLinkBase.__init__(self)
@@ -182,7 +232,7 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         socketserver.TCPServer.__init__(self, (host, port), _Handler)
         self.port = self.server_address[1]
         self.inbox = inbox
-        self.incoming_messages = _Inbox(inbox)
+        self.incoming_messages = None  # no per-device state: every message goes to inbox
         self._conns: set[_Connection] = set()
         self._conns_lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -204,10 +254,13 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
                 except OSError:
                     pass
 
-    def _add(self, conn):
+    def _add(self, conn) -> bool:
         with self._conns_lock:
+            if len(self._conns) >= MAX_CLIENTS:
+                return False
             self._conns.add(conn)
         self._connected = True
+        return True
 
     def _remove(self, conn):
         conn.open = False
@@ -218,7 +271,14 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
     def send_message(self, message, wait=True):
         if not isinstance(message, MessageBase) or not message.is_valid:
             return False
-        data = message.pack()
+        try:
+            data = message.pack()
+        except Exception:  # a reply that cannot be packed must not take its batch along
+            _logger.exception("kneenav navigation server: cannot pack a %s reply",
+                              message.message_type)
+            data = _string(f"error server: a {message.message_type} reply to "
+                           f"{message.device_name!r} could not be encoded and was dropped",
+                           ERROR).pack()
         with self._conns_lock:
             conns = list(self._conns)
         for c in conns:
@@ -226,7 +286,15 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         return bool(conns)
 
     def _error(self, conn, text: str) -> None:
-        conn.send(pyigtl.StringMessage(f"error receive: {text}", device_name=ERROR).pack())
+        conn.send(_string(f"error receive: {text}", ERROR).pack())
+
+    def _queue(self, msg) -> None:
+        while not self.communication_thread_stop_requested:
+            try:
+                self.inbox.put(msg, timeout=0.2)
+                return
+            except queue.Full:
+                continue
 
     def _receive(self, conn, header: bytes, read) -> None:
         version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
@@ -237,15 +305,17 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
                         f"{MAX_BODY_BYTES}); closing the connection: reconnect and resend")
             conn.open = False
             return
+        if mtype not in ACCEPTED_TYPES:
+            while size:  # skip the body in pieces, never holding it whole
+                size -= len(read(min(size, 2**16)))
+            self._error(conn, f"unsupported message type {mtype!r} from {dev!r}; kneenav takes "
+                        "TRANSFORM, POINT and STRING")
+            return
         body = read(size) if size else b""
         if CRC64(body) != crc:
             self._error(conn, f"{mtype} message from {dev!r} failed its CRC check; dropped")
             return
         msg = MessageBase.create_message(mtype)
-        if msg is None:
-            self._error(conn, f"unsupported message type {mtype!r} from {dev!r}; kneenav takes "
-                        "TRANSFORM, POINT and STRING")
-            return
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
         try:
@@ -253,8 +323,7 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
             self._error(conn, f"malformed {mtype} message from {dev!r} ({exc}); dropped")
             return
-        with self.lock_incoming_messages:
-            self.incoming_messages[dev] = msg
+        self._queue(msg)
 
 
 def _per_point(value, n: int, what: str) -> list:
@@ -295,7 +364,7 @@ class NavigationServer:
         self.poses: list[np.ndarray] = []
         self.tip: np.ndarray | None = None
         self._pending: dict[str, list] = {}
-        self._inbox: queue.Queue = queue.Queue()
+        self._inbox: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self._srv: _IGTLServer | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
@@ -365,9 +434,10 @@ class NavigationServer:
             except queue.Empty:
                 break
         replies = []
-        for m in batch:
-            replies += self.handle(m, flush=False)
-        replies += self._flush()
+        with self.session.batch():  # one durable commit for the batch, before any reply
+            for m in batch:
+                replies += self.handle(m, flush=False)
+            replies += self._flush()
         for r in replies:
             self._srv.send_message(r)
 
@@ -403,21 +473,21 @@ class NavigationServer:
             self.log(f"internal error in {what}:\n{tb}")
         else:
             _logger.error("kneenav navigation server: internal error in %s:\n%s", what, tb)
-        return pyigtl.StringMessage(
+        return _string(
             f"error {what}: internal error {type(exc).__name__}: {exc}; the message was dropped "
             "and the server keeps running (traceback in the server log)",
-            device_name=ERROR,
+            ERROR,
         )
 
     def _err(self, what: str, text: str):
         if self.log:
             self.log(f"error {what}: {text}")
-        return pyigtl.StringMessage(f"error {what}: {text}", device_name=ERROR)
+        return _string(f"error {what}: {text}", ERROR)
 
     def _ok(self, what: str, text: str):
         if self.log:
             self.log(f"ok {what}: {text}")
-        return pyigtl.StringMessage(f"ok {what}: {text}", device_name=STATUS)
+        return _string(f"ok {what}: {text}", STATUS)
 
     def _on_transform(self, dev: str, matrix) -> list:
         try:
@@ -564,13 +634,14 @@ class NavigationServer:
         res = self.session.register()
         q = self.session.quality()  # assessed inside register(): no extra work here
         how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
-        quality = pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY)
+        quality = _string(json.dumps(q.to_dict()), QUALITY, 60_000)
         if not q.accepted:  # never show a rejected registration as a live transform
             return [quality, self._err("register", f"registration rejected, no transforms "
                                        f"sent: {q.summary()} {how}")]
         T = self.session.atlas_to_patient()
         out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
         if self._send_now is not None:  # the registration goes out first, at once
+            self.session.commit()  # ... once it is on disk
             self._send_now(out.pop())
         plan = self.session.transfer()
         plane, ap = plan["distal_resection"], plan["ap_axis"].direction
@@ -581,7 +652,7 @@ class NavigationServer:
 
     def _cmd_quality(self, args) -> list:
         q = self.session.quality()
-        return [pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY),
+        return [_string(json.dumps(q.to_dict()), QUALITY, 60_000),
                 self._ok("quality", q.summary())]
 
     def _cmd_verify(self, args) -> list:

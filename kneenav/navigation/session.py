@@ -5,12 +5,15 @@ Every coordinate a session takes or returns is in the **femur reference marker's
 maps that frame into the atlas (``RegistrationResult.transform``: patient -> atlas), so
 anything defined on the atlas reaches the patient through its inverse.
 
-With a ``path`` the session is written (atomically, JSON) after every change and
-:meth:`NavigationSession.open` restores it exactly after a crash.
+With a ``path`` every change is on disk when the call returns (an fsync'd line of an
+append-only journal, :mod:`kneenav.navigation.journal`; inside :meth:`NavigationSession.batch`
+one fsync when the batch ends), and :meth:`NavigationSession.open` restores the last
+completed change exactly after a crash. One process at a time holds a session file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,10 +26,10 @@ from ..anatomy.regions import REGIONS as ANATOMY_REGIONS
 from ..atlas import Atlas
 from ..errors import KneenavError
 from ..evaluation.alignment import initial_alignment
-from ..io import read_json, write_json_atomic
 from ..registration import RegistrationResult
 from ..registration import register as _register
 from ..transforms import apply, as_point, as_points
+from .journal import COMPACT_BYTES, MAX_EVENTS, Journal, replay
 from .pivot import PivotResult, pivot_calibration
 from .plan import SurgicalPlan, default_plan, transfer_plan
 
@@ -220,12 +223,18 @@ class NavigationSession:
         self.registration_info: dict = {}
         self.revision = 0
         self.events: list[str] = []
+        self._journal: Journal | None = None
+        self._saved: tuple[dict, dict] | None = None  # (fields, regions) as last written
+        self._batch_depth = 0
         if self.path is not None:
-            if self.path.exists() and not overwrite:
+            journal = Journal(self.path)
+            if journal.exists() and not overwrite:
+                journal.close()
                 raise KneenavError(
                     f"session file {self.path} already exists: reopen it with "
                     "NavigationSession.open (kneenav serve --session FILE) or choose a new file"
                 )
+            self._journal = journal
             self._changed("created")
 
     # ------------------------------------------------------------------ digitization
@@ -543,96 +552,226 @@ class NavigationSession:
         return transfer_plan(plan, self.atlas_to_patient())
 
     # ------------------------------------------------------------------ persistence
-    def to_dict(self) -> dict:
+    def _fields(self) -> dict:
+        """Everything persisted except the surface points, the revision and the events."""
         from .. import __version__
 
+        fp = getattr(self, "_atlas_fp", None)
+        if fp is None:
+            fp = self._atlas_fp = atlas_fingerprint(self.source_atlas)
         return {
             "format": SESSION_FORMAT,
             "format_version": SESSION_FORMAT_VERSION,
             "kneenav_version": __version__,
-            "atlas": {
-                "name": self.source_atlas.name,
-                "fingerprint": atlas_fingerprint(self.source_atlas),
-            },
+            "atlas": {"name": self.source_atlas.name, "fingerprint": fp},
             "side": self.side,
             "model": self.model,
             "registration_options": self.registration_options,
-            "revision": self.revision,
             "landmarks": {k: v.tolist() for k, v in self.landmarks.items()},
-            # one string of exact float reprs per region: compact, lossless, fast to write
-            "regions": {
-                k: {"n": len(v), "xyz": " ".join(map(repr, v.ravel().tolist()))}
-                for k, v in self.regions.items()
-            },
             "pivot": None if self.pivot is None else self.pivot.to_dict(),
             "registration": None if self.registration is None else self.registration.to_dict(),
             "registration_info": dict(self.registration_info),
-            "events": list(self.events[-200:]),
         }
 
+    def to_dict(self) -> dict:
+        d = self._fields()
+        d["revision"] = self.revision
+        d["regions"] = {k: _region_record(v) for k, v in self.regions.items()}
+        d["events"] = list(self.events[-MAX_EVENTS:])
+        return d
+
     def save(self, path=None) -> Path:
-        """Write the session now (atomic replace); ``path`` also becomes the session file."""
-        if path is not None:
-            self.path = Path(path)
+        """Write the whole session now as one snapshot (and empty its journal); ``path``
+        also becomes the session file (locked; the old one is released)."""
+        if path is not None and (self.path is None or Path(path) != self.path):
+            journal = Journal(path)
+            old, self._journal, self.path = self._journal, journal, Path(path)
+            if old is not None:
+                old.close()
         if self.path is None:
             raise KneenavError("this session has no file: give save() a path")
-        write_json_atomic(self.path, self.to_dict())
+        self._compact()
         return self.path
+
+    @contextlib.contextmanager
+    def batch(self):
+        """Group changes (a burst of points): one fsync when the outermost batch ends, so
+        acknowledge them only after the ``with`` block."""
+        self._batch_depth += 1
+        try:
+            yield self
+        finally:
+            self._batch_depth -= 1
+            if self._batch_depth == 0:
+                self.commit()
+
+    def commit(self) -> None:
+        """Make every change so far durable (done by each change outside :meth:`batch`)."""
+        if self._journal is not None:
+            try:
+                self._journal.sync()
+            except BaseException:
+                self._saved = None  # the next change rewrites the whole file
+                raise
+
+    def close(self) -> None:
+        """Release the session file (every change is already on disk); changes after this
+        raise until the session is reopened."""
+        if self._journal is not None:
+            try:
+                self.commit()
+            finally:
+                self._journal.close()
+                self._journal = None
+
+    def __enter__(self) -> NavigationSession:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _compact(self) -> None:
+        fields = self._fields()
+        d = dict(fields, revision=self.revision,
+                 regions={k: _region_record(v) for k, v in self.regions.items()},
+                 events=list(self.events[-MAX_EVENTS:]))
+        try:
+            self._journal.compact(d)
+        except BaseException:
+            self._saved = None
+            raise
+        self._saved = (fields, dict(self.regions))
 
     def _changed(self, event: str) -> None:
         self.revision += 1
         self.events.append(event)
-        if self.path is not None:
-            write_json_atomic(self.path, self.to_dict())
+        if len(self.events) > 2 * MAX_EVENTS:
+            del self.events[:-MAX_EVENTS]
+        if self.path is None:
+            return
+        if self._journal is None:
+            raise KneenavError(f"session file {self.path} was closed: this change is not "
+                               "saved; reopen the session with NavigationSession.open")
+        j = self._journal
+        try:
+            if self._saved is None or j.journal_bytes > COMPACT_BYTES:
+                self._compact()
+                return
+            j.append(self._change_record(event))
+            if self._batch_depth == 0:
+                j.sync()
+        except BaseException:
+            self._saved = None  # a failed or partial line: the next change compacts
+            raise
+
+    def _change_record(self, event: str) -> dict:
+        """One journal line: the fields that changed since the last line, new points."""
+        fields, regions = self._fields(), self.regions
+        old_fields, old_regions = self._saved
+        rec: dict = {"revision": self.revision, "event": event}
+        changed = {k: v for k, v in fields.items() if k not in old_fields or old_fields[k] != v}
+        if changed:
+            rec["set"] = changed
+        whole = {name: None for name in old_regions if name not in regions}
+        tails = {}
+        for name, P in regions.items():
+            O = old_regions.get(name)
+            if O is P:
+                continue
+            if O is not None and len(P) > len(O) and np.array_equal(P[: len(O)], O):
+                tails[name] = _region_record(P[len(O):])
+            elif O is None or not np.array_equal(P, O):
+                whole[name] = _region_record(P)
+        if whole:
+            rec["regions"] = whole
+        if tails:
+            rec["append"] = tails
+        self._saved = (fields, dict(regions))
+        return rec
 
     @classmethod
     def open(cls, path, atlas: Atlas | None = None) -> NavigationSession:
-        """Reopen a session file (e.g. after a crash) exactly as it was last written.
+        """Reopen a session file (e.g. after a crash) at its last completed change, and
+        hold it (another process opening it is refused until :meth:`close` or exit).
 
         ``atlas`` defaults to the embedded default atlas; it must be the atlas the session
         was recorded with (checked by a hash of the mesh).
         """
         p = Path(path)
-        d = read_json(p)
-        if not isinstance(d, dict) or d.get("format") != SESSION_FORMAT:
-            raise KneenavError(f"{p} is not a kneenav navigation session file")
-        if int(d.get("format_version", 0)) > SESSION_FORMAT_VERSION:
-            raise KneenavError(
-                f"{p} was written by kneenav {d.get('kneenav_version')} in a newer session "
-                "format; upgrade kneenav to open it"
-            )
+        try:
+            found = p.exists() or p.with_name(p.name + ".journal").exists()
+        except OSError as exc:
+            raise KneenavError(f"cannot read session file {p}: {exc.strerror}") from None
+        if not found:
+            raise KneenavError(f"file not found: {p}")
+        journal = Journal(p)
+        try:
+            snap, records = journal.read()
+            if not isinstance(snap, dict) or snap.get("format") != SESSION_FORMAT:
+                raise KneenavError(f"{p} is not a kneenav navigation session file")
+            _check_version(p, snap)
+            d = replay(snap, records, str(journal.journal_path))
+            s = cls._restore(p, d, atlas)
+            s.path, s._journal = p, journal
+            s._compact()
+        except BaseException:
+            journal.close()
+            raise
+        return s
+
+    @classmethod
+    def _restore(cls, p: Path, d: dict, atlas: Atlas | None) -> NavigationSession:
+        """A session (without its file) from a session dict, every field checked."""
+        _check_version(p, d)
         if atlas is None:
             from ..atlas import load_default_atlas
 
             atlas = load_default_atlas()
-        rec = d.get("atlas", {})
+        rec = d.get("atlas")
+        if not isinstance(rec, dict):
+            raise KneenavError(f"{p} is a damaged session file: 'atlas' is not an object")
         if rec.get("fingerprint") != atlas_fingerprint(atlas):
             raise KneenavError(
                 f"{p} was recorded against atlas {rec.get('name')!r}, not {atlas.name!r} (mesh "
                 "hash differs); reopen it with the same atlas mesh (--atlas MESH)"
             )
         try:
-            s = cls(
-                atlas,
-                d["side"],
-                None,
-                model=d.get("model", "affine"),
-                registration_options=d.get("registration_options") or {},
-            )
-            s.landmarks = {k: np.asarray(v, dtype=float) for k, v in d["landmarks"].items()}
-            s.regions = {k: _read_region(k, v) for k, v in d["regions"].items()}
+            for key, kind in (("landmarks", dict), ("regions", dict), ("events", list),
+                              ("registration_options", (dict, type(None))),
+                              ("registration_info", (dict, type(None)))):
+                if not isinstance(d.get(key), kind):
+                    raise KneenavError(f"{key!r} is {type(d.get(key)).__name__}, not "
+                                       f"{'a list' if kind is list else 'an object'}")
+            if not _is_int(d.get("revision")) or d["revision"] < 0:
+                raise KneenavError(f"revision {d.get('revision')!r} is not a count")
+            s = cls(atlas, d.get("side"), None, model=d.get("model", "affine"),
+                    registration_options=d.get("registration_options") or {})
+            for name, v in d["landmarks"].items():
+                if name not in LANDMARK_NAMES:
+                    raise KneenavError(f"unknown landmark {name!r} (kneenav records "
+                                       f"{', '.join(LANDMARK_NAMES)})")
+                s.landmarks[name] = as_point(v, name=f"stored landmark {name}")
+            for name, v in d["regions"].items():
+                if name not in REGIONS:
+                    raise KneenavError(f"unknown region {name!r} (regions are "
+                                       f"{', '.join(REGIONS)})")
+                s.regions[name] = _read_region(name, v)
             s.pivot = PivotResult.from_dict(d["pivot"]) if d.get("pivot") else None
             s.registration = (
                 RegistrationResult.from_dict(d["registration"]) if d.get("registration") else None
             )
-            s.registration_info = dict(d.get("registration_info") or {})
-            s.revision = int(d["revision"])
-            s.events = list(d.get("events", []))
-        except (KeyError, TypeError, ValueError) as exc:
-            if isinstance(exc, KneenavError):
-                raise
+            info = dict(d.get("registration_info") or {})
+            for key in ("n_points", "revision"):
+                if key in info and not _is_int(info[key]):
+                    raise KneenavError(f"registration_info {key} {info[key]!r} is not a count")
+            s.registration_info = info
+            s.revision = d["revision"]
+            s.events = [str(e) for e in d["events"]]
+        except KneenavError as exc:
+            raise KneenavError(f"{p} is a damaged session file: {exc}") from None
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError,
+                IndexError) as exc:
             raise KneenavError(f"{p} is a damaged session file: {exc!r}") from None
-        s.path = p
         return s
 
     def status(self) -> str:
@@ -642,13 +781,41 @@ class NavigationSession:
         return f"landmarks: {lms}; points: {regs}; registration: {reg}"
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_version(p: Path, d: dict) -> None:
+    v = d.get("format_version")
+    if not _is_int(v) or v < 1:
+        raise KneenavError(
+            f"{p} is a damaged session file: format_version {v!r} is not a positive integer"
+        )
+    if v > SESSION_FORMAT_VERSION:
+        raise KneenavError(
+            f"{p} was written by kneenav {d.get('kneenav_version')} in a newer session "
+            "format; upgrade kneenav to open it"
+        )
+
+
+def _region_record(P: np.ndarray) -> dict:
+    # one string of exact float reprs per region: compact, lossless, fast to write
+    return {"n": len(P), "xyz": " ".join(map(repr, P.ravel().tolist()))}
+
+
 def _read_region(name: str, rec) -> np.ndarray:
-    if isinstance(rec, dict):
-        P = np.array(rec["xyz"].split(), dtype=float).reshape(-1, 3)
-        if len(P) != int(rec["n"]):
-            raise KneenavError(f"stored region {name} holds {len(P)} points, not {rec['n']}")
-        return as_points(P, name=f"stored region {name}")
-    return as_points(rec, name=f"stored region {name}")
+    if not isinstance(rec, dict):
+        return as_points(rec, name=f"stored region {name}")
+    n, xyz = rec.get("n"), rec.get("xyz")
+    if not _is_int(n) or n < 0 or not isinstance(xyz, str):
+        raise KneenavError(f"stored region {name} needs a point count 'n' and an 'xyz' string")
+    try:
+        P = np.array(xyz.split(), dtype=float)
+    except ValueError:
+        raise KneenavError(f"stored region {name} holds text that is not numbers") from None
+    if P.size != 3 * n:
+        raise KneenavError(f"stored region {name} holds {P.size / 3:g} points, not {n}")
+    return as_points(P.reshape(-1, 3), name=f"stored region {name}")
 
 
 def _ap_measure(lm: FemurLandmarks) -> float:

@@ -1,0 +1,305 @@
+"""Crash-safe, append-only persistence of a navigation session file.
+
+A session ``FILE`` is stored as
+
+* ``FILE``          a JSON snapshot of the whole session (written atomically, fsync'd);
+* ``FILE.journal``  one JSON line per change since that snapshot (``revision``, ``event``,
+                    the top-level fields that changed, and new surface points appended to a
+                    region), fsync'd before the change is acknowledged;
+* ``FILE.lock``     an ``fcntl.flock`` lock naming the process that has the session open.
+
+A change costs one short line and one fsync (a batch of changes shares one), not a rewrite
+of the file. :meth:`Journal.compact` folds the journal into a new snapshot (on open, on
+save, and when the journal grows past :data:`COMPACT_BYTES`). After a crash the replay
+ignores a torn last line (a change never acknowledged); a damaged line before it, or a gap
+in the revisions, is a :class:`KneenavError`. Journal lines already in the snapshot (a crash
+between the two steps of a compaction) are skipped by their revision.
+
+Only one process at a time may hold a session file; a second is refused with the holder's
+pid. Within one process a newer :class:`Journal` on the same file takes the lock over and
+the older one refuses to write.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import re
+import tempfile
+import threading
+import weakref
+from pathlib import Path
+
+from ..errors import KneenavError
+
+__all__ = ["Journal", "load_state", "replay", "COMPACT_BYTES", "MAX_EVENTS"]
+
+#: compact (rewrite the snapshot, empty the journal) once the journal is this large
+COMPACT_BYTES = 8 * 2**20
+#: events a session file keeps (the most recent)
+MAX_EVENTS = 200
+
+_HELD: dict[str, Journal] = {}  # lock path -> the Journal of this process holding it
+_HELD_LOCK = threading.Lock()
+
+
+def _loads(text, where: str):
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, >4300-digit ints, nesting
+        raise KneenavError(f"{where} is not valid JSON: {str(exc)[:200]}") from None
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _close_fds(fds: dict) -> None:
+    for k in ("journal", "lock"):
+        fd = fds.pop(k, None)
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class Journal:
+    """The on-disk side of one session file: lock, snapshot, journal (see the module doc).
+
+    Creating it takes the lock (a :class:`KneenavError` names the other process holding it)
+    and removes this file's stale temporary snapshots left by a crash.
+    """
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+        self.journal_path = self.path.with_name(self.path.name + ".journal")
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
+        self._fds: dict = {}
+        self._finalizer = weakref.finalize(self, _close_fds, self._fds)
+        self._dirty = False
+        self.journal_bytes = 0
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise KneenavError(f"cannot create the folder of session file {self.path}: "
+                               f"{exc.strerror}") from None
+        self._lock()
+        self.removed_tmp = self._remove_stale_tmp()
+
+    # ------------------------------------------------------------------ lock
+    def _lock(self) -> None:
+        key = os.path.realpath(self.lock_path)
+        with _HELD_LOCK:
+            old = _HELD.get(key)
+            if old is not None and "lock" in old._fds:  # same process: take it over
+                self._fds["lock"] = old._fds.pop("lock")
+                old.revoke()
+                _HELD[key] = self
+                return
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise KneenavError(f"cannot create the lock file {self.lock_path}: "
+                                   f"{exc.strerror}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                holder = os.pread(fd, 200, 0).decode("ascii", "replace").strip() or "unknown"
+                os.close(fd)
+                if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    raise KneenavError(f"cannot lock session file {self.path}: "
+                                       f"{exc.strerror}") from None
+                raise KneenavError(
+                    f"session file {self.path} is in use by another kneenav process ({holder}); "
+                    "stop that server first, or use another --session file"
+                ) from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid {os.getpid()}\n".encode(), 0)
+            self._fds["lock"] = fd
+            _HELD[key] = self
+
+    def revoke(self) -> None:
+        """Stop writing: a newer Journal of this process took the file over."""
+        fd = self._fds.pop("journal", None)
+        if fd is not None:
+            os.close(fd)
+        self._fds.pop("lock", None)
+        self._fds["revoked"] = True
+
+    def close(self) -> None:
+        """Release the lock (the files stay)."""
+        key = os.path.realpath(self.lock_path)
+        with _HELD_LOCK:
+            if _HELD.get(key) is self:
+                del _HELD[key]
+            self._finalizer()
+
+    @property
+    def closed(self) -> bool:
+        return "lock" not in self._fds
+
+    def _check_open(self) -> None:
+        if self._fds.get("revoked"):
+            raise KneenavError(f"session file {self.path} was reopened by another "
+                               "NavigationSession in this process; use that one")
+        if self.closed:
+            raise KneenavError(f"session file {self.path} is closed")
+
+    def _remove_stale_tmp(self) -> list[Path]:
+        """Temporary snapshots of this file left by a crash (we hold the lock, so no live
+        kneenav writer owns them)."""
+        pat = re.compile(re.escape(self.path.name) + r"\.[A-Za-z0-9_]{8}\.tmp")
+        removed = []
+        try:
+            names = os.listdir(self.path.parent)
+        except OSError:
+            return removed
+        for name in names:
+            p = self.path.parent / name
+            if pat.fullmatch(name) and p.is_file() and not p.is_symlink():
+                try:
+                    p.unlink()
+                    removed.append(p)
+                except OSError:
+                    pass
+        return removed
+
+    # ------------------------------------------------------------------ read
+    def exists(self) -> bool:
+        return self.path.exists() or self.journal_path.exists()
+
+    def read(self) -> tuple[dict, list[dict]]:
+        """The snapshot and the journal records after it (a torn last line dropped)."""
+        if not self.path.is_file():
+            what = "only its journal exists" if self.journal_path.exists() else "file not found"
+            raise KneenavError(f"{self.path} is not a session file ({what})")
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise KneenavError(f"{self.path} is not valid JSON (not UTF-8 text)") from None
+        snap = _loads(text, str(self.path))
+        records = []
+        if self.journal_path.is_file():
+            *complete, tail = self.journal_path.read_bytes().split(b"\n")
+            for i, line in enumerate(complete):  # ``tail``: b"" or a line torn by a crash
+                try:
+                    rec = json.loads(line.decode("utf-8"))
+                    if not isinstance(rec, dict):
+                        raise ValueError("not a JSON object")
+                except (ValueError, RecursionError) as exc:
+                    if i == len(complete) - 1 and not tail:  # torn: never acknowledged
+                        break
+                    raise KneenavError(
+                        f"{self.journal_path} line {i + 1} is damaged ({str(exc)[:100]}); "
+                        "the session cannot be restored past it"
+                    ) from None
+                records.append(rec)
+        return snap, records
+
+    # ------------------------------------------------------------------ write
+    def compact(self, state: dict) -> None:
+        """Write ``state`` as the new snapshot, then empty the journal."""
+        self._check_open()
+        _write_atomic(self.path, json.dumps(state, indent=1))
+        fd = self._fds.pop("journal", None)
+        if fd is not None:
+            os.close(fd)
+        fd = os.open(self.journal_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND,
+                     0o644)
+        self._fds["journal"] = fd
+        os.fsync(fd)
+        _fsync_dir(self.path.parent)
+        self.journal_bytes = 0
+        self._dirty = False
+
+    def append(self, record: dict) -> None:
+        """Append one change (durable after :meth:`sync`)."""
+        self._check_open()
+        if "journal" not in self._fds:
+            raise KneenavError(f"session file {self.path} has no snapshot yet")
+        data = (json.dumps(record, separators=(",", ":")) + "\n").encode("utf-8")
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fds["journal"], view)
+            view = view[n:]
+        self.journal_bytes += len(data)
+        self._dirty = True
+
+    def sync(self) -> None:
+        """Make every appended change durable (one fsync for all of them)."""
+        if self._dirty and "journal" in self._fds:
+            os.fdatasync(self._fds["journal"])
+            self._dirty = False
+
+
+def replay(snapshot: dict, records: list[dict], where: str = "session journal") -> dict:
+    """The session dict after applying journal ``records`` to ``snapshot`` (not modified)."""
+    if not isinstance(snapshot, dict):
+        raise KneenavError(f"{where}: the snapshot is not a JSON object")
+    d = dict(snapshot)
+    regions = d.get("regions")
+    d["regions"] = dict(regions) if isinstance(regions, dict) else regions
+    d["events"] = list(d.get("events") or []) if isinstance(d.get("events"), list) else []
+    for i, rec in enumerate(records):
+        rev, cur = rec.get("revision"), d.get("revision")
+        if not (isinstance(rev, int) and isinstance(cur, int)) or isinstance(rev, bool):
+            raise KneenavError(f"{where} record {i + 1} has no integer revision")
+        if rev <= cur:
+            continue  # already in the snapshot (crash during a compaction)
+        if rev != cur + 1:
+            raise KneenavError(f"{where} record {i + 1} jumps from revision {cur} to {rev}")
+        try:
+            d.update(rec.get("set") or {})
+            regs = d["regions"]
+            for name, r in (rec.get("regions") or {}).items():
+                if r is None:
+                    regs.pop(name, None)
+                else:
+                    regs[name] = r
+            for name, r in (rec.get("append") or {}).items():
+                old = regs.get(name)
+                if old is None:
+                    regs[name] = dict(r)
+                else:
+                    regs[name] = {"n": old["n"] + r["n"], "xyz": old["xyz"] + " " + r["xyz"]}
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise KneenavError(f"{where} record {i + 1} is damaged: {exc!r}") from None
+        d["events"] = (d["events"] + [str(rec.get("event", ""))])[-MAX_EVENTS:]
+        d["revision"] = rev
+    return d
+
+
+def load_state(path) -> dict:
+    """The session file's current content (snapshot + journal) as one dict, read without
+    taking the lock (for inspection; a live server may append meanwhile)."""
+    p = Path(path)
+    j = object.__new__(Journal)
+    j.path, j.journal_path = p, p.with_name(p.name + ".journal")
+    snap, records = Journal.read(j)
+    return replay(snap, records, f"{j.journal_path}")
