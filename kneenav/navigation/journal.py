@@ -41,7 +41,8 @@ COMPACT_BYTES = 8 * 2**20
 #: events a session file keeps (the most recent)
 MAX_EVENTS = 200
 
-_HELD: dict[str, Journal] = {}  # lock path -> the Journal of this process holding it
+#: lock path -> the Journal of this process holding it (a dropped Journal releases its lock)
+_HELD: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 _HELD_LOCK = threading.Lock()
 
 
@@ -258,22 +259,25 @@ class Journal:
             self._dirty = False
 
 
-def replay(snapshot: dict, records: list[dict], where: str = "session journal") -> dict:
+def replay(snapshot: dict, records: list[dict], where: str = "session file") -> dict:
     """The session dict after applying journal ``records`` to ``snapshot`` (not modified)."""
     if not isinstance(snapshot, dict):
         raise KneenavError(f"{where}: the snapshot is not a JSON object")
     d = dict(snapshot)
     regions = d.get("regions")
     d["regions"] = dict(regions) if isinstance(regions, dict) else regions
-    d["events"] = list(d.get("events") or []) if isinstance(d.get("events"), list) else []
+    if not isinstance(d.get("events", []), list):
+        raise KneenavError(f"{where} is a damaged session file: 'events' is "
+                           f"{type(d['events']).__name__}, not a list")
+    d["events"] = list(d.get("events", []))
     for i, rec in enumerate(records):
         rev, cur = rec.get("revision"), d.get("revision")
         if not (isinstance(rev, int) and isinstance(cur, int)) or isinstance(rev, bool):
-            raise KneenavError(f"{where} record {i + 1} has no integer revision")
+            raise KneenavError(f"{where}: journal line {i + 1} has no integer revision")
         if rev <= cur:
             continue  # already in the snapshot (crash during a compaction)
         if rev != cur + 1:
-            raise KneenavError(f"{where} record {i + 1} jumps from revision {cur} to {rev}")
+            raise KneenavError(f"{where}: journal line {i + 1} jumps from revision {cur} to {rev}")
         try:
             d.update(rec.get("set") or {})
             regs = d["regions"]
@@ -289,7 +293,7 @@ def replay(snapshot: dict, records: list[dict], where: str = "session journal") 
                 else:
                     regs[name] = {"n": old["n"] + r["n"], "xyz": old["xyz"] + " " + r["xyz"]}
         except (AttributeError, KeyError, TypeError, ValueError) as exc:
-            raise KneenavError(f"{where} record {i + 1} is damaged: {exc!r}") from None
+            raise KneenavError(f"{where}: journal line {i + 1} is damaged: {exc!r}") from None
         d["events"] = (d["events"] + [str(rec.get("event", ""))])[-MAX_EVENTS:]
         d["revision"] = rev
     return d
@@ -302,4 +306,4 @@ def load_state(path) -> dict:
     j = object.__new__(Journal)
     j.path, j.journal_path = p, p.with_name(p.name + ".journal")
     snap, records = Journal.read(j)
-    return replay(snap, records, f"{j.journal_path}")
+    return replay(snap, records, str(p))

@@ -710,7 +710,7 @@ class NavigationSession:
             if not isinstance(snap, dict) or snap.get("format") != SESSION_FORMAT:
                 raise KneenavError(f"{p} is not a kneenav navigation session file")
             _check_version(p, snap)
-            d = replay(snap, records, str(journal.journal_path))
+            d = replay(snap, records, str(p))
             s = cls._restore(p, d, atlas)
             s.path, s._journal = p, journal
             s._compact()
