@@ -114,6 +114,12 @@ def safe_text(text, limit: int = MAX_ECHO_CHARS) -> str:
     return out
 
 
+def _q(name, limit: int = 80) -> str:
+    """A name echoed from the wire: quoted, shortened (escaped later by safe_text)."""
+    name = str(name)
+    return repr(name if len(name) <= limit else name[:limit] + "...")
+
+
 def _string(text: str, device: str, limit: int = MAX_ECHO_CHARS) -> pyigtl.StringMessage:
     return pyigtl.StringMessage(safe_text(text, limit), device_name=device)
 
@@ -147,6 +153,10 @@ class _Closed(Exception):
     pass
 
 
+class _Stalled(_Closed):
+    pass
+
+
 def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
                 timeout_s: float = 5.0) -> bytes:
     buf = b""
@@ -160,7 +170,7 @@ def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
             if idle_ok and not buf:
                 raise
             if time.monotonic() - last > timeout_s:
-                raise _Closed from None
+                raise _Stalled from None
             continue
         except OSError:
             raise _Closed from None
@@ -207,6 +217,9 @@ class _Handler(socketserver.BaseRequestHandler):
                     continue
                 srv._receive(conn, header,
                              lambda n: _recv_exact(self.request, n, stop, False, timeout))
+        except _Stalled:
+            srv._error(conn, f"a message stalled for {timeout:g} s part-way; closing the "
+                       "connection (it cannot resync): reconnect and resend")
         except _Closed:
             pass
         except Exception:  # never let one connection's failure pass silently
@@ -223,6 +236,7 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
 
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 64
     #: a message whose body stalls this long (s) closes its connection (cannot resync)
     body_timeout_s = 5.0
 
@@ -301,29 +315,55 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         mtype = mtype.decode("utf-8", "replace").rstrip(" \t\r\n\0")
         dev = dev.decode("utf-8", "replace").rstrip(" \t\r\n\0")
         if size > MAX_BODY_BYTES:
-            self._error(conn, f"{mtype} message from {dev!r} claims a {size}-byte body (limit "
+            self._error(conn, f"{mtype} message from {_q(dev)} claims a {size}-byte body (limit "
                         f"{MAX_BODY_BYTES}); closing the connection: reconnect and resend")
             conn.open = False
             return
         if mtype not in ACCEPTED_TYPES:
             while size:  # skip the body in pieces, never holding it whole
                 size -= len(read(min(size, 2**16)))
-            self._error(conn, f"unsupported message type {mtype!r} from {dev!r}; kneenav takes "
+            self._error(conn, f"unsupported message type {_q(mtype)} from {_q(dev)}; kneenav takes "
                         "TRANSFORM, POINT and STRING")
             return
         body = read(size) if size else b""
         if CRC64(body) != crc:
-            self._error(conn, f"{mtype} message from {dev!r} failed its CRC check; dropped")
+            self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
             return
         msg = MessageBase.create_message(mtype)
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
-        try:
-            msg.unpack(fields, body)
-        except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
-            self._error(conn, f"malformed {mtype} message from {dev!r} ({exc}); dropped")
+        why = _check_body(version, mtype, body)
+        if why is None:
+            try:
+                msg.unpack(fields, body)
+            except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
+                why = str(exc)
+                if isinstance(exc, TypeError) and "BaseException" in why:  # pyigtl's raise("")
+                    why = "unsupported text encoding in the body or its metadata"
+        if why is not None:
+            self._error(conn, f"malformed {mtype} message from {_q(dev)} ({why}); dropped")
             return
         self._queue(msg)
+
+
+def _check_body(version: int, mtype: str, body: bytes) -> str | None:
+    """Why a version-1 body does not have its type's layout (pyigtl would read a part)."""
+    if version != 1:
+        return None
+    if mtype == "TRANSFORM" and len(body) != 48:
+        return f"a TRANSFORM body is 48 bytes, this one {len(body)}"
+    if mtype == "POINT" and (not body or len(body) % 136):
+        return f"a POINT body is a whole number (> 0) of 136-byte points, this one {len(body)}"
+    if mtype == "STRING":
+        if len(body) < 4:
+            return f"a STRING body has a 4-byte header, this one is {len(body)} bytes"
+        encoding, n = struct.unpack("> H H", body[:4])
+        if len(body) != 4 + n:
+            return f"the STRING says {n} bytes of text but carries {len(body) - 4}"
+        if encoding not in (3, 106):
+            return (f"STRING text encoding {encoding} is not supported: send US-ASCII (3) "
+                    "or UTF-8 (106)")
+    return None
 
 
 def _per_point(value, n: int, what: str) -> list:
@@ -457,7 +497,7 @@ class NavigationServer:
                 out += self._flush()
                 out += self._on_command(str(message.string))
             else:
-                out.append(self._err("receive", f"unsupported message type {mtype!r}"))
+                out.append(self._err("receive", f"unsupported message type {_q(mtype)}"))
             if flush:
                 out += self._flush()
         except KneenavError as exc:
@@ -496,10 +536,10 @@ class NavigationServer:
             M = None
         if M is None or M.shape != (4, 4):
             shape = "not a numeric array" if M is None else f"shape {M.shape}"
-            return [self._err("receive", f"TRANSFORM {dev!r} must be a 4 x 4 matrix, got "
+            return [self._err("receive", f"TRANSFORM {_q(dev)} must be a 4 x 4 matrix, got "
                               f"{shape}; ignored")]
         if not np.isfinite(M).all():
-            return [self._err("receive", f"TRANSFORM {dev!r} contains NaN or inf; ignored")]
+            return [self._err("receive", f"TRANSFORM {_q(dev)} contains NaN or inf; ignored")]
         if dev == STYLUS:
             self.tip = M[:3, 3].copy()
             if self.region is not None:
@@ -509,7 +549,7 @@ class NavigationServer:
             if self.pivoting:
                 self.poses.append(M)
             return []
-        return [self._err("receive", f"unexpected TRANSFORM device {dev!r}; kneenav takes "
+        return [self._err("receive", f"unexpected TRANSFORM device {_q(dev)}; kneenav takes "
                           f"{STYLUS!r} and {FEMUR_MARKER!r}")]
 
     def _on_points(self, dev: str, msg) -> list:
@@ -517,18 +557,18 @@ class NavigationServer:
         try:
             P = np.asarray(msg.positions, dtype=float)
         except (TypeError, ValueError):
-            raise KneenavError(f"POINT from {dev!r}: positions are not numbers (mm); "
+            raise KneenavError(f"POINT from {_q(dev)}: positions are not numbers (mm); "
                                "ignored") from None
         if P.shape == (3,):
             P = P[None]
         if P.ndim != 2 or P.shape[1] != 3 or len(P) == 0:
-            raise KneenavError(f"POINT from {dev!r}: positions must be N x 3 coordinates (mm), "
+            raise KneenavError(f"POINT from {_q(dev)}: positions must be N x 3 coordinates (mm), "
                                f"got shape {P.shape}; ignored")
-        groups = _per_point(msg.groups, len(P), f"POINT from {dev!r}: groups")
-        names = _per_point(msg.names, len(P), f"POINT from {dev!r}: names")
+        groups = _per_point(msg.groups, len(P), f"POINT from {_q(dev)}: groups")
+        names = _per_point(msg.names, len(P), f"POINT from {_q(dev)}: names")
         for p, g, nm in zip(P, groups, names, strict=True):
             if not np.isfinite(p).all():
-                out.append(self._err("receive", f"POINT from {dev!r} has NaN/inf; ignored"))
+                out.append(self._err("receive", f"POINT from {_q(dev)} has NaN/inf; ignored"))
                 continue
             if g == "landmark":
                 out += self._flush()
@@ -545,7 +585,7 @@ class NavigationServer:
                                      "first or set the point's group to a region name"))
                 continue
             if region not in REGIONS:
-                out.append(self._err("receive", f"unknown region {region!r}; regions are "
+                out.append(self._err("receive", f"unknown region {_q(region)}; regions are "
                                      f"{', '.join(REGIONS)}"))
                 continue
             self._pending.setdefault(region, []).append(p)
@@ -575,7 +615,7 @@ class NavigationServer:
         try:
             fn = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
             if fn is None:
-                return [self._err("command", f"unknown command {words[0]!r}; commands are "
+                return [self._err("command", f"unknown command {_q(words[0])}; commands are "
                                   f"{', '.join(COMMANDS)}")]
             return fn(args)
         except KneenavError as exc:
@@ -590,7 +630,7 @@ class NavigationServer:
             self.region = None
             return [self._ok("collect", "stopped")]
         if args[0] not in REGIONS:
-            raise KneenavError(f"unknown region {args[0]!r}; regions are {', '.join(REGIONS)}")
+            raise KneenavError(f"unknown region {_q(args[0])}; regions are {', '.join(REGIONS)}")
         self.region = args[0]
         n = len(self.session.regions.get(self.region, ()))
         return [self._ok("collect", f"{self.region} ({n} points so far)")]
