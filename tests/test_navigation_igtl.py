@@ -59,6 +59,12 @@ def test_simulated_surgery_over_igtl_survives_a_crash(tmp_path):
     proc = _start_cli(port, f)
     client = None
     try:
+        # a second server on the same session file is refused (it would overwrite it)
+        second = subprocess.run(
+            [sys.executable, "-m", "kneenav", "serve", "--port", str(_free_port()),
+             "--session", str(f)], capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2, second
+        assert f"is in use by another kneenav process (pid {proc.pid})" in second.stderr, second
         client = sim._Client(port)
         # kinematic hip centre, 0.3 mm marker noise
         hip = patient.to_reference(patient.landmarks.hip_center[None])[0]

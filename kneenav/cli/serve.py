@@ -28,8 +28,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--side", choices=("left", "right"),
                    help="operated side (default: the session's, else the atlas's)")
     p.add_argument("--session", metavar="FILE",
-                   help="session file: reopened if it exists, else created; written after "
-                        "every change")
+                   help="session file: reopened if it exists, else created; every change is "
+                        "on disk (an fsync'd journal line, FILE.journal) before it is "
+                        "acknowledged; one server at a time may hold it (FILE.lock)")
     p.add_argument("--model", choices=("affine", "rigid"), default="affine")
     p.set_defaults(func=run)
 
@@ -56,8 +57,11 @@ def run(args) -> int:
     else:
         side = args.side or atlas.landmarks.side
         session = NavigationSession(atlas, side, path, model=args.model)
-    server = NavigationServer(session, port=args.port, host=args.host, log=print).start()
-    print(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
-          f"{session.side} femur); Ctrl-C to stop")
-    server.serve_forever()
+    try:
+        server = NavigationServer(session, port=args.port, host=args.host, log=print).start()
+        print(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
+              f"{session.side} femur); Ctrl-C to stop")
+        server.serve_forever()
+    finally:
+        session.close()
     return 0
