@@ -171,6 +171,13 @@ def test_a_second_process_is_refused_with_the_holders_pid(tmp_path, atlas):
 def test_reopening_in_the_same_process_takes_over(tmp_path, atlas):
     f = tmp_path / "s.json"
     s = NavigationSession(atlas, "right", f)
+    other = sim.Atlas(atlas.surface.transformed(np.diag([1.01, 1.01, 1.01, 1.0])),
+                      atlas.landmarks, "other")
+    with pytest.raises(KneenavError, match="atlas"):  # a failed reopen leaves s writing
+        NavigationSession.open(f, other)
+    with pytest.raises(KneenavError, match="already exists"):
+        NavigationSession(atlas, "right", f)
+    s.add_points("anterior", np.ones((1, 3)))
     r = NavigationSession.open(f, atlas)
     with pytest.raises(KneenavError, match="reopened by another NavigationSession"):
         s.add_points("anterior", np.ones((1, 3)))
@@ -178,7 +185,7 @@ def test_reopening_in_the_same_process_takes_over(tmp_path, atlas):
     r.close()
     with pytest.raises(KneenavError, match="was closed"):
         r.add_points("anterior", np.ones((1, 3)))
-    assert NavigationSession.open(f, atlas).n_points == 2
+    assert NavigationSession.open(f, atlas).n_points == 3
 
 
 def test_save_elsewhere_moves_the_file_and_its_lock(tmp_path, atlas):

@@ -16,8 +16,8 @@ in the revisions, is a :class:`KneenavError`. Journal lines already in the snaps
 between the two steps of a compaction) are skipped by their revision.
 
 Only one process at a time may hold a session file; a second is refused with the holder's
-pid. Within one process a newer :class:`Journal` on the same file takes the lock over and
-the older one refuses to write.
+pid. Within one process a newer :class:`Journal` on the same file takes the lock over once
+it is activated (a session reopened successfully), and the older one refuses to write.
 """
 
 from __future__ import annotations
@@ -104,6 +104,7 @@ class Journal:
         self._fds: dict = {}
         self._finalizer = weakref.finalize(self, _close_fds, self._fds)
         self._dirty = False
+        self._previous: Journal | None = None
         self.journal_bytes = 0
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -118,10 +119,9 @@ class Journal:
         key = os.path.realpath(self.lock_path)
         with _HELD_LOCK:
             old = _HELD.get(key)
-            if old is not None and "lock" in old._fds:  # same process: take it over
-                self._fds["lock"] = old._fds.pop("lock")
-                old.revoke()
-                _HELD[key] = self
+            if old is not None and "lock" in old._fds:  # same process: share it until
+                self._fds["lock"] = os.dup(old._fds["lock"])  # activate() takes it over
+                self._previous = old
                 return
             try:
                 fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -145,12 +145,19 @@ class Journal:
             self._fds["lock"] = fd
             _HELD[key] = self
 
+    def activate(self) -> None:
+        """Become this process's writer of the file: an older Journal of this process on it
+        (a session reopened here) stops writing. Until then a failed open leaves it be."""
+        key = os.path.realpath(self.lock_path)
+        with _HELD_LOCK:
+            old, self._previous = self._previous, None
+            if old is not None and old is not self:
+                old.revoke()
+            _HELD[key] = self
+
     def revoke(self) -> None:
         """Stop writing: a newer Journal of this process took the file over."""
-        fd = self._fds.pop("journal", None)
-        if fd is not None:
-            os.close(fd)
-        self._fds.pop("lock", None)
+        _close_fds(self._fds)  # the lock stays held through the newer Journal's descriptor
         self._fds["revoked"] = True
 
     def close(self) -> None:

@@ -234,6 +234,7 @@ class NavigationSession:
                     f"session file {self.path} already exists: reopen it with "
                     "NavigationSession.open (kneenav serve --session FILE) or choose a new file"
                 )
+            journal.activate()
             self._journal = journal
             self._changed("created")
 
@@ -585,6 +586,7 @@ class NavigationSession:
         also becomes the session file (locked; the old one is released)."""
         if path is not None and (self.path is None or Path(path) != self.path):
             journal = Journal(path)
+            journal.activate()
             old, self._journal, self.path = self._journal, journal, Path(path)
             if old is not None:
                 old.close()
@@ -712,6 +714,7 @@ class NavigationSession:
             _check_version(p, snap)
             d = replay(snap, records, str(p))
             s = cls._restore(p, d, atlas)
+            journal.activate()
             s.path, s._journal = p, journal
             s._compact()
         except BaseException:
