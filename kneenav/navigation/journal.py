@@ -204,31 +204,7 @@ class Journal:
 
     def read(self) -> tuple[dict, list[dict]]:
         """The snapshot and the journal records after it (a torn last line dropped)."""
-        if not self.path.is_file():
-            what = "only its journal exists" if self.journal_path.exists() else "file not found"
-            raise KneenavError(f"{self.path} is not a session file ({what})")
-        try:
-            text = self.path.read_text(encoding="utf-8")
-        except UnicodeDecodeError:
-            raise KneenavError(f"{self.path} is not valid JSON (not UTF-8 text)") from None
-        snap = _loads(text, str(self.path))
-        records = []
-        if self.journal_path.is_file():
-            *complete, tail = self.journal_path.read_bytes().split(b"\n")
-            for i, line in enumerate(complete):  # ``tail``: b"" or a line torn by a crash
-                try:
-                    rec = json.loads(line.decode("utf-8"))
-                    if not isinstance(rec, dict):
-                        raise ValueError("not a JSON object")
-                except (ValueError, RecursionError) as exc:
-                    if i == len(complete) - 1 and not tail:  # torn: never acknowledged
-                        break
-                    raise KneenavError(
-                        f"{self.journal_path} line {i + 1} is damaged ({str(exc)[:100]}); "
-                        "the session cannot be restored past it"
-                    ) from None
-                records.append(rec)
-        return snap, records
+        return _read(self.path, self.journal_path)
 
     # ------------------------------------------------------------------ write
     def compact(self, state: dict) -> None:
@@ -264,6 +240,38 @@ class Journal:
         if self._dirty and "journal" in self._fds:
             os.fdatasync(self._fds["journal"])
             self._dirty = False
+
+
+def _read(path: Path, journal_path: Path) -> tuple[dict, list[dict]]:
+    """The snapshot and the journal records after it (a torn last line dropped)."""
+    if not path.is_file():
+        what = "only its journal exists" if journal_path.exists() else "file not found"
+        raise KneenavError(f"{path} is not a session file ({what})")
+    try:
+        text = path.read_text(encoding="utf-8")
+        raw = journal_path.read_bytes() if journal_path.is_file() else b""
+    except UnicodeDecodeError:
+        raise KneenavError(f"{path} is not valid JSON (not UTF-8 text)") from None
+    except OSError as exc:
+        raise KneenavError(f"cannot read session file {path}: {exc.strerror}") from None
+    snap = _loads(text, str(path))
+    records = []
+    if raw:
+        *complete, tail = raw.split(b"\n")
+        for i, line in enumerate(complete):  # ``tail``: b"" or a line torn by a crash
+            try:
+                rec = json.loads(line.decode("utf-8"))
+                if not isinstance(rec, dict):
+                    raise ValueError("not a JSON object")
+            except (ValueError, RecursionError) as exc:
+                if i == len(complete) - 1 and not tail:  # torn: never acknowledged
+                    break
+                raise KneenavError(
+                    f"{journal_path} line {i + 1} is damaged ({str(exc)[:100]}); "
+                    "the session cannot be restored past it"
+                ) from None
+            records.append(rec)
+    return snap, records
 
 
 def replay(snapshot: dict, records: list[dict], where: str = "session file") -> dict:
@@ -310,7 +318,5 @@ def load_state(path) -> dict:
     """The session file's current content (snapshot + journal) as one dict, read without
     taking the lock (for inspection; a live server may append meanwhile)."""
     p = Path(path)
-    j = object.__new__(Journal)
-    j.path, j.journal_path = p, p.with_name(p.name + ".journal")
-    snap, records = Journal.read(j)
+    snap, records = _read(p, p.with_name(p.name + ".journal"))
     return replay(snap, records, str(p))
