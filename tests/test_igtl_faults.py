@@ -223,6 +223,33 @@ def test_random_bytes_abrupt_disconnects_and_many_clients(server):
     assert "ok status" in _answers_status(server)  # the slots are free again
 
 
+def test_random_bodies_with_valid_headers_and_crcs(server):
+    """Random content that passes the framing checks reaches pyigtl and the protocol."""
+    rng = np.random.default_rng(1)
+    p = _Peer(server.port)
+    data = []
+    for k in range(600):
+        kind = k % 3
+        if kind == 0:
+            mtype, body = "TRANSFORM", rng.bytes(48)
+        elif kind == 1:
+            mtype, body = "POINT", rng.bytes(136 * int(rng.integers(1, 4)))
+        else:
+            text = rng.bytes(int(rng.integers(0, 60)))
+            enc = int(rng.choice([3, 106]))
+            mtype, body = "STRING", struct.pack("> H H", enc, len(text)) + text
+        data.append(_raw(mtype, rng.bytes(20), body))
+    p.send(b"".join(data))
+    status = p.status(timeout=30)  # after every one of them, on the same connection
+    assert not p.closed.is_set()
+    texts = [t for _, t in p.replies if t is not None]
+    assert all(t.isascii() for t in texts)
+    assert sum(t.startswith("error") for t in texts) >= 300, len(texts)
+    assert status.startswith("ok status")
+    assert "ok status" in _answers_status(server)
+    p.close()
+
+
 def test_memory_is_bounded_for_any_number_of_device_names(server):
     """Each distinct device name used to keep its last message (an IMAGE: its pixels)."""
     p = _Peer(server.port)
