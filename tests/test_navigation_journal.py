@@ -155,17 +155,25 @@ def test_a_second_process_is_refused_with_the_holders_pid(tmp_path, atlas):
     f = tmp_path / "s.json"
     s = NavigationSession(atlas, "right", f)
     code = ("import sys\nfrom kneenav.navigation import NavigationSession, demo\n"
-            "try:\n    NavigationSession.open(sys.argv[1], demo.demo_atlas())\n"
-            "except Exception as e:\n    print(type(e).__name__, e)\n")
+            "for _ in range(2):\n"
+            "    try:\n        NavigationSession.open(sys.argv[1], demo.demo_atlas()).close()\n"
+            "        print('opened', flush=True)\n"
+            "    except Exception as e:\n        print(type(e).__name__, e, flush=True)\n"
+            "    sys.stdin.readline()\n")
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    out = subprocess.run([sys.executable, "-c", code, str(f)], capture_output=True, text=True,
-                         env=env, timeout=120).stdout
-    assert out.startswith("KneenavError") and f"in use by another kneenav process (pid " \
-        f"{os.getpid()})" in out, out
-    s.close()
-    out = subprocess.run([sys.executable, "-c", code, str(f)], capture_output=True, text=True,
-                         env=env, timeout=120).stdout
-    assert out == "", out  # released
+    child = subprocess.Popen([sys.executable, "-c", code, str(f)], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        first = child.stdout.readline()
+        assert first.startswith("KneenavError") and (
+            f"in use by another kneenav process (pid {os.getpid()})" in first), first
+        s.close()
+        child.stdin.write("\n")
+        child.stdin.flush()
+        assert child.stdout.readline() == "opened\n"  # released
+    finally:
+        child.kill()
+        child.wait()
 
 
 def test_reopening_in_the_same_process_takes_over(tmp_path, atlas):
