@@ -300,3 +300,17 @@ def test_server_binds_localhost_by_default(server):
     serve.add_parser(sub)
     args = sub.choices["serve"].parse_args([])
     assert args.host == "127.0.0.1"
+
+
+def test_pivot_recording_is_bounded(monkeypatch):
+    monkeypatch.setattr(igtl, "MAX_PIVOT_POSES", 30)
+    srv = NavigationServer(NavigationSession(sim.demo_atlas(), "right"))
+    rng = np.random.default_rng(4)
+    poses = sim.circumduction_poses(np.array([10.0, -40.0, 430.0]), 40, 25.0, 0.3, rng)
+    srv.handle(pyigtl.StringMessage("pivot start", device_name="Cmd"))
+    out = [m for P in poses for m in srv.handle(pyigtl.TransformMessage(P, device_name=igtl
+                                                                        .FEMUR_MARKER))]
+    assert [m.string for m in out] == ["error pivot: recorded 30 poses, ignoring more: send "
+                                       "'pivot stop'"]
+    r = srv.handle(pyigtl.StringMessage("pivot stop", device_name="Cmd"))
+    assert "from 30 poses" in r[-1].string

@@ -96,6 +96,8 @@ MAX_CLIENTS = 16
 MAX_QUEUED = 20_000
 #: latest-message-per-device entries an :func:`attach_inbox` inbox remembers
 MAX_DEVICES = 256
+#: femur-marker poses one ``pivot start`` records at most (a pivoting needs a few hundred)
+MAX_PIVOT_POSES = 20_000
 #: longest text (characters) echoed back in a STRING reply
 MAX_ECHO_CHARS = 4000
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
@@ -547,7 +549,12 @@ class NavigationServer:
             return []
         if dev == FEMUR_MARKER:
             if self.pivoting:
-                self.poses.append(M)
+                if len(self.poses) < MAX_PIVOT_POSES:
+                    self.poses.append(M)
+                elif len(self.poses) == MAX_PIVOT_POSES:
+                    self.poses.append(None)  # said once; 'pivot stop' uses the first ones
+                    return [self._err("pivot", f"recorded {MAX_PIVOT_POSES} poses, ignoring "
+                                      "more: send 'pivot stop'")]
             return []
         return [self._err("receive", f"unexpected TRANSFORM device {_q(dev)}; kneenav takes "
                           f"{STYLUS!r} and {FEMUR_MARKER!r}")]
@@ -659,7 +666,7 @@ class NavigationServer:
             if not self.pivoting:
                 raise KneenavError("pivot stop without pivot start")
             self.pivoting = False
-            poses, self.poses = self.poses, []
+            poses, self.poses = [P for P in self.poses if P is not None], []
             r = self.session.hip_center_from_pivoting(np.array(poses).reshape(-1, 4, 4))
             return [
                 pyigtl.PointMessage(positions=[r.hip_center.tolist()], names=["hip_center"],
