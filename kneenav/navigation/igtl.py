@@ -26,8 +26,15 @@ Sent
 registration first, at once); a rejected one sends ``KneenavQuality`` and a ``KneenavError``
 with the reasons, and no transforms.
 
-pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client
-(or server) a queue that keeps every message, in order.
+Every STRING the server sends is plain ASCII (other characters as ``\\xe9``-style escapes,
+long echoes shortened): pyigtl cannot encode non-ASCII text, and a reply that cannot be packed
+would be lost together with the rest of its batch. The server keeps no per-device state
+(any number of device names costs no memory), takes at most :data:`MAX_CLIENTS` connections
+and :data:`MAX_QUEUED` unprocessed messages (then reading a socket waits: TCP backpressure).
+
+pyigtl keeps only the latest message per device name; :func:`attach_inbox` gives a client a
+queue that keeps every message, in order (and remembers the latest message of at most
+:data:`MAX_DEVICES` device names).
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ import struct
 import threading
 import time
 import traceback
+from collections import OrderedDict
 
 import numpy as np
 import pyigtl
@@ -80,19 +88,58 @@ COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "st
             "save")
 #: a message body larger than this is refused and the connection closed (cannot resync)
 MAX_BODY_BYTES = 16 * 2**20
+#: message types the server unpacks; any other type's body is skipped unread
+ACCEPTED_TYPES = ("TRANSFORM", "POINT", "STRING")
+#: simultaneous client connections (tracker bridge, Slicer, ...); more are refused
+MAX_CLIENTS = 16
+#: received messages waiting for the worker; beyond this the receiving threads wait
+MAX_QUEUED = 20_000
+#: latest-message-per-device entries an :func:`attach_inbox` inbox remembers
+MAX_DEVICES = 256
+#: femur-marker poses one ``pivot start`` records at most (a pivoting needs a few hundred)
+MAX_PIVOT_POSES = 20_000
+#: longest text (characters) echoed back in a STRING reply
+MAX_ECHO_CHARS = 4000
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 _logger = logging.getLogger(__name__)
 
 
-class _Inbox(dict):
-    """pyigtl's per-device 'latest message' dict that also queues every message."""
+def safe_text(text, limit: int = MAX_ECHO_CHARS) -> str:
+    """``text`` as printable ASCII that pyigtl can always pack: non-ASCII characters and
+    control characters become backslash escapes, and a long text is shortened."""
+    text = str(text)
+    if len(text) > limit:
+        text = f"{text[:limit]}... ({len(text)} characters)"
+    out = text.encode("ascii", "backslashreplace").decode("ascii")
+    if any(c < " " and c not in "\n\t" for c in out):
+        out = "".join(c if c >= " " or c in "\n\t" else f"\\x{ord(c):02x}" for c in out)
+    return out
 
-    def __init__(self, q: queue.Queue):
+
+def _q(name, limit: int = 80) -> str:
+    """A name echoed from the wire: quoted, shortened (escaped later by safe_text)."""
+    name = str(name)
+    return repr(name if len(name) <= limit else name[:limit] + "...")
+
+
+def _string(text: str, device: str, limit: int = MAX_ECHO_CHARS) -> pyigtl.StringMessage:
+    return pyigtl.StringMessage(safe_text(text, limit), device_name=device)
+
+
+class _Inbox(OrderedDict):
+    """pyigtl's per-device 'latest message' dict that also queues every message; it keeps
+    the latest message of at most ``max_devices`` device names (least recent dropped)."""
+
+    def __init__(self, q: queue.Queue, max_devices: int = MAX_DEVICES):
         super().__init__()
         self.queue = q
+        self.max_devices = max_devices
 
     def __setitem__(self, key, value):
         super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.max_devices:
+            self.popitem(last=False)
         self.queue.put(value)
 
 
@@ -108,7 +155,12 @@ class _Closed(Exception):
     pass
 
 
-def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool) -> bytes:
+class _Stalled(_Closed):
+    pass
+
+
+def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
+                timeout_s: float = 5.0) -> bytes:
     buf = b""
     last = time.monotonic()
     while len(buf) < n:
@@ -119,8 +171,8 @@ def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool) -> bytes:
         except TimeoutError:
             if idle_ok and not buf:
                 raise
-            if time.monotonic() - last > 5.0:
-                raise _Closed from None
+            if time.monotonic() - last > timeout_s:
+                raise _Stalled from None
             continue
         except OSError:
             raise _Closed from None
@@ -151,18 +203,29 @@ class _Handler(socketserver.BaseRequestHandler):
     def handle(self):  # one thread per client
         srv: _IGTLServer = self.server
         conn = _Connection(self.request)
-        srv._add(conn)
+        if not srv._add(conn):
+            srv._error(conn, f"the server already serves {MAX_CLIENTS} clients; closing this "
+                       "connection: close another client first")
+            return
         self.request.settimeout(0.2)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
+        timeout = srv.body_timeout_s
         try:
             while not stop():
                 try:
-                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True)
+                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True,
+                                         timeout)
                 except TimeoutError:
                     continue
-                srv._receive(conn, header, lambda n: _recv_exact(self.request, n, stop, False))
+                srv._receive(conn, header,
+                             lambda n: _recv_exact(self.request, n, stop, False, timeout))
+        except _Stalled:
+            srv._error(conn, f"a message stalled for {timeout:g} s part-way; closing the "
+                       "connection (it cannot resync): reconnect and resend")
         except _Closed:
             pass
+        except Exception:  # never let one connection's failure pass silently
+            _logger.exception("kneenav navigation server: connection handler failed")
         finally:
             srv._remove(conn)
 
@@ -175,6 +238,9 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
 
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 64
+    #: a message whose body stalls this long (s) closes its connection (cannot resync)
+    body_timeout_s = 5.0
 
     def __init__(self, host: str, port: int, inbox: queue.Queue):
         OpenIGTLinkBase.__init__(self)
@@ -182,7 +248,7 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         socketserver.TCPServer.__init__(self, (host, port), _Handler)
         self.port = self.server_address[1]
         self.inbox = inbox
-        self.incoming_messages = _Inbox(inbox)
+        self.incoming_messages = None  # no per-device state: every message goes to inbox
         self._conns: set[_Connection] = set()
         self._conns_lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -204,10 +270,13 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
                 except OSError:
                     pass
 
-    def _add(self, conn):
+    def _add(self, conn) -> bool:
         with self._conns_lock:
+            if len(self._conns) >= MAX_CLIENTS:
+                return False
             self._conns.add(conn)
         self._connected = True
+        return True
 
     def _remove(self, conn):
         conn.open = False
@@ -218,7 +287,14 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
     def send_message(self, message, wait=True):
         if not isinstance(message, MessageBase) or not message.is_valid:
             return False
-        data = message.pack()
+        try:
+            data = message.pack()
+        except Exception:  # a reply that cannot be packed must not take its batch along
+            _logger.exception("kneenav navigation server: cannot pack a %s reply",
+                              message.message_type)
+            data = _string(f"error server: a {message.message_type} reply to "
+                           f"{message.device_name!r} could not be encoded and was dropped",
+                           ERROR).pack()
         with self._conns_lock:
             conns = list(self._conns)
         for c in conns:
@@ -226,35 +302,70 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         return bool(conns)
 
     def _error(self, conn, text: str) -> None:
-        conn.send(pyigtl.StringMessage(f"error receive: {text}", device_name=ERROR).pack())
+        conn.send(_string(f"error receive: {text}", ERROR).pack())
+
+    def _queue(self, msg) -> None:
+        while not self.communication_thread_stop_requested:
+            try:
+                self.inbox.put(msg, timeout=0.2)
+                return
+            except queue.Full:
+                continue
 
     def _receive(self, conn, header: bytes, read) -> None:
         version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
         mtype = mtype.decode("utf-8", "replace").rstrip(" \t\r\n\0")
         dev = dev.decode("utf-8", "replace").rstrip(" \t\r\n\0")
         if size > MAX_BODY_BYTES:
-            self._error(conn, f"{mtype} message from {dev!r} claims a {size}-byte body (limit "
+            self._error(conn, f"{mtype} message from {_q(dev)} claims a {size}-byte body (limit "
                         f"{MAX_BODY_BYTES}); closing the connection: reconnect and resend")
             conn.open = False
             return
-        body = read(size) if size else b""
-        if CRC64(body) != crc:
-            self._error(conn, f"{mtype} message from {dev!r} failed its CRC check; dropped")
-            return
-        msg = MessageBase.create_message(mtype)
-        if msg is None:
-            self._error(conn, f"unsupported message type {mtype!r} from {dev!r}; kneenav takes "
+        if mtype not in ACCEPTED_TYPES:
+            while size:  # skip the body in pieces, never holding it whole
+                size -= len(read(min(size, 2**16)))
+            self._error(conn, f"unsupported message type {_q(mtype)} from {_q(dev)}; kneenav takes "
                         "TRANSFORM, POINT and STRING")
             return
+        body = read(size) if size else b""
+        if CRC64(body) != crc:
+            self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
+            return
+        msg = MessageBase.create_message(mtype)
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
-        try:
-            msg.unpack(fields, body)
-        except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
-            self._error(conn, f"malformed {mtype} message from {dev!r} ({exc}); dropped")
+        why = _check_body(version, mtype, body)
+        if why is None:
+            try:
+                msg.unpack(fields, body)
+            except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
+                why = str(exc)
+                if isinstance(exc, TypeError) and "BaseException" in why:  # pyigtl's raise("")
+                    why = "unsupported text encoding in the body or its metadata"
+        if why is not None:
+            self._error(conn, f"malformed {mtype} message from {_q(dev)} ({why}); dropped")
             return
-        with self.lock_incoming_messages:
-            self.incoming_messages[dev] = msg
+        self._queue(msg)
+
+
+def _check_body(version: int, mtype: str, body: bytes) -> str | None:
+    """Why a version-1 body does not have its type's layout (pyigtl would read a part)."""
+    if version != 1:
+        return None
+    if mtype == "TRANSFORM" and len(body) != 48:
+        return f"a TRANSFORM body is 48 bytes, this one {len(body)}"
+    if mtype == "POINT" and (not body or len(body) % 136):
+        return f"a POINT body is a whole number (> 0) of 136-byte points, this one {len(body)}"
+    if mtype == "STRING":
+        if len(body) < 4:
+            return f"a STRING body has a 4-byte header, this one is {len(body)} bytes"
+        encoding, n = struct.unpack("> H H", body[:4])
+        if len(body) != 4 + n:
+            return f"the STRING says {n} bytes of text but carries {len(body) - 4}"
+        if encoding not in (3, 106):
+            return (f"STRING text encoding {encoding} is not supported: send US-ASCII (3) "
+                    "or UTF-8 (106)")
+    return None
 
 
 def _per_point(value, n: int, what: str) -> list:
@@ -295,7 +406,7 @@ class NavigationServer:
         self.poses: list[np.ndarray] = []
         self.tip: np.ndarray | None = None
         self._pending: dict[str, list] = {}
-        self._inbox: queue.Queue = queue.Queue()
+        self._inbox: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self._srv: _IGTLServer | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
@@ -365,9 +476,10 @@ class NavigationServer:
             except queue.Empty:
                 break
         replies = []
-        for m in batch:
-            replies += self.handle(m, flush=False)
-        replies += self._flush()
+        with self.session.batch():  # one durable commit for the batch, before any reply
+            for m in batch:
+                replies += self.handle(m, flush=False)
+            replies += self._flush()
         for r in replies:
             self._srv.send_message(r)
 
@@ -387,7 +499,7 @@ class NavigationServer:
                 out += self._flush()
                 out += self._on_command(str(message.string))
             else:
-                out.append(self._err("receive", f"unsupported message type {mtype!r}"))
+                out.append(self._err("receive", f"unsupported message type {_q(mtype)}"))
             if flush:
                 out += self._flush()
         except KneenavError as exc:
@@ -403,21 +515,21 @@ class NavigationServer:
             self.log(f"internal error in {what}:\n{tb}")
         else:
             _logger.error("kneenav navigation server: internal error in %s:\n%s", what, tb)
-        return pyigtl.StringMessage(
+        return _string(
             f"error {what}: internal error {type(exc).__name__}: {exc}; the message was dropped "
             "and the server keeps running (traceback in the server log)",
-            device_name=ERROR,
+            ERROR,
         )
 
     def _err(self, what: str, text: str):
         if self.log:
             self.log(f"error {what}: {text}")
-        return pyigtl.StringMessage(f"error {what}: {text}", device_name=ERROR)
+        return _string(f"error {what}: {text}", ERROR)
 
     def _ok(self, what: str, text: str):
         if self.log:
             self.log(f"ok {what}: {text}")
-        return pyigtl.StringMessage(f"ok {what}: {text}", device_name=STATUS)
+        return _string(f"ok {what}: {text}", STATUS)
 
     def _on_transform(self, dev: str, matrix) -> list:
         try:
@@ -426,10 +538,10 @@ class NavigationServer:
             M = None
         if M is None or M.shape != (4, 4):
             shape = "not a numeric array" if M is None else f"shape {M.shape}"
-            return [self._err("receive", f"TRANSFORM {dev!r} must be a 4 x 4 matrix, got "
+            return [self._err("receive", f"TRANSFORM {_q(dev)} must be a 4 x 4 matrix, got "
                               f"{shape}; ignored")]
         if not np.isfinite(M).all():
-            return [self._err("receive", f"TRANSFORM {dev!r} contains NaN or inf; ignored")]
+            return [self._err("receive", f"TRANSFORM {_q(dev)} contains NaN or inf; ignored")]
         if dev == STYLUS:
             self.tip = M[:3, 3].copy()
             if self.region is not None:
@@ -437,9 +549,14 @@ class NavigationServer:
             return []
         if dev == FEMUR_MARKER:
             if self.pivoting:
-                self.poses.append(M)
+                if len(self.poses) < MAX_PIVOT_POSES:
+                    self.poses.append(M)
+                elif len(self.poses) == MAX_PIVOT_POSES:
+                    self.poses.append(None)  # said once; 'pivot stop' uses the first ones
+                    return [self._err("pivot", f"recorded {MAX_PIVOT_POSES} poses, ignoring "
+                                      "more: send 'pivot stop'")]
             return []
-        return [self._err("receive", f"unexpected TRANSFORM device {dev!r}; kneenav takes "
+        return [self._err("receive", f"unexpected TRANSFORM device {_q(dev)}; kneenav takes "
                           f"{STYLUS!r} and {FEMUR_MARKER!r}")]
 
     def _on_points(self, dev: str, msg) -> list:
@@ -447,18 +564,18 @@ class NavigationServer:
         try:
             P = np.asarray(msg.positions, dtype=float)
         except (TypeError, ValueError):
-            raise KneenavError(f"POINT from {dev!r}: positions are not numbers (mm); "
+            raise KneenavError(f"POINT from {_q(dev)}: positions are not numbers (mm); "
                                "ignored") from None
         if P.shape == (3,):
             P = P[None]
         if P.ndim != 2 or P.shape[1] != 3 or len(P) == 0:
-            raise KneenavError(f"POINT from {dev!r}: positions must be N x 3 coordinates (mm), "
+            raise KneenavError(f"POINT from {_q(dev)}: positions must be N x 3 coordinates (mm), "
                                f"got shape {P.shape}; ignored")
-        groups = _per_point(msg.groups, len(P), f"POINT from {dev!r}: groups")
-        names = _per_point(msg.names, len(P), f"POINT from {dev!r}: names")
+        groups = _per_point(msg.groups, len(P), f"POINT from {_q(dev)}: groups")
+        names = _per_point(msg.names, len(P), f"POINT from {_q(dev)}: names")
         for p, g, nm in zip(P, groups, names, strict=True):
             if not np.isfinite(p).all():
-                out.append(self._err("receive", f"POINT from {dev!r} has NaN/inf; ignored"))
+                out.append(self._err("receive", f"POINT from {_q(dev)} has NaN/inf; ignored"))
                 continue
             if g == "landmark":
                 out += self._flush()
@@ -475,7 +592,7 @@ class NavigationServer:
                                      "first or set the point's group to a region name"))
                 continue
             if region not in REGIONS:
-                out.append(self._err("receive", f"unknown region {region!r}; regions are "
+                out.append(self._err("receive", f"unknown region {_q(region)}; regions are "
                                      f"{', '.join(REGIONS)}"))
                 continue
             self._pending.setdefault(region, []).append(p)
@@ -505,7 +622,7 @@ class NavigationServer:
         try:
             fn = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
             if fn is None:
-                return [self._err("command", f"unknown command {words[0]!r}; commands are "
+                return [self._err("command", f"unknown command {_q(words[0])}; commands are "
                                   f"{', '.join(COMMANDS)}")]
             return fn(args)
         except KneenavError as exc:
@@ -520,7 +637,7 @@ class NavigationServer:
             self.region = None
             return [self._ok("collect", "stopped")]
         if args[0] not in REGIONS:
-            raise KneenavError(f"unknown region {args[0]!r}; regions are {', '.join(REGIONS)}")
+            raise KneenavError(f"unknown region {_q(args[0])}; regions are {', '.join(REGIONS)}")
         self.region = args[0]
         n = len(self.session.regions.get(self.region, ()))
         return [self._ok("collect", f"{self.region} ({n} points so far)")]
@@ -549,7 +666,7 @@ class NavigationServer:
             if not self.pivoting:
                 raise KneenavError("pivot stop without pivot start")
             self.pivoting = False
-            poses, self.poses = self.poses, []
+            poses, self.poses = [P for P in self.poses if P is not None], []
             r = self.session.hip_center_from_pivoting(np.array(poses).reshape(-1, 4, 4))
             return [
                 pyigtl.PointMessage(positions=[r.hip_center.tolist()], names=["hip_center"],
@@ -564,13 +681,14 @@ class NavigationServer:
         res = self.session.register()
         q = self.session.quality()  # assessed inside register(): no extra work here
         how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
-        quality = pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY)
+        quality = _string(json.dumps(q.to_dict()), QUALITY, 60_000)
         if not q.accepted:  # never show a rejected registration as a live transform
             return [quality, self._err("register", f"registration rejected, no transforms "
                                        f"sent: {q.summary()} {how}")]
         T = self.session.atlas_to_patient()
         out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
         if self._send_now is not None:  # the registration goes out first, at once
+            self.session.commit()  # ... once it is on disk
             self._send_now(out.pop())
         plan = self.session.transfer()
         plane, ap = plan["distal_resection"], plan["ap_axis"].direction
@@ -581,7 +699,7 @@ class NavigationServer:
 
     def _cmd_quality(self, args) -> list:
         q = self.session.quality()
-        return [pyigtl.StringMessage(json.dumps(q.to_dict()), device_name=QUALITY),
+        return [_string(json.dumps(q.to_dict()), QUALITY, 60_000),
                 self._ok("quality", q.summary())]
 
     def _cmd_verify(self, args) -> list:
