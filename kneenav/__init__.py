@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 
 from .atlas import Atlas, load_atlas, load_default_atlas
 from .errors import KneenavError
+from .method import MethodResult, QualityPolicy, Verdict, run_method
 from .registration import (
     RegistrationResult,
     affine_fit,
@@ -25,6 +26,8 @@ __all__ = [
     "Atlas",
     "ClosestPoints",
     "KneenavError",
+    "MethodResult",
+    "QualityPolicy",
     "RegistrationResult",
     "Surface",
     "affine_fit",
@@ -34,4 +37,6 @@ __all__ = [
     "load_default_atlas",
     "register",
     "rigid_icp",
+    "run_method",
+    "Verdict",
 ]

@@ -21,16 +21,47 @@ def _points(atlas_surface, distal_faces, tmp_path, shift=(1.0, 2.0, 1.0)):
     return P, path
 
 
-def test_register_command(atlas_surface, distal_faces, tmp_path, femur_dir, capsys):
+def test_register_without_a_start_is_rejected(atlas_surface, distal_faces, tmp_path, femur_dir,
+                                             capsys):
+    """Issue 8.4: a start-less registration runs but is never accepted (exit 1, reasons)."""
     P, path = _points(atlas_surface, distal_faces, tmp_path)
     out = tmp_path / "r.json"
     rc = main(["register", str(path), "--atlas", str(femur_dir / "LHDL_CT_femur_r.ply"),
                "--model", "rigid", "--out", str(out)])
     text = capsys.readouterr().out
-    assert rc == 0 and "rigid" in text and "RMS mm" in text
-    r = RegistrationResult.from_json(out)
-    assert r.rms < 0.01
+    assert rc == 1 and "rigid" in text and "RMS mm" in text and "verdict: REJECT" in text
+    d = json.loads(out.read_text())
+    assert d["verdict"]["status"] == "rejected" and d["start_source"] == "none"
+    assert any("no start pose" in r for r in d["verdict"]["reasons"])
+    r = RegistrationResult.from_dict(d["stages"][0]["result"])
     np.testing.assert_allclose(r.transform[:3, 3], [-1, -2, -1], atol=0.05)
+
+
+def test_register_from_digitized_landmarks(atlas_surface, distal_faces, tmp_path, capsys):
+    """--landmarks: the method's initial alignment in the tracker frame, then accepted."""
+    import kneenav
+    from kneenav.anatomy.files import write_landmarks
+
+    atlas = kneenav.load_default_atlas()
+    G = tf.perturbation(np.random.default_rng(4), np.zeros(3), 70.0, 200.0)  # atlas -> tracker
+    P = atlas.surface.sample(400, np.random.default_rng(5), distal_faces)
+    write_points(tmp_path / "p.csv", tf.apply(G, P))
+    write_landmarks(atlas.landmarks.transformed(G), tmp_path / "lm.json")
+    out = tmp_path / "m.json"
+    rc = main(["register", str(tmp_path / "p.csv"), "--landmarks", str(tmp_path / "lm.json"),
+               "--side", "right", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "verdict: ACCEPT" in text and "start: landmarks" in text
+    T = np.array(json.loads(out.read_text())["transform"])
+    err = tf.apply(T @ G, atlas.landmarks.knee_center[None]) - atlas.landmarks.knee_center
+    assert np.linalg.norm(err) < 0.1  # mm: the atlas's own bone, posed, comes back exactly
+    # the same file labelled left: its geometry contradicts it -> exit 2, before any ICP
+    from dataclasses import replace
+
+    write_landmarks(replace(atlas.landmarks.transformed(G), side="left"), tmp_path / "l2.json")
+    assert main(["register", str(tmp_path / "p.csv"), "--landmarks",
+                 str(tmp_path / "l2.json")]) == 2
+    assert "geometry is a right femur" in capsys.readouterr().err
 
 
 def test_register_with_init_file(atlas_surface, distal_faces, tmp_path, capsys):
@@ -38,7 +69,8 @@ def test_register_with_init_file(atlas_surface, distal_faces, tmp_path, capsys):
     init = tf.perturbation(np.random.default_rng(2), P.mean(0), 10, 5)
     (tmp_path / "init.json").write_text(json.dumps(init.tolist()))
     rc = main(["register", str(path), "--init", str(tmp_path / "init.json")])
-    assert rc == 0 and "affine" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert rc == 0 and "affine" in text and "verdict: ACCEPT" in text
 
 
 def test_user_errors_exit_2_without_traceback(tmp_path):
@@ -46,7 +78,9 @@ def test_user_errors_exit_2_without_traceback(tmp_path):
     (tmp_path / "p.csv").write_text("1,2,3\n4,5,6\n7,8,10\n3,1,4\n")
     for args in (["register", str(tmp_path / "missing.csv")],
                  ["register", str(tmp_path / "p.csv"), "--init", str(tmp_path / "bad.json")],
-                 ["register", str(tmp_path / "p.csv"), "--atlas", str(tmp_path / "no.stl")]):
+                 ["register", str(tmp_path / "p.csv"), "--atlas", str(tmp_path / "no.stl")],
+                 ["register", str(tmp_path / "p.csv"), "--out", str(tmp_path / "no" / "r.json")],
+                 ["register", str(tmp_path / "p.csv"), "--out", str(tmp_path)]):
         proc = subprocess.run([sys.executable, "-m", "kneenav", *args], capture_output=True,
                               text=True)
         assert proc.returncode == 2, proc.stderr

@@ -178,31 +178,34 @@ def test_table1_shows_both_columns_with_count_and_rule(tmp_path):
 
 
 def test_refused_registration_is_a_recorded_trial(atlas, patients, monkeypatch):
-    """A trial whose registration refuses its fit is kept (failure, rigid RMS), not fatal."""
-    import kneenav.evaluation.sensitivity as sens
+    """A trial whose affine stage refuses its fit is an outcome of the method (issue 8.8): kept
+    with its reason, NaN in the Table 1 fields, its rigid stage's errors in rigid_* columns."""
+    import kneenav.method.pipeline as pipeline
 
-    real = sens.register
+    real = pipeline.next_stage
     calls = {"n": 0}
 
-    def flaky(points, surface, init, model="affine", **kw):
-        if model == "affine":
-            calls["n"] += 1
-            if calls["n"] == 2:
-                raise KneenavError("affine ICP degenerated: test")
-        return real(points, surface, init, model=model, **kw)
+    def flaky(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KneenavError("affine ICP degenerated: test")
+        return real(*a, **kw)
 
-    monkeypatch.setattr(sens, "register", flaky)
+    monkeypatch.setattr(pipeline, "next_stage", flaky)
     r = sensitivity_study({"p0": patients["p0"]}, atlas, trials=3, n_points=150, seed=5,
                           workers=1, progress=False)
     row = r.trials.iloc[1]
-    assert row["failure"] == "affine ICP degenerated: test"
+    assert row["failure"] == "affine stage refused: affine ICP degenerated: test"
+    assert row["verdict"] == "rejected" and "affine stage refused" in row["verdict_reasons"]
     assert np.isnan(row["mech_frontal_deg"]) and np.isfinite(row["rigid_rms_mm"])
+    assert np.isfinite(row["rigid_mech_frontal_deg"])  # the rigid stage's own TRE, kept apart
     assert r.n_refused == 1 and r.trials["failure"].isna().sum() == 2
+    assert r.n_rejected >= 1 and "rejected by the method's verdict" in r.format_table()
     # every trial refused: the settings are wrong, not the trials
     def refuse(*a, **k):
         raise KneenavError("points in metres")
 
-    monkeypatch.setattr(sens, "register", refuse)
+    monkeypatch.setattr(pipeline, "rigid_icp", refuse)
     with pytest.raises(KneenavError, match="every registration of patient 'p0'.*metres"):
         sensitivity_study({"p0": patients["p0"]}, atlas, trials=2, n_points=150, seed=5,
                           workers=1, progress=False)

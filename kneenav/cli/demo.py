@@ -38,10 +38,10 @@ def run(args: argparse.Namespace) -> int:
     from ..atlas import DEMO_PATIENT_MESH, data_path, load_default_atlas
     from ..evaluation import initial_alignment, tre
     from ..evaluation.tre import TRE_FIELDS, TRE_LABELS
-    from ..registration import register
+    from ..method import run_method
     from ..surface import Surface
     from ..transforms import perturbation
-    from .register import print_stage_table
+    from .register import print_method
 
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
@@ -64,17 +64,19 @@ def run(args: argparse.Namespace) -> int:
           "AP/ML scaling), perturbed 15 deg about a random axis through the knee centre "
           "and 10 mm along it\n")
 
-    result = register(pts, atlas, start, model="affine")
-    print_stage_table(result)
-    print(f"total registration time {result.total_time_s * 1e3:.1f} ms")
+    m = run_method(pts, atlas, init=start, start_source="given", model="affine")
+    result = m.registration
+    print_method(m)
+    print(f"total registration time {m.total_time_s * 1e3:.1f} ms (with the basin check)")
 
     print("\ntarget registration error (atlas estimate - patient truth, atlas frame)")
     rows = [("start", tre(patient_lm, start, atlas_lm)),
-            ("rigid", tre(patient_lm, result.rigid_stage.transform, atlas_lm)),
-            ("affine", tre(patient_lm, result.transform, atlas_lm))]
+            ("rigid", tre(patient_lm, m.rigid.transform, atlas_lm))]
+    if m.stages[-1].status == "done" and m.stages[-1].name == "affine":
+        rows.append(("affine", tre(patient_lm, result.transform, atlas_lm)))
     print(f"  {'measurement':<44}" + "".join(f"{name:>9}" for name, _ in rows))
     for f in TRE_FIELDS:
         print(f"  {TRE_LABELS[f]:<44}" + "".join(f"{getattr(t, f):>9.2f}" for _, t in rows))
-    if not result.converged:
-        print("warning: registration stopped at its iteration cap")
+    if not m.accepted:
+        print("the registration was REJECTED: no plan would be shown to the surgeon")
     return 0

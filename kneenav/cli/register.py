@@ -1,31 +1,44 @@
-"""``kneenav register``: register digitized points (CSV/text, mm) to an atlas surface."""
+"""``kneenav register``: register digitized points to an atlas by the method, with a verdict."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
 
 from ..errors import KneenavError
 from ..io import read_json, read_points
-from ..registration import RegistrationResult, register
-from ..surface import Surface
+from ..registration import RegistrationResult
 from ..transforms import as_transform
+from .paths import check_output_file
+
+#: exit status of a registration that ran but was rejected by the verdict
+REJECTED_STATUS = 1
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "register",
-        help="register digitized points to an atlas (rigid ICP, then affine ICP)",
+        help="register digitized points to an atlas (rigid ICP, then affine ICP) with a verdict",
         description="Register N x 3 digitized points (CSV or whitespace text, mm) to a femur "
-        "atlas surface. The result maps the points into atlas coordinates.",
+        "atlas surface by the method: a start pose from the digitized landmarks (--landmarks) "
+        "or given (--init), rigid ICP, the basin check, affine ICP, and a verdict. The result "
+        "maps the points into the coordinates of the atlas as shipped. Exit status 0: "
+        f"accepted; {REJECTED_STATUS}: ran but rejected (reasons printed); 2: a user mistake.",
     )
     p.add_argument("points", help="points file: x,y,z per line, mm")
-    p.add_argument("--atlas", help="atlas mesh (STL/PLY/OBJ/OFF, mm); default: embedded atlas")
-    p.add_argument("--init", help="start pose: JSON 4 x 4 list or a kneenav result JSON")
+    p.add_argument("--atlas", help="atlas mesh (STL/PLY/OBJ/OFF, mm) with a <stem>.landmarks.json "
+                   "beside it or detected landmarks; default: the embedded atlas")
+    p.add_argument("--landmarks", metavar="L.json",
+                   help="the patient's landmarks in the points' frame (JSON/CSV/.mrk.json): "
+                   "the method's initial alignment starts from them")
+    p.add_argument("--side", choices=("left", "right"),
+                   help="the patient's side (checked against --landmarks and their geometry)")
+    p.add_argument("--init", help="start pose instead: JSON 4 x 4 list or a kneenav result JSON")
     p.add_argument("--model", choices=("rigid", "affine"), default="affine")
-    p.add_argument("--out", help="write the RegistrationResult as JSON here")
+    p.add_argument("--out", help="write the method result (verdict, stages, transform) as JSON")
     p.add_argument("--trim", type=float, default=None, metavar="FRACTION",
                    help="keep only this fraction of closest pairs (robust; off by default)")
     p.add_argument("--max-distance", type=float, default=None, metavar="MM",
@@ -42,12 +55,10 @@ def read_init(path) -> np.ndarray:
     return as_transform(obj, name=f"initial transform in {path}")
 
 
-def _load_surface(path) -> Surface:
-    if path:
-        return Surface.load(path)
-    from ..atlas import load_default_atlas
+def _load_atlas(path):
+    from ..atlas import load_atlas, load_default_atlas
 
-    return load_default_atlas().surface
+    return load_atlas(path) if path else load_default_atlas()
 
 
 def stage_rows(result: RegistrationResult) -> list[tuple]:
@@ -70,18 +81,49 @@ def print_stage_table(result: RegistrationResult, out=print) -> None:
         if last.model == "affine" else "rigid: rotation and translation only")
 
 
+def print_method(m, out=print) -> None:
+    """The stages, the basin check and the verdict of a :class:`kneenav.method.MethodResult`."""
+    print_stage_table(m.registration, out)
+    for s in m.stages:
+        if s.status != "done":
+            out(f"{s.name} stage {s.status.upper()}: {s.reason}")
+    if m.basin is not None:
+        b = m.basin
+        tried = ", ".join(f"{n} {r:.2f}" for n, r in zip(b.restarts, b.restart_rms_mm,
+                                                         strict=True))
+        out(f"basin check: primary {b.primary_rms_mm:.2f} mm; restarts {tried or 'none'}; "
+            + (f"switched to {b.best}" if b.switched else "kept the primary minimum"))
+    out(f"start: {m.start_source}" + (" (patient mirrored onto the atlas)" if m.mirrored else ""))
+    out(f"verdict: {m.verdict.summary()}")
+
+
 def run(args: argparse.Namespace) -> int:
+    from ..anatomy.files import read_landmarks
+    from ..method import check_side, run_method
+
+    if args.out:
+        check_output_file(args.out, "--out", (".json",))
+    if args.landmarks and args.init:
+        raise KneenavError("give --landmarks or --init, not both")
     pts = read_points(args.points)
-    surface = _load_surface(args.atlas)
+    atlas = _load_atlas(args.atlas)
+    lm = None
+    if args.landmarks:
+        lm = read_landmarks(args.landmarks)
+        if args.side and lm.side != args.side:
+            raise KneenavError(f"{args.landmarks} holds {lm.side} landmarks but --side is "
+                               f"{args.side}; fix one of them")
+        check_side(lm, f"landmarks in {args.landmarks}")
+    elif args.side:
+        raise KneenavError("--side needs --landmarks (the side of the digitized landmarks)")
     init = read_init(args.init) if args.init else None
     t0 = time.perf_counter()
-    result = register(pts, surface, init, model=args.model, trim_fraction=args.trim,
-                      max_distance_mm=args.max_distance)
-    print(f"{len(pts)} points -> {surface.name}  ({time.perf_counter() - t0:.3f} s)")
-    print_stage_table(result)
-    if not result.converged:
-        print("warning: the last stage stopped at its iteration cap without converging")
+    m = run_method(pts, atlas, landmarks=lm, init=init, model=args.model,
+                   trim_fraction=args.trim, max_distance_mm=args.max_distance)
+    print(f"{len(pts)} points -> {atlas.name}  ({time.perf_counter() - t0:.3f} s)")
+    print_method(m)
     if args.out:
-        result.to_json(args.out)
+        with open(args.out, "w") as f:
+            json.dump(m.to_dict(), f, indent=2)
         print(f"wrote {args.out}")
-    return 0
+    return 0 if m.accepted else REJECTED_STATUS

@@ -33,15 +33,13 @@ from ..evaluation import (
     compare_atlases,
     derive_seed,
     digitize,
-    initial_alignment,
     records_frame,
     run_jobs,
     summary_table,
-    tre,
 )
 from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, registration_record
 from ..evaluation.sensitivity import POINTS_STREAM
-from ..registration import register
+from ..method import run_method
 from ..surface import Surface
 from .manifest import ManifestEntry
 
@@ -117,13 +115,25 @@ class CohortJob:
                      all_vertices=self.all_vertices)
         out = []
         for a in self.atlases:
-            init = initial_alignment(lm, a.landmarks)
-            res = register(P, a.mesh.surface(), init, model=self.model, **self.options)
-            e = tre(lm, res.transform, a.landmarks, rms=res.rms)
+            m, failure = None, None
+            try:
+                m = run_method(P, _AtlasView(a.mesh.surface(), a.landmarks, a.id),
+                               landmarks=lm, model=self.model, **self.options)
+            except KneenavError as exc:
+                failure = f"patient {self.entry.id}: {exc}"  # recorded; the study goes on
             out.append(registration_record(
-                f"cohort/{a.id}/{self.entry.id}", "cohort", self.entry.id, a.id, res, e,
-                len(P), a.fingerprint, side=lm.side))
+                f"cohort/{a.id}/{self.entry.id}", "cohort", self.entry.id, a.id, m, lm,
+                a.landmarks, len(P), a.fingerprint, failure=failure, side=lm.side))
         return out
+
+
+@dataclass(frozen=True)
+class _AtlasView:
+    """An atlas as the method needs it (surface, landmarks, name) inside a worker."""
+
+    surface: object
+    landmarks: FemurLandmarks
+    name: str
 
 
 @dataclass(frozen=True, eq=False)

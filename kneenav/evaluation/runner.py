@@ -134,33 +134,47 @@ def check_resumable(store: ResultStore | None, key: str, fp: str) -> bool:
     return True
 
 
-def registration_record(key: str, study: str, patient: str, atlas: str, result, error,
-                        n_points: int, fp: str, *, failure: str | None = None,
-                        rigid_rms_mm: float = float("nan"), **extra) -> dict:
-    """The result record of one registration: the one builder every study uses.
+def registration_record(key: str, study: str, patient: str, atlas: str, method,
+                        patient_landmarks, atlas_landmarks, n_points: int, fp: str, *,
+                        failure: str | None = None, **extra) -> dict:
+    """The result record of one run of the method: the one builder every study uses.
 
-    ``result``: the RegistrationResult of :func:`kneenav.registration.register`, ``error``
-    its :class:`~kneenav.evaluation.tre.TRE`; ``iterations`` / ``time_s`` are both stages'
-    totals (``total_iterations``, ``total_time_s``) and ``converged`` is True only when
-    every stage converged. A registration that refused its result (``result=None``,
-    ``failure`` = its message) gets NaN errors and ``rigid_rms_mm`` as given. ``extra``
-    fields (trial, side, perturbation, ...) are stored as well.
+    ``method``: the :class:`~kneenav.method.MethodResult` (None when the method raised;
+    ``failure`` = its message). The Table 1 fields are the errors of the *method's*
+    registration (the affine stage): when that stage was refused they are NaN, never the
+    rigid stage's; the rigid stage's own errors are kept as ``rigid_<field>`` columns, and
+    ``failure`` holds the refusal. ``verdict`` / ``verdict_reasons`` are the policy's
+    judgement; ``iterations`` / ``time_s`` are all stages' totals (basin check included) and
+    ``converged`` is True only when every stage converged. ``extra`` fields (trial, side,
+    perturbation, ...) are stored as well.
     """
     nan = float("nan")
-    if result is None:
-        vals = {**dict.fromkeys(TRE_FIELDS, nan), "rms_mm": nan, "knee_pd_mm": nan,
-                "rigid_rms_mm": float(rigid_rms_mm), "iterations": 0, "converged": False,
-                "time_s": nan, "transform": None}
-    else:
-        rigid = result.rigid_stage
-        vals = {
-            **error.as_dict(),
-            "rigid_rms_mm": float(rigid.rms) if rigid is not None else nan,
-            "iterations": int(result.total_iterations),
-            "converged": bool(result.converged and (rigid is None or rigid.converged)),
-            "time_s": float(result.total_time_s),
-            "transform": result.transform.tolist(),
-        }
+    vals = {**dict.fromkeys(TRE_FIELDS, nan), "rms_mm": nan, "knee_pd_mm": nan,
+            **{f"rigid_{f}": nan for f in TRE_FIELDS}, "rigid_rms_mm": nan,
+            "iterations": 0, "converged": False, "time_s": nan, "verdict": "rejected",
+            "verdict_reasons": failure, "basin_switched": None, "transform": None}
+    if method is not None:
+        from .tre import tre
+
+        rigid = method.rigid
+        er = tre(patient_landmarks, rigid.transform, atlas_landmarks, rms=rigid.rms)
+        vals.update({f"rigid_{f}": getattr(er, f) for f in TRE_FIELDS})
+        vals["rigid_rms_mm"] = float(rigid.rms)
+        done = [s.result for s in method.stages if s.result is not None]
+        vals["iterations"] = int(sum(r.iterations for r in done))
+        vals["converged"] = bool(all(r.converged for r in done))
+        vals["time_s"] = float(method.total_time_s)
+        vals["verdict"] = method.verdict.status
+        vals["verdict_reasons"] = "; ".join(method.verdict.reasons) or None
+        vals["basin_switched"] = None if method.basin is None else bool(method.basin.switched)
+        last = method.stages[-1]
+        if last.status == "done":
+            e = tre(patient_landmarks, last.result.transform, atlas_landmarks,
+                    rms=last.result.rms)
+            vals.update(e.as_dict())
+            vals["transform"] = last.result.transform.tolist()
+        else:
+            failure = f"{last.name} stage {last.status}: {last.reason}"
     transform = vals.pop("transform")
     return {"key": key, "study": study, "patient": patient, "atlas": atlas, **extra, **vals,
             "failure": failure, "n_points": int(n_points), "fingerprint": fp,

@@ -28,7 +28,6 @@ import pandas as pd
 from ..anatomy.landmarks import FemurLandmarks
 from ..errors import KneenavError
 from ..method.alignment import initial_alignment
-from ..registration import register
 from ..transforms import perturbation
 from .runner import (
     MeshData,
@@ -43,7 +42,7 @@ from .runner import (
 from .sampling import digitize
 from .stats import sensitivity_table
 from .store import ResultStore
-from .tre import TRE_FIELDS, tre
+from .tre import TRE_FIELDS
 
 __all__ = ["SensitivityStudy", "SensitivityJob", "sensitivity_study", "POINTS_STREAM",
            "records_frame", "flag_local_minima", "LOCAL_MINIMUM_RULE", "trial_key"]
@@ -106,40 +105,35 @@ class SensitivityJob:
         return len(self.trials)
 
     def __call__(self) -> list[dict]:
-        surface = self.atlas_mesh.surface()
+        from ..method import run_method
+
+        atlas = _AtlasView(self.atlas_mesh.surface(), self.atlas_landmarks, self.atlas_id)
         center = self.atlas_landmarks.knee_center
         out = []
         for k in self.trials:
             rng = np.random.default_rng(derive_seed(self.seed, self.patient_id, k))
             D = perturbation(rng, center, self.rotation_deg, self.translation_mm)
             key = trial_key(self.atlas_id, self.patient_id, k)
+            m, failure = None, None
             try:
-                res = register(self.points, surface, D @ self.init, model=self.model,
-                               **self.options)
+                m = run_method(self.points, atlas, init=D @ self.init, start_source="given",
+                               model=self.model, **self.options)
             except KneenavError as exc:
-                # the registration refused its own result (e.g. a degenerate affine fit
-                # from a far-off rigid minimum): a trial outcome, kept, flagged, reported
-                out.append(registration_record(
-                    key, "sensitivity", self.patient_id, self.atlas_id, None, None,
-                    len(self.points), self.fingerprint, failure=str(exc),
-                    rigid_rms_mm=self._rigid_rms(surface, D), trial=int(k),
-                    perturbation=D.tolist()))
-                continue
-            e = tre(self.patient_landmarks, res.transform, self.atlas_landmarks, rms=res.rms)
+                failure = str(exc)  # the method refused the trial: an outcome, kept
             out.append(registration_record(
-                key, "sensitivity", self.patient_id, self.atlas_id, res, e, len(self.points),
-                self.fingerprint, trial=int(k), perturbation=D.tolist()))
+                key, "sensitivity", self.patient_id, self.atlas_id, m,
+                self.patient_landmarks, self.atlas_landmarks, len(self.points),
+                self.fingerprint, failure=failure, trial=int(k), perturbation=D.tolist()))
         return out
 
-    def _rigid_rms(self, surface, D) -> float:
-        """Final RMS of the rigid stage alone (the same deterministic first stage)."""
-        if self.model == "rigid":
-            return float("nan")
-        try:
-            return float(register(self.points, surface, D @ self.init, model="rigid",
-                                  **self.options).rms)
-        except KneenavError:
-            return float("nan")
+
+@dataclass(frozen=True)
+class _AtlasView:
+    """An atlas as the method needs it (surface, landmarks, name) inside a worker."""
+
+    surface: object
+    landmarks: FemurLandmarks
+    name: str
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,6 +162,13 @@ class SensitivityStudy:
             return 0
         return int(self.trials["failure"].notna().sum())
 
+    @property
+    def n_rejected(self) -> int:
+        """Trials whose result the method's verdict rejected (refused ones included)."""
+        if "verdict" not in self.trials.columns:
+            return self.n_refused
+        return int((self.trials["verdict"] != "accepted").sum())
+
     def table1(self) -> pd.DataFrame:
         """Table 1 with both columns, plus the trial counts of each as the last rows."""
         t = pd.DataFrame({ALL_TRIALS: self.table})
@@ -180,13 +181,16 @@ class SensitivityStudy:
         t.loc["trials refused by the registration"] = [
             self.n_refused, int((self.trials.get("failure", pd.Series(dtype=object)).notna()
                                  & ~self.trials["local_minimum"]).sum())]
+        verdict = self.trials.get("verdict", pd.Series("accepted", index=self.trials.index))
+        t.loc["trials rejected by the verdict"] = [
+            self.n_rejected, int(((verdict != "accepted") & ~self.trials["local_minimum"]).sum())]
         t.index.name = "largest SD over patients"
         return t
 
     def format_table(self, float_format: str = "{:.4f}") -> str:
         """Table 1 as text, with the local-minimum count and the rule that flags them."""
         t = self.table1()
-        body = t.iloc[:-3].copy()
+        body = t.iloc[:-4].copy()
         lines = [
             f"Table 1: largest SD over patients ({self.trials['patient'].nunique()} patients, "
             f"{len(self.trials)} trials)",
@@ -195,7 +199,10 @@ class SensitivityStudy:
         ]
         if self.n_refused:
             lines.append(f"{self.n_refused} trials were refused by the registration (no TRE; "
-                         "see the trials' 'failure' column)")
+                         "see the trials' 'failure' column; their rigid-stage errors are the "
+                         "'rigid_*' columns)")
+        lines.append(f"{self.n_rejected} of {len(self.trials)} trials were rejected by the "
+                     "method's verdict (see 'verdict_reasons')")
         with pd.option_context("display.width", 200, "display.max_columns", 10):
             lines.append(body.to_string(float_format=float_format.format))
         return "\n".join(lines)

@@ -45,6 +45,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..anatomy.landmarks import FemurLandmarks
+from ..errors import KneenavError
 from ..transforms import as_transform
 
 __all__ = ["TRE", "TRE_FIELDS", "TRE_LABELS", "tre", "signed_plane_angle_deg"]
@@ -127,6 +128,10 @@ def tre(
     ``atlas_landmarks`` the atlas's (the navigation estimate). ``rms`` (mm) is stored as
     given. A reflecting transform (mirrored contralateral patient) is fine.
     """
+    for what, lm in (("patient_landmarks", patient_landmarks),
+                     ("atlas_landmarks", atlas_landmarks)):
+        if not isinstance(lm, FemurLandmarks):
+            raise KneenavError(f"tre: {what} must be FemurLandmarks, got {type(lm).__name__}")
     T = as_transform(transform)
     truth = patient_landmarks.transformed(T)
     est = atlas_landmarks

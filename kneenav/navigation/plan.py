@@ -245,6 +245,14 @@ def distal_resection_plane(
 def default_plan(atlas, depth_mm: float = DISTAL_RESECTION_MM) -> SurgicalPlan:
     """The atlas's standard plan: distal resection plane, mechanical / AP / epicondylar axes
     and the knee and hip centres."""
+    from ..atlas import Atlas
+
+    if not isinstance(atlas, Atlas):
+        raise KneenavError(f"default_plan needs a kneenav Atlas (surface + landmarks), got "
+                           f"{getattr(atlas, '__name__', type(atlas).__name__)}")
+    if not (isinstance(depth_mm, (int, float)) and not isinstance(depth_mm, bool)
+            and 0 <= depth_mm <= 40):
+        raise KneenavError(f"resection depth must be 0-40 mm, got {depth_mm!r}")
     lm = atlas.require_landmarks()
     return SurgicalPlan(
         (

@@ -16,6 +16,7 @@ from .icp import (
 )
 from .models import (
     AFFINE,
+    AFFINE_SCALE_RANGE,
     MODELS,
     RIGID,
     AffineModel,
@@ -28,6 +29,7 @@ from .result import RegistrationResult
 
 __all__ = [
     "AFFINE",
+    "AFFINE_SCALE_RANGE",
     "AffineModel",
     "AffineSolver",
     "Fitter",

@@ -14,6 +14,45 @@ from ..transforms import apply, as_transform, invert, is_rigid, linear_singular_
 
 __all__ = ["RegistrationResult"]
 
+#: model names a stored result may carry
+KNOWN_MODELS = ("rigid", "affine", "scaled", "ndt", "point-to-plane")
+
+
+def _distance(x, name: str, allow_nan: bool = False) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float, str)):
+        raise KneenavError(f"registration result field {name} must be a number, got {x!r}")
+    v = float(x)
+    if np.isnan(v) and allow_nan:
+        return v
+    if not (np.isfinite(v) and v >= 0):
+        raise KneenavError(f"registration result field {name} must be >= 0 and finite, got {x!r}")
+    return v
+
+
+def _count(x, name: str) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or x < 0:
+        raise KneenavError(f"registration result field {name} must be a whole number >= 0, "
+                           f"got {x!r}")
+    return x
+
+
+def _flag(x, name: str) -> bool:
+    if not isinstance(x, bool):
+        raise KneenavError(f"registration result field {name} must be true or false, got {x!r}")
+    return x
+
+
+def _list(x, name: str) -> list:
+    if not isinstance(x, list) or not x:
+        raise KneenavError(f"registration result field {name} must be a non-empty list")
+    return x
+
+
+def _model(x) -> str:
+    if x not in KNOWN_MODELS:
+        raise KneenavError(f"registration result model must be one of {KNOWN_MODELS}, got {x!r}")
+    return x
+
 
 @dataclass(frozen=True, eq=False)
 class RegistrationResult:
@@ -129,23 +168,32 @@ class RegistrationResult:
 
     @classmethod
     def from_dict(cls, d: dict) -> RegistrationResult:
+        """A result from :meth:`to_dict`'s layout, every field checked (a damaged or edited
+        file is refused, never read as a plausible registration)."""
+        if not isinstance(d, dict):
+            raise KneenavError(f"not a kneenav registration result: a JSON {type(d).__name__}")
         try:
             return cls(
                 transform=as_transform(d["transform"]),
-                rms=float(d["rms_mm"]),
-                iterations=int(d["iterations"]),
-                converged=bool(d["converged"]),
-                rms_history=tuple(float(x) for x in d["rms_history_mm"]),
-                model=str(d["model"]),
-                n_points=int(d["n_points"]),
-                n_correspondences=int(d["n_correspondences"]),
-                p95_distance_mm=float(d.get("p95_distance_mm", "nan")),
-                max_distance_mm=float(d.get("max_distance_mm", "nan")),
-                time_s=float(d.get("time_s", 0.0)),
+                rms=_distance(d["rms_mm"], "rms_mm"),
+                iterations=_count(d["iterations"], "iterations"),
+                converged=_flag(d["converged"], "converged"),
+                rms_history=tuple(_distance(x, "rms_history_mm") for x in
+                                  _list(d["rms_history_mm"], "rms_history_mm")),
+                model=_model(d["model"]),
+                n_points=_count(d["n_points"], "n_points"),
+                n_correspondences=_count(d["n_correspondences"], "n_correspondences"),
+                p95_distance_mm=_distance(d.get("p95_distance_mm", "nan"), "p95_distance_mm",
+                                          allow_nan=True),
+                max_distance_mm=_distance(d.get("max_distance_mm", "nan"), "max_distance_mm",
+                                          allow_nan=True),
+                time_s=_distance(d.get("time_s", 0.0), "time_s"),
                 init=as_transform(d["init"]) if "init" in d else np.eye(4),
                 rigid_stage=cls.from_dict(d["rigid_stage"]) if d.get("rigid_stage") else None,
             )
-        except (KeyError, TypeError, ValueError) as exc:
+        except KeyError as exc:
+            raise KneenavError(f"not a kneenav registration result: no field {exc}") from None
+        except (TypeError, ValueError, OverflowError) as exc:
             if isinstance(exc, KneenavError):
                 raise
             raise KneenavError(f"not a kneenav registration result: {exc!r}") from None
@@ -160,12 +208,11 @@ class RegistrationResult:
     def from_json(cls, text_or_path) -> RegistrationResult:
         s = str(text_or_path)
         if not s.lstrip().startswith("{"):
-            p = Path(s)
-            if not p.is_file():
-                raise KneenavError(f"registration file not found: {p}")
-            s = p.read_text()
+            from ..io import read_json
+
+            return cls.from_dict(read_json(s))
         try:
             d = json.loads(s)
-        except json.JSONDecodeError as exc:
-            raise KneenavError(f"registration JSON is invalid: {exc}") from None
+        except (json.JSONDecodeError, RecursionError, ValueError) as exc:
+            raise KneenavError(f"registration JSON is invalid: {str(exc)[:200]}") from None
         return cls.from_dict(d)
