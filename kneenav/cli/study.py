@@ -2,7 +2,8 @@
 
 Every registration is appended to ``DIR/results.jsonl`` as it finishes; re-running the
 same command continues an interrupted study. ``--scheduler tcp://host:8786`` sends the work
-to a dask.distributed cluster instead of local processes.
+to a dask.distributed cluster instead of local processes. Against each atlas, patients that
+are the atlas's own bone (or synthetic deformations of it) are left out and listed.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                      help="use an N-femur synthetic cohort drawn with --seed (written to "
                      "OUT/cohort; reused only for the same N and seed)")
     p.add_argument("--femurs", type=Path, default=None,
-                   help="folder of the shared base femurs for --synthetic "
-                   "(default: shared/data/femurs beside the repository)")
+                   help="folder of real femur meshes the --synthetic cohort derives from "
+                   "(every mesh in it; default: $KNEENAV_FEMURS, else shared/data/femurs "
+                   "beside the kneenav checkout)")
 
 
 def add_parser(subparsers) -> None:
@@ -62,37 +64,70 @@ def _atlas(args):
 
 
 def _entries(args):
-    from ..cohort import FEMURS, read_manifest, synthetic_manifest
+    from ..cohort import cohort_info, read_manifest, synthetic_manifest
 
     if args.manifest:
         return read_manifest(args.manifest)
-    return read_manifest(synthetic_manifest(args.out / "cohort", args.synthetic, args.seed,
-                                            directory=args.femurs or FEMURS))
+    folder = args.out / "cohort"
+    entries = read_manifest(synthetic_manifest(folder, args.synthetic, args.seed,
+                                               directory=args.femurs))
+    bases = (cohort_info(folder) or {}).get("bases") or []
+    names = [b["name"] if isinstance(b, dict) else str(b) for b in bases]
+    used = sorted({e.base for e in entries if e.base})
+    print(f"synthetic cohort: {len(entries)} femurs in {folder}, deformed from "
+          f"{', '.join(used) or 'unknown base femurs'}"
+          + (f" (base folder: {', '.join(names)})" if names and names != used else ""))
+    return entries
+
+
+def _sensitivity_patients(entries, atlas):
+    from ..atlas import Atlas
+    from ..cohort import atlas_bone_patients, exclusion_note, load_entry
+
+    loaded = {e.id: load_entry(e) for e in entries}
+    own = atlas_bone_patients(entries, atlas, {k: v[0] for k, v in loaded.items()})
+    print(exclusion_note(atlas.name, own))
+    patients = {k: Atlas(s, lm, k) for k, (s, lm) in loaded.items() if k not in own}
+    if not patients:
+        from ..errors import KneenavError
+
+        raise KneenavError(f"every patient is the atlas's own bone ({atlas.name}): nothing to "
+                           "evaluate; use more patients or another atlas")
+    return patients
 
 
 def run(args) -> int:
+    from ..evaluation import ResultStore
+    from ..evaluation.runner import connect_scheduler
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = ResultStore(args.out / "results.jsonl")  # a damaged file is reported first
+    scheduler = own = None
+    if args.scheduler is not None:  # checked (and connected) before any work
+        scheduler, own = connect_scheduler(args.scheduler)
+    try:
+        return _run(args, store, scheduler)
+    finally:
+        if own:
+            scheduler.close()
+
+
+def _run(args, store, scheduler) -> int:
     import pandas as pd
 
     from ..evaluation.plots import tre_figure
 
-    args.out.mkdir(parents=True, exist_ok=True)
     opts = {} if args.tolerance is None else {"tolerance": args.tolerance}
-    kw = dict(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
-              progress=not args.no_progress, store=args.out / "results.jsonl", **opts)
+    kw = dict(seed=args.seed, workers=args.workers, scheduler=scheduler,
+              progress=not args.no_progress, store=store, **opts)
     atlas = _atlas(args)
     entries = _entries(args)
     with pd.option_context("display.width", 200, "display.float_format", "{:.3f}".format):
         if args.study == "sensitivity":
-            from ..atlas import Atlas
-            from ..cohort import load_entry
             from ..evaluation import sensitivity_study
 
-            patients = {}
-            for e in entries:
-                s, lm = load_entry(e)
-                patients[e.id] = Atlas(s, lm, e.id)
-            r = sensitivity_study(patients, atlas, trials=args.trials,
-                                  rotation_deg=args.rotation_deg,
+            r = sensitivity_study(_sensitivity_patients(entries, atlas), atlas,
+                                  trials=args.trials, rotation_deg=args.rotation_deg,
                                   translation_mm=args.translation_mm, n_points=args.points,
                                   all_vertices=args.all_vertices, **kw)
             paths = r.save(args.out)

@@ -3,6 +3,8 @@
 Layering: may import evaluation and below; never navigation or cli.
 """
 
+from .bases import atlas_bone_patients, exclusion_note, femurs_dir, mesh_identity
+from .folder import cohort_info, synthetic_manifest, write_cohort
 from .manifest import ManifestEntry, read_manifest
 from .runner import (
     AtlasData,
@@ -22,8 +24,6 @@ from .synthetic import (
     deform_points,
     draw_parameters,
     synthetic_cohort,
-    synthetic_manifest,
-    write_cohort,
 )
 
 __all__ = [
@@ -35,7 +35,12 @@ __all__ = [
     "PARAMETER_SD",
     "PatientAtlasStudy",
     "SyntheticFemur",
+    "atlas_bone_patients",
     "base_femurs",
+    "cohort_info",
+    "exclusion_note",
+    "femurs_dir",
+    "mesh_identity",
     "cohort_study",
     "deform_landmarks",
     "deform_points",

@@ -1,8 +1,11 @@
-"""Cohort manifests: a CSV with columns ``id, mesh[, landmarks][, side]``.
+"""Cohort manifests: a CSV with columns ``id, mesh[, landmarks][, side][, base, base_key]``.
 
 Paths may be absolute or relative to the manifest's folder. ``landmarks`` (a landmark file
 in any format :func:`kneenav.anatomy.files.read_landmarks` reads) is optional: without it
-the landmarks are detected automatically. ``side`` (left/right) is optional too.
+the landmarks are detected automatically. ``side`` (left/right) is optional too. Synthetic
+cohorts also name the real femur each patient was deformed from (``base``) and its content
+key (``base_key``, :func:`kneenav.cohort.bases.mesh_identity`), so studies can leave out
+the patients made from an atlas's own bone.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ class ManifestEntry:
     mesh: Path
     landmarks: Path | None = None
     side: str | None = None
+    base: str | None = None
+    base_key: str | None = None
 
 
 def _opt(v) -> str | None:
@@ -72,7 +77,8 @@ def read_manifest(path) -> list[ManifestEntry]:
             if side not in ("left", "right"):
                 raise KneenavError(
                     f"manifest {p} row {i + 2}: side must be left or right, got {side!r}")
-        out.append(ManifestEntry(pid, mp, lp, side))
+        out.append(ManifestEntry(pid, mp, lp, side, _opt(row.get("base")),
+                                 _opt(row.get("base_key"))))
     if not out:
         raise KneenavError(f"manifest {p} lists no patients")
     return out

@@ -11,6 +11,12 @@ whichever atlas they are registered to.
 Patient as atlas: patient k (its mesh and landmarks) becomes the atlas; every other
 patient is registered to it and to the default atlas; per measurement a two-sample t-test
 compares the means (significance 0.01) and an F-test the variances (significance 0.02).
+
+Against each atlas, the patients that are that atlas's own bone (its mesh, or a synthetic
+deformation of the real femur it was made from: :func:`kneenav.cohort.bases.
+atlas_bone_patients`) are left out and listed in ``excluded``: registering a bone to a
+deformation of itself measures nothing about other bones (knee AP error ~0.01 mm against
+~3 mm for the others).
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, re
 from ..evaluation.sensitivity import POINTS_STREAM
 from ..registration import register
 from ..surface import Surface
+from .bases import atlas_bone_patients, exclusion_note
 from .manifest import ManifestEntry
 
 __all__ = ["AtlasData", "CohortJob", "CohortStudy", "PatientAtlasStudy", "cohort_study",
@@ -132,6 +139,12 @@ class CohortStudy:
 
     results: pd.DataFrame
     summary: pd.DataFrame
+    #: per atlas id: the patients left out as that atlas's own bone (see module doc)
+    excluded: dict = field(default_factory=dict)
+
+    def exclusion_notes(self) -> list[str]:
+        """One line per atlas: how many patients were excluded against it and why."""
+        return [exclusion_note(a, ids) for a, ids in self.excluded.items()]
 
     def summary_blocks(self) -> dict[str, pd.DataFrame]:
         """Per atlas: rows = measurements, columns = mean, SD, min, max, n."""
@@ -152,7 +165,10 @@ class CohortStudy:
             n = int(t["n"].max()) if len(t) else 0
             blocks.append(f"atlas {aid} ({n} patients)\n"
                           + t.to_string(float_format=float_format.format))
-        return "\n\n".join(blocks) if blocks else "(no results)"
+        text = "\n\n".join(blocks) if blocks else "(no results)"
+        notes = [n for a, n in zip(self.excluded, self.exclusion_notes(), strict=True)
+                 if self.excluded[a]]
+        return text + ("\n\n" + "\n".join(notes) if notes else "")
 
     def save(self, out_dir, stem: str = "cohort") -> dict[str, Path]:
         out = Path(out_dir)
@@ -185,18 +201,28 @@ def cohort_study(
     scheduler=None,
     progress: bool = True,
     exclude: dict | None = None,
+    exclude_atlas_bone: bool = True,
     **registration_options,
 ) -> CohortStudy:
     """Register every manifest patient to each atlas (an Atlas or a list of them).
 
     ``exclude``: ``{atlas_id: {patient ids}}`` to skip (e.g. the patient serving as atlas).
-    Summary: mean, SD, min, max, count per measurement and atlas.
+    ``exclude_atlas_bone``: also skip, per atlas, the patients that are its own bone (module
+    doc); both end up in ``CohortStudy.excluded``. Summary: mean, SD, min, max, count per
+    measurement and atlas.
     """
     atlases = [atlases] if isinstance(atlases, Atlas) or hasattr(atlases, "surface") else list(
         atlases)
     if store is not None and not isinstance(store, ResultStore):
         store = ResultStore(store)
-    exclude = exclude or {}
+    exclude = {str(k): set(v) for k, v in (exclude or {}).items()}
+    surfaces = {e.id: Surface.load(e.mesh, name=e.id) for e in entries}
+    if exclude_atlas_bone:
+        for a in atlases:
+            own = atlas_bone_patients(entries, a, surfaces)
+            exclude.setdefault(_atlas_id(a), set()).update(own)
+    excluded = {_atlas_id(a): sorted(exclude.get(_atlas_id(a), set())
+                                     & {e.id for e in entries}) for a in atlases}
     options = dict(registration_options)
     config = dict(study="cohort", seed=int(seed),
                   n_points=None if all_vertices else int(n_points),
@@ -211,7 +237,7 @@ def cohort_study(
                            landmarks_hash(a.landmarks)))
     jobs, wanted = [], set()
     for e in entries:
-        mesh = MeshData.from_surface(Surface.load(e.mesh, name=e.id))
+        mesh = MeshData.from_surface(surfaces.pop(e.id))
         lm = _landmarks_file(e)
         # landmarks detected (in the job) are a function of the mesh and the side
         lm_hash = landmarks_hash(lm) if lm is not None else f"detected/{e.side}"
@@ -233,7 +259,8 @@ def cohort_study(
     if store is not None:
         records = [r for r in store.records() if r["key"] in wanted]
     df = records_frame(records)
-    return CohortStudy(results=df, summary=summary_table(df, by="atlas") if len(df) else df)
+    return CohortStudy(results=df, summary=summary_table(df, by="atlas") if len(df) else df,
+                       excluded=excluded)
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,6 +271,8 @@ class PatientAtlasStudy:
     comparison: pd.DataFrame
     default_atlas: str
     patient_atlas: str
+    #: per atlas id: the patients left out as that atlas's own bone
+    excluded: dict = field(default_factory=dict)
 
     def save(self, out_dir) -> dict[str, Path]:
         out = Path(out_dir)
@@ -261,9 +290,11 @@ class PatientAtlasStudy:
     def format_table(self) -> str:
         with pd.option_context("display.width", 200, "display.max_columns", 30,
                                "display.float_format", "{:.4g}".format):
+            notes = [exclusion_note(a, ids) for a, ids in self.excluded.items() if ids]
             return (f"{self.default_atlas} vs {self.patient_atlas} as atlas "
                     f"(t-test alpha {T_TEST_ALPHA}, F-test alpha {F_TEST_ALPHA})\n"
-                    + self.comparison.to_string())
+                    + self.comparison.to_string()
+                    + ("\n" + "\n".join(notes) if notes else ""))
 
 
 def patient_as_atlas_study(
@@ -274,7 +305,9 @@ def patient_as_atlas_study(
 ) -> PatientAtlasStudy:
     """Make ``patient_id`` the atlas, register all others to it and to ``default_atlas``.
 
-    Keyword arguments as for :func:`cohort_study`.
+    Against each atlas the patients that are its own bone are left out (for the patient
+    atlas: those deformed from the same real femur as ``patient_id``); the t- and F-tests
+    compare the two groups as they are. Keyword arguments as for :func:`cohort_study`.
     """
     chosen = [e for e in entries if e.id == patient_id]
     if not chosen:
@@ -283,10 +316,14 @@ def patient_as_atlas_study(
     surface, lm = load_entry(chosen[0])
     patient_atlas = Atlas(surface, lm, f"patient-{patient_id}")
     others = [e for e in entries if e.id != patient_id]
-    study = cohort_study(others, [default_atlas, patient_atlas], **kwargs)
+    exclude = {str(k): set(v) for k, v in kwargs.pop("exclude", {}).items()}
+    if kwargs.get("exclude_atlas_bone", True) and chosen[0].base_key:
+        exclude.setdefault(patient_atlas.name, set()).update(
+            e.id for e in others if e.base_key == chosen[0].base_key)
+    study = cohort_study(others, [default_atlas, patient_atlas], exclude=exclude, **kwargs)
     df = study.results
     da, pa = _atlas_id(default_atlas), patient_atlas.name
     a = df[df["atlas"] == da].set_index("patient").sort_index()
     b = df[df["atlas"] == pa].set_index("patient").sort_index()
     comp = compare_atlases(a, b, TRE_FIELDS, names=("default", "patient"))
-    return PatientAtlasStudy(df, comp, da, pa)
+    return PatientAtlasStudy(df, comp, da, pa, study.excluded)

@@ -1,7 +1,8 @@
 """A synthetic cohort: plausible femurs derived from the shared real femurs.
 
-Each synthetic femur is a real femur (LHDL CT right, MC22 right, MC22 left; every other
-round mirrored, so both sides appear) carried through a smooth deformation
+Each synthetic femur is a real femur (every mesh of the base femur folder, see
+:mod:`kneenav.cohort.bases`, in name order; every other round mirrored, so both sides
+appear) carried through a smooth deformation
 ``phi: R^3 -> R^3`` built in the base femur's anatomical frame (origin knee centre, z
 proximal along the mechanical axis, y anterior, ``m = side_sign * x`` lateral; H = knee-hip
 distance). Its ground-truth landmarks are the base landmarks carried through the *same*
@@ -39,15 +40,14 @@ this is a test bed with exact ground truth, not a population model.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
 from ..anatomy.landmarks import POINT_FIELDS, FemurLandmarks
 from ..errors import KneenavError
 from ..surface import Surface
+from .bases import CHECKOUT_FEMURS, base_femurs, mesh_identity
 
 __all__ = [
     "SyntheticFemur",
@@ -56,18 +56,12 @@ __all__ = [
     "deform_landmarks",
     "draw_parameters",
     "base_femurs",
-    "write_cohort",
-    "synthetic_manifest",
     "PARAMETER_SD",
     "FEMURS",
 ]
 
-#: the shared real femurs (LHDL CT right, MC22 right and left): ``shared/data/femurs``
-#: beside the repository; pass ``directory=`` to :func:`base_femurs` to use another copy
-FEMURS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "femurs"
-#: written beside manifest.csv by :func:`write_cohort`: what made the cohort (n, seed)
-COHORT_INFO = "cohort.json"
-BASES = (("LHDL_CT_femur_r", "right"), ("MC22_femur_r", "right"), ("MC22_femur_l", "left"))
+#: the checkout's shared real femurs (see :func:`kneenav.cohort.bases.femurs_dir`)
+FEMURS = CHECKOUT_FEMURS
 
 #: SD of each deformation parameter (units in the name); see the module docstring
 PARAMETER_SD = {
@@ -92,6 +86,8 @@ class SyntheticFemur:
     base: str
     mirrored: bool
     params: dict = field(default_factory=dict)
+    #: :func:`~kneenav.cohort.bases.mesh_identity` of the (unmirrored) base femur
+    base_key: str = ""
 
     @property
     def name(self) -> str:
@@ -168,44 +164,6 @@ def deform_landmarks(base: FemurLandmarks, params: dict) -> FemurLandmarks:
     )
 
 
-def _landmarks_for(surface: Surface, side: str) -> FemurLandmarks:
-    from ..anatomy import detect_landmarks
-
-    return detect_landmarks(surface, side=side)
-
-
-def base_femurs(directory=FEMURS) -> list[tuple[str, Surface, FemurLandmarks]]:
-    """The shared real femurs with their landmarks (landmark file beside the mesh, if any,
-    else :func:`kneenav.anatomy.detect_landmarks`), from ``directory`` (default
-    :data:`FEMURS`)."""
-    d = FEMURS if directory is None else Path(directory)
-    if not d.is_dir():
-        raise KneenavError(
-            f"the base femur folder {d} does not exist; pass directory= (or --femurs) "
-            "pointing at the shared femurs (LHDL_CT_femur_r.ply, MC22_femur_r.ply, "
-            "MC22_femur_l.ply)"
-        )
-    out = []
-    for stem, side in BASES:
-        p = d / f"{stem}.ply"
-        if not p.exists():
-            continue
-        s = Surface.load(p, name=stem)
-        lmp = p.with_name(stem + ".landmarks.json")
-        if lmp.exists():
-            from ..anatomy.files import read_landmarks
-
-            lm = read_landmarks(lmp)
-        else:
-            lm = _landmarks_for(s, side)
-        out.append((stem, s, lm))
-    if not out:
-        raise KneenavError(
-            f"no base femurs found in {d}; pass directory= pointing at the shared femurs "
-            "(LHDL_CT_femur_r.ply, MC22_femur_r.ply, MC22_femur_l.ply)"
-        )
-    return out
-
 
 def synthetic_cohort(
     n: int,
@@ -213,7 +171,7 @@ def synthetic_cohort(
     *,
     bases=None,
     prefix: str = "P",
-    directory=FEMURS,
+    directory=None,
 ) -> list[SyntheticFemur]:
     """``n`` synthetic femurs ``P01, P02, ...`` (see the module docstring).
 
@@ -226,6 +184,7 @@ def synthetic_cohort(
         raise KneenavError("a cohort needs at least one femur")
     rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     bases = list(bases) if bases is not None else base_femurs(directory)
+    keys = [mesh_identity(surf) for _, surf, _ in bases]
     width = max(2, len(str(int(n))))
     out = []
     for i in range(int(n)):
@@ -239,61 +198,6 @@ def synthetic_cohort(
         V = deform_points(surf.vertices, params, lm)
         pid = f"{prefix}{i + 1:0{width}d}"
         s = Surface(V, surf.faces, name=pid)
-        out.append(SyntheticFemur(pid, s, deform_landmarks(lm, params), name, mirrored, params))
+        out.append(SyntheticFemur(pid, s, deform_landmarks(lm, params), name, mirrored, params,
+                                  keys[i % len(bases)]))
     return out
-
-
-def write_cohort(cohort, out_dir, *, seed=None) -> Path:
-    """Write meshes (PLY), landmark files and ``manifest.csv`` (+ ``parameters.csv``, and
-    ``cohort.json`` with the cohort's size and ``seed``)."""
-    import pandas as pd
-
-    from ..anatomy.files import write_landmarks
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rows, prows = [], []
-    for f in cohort:
-        mesh = out / f"{f.id}.ply"
-        lmp = out / f"{f.id}.landmarks.json"
-        f.surface.mesh.export(mesh)
-        write_landmarks(f.landmarks, lmp)
-        rows.append({"id": f.id, "mesh": mesh.name, "landmarks": lmp.name,
-                     "side": f.landmarks.side})
-        prows.append({"id": f.id, "base": f.base, "mirrored": f.mirrored, **f.params})
-    pd.DataFrame(rows).to_csv(out / "manifest.csv", index=False)
-    pd.DataFrame(prows).to_csv(out / "parameters.csv", index=False)
-    (out / "README.json").write_text(json.dumps(
-        {"what": "kneenav synthetic cohort", "parameter_sd": PARAMETER_SD}, indent=2))
-    (out / COHORT_INFO).write_text(json.dumps(
-        {"n": len(rows), "seed": None if seed is None else int(seed)}, indent=2))
-    return out / "manifest.csv"
-
-
-def synthetic_manifest(out_dir, n: int, seed: int, *, directory=FEMURS) -> Path:
-    """``out_dir/manifest.csv`` of an ``n``-femur synthetic cohort drawn with ``seed``.
-
-    Written when absent; an existing cohort is reused only when its ``cohort.json`` says
-    it has the same ``n`` and ``seed`` (else :class:`KneenavError`).
-    """
-    out = Path(out_dir)
-    manifest = out / "manifest.csv"
-    info_path = out / COHORT_INFO
-    if manifest.exists():
-        info = None
-        if info_path.exists():
-            try:
-                info = json.loads(info_path.read_text())
-            except json.JSONDecodeError:
-                info = None
-        want = {"n": int(n), "seed": int(seed)}
-        have = None if not isinstance(info, dict) else {k: info.get(k) for k in want}
-        if have != want:
-            said = "an unknown size and seed" if have is None else (
-                f"n={have['n']}, seed={have['seed']}")
-            raise KneenavError(
-                f"{out} holds a synthetic cohort of another configuration ({said}; this run: "
-                f"n={n}, seed={seed}): use a new --out or the same settings"
-            )
-        return manifest
-    return write_cohort(synthetic_cohort(n, seed, directory=directory), out, seed=seed)

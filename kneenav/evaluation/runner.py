@@ -18,7 +18,8 @@ key); each worker process builds the exact-distance index once per mesh and cach
 
 Every record carries a configuration ``fingerprint`` (:func:`fingerprint`: a short hash of
 everything that determines its numbers: seed, points, noise, registration options,
-perturbation, model, atlas mesh and landmarks, patient mesh and landmarks);
+perturbation, model, atlas mesh and landmarks, patient mesh and landmarks, and the kneenav
+version and registration defaults, which every record also stores in plain text);
 :func:`check_resumable` refuses to reuse a stored record whose key matches but whose
 fingerprint does not. :func:`registration_record` is the one builder of result records.
 """
@@ -26,8 +27,10 @@ fingerprint does not. :func:`registration_record` is the one builder of result r
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import os
+import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -49,6 +52,10 @@ __all__ = [
     "landmarks_hash",
     "check_resumable",
     "registration_record",
+    "check_scheduler_address",
+    "connect_scheduler",
+    "provenance",
+    "registration_defaults",
 ]
 
 _SURFACES: dict[str, Surface] = {}
@@ -106,11 +113,40 @@ def points_hash(points) -> str:
     return hashlib.sha1(np.ascontiguousarray(points, dtype=float).tobytes()).hexdigest()
 
 
+def registration_defaults() -> dict:
+    """The defaults that shape every registration's numbers when a study leaves them unset:
+    ICP tolerance and iteration limit, and the method's acceptance policy and basin search
+    (``kneenav.method``, where present), as JSON-able values."""
+    from ..registration import icp
+
+    out = {"tolerance": icp.DEFAULT_TOLERANCE, "max_iterations": icp.DEFAULT_MAX_ITERATIONS}
+    try:
+        method = importlib.import_module("kneenav.method")
+    except ImportError:  # pragma: no cover - older layout without the method layer
+        method = None
+    for name in ("DEFAULT_POLICY", "DEFAULT_BASIN_SEARCH"):
+        value = getattr(method, name, None)
+        if value is not None:
+            out[name.lower()] = repr(value)
+    return out
+
+
+def provenance() -> dict:
+    """What wrote a record, besides its configuration: kneenav version and defaults."""
+    from .. import __version__
+
+    return {"kneenav_version": __version__,
+            "registration_defaults": json.dumps(registration_defaults(), sort_keys=True)}
+
+
 def fingerprint(**parts) -> str:
-    """A short (16 hex digit) hash of a study configuration given as JSON-able keywords.
+    """A short (16 hex digit) hash of a study configuration given as JSON-able keywords,
+    together with :func:`provenance` (kneenav version, registration defaults), so records of
+    another kneenav or other defaults are never resumed as if they were this run's.
 
     Floats hash by their exact value; keyword order does not matter.
     """
+    parts = {**parts, "_provenance": provenance()}
     text = json.dumps(parts, sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -123,13 +159,23 @@ def check_resumable(store: ResultStore | None, key: str, fp: str) -> bool:
     """
     if store is None or key not in store:
         return False
-    old = store.get(key).get("fingerprint")
+    rec = store.get(key)
+    old = rec.get("fingerprint")
     if old != fp:
+        now = provenance()
+        why = "seed, points, noise, registration options, perturbation, model, atlas or patient"
+        if rec.get("kneenav_version", "unknown") != now["kneenav_version"]:
+            why = (f"they were written by kneenav {rec.get('kneenav_version', 'unknown (older)')}"
+                   f", this is kneenav {now['kneenav_version']}; the numbers may differ")
+        elif rec.get("registration_defaults", now["registration_defaults"]) != now[
+                "registration_defaults"]:
+            why = (f"they were computed with other registration defaults "
+                   f"({rec['registration_defaults']}; now {now['registration_defaults']})")
         raise KneenavError(
             f"{store.path} holds results of another configuration for {key!r} "
-            f"(fingerprint {old or 'missing'}, this run {fp}): seed, points, noise, "
-            "registration options, perturbation, model, atlas or patient differ; use a new "
-            "--out (a new store) or re-run with the same settings"
+            f"(fingerprint {old or 'missing'}, this run {fp}): {why}; refusing to mix them "
+            "(nothing was re-run): use a new --out (a new store) or re-run with the same "
+            "settings and kneenav"
         )
     return True
 
@@ -196,8 +242,12 @@ def run_jobs(
     if total is None:
         total = sum(int(getattr(j, "n_records", 1)) for j in jobs)
 
+    stamp = provenance()
+
     def collect(records, bar):
         for r in records:
+            for k, v in stamp.items():
+                r.setdefault(k, v)
             if store is not None:
                 store.append(r)
             out.append(r)
@@ -229,33 +279,71 @@ def run_jobs(
     return out
 
 
-def _run_dask(jobs, scheduler, collect) -> None:
+#: dask.distributed address forms: ``tcp://host:port`` (also tls, ws, wss, ucx)
+_ADDRESS = re.compile(r"^(tcp|tls|ws|wss|ucx)://(\[[0-9a-fA-F:]+\]|[A-Za-z0-9_.-]+):(\d{1,5})$")
+#: seconds to wait for a scheduler before giving up
+CONNECT_TIMEOUT_S = 5.0
+
+
+def check_scheduler_address(address: str) -> str:
+    """``address`` if it is a dask scheduler address ``tcp://host:port``, else KneenavError."""
+    if not isinstance(address, str):
+        raise KneenavError(f"a scheduler address is text like 'tcp://host:8786', got "
+                           f"{type(address).__name__}")
+    m = _ADDRESS.match(address.strip())
+    if m is None or not 0 < int(m.group(3)) < 65536:
+        raise KneenavError(
+            f"scheduler address {address!r} is not of the form tcp://HOST:PORT (e.g. "
+            "tcp://10.0.0.5:8786, as printed by `dask scheduler`)")
+    return address.strip()
+
+
+def connect_scheduler(scheduler, timeout_s: float = CONNECT_TIMEOUT_S):
+    """A ``dask.distributed.Client`` for an address, Client or cluster; ``(client, own)``.
+
+    ``own`` is True when the client was made here (the caller closes it). An address that
+    is malformed or does not answer within ``timeout_s`` raises KneenavError.
+    """
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError as exc:  # pragma: no cover
         raise KneenavError(
             "--scheduler needs dask.distributed: pip install 'dask[distributed]'"
         ) from exc
-    own = False
     if isinstance(scheduler, Client):
-        client = scheduler
-    elif isinstance(scheduler, str):
-        client = Client(scheduler)
-        own = True
-    elif hasattr(scheduler, "scheduler_address"):  # a LocalCluster or similar
-        client = Client(scheduler)
-        own = True
-    else:
-        raise KneenavError(
-            "scheduler must be a dask scheduler address ('tcp://host:8786'), a Client or a cluster"
-        )
-    futures = client.map(_call, jobs, pure=False)
+        return scheduler, False
+    if isinstance(scheduler, str):
+        address = check_scheduler_address(scheduler)
+        try:
+            return Client(address, timeout=f"{float(timeout_s)}s"), True
+        except (OSError, TimeoutError) as exc:
+            raise KneenavError(
+                f"no dask scheduler answered at {address} within {float(timeout_s):g} s "
+                f"({type(exc).__name__}); start one (`dask scheduler`) or check the address"
+            ) from None
+        except Exception as exc:  # something answered, but not a dask scheduler
+            raise KneenavError(
+                f"{address} did not answer as a dask scheduler ({type(exc).__name__}: "
+                f"{str(exc)[:100]}); check the address and port") from None
+    if hasattr(scheduler, "scheduler_address"):  # a LocalCluster or similar
+        return Client(scheduler), True
+    raise KneenavError(
+        "scheduler must be a dask scheduler address ('tcp://host:8786'), a Client or a cluster"
+    )
+
+
+def _run_dask(jobs, scheduler, collect) -> None:
+    from dask.distributed import as_completed
+
+    client, own = connect_scheduler(scheduler)
     try:
-        for fut in as_completed(futures):
-            collect(fut.result())
-    except BaseException:
-        client.cancel(futures)
-        raise
+        futures = client.map(_call, jobs, pure=False)
+        try:
+            for fut in as_completed(futures):
+                collect(fut.result())
+        except BaseException:
+            client.cancel(futures)
+            raise
     finally:
         if own:
             client.close()

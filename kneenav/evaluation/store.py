@@ -1,12 +1,14 @@
 """Append-only JSONL result store: every finished registration is on disk as it completes.
 
 One JSON object per line, each written with a single ``write`` of the complete line,
-flushed and ``fsync``-ed before the next. An interrupted write (Ctrl-C, power loss) can
-only leave an incomplete *last* line; opening the store drops it (truncating the file to
-the last complete line), so the file is never corrupt and a re-run redoes only that one
-record. Records are keyed by their ``key`` field; a key already present is skipped. Studies also
-store a configuration ``fingerprint`` in every record and refuse to resume from records of
-another configuration (:func:`kneenav.evaluation.runner.check_resumable`).
+flushed and ``fsync``-ed before the next. An interrupted write (SIGKILL, power loss) can
+only leave an incomplete *last* line; opening the store drops it with a warning (truncating
+the file to the last complete record), so the file is never corrupt and a re-run redoes
+only that one record. Any other damaged line (not JSON, not an object with a text
+``key``) is a :class:`KneenavError` naming the file and line. Records are keyed by their
+``key`` field; a key already present is skipped. Studies also store a configuration
+``fingerprint`` in every record and refuse to resume from records of another configuration
+(:func:`kneenav.evaluation.runner.check_resumable`).
 Floats round-trip exactly (Python's shortest repr), so results re-read from the store
 equal the computed ones bit for bit.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 
 from ..errors import KneenavError
@@ -35,6 +38,19 @@ def _clean(v):
     return v
 
 
+def _parse(line: bytes) -> tuple[dict | None, str | None]:
+    """One stored record, or None and what is wrong with the line."""
+    try:
+        rec = json.loads(line)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, huge ints, deep nesting
+        return None, f"is not valid JSON ({str(exc)[:80]})"
+    if not isinstance(rec, dict):
+        return None, f"is a JSON {type(rec).__name__}, not a result record (an object)"
+    if not isinstance(rec.get("key"), str) or not rec["key"]:
+        return None, "is a record without a text \"key\""
+    return rec, None
+
+
 class ResultStore:
     """JSONL file of result records (dicts with a unique ``key``); see module doc."""
 
@@ -47,24 +63,46 @@ class ResultStore:
 
     def _load(self) -> None:
         data = self.path.read_bytes()
-        end = data.rfind(b"\n") + 1
-        if end < len(data):  # an interrupted final write: drop it
+        lines = data.split(b"\n")
+        tail = lines.pop()  # b"" when the file ends with a newline
+        records = {}
+        for i, line in enumerate(lines):
+            if line.strip():
+                rec = self._record(line, i + 1)
+                records[str(rec["key"])] = rec
+        keep = len(data) - len(tail)
+        if tail:
+            try:
+                json.loads(tail)
+            except (ValueError, RecursionError):
+                # not JSON at all: a write cut short by a crash or power loss
+                warnings.warn(
+                    f"{self.path}: ignoring an incomplete last line ({len(tail)} bytes, a write "
+                    "interrupted by a crash); its record will be recomputed",
+                    RuntimeWarning, stacklevel=3)
+            else:  # a complete value whose newline is missing (edited by hand): keep it
+                rec = self._record(tail, len(lines) + 1)
+                records[str(rec["key"])] = rec
+                with open(self.path, "ab") as fh:
+                    fh.write(b"\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                keep = len(data) + 1
+        if keep < len(data):
             with open(self.path, "r+b") as fh:
-                fh.truncate(end)
+                fh.truncate(keep)
                 fh.flush()
                 os.fsync(fh.fileno())
-            data = data[:end]
-        for i, line in enumerate(data.splitlines()):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise KneenavError(
-                    f"{self.path}: line {i + 1} is not valid JSON ({exc}); the file was edited "
-                    "by hand or by another program: fix or delete that line"
-                ) from None
-            self._records[str(rec["key"])] = rec
+        self._records = records
+
+    def _record(self, line: bytes, lineno: int) -> dict:
+        rec, problem = _parse(line)
+        if problem is not None:
+            raise KneenavError(
+                f"{self.path}: line {lineno} {problem}; the file was edited by hand or by "
+                "another program: fix or delete that line (a re-run recomputes its record)"
+            )
+        return rec
 
     def __contains__(self, key: str) -> bool:
         return key in self._records
