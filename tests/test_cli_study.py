@@ -6,6 +6,7 @@ import json
 
 import pandas as pd
 
+import kneenav
 from kneenav.cli import main
 
 
@@ -15,11 +16,16 @@ def _lines(path):
 
 def test_sensitivity_study_command_writes_and_resumes(tmp_path, capsys):
     out = tmp_path / "sens"
-    args = ["study", "sensitivity", "--synthetic", "2", "--trials", "3", "--points", "300",
+    args = ["study", "sensitivity", "--synthetic", "3", "--trials", "3", "--points", "300",
             "--workers", "1", "--no-progress", "--out", str(out)]
     assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "deformed from LHDL_CT_femur_r, MC22_femur_l, MC22_femur_r" in text
+    assert "excluded 1 patient(s) (P01): deformations of the atlas's own bone" in text
     records = _lines(out / "results.jsonl")
     assert len(records) == 6 and {r["trial"] for r in records} == {0, 1, 2}
+    assert {r["patient"] for r in records} == {"P02", "P03"}
+    assert {r["kneenav_version"] for r in records} == {kneenav.__version__}
     files = {p.name for p in out.rglob("*") if p.is_file()}
     assert any(f.endswith(".csv") for f in files)
     # a re-run finds every trial done: nothing is registered again, the results are the same
@@ -35,7 +41,7 @@ def test_cohort_and_patient_atlas_commands(tmp_path, capsys):
     manifest = next(out.rglob("manifest.csv"))
     ids = pd.read_csv(manifest)["id"].tolist()
     pa = tmp_path / "pa"
-    assert main(["study", "patient-atlas", "--manifest", str(manifest), "--patient", ids[-1],
+    assert main(["study", "patient-atlas", "--manifest", str(manifest), "--patient", ids[0],
                  "--points", "300", "--workers", "1", "--no-progress", "--out", str(pa)]) == 0
     text = capsys.readouterr().out
     assert "t" in text and "F" in text
@@ -75,7 +81,7 @@ def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
 
 def test_sensitivity_prints_both_table1_columns(tmp_path, capsys):
     out = tmp_path / "s"
-    assert main(["study", "sensitivity", "--synthetic", "1", "--trials", "2", "--points",
+    assert main(["study", "sensitivity", "--synthetic", "2", "--trials", "2", "--points",
                  "200", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "all trials" in text and "excluding trials in a worse local minimum" in text

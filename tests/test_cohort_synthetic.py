@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -85,15 +86,24 @@ def test_cohort_and_patient_atlas(manifest, tmp_path):
         pytest.skip("default atlas landmarks not shipped")
     kw = dict(n_points=300, seed=2, workers=1, progress=False)
     c = cohort_study(entries, atlas, store=tmp_path / "r.jsonl", **kw)
-    assert len(c.results) == 4 and set(TRE_FIELDS) <= set(c.results.columns)
+    # P01 and P04 are deformations of the default atlas's own bone (LHDL): left out
+    assert c.excluded == {atlas.name: ["P01", "P04"]}
+    assert "excluded 2 patient(s) (P01, P04): deformations of the atlas's own bone" in (
+        c.format_summary())
+    assert list(c.results["patient"]) == ["P02", "P03"]
+    assert set(TRE_FIELDS) <= set(c.results.columns)
     assert (c.results["rms_mm"] < 3.0).all()
     paths = c.save(tmp_path)
     assert pd.read_parquet(paths["parquet"]).shape == c.results.shape
     again = cohort_study(entries, atlas, store=tmp_path / "r.jsonl", **kw)  # all resumed
     pd.testing.assert_frame_equal(again.results, c.results)
-    r = patient_as_atlas_study(entries, "P03", atlas, store=tmp_path / "r.jsonl", **kw)
-    assert set(r.results["atlas"]) == {atlas.name, "patient-P03"}
-    assert "P03" not in set(r.results["patient"])
+    r = patient_as_atlas_study(entries, "P01", atlas, store=tmp_path / "r.jsonl", **kw)
+    assert set(r.results["atlas"]) == {atlas.name, "patient-P01"}
+    assert "P01" not in set(r.results["patient"])
+    # P04 shares P01's base bone and the default atlas's: excluded against both atlases
+    assert r.excluded == {atlas.name: ["P04"], "patient-P01": ["P04"]}
+    assert set(r.results["patient"]) == {"P02", "P03"}
+    assert "excluded 1 patient(s) (P04)" in r.format_table()
     assert list(r.comparison.index) == list(TRE_FIELDS)
     assert {"t", "p_t", "F", "p_F"} <= set(r.comparison.columns)
     assert "t-test alpha 0.01" in r.format_table()
@@ -121,9 +131,9 @@ def _entries_atlas(manifest):
     return read_manifest(manifest), atlas
 
 
-def test_cohort_resume_refuses_another_configuration(manifest, tmp_path):
+def test_cohort_resume_refuses_another_configuration(manifest, tmp_path, monkeypatch):
     entries, atlas = _entries_atlas(manifest)
-    entries = entries[:2]
+    entries = entries[1:3]  # P02, P03 (P01 is the default atlas's own bone)
     kw = dict(n_points=200, seed=2, workers=1, progress=False)
     store = tmp_path / "r.jsonl"
     first = cohort_study(entries, atlas, store=store, **kw)
@@ -141,6 +151,23 @@ def test_cohort_resume_refuses_another_configuration(manifest, tmp_path):
     with pytest.raises(KneenavError, match="another configuration"):
         cohort_study([entries[0], replace(entries[1], mesh=entries[0].mesh)], atlas,
                      store=store, **kw)
+    # results of another kneenav version or other registration defaults: refused, saying so
+    import importlib
+
+    import kneenav
+
+    icp_module = importlib.import_module("kneenav.registration.icp")  # not the icp function
+
+    was = re.escape(kneenav.__version__)
+    with monkeypatch.context() as m:
+        m.setattr(kneenav, "__version__", "99.0")
+        with pytest.raises(KneenavError, match=rf"written by kneenav {was}, this is kneenav "
+                                               r"99\.0.*nothing was re-run"):
+            cohort_study(entries, atlas, store=store, **kw)
+    with monkeypatch.context() as m:
+        m.setattr(icp_module, "DEFAULT_MAX_ITERATIONS", 7)
+        with pytest.raises(KneenavError, match="other registration defaults"):
+            cohort_study(entries, atlas, store=store, **kw)
     # identical settings: resumed, identical
     again = cohort_study(entries, atlas, store=store, **kw)
     pd.testing.assert_frame_equal(again.results, first.results)
@@ -151,7 +178,7 @@ def test_patient_landmarks_detected_once_per_patient(manifest, tmp_path, monkeyp
     import kneenav.anatomy as anatomy
 
     entries, atlas = _entries_atlas(manifest)
-    entries = [replace(e, landmarks=None) for e in entries[:3]]
+    entries = [replace(e, landmarks=None) for e in entries[:4]]
     calls = []
     real = anatomy.detect_landmarks
 
@@ -160,10 +187,11 @@ def test_patient_landmarks_detected_once_per_patient(manifest, tmp_path, monkeyp
         return real(surface, *a, **k)
 
     monkeypatch.setattr(anatomy, "detect_landmarks", counting)
-    r = patient_as_atlas_study(entries, "P02", atlas, n_points=200, seed=2, workers=1,
+    r = patient_as_atlas_study(entries, "P01", atlas, n_points=200, seed=2, workers=1,
                                progress=False)
-    assert len(r.results) == 4  # 2 patients x 2 atlases
-    assert sorted(calls) == ["P01", "P02", "P03"]  # each patient once
+    assert len(r.results) == 4  # P02, P03 x 2 atlases; P04 is both atlases' bone
+    # each patient once; P04, excluded against every atlas, not at all
+    assert sorted(calls) == ["P01", "P02", "P03"]
 
 
 def test_synthetic_manifest_refuses_another_size_or_seed(tmp_path, femur_dir):
@@ -173,21 +201,25 @@ def test_synthetic_manifest_refuses_another_size_or_seed(tmp_path, femur_dir):
         pytest.skip(f"shared femurs not available in {femur_dir}")
     m = synthetic_manifest(tmp_path / "c", 2, 7, directory=femur_dir)
     info = json.loads((m.parent / "cohort.json").read_text())
-    assert info == {"n": 2, "seed": 7}
+    assert {k: info[k] for k in ("n", "seed")} == {"n": 2, "seed": 7}
+    assert [b["name"] for b in info["bases"]] == ["LHDL_CT_femur_r", "MC22_femur_l",
+                                                  "MC22_femur_r"]
     stamp = m.stat().st_mtime_ns
     assert synthetic_manifest(tmp_path / "c", 2, 7, directory=femur_dir) == m  # reused
     assert m.stat().st_mtime_ns == stamp
     for n, seed in ((3, 7), (2, 8)):
         with pytest.raises(KneenavError, match="another configuration.*new --out"):
             synthetic_manifest(tmp_path / "c", n, seed, directory=femur_dir)
-    (m.parent / "cohort.json").unlink()  # a cohort of unknown origin is not reused either
-    with pytest.raises(KneenavError, match="unknown size and seed"):
-        synthetic_manifest(tmp_path / "c", 2, 7, directory=femur_dir)
+    text = m.read_text()
+    (m.parent / "cohort.json").unlink()  # cut short by a crash: rebuilt, identically
+    with pytest.warns(RuntimeWarning, match="rebuilding a synthetic cohort"):
+        assert synthetic_manifest(tmp_path / "c", 2, 7, directory=femur_dir) == m
+    assert m.read_text() == text
 
 
 def test_cohort_summary_is_a_readable_table(manifest, tmp_path):
     entries, atlas = _entries_atlas(manifest)
-    c = cohort_study(entries[:2], atlas, n_points=200, seed=2, workers=1, progress=False)
+    c = cohort_study(entries[1:3], atlas, n_points=200, seed=2, workers=1, progress=False)
     text = c.format_summary()
     lines = text.splitlines()
     assert lines[0] == f"atlas {atlas.name} (2 patients)"

@@ -117,9 +117,9 @@ def registration_defaults() -> dict:
     """The defaults that shape every registration's numbers when a study leaves them unset:
     ICP tolerance and iteration limit, and the method's acceptance policy and basin search
     (``kneenav.method``, where present), as JSON-able values."""
-    from ..registration import icp
+    from ..registration.icp import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
 
-    out = {"tolerance": icp.DEFAULT_TOLERANCE, "max_iterations": icp.DEFAULT_MAX_ITERATIONS}
+    out = {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS}
     try:
         method = importlib.import_module("kneenav.method")
     except ImportError:  # pragma: no cover - older layout without the method layer
