@@ -7,6 +7,8 @@
    t-test on the means (alpha 0.01) and F-test on the variances (alpha 0.02), Figure 2
    with both atlases side by side.
 
+Against each atlas the patients deformed from that atlas's own bone are left out (and
+listed): a bone registered to a deformation of itself says nothing about other bones.
 Everything is persisted as it completes in OUT/results.jsonl; re-running resumes.
 
     python studies/reproduce_paper.py --out results/paper            # full (minutes)
@@ -24,7 +26,9 @@ import pandas as pd
 
 from kneenav.atlas import Atlas, load_default_atlas
 from kneenav.cohort import (
+    atlas_bone_patients,
     cohort_study,
+    exclusion_note,
     load_entry,
     patient_as_atlas_study,
     read_manifest,
@@ -42,13 +46,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scheduler", default=None)
+    ap.add_argument("--femurs", type=Path, default=None,
+                    help="folder of the real base femurs (default: $KNEENAV_FEMURS, else "
+                    "shared/data/femurs beside the checkout)")
     ap.add_argument("--all-vertices", action="store_true",
                     help="cohort studies use every region vertex (as published)")
     args = ap.parse_args(argv)
     n, trials, points = (13, 10, 300) if args.quick else (15, 100, 1000)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    entries = read_manifest(synthetic_manifest(out / "cohort", n, args.seed))
+    entries = read_manifest(synthetic_manifest(out / "cohort", n, args.seed,
+                                               directory=args.femurs))
     atlas = load_default_atlas()
     kw = dict(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
               store=out / "results.jsonl")
@@ -56,11 +64,12 @@ def main(argv=None) -> int:
     pd.set_option("display.float_format", "{:.3f}".format)
 
     t0 = time.perf_counter()
-    sens_patients = entries[:3] if args.quick else entries
-    patients = {}
-    for e in sens_patients:
-        s, lm = load_entry(e)
-        patients[e.id] = Atlas(s, lm, e.id)
+    loaded = {e.id: load_entry(e) for e in entries}
+    own = atlas_bone_patients(entries, atlas, {k: v[0] for k, v in loaded.items()})
+    sens_ids = [e.id for e in entries if e.id not in own]
+    sens_ids = sens_ids[:3] if args.quick else sens_ids
+    patients = {k: Atlas(*loaded[k], k) for k in sens_ids}
+    print(exclusion_note(atlas.name, own))
     sens = sensitivity_study(patients, atlas, trials=trials, n_points=points, **kw)
     sens.save(out / "sensitivity")
     print(f"\n== Sensitivity study ({points} points per patient)")
