@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import pytest
 
 import kneenav
 from kneenav.cli import main
@@ -88,3 +89,39 @@ def test_sensitivity_prints_both_table1_columns(tmp_path, capsys):
     assert "trials ended in a worse ICP local minimum; flagged when final RMS" in text
     t = pd.read_csv(out / "sensitivity_table1.csv", index_col=0)
     assert t.loc["trials in a worse local minimum"].iloc[0] == 0
+
+
+@pytest.mark.parametrize("address, said", [
+    ("localhost", "not of the form tcp://HOST:PORT"),
+    ("tcp://localhost", "not of the form tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "not of the form tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:1", "no dask scheduler answered at tcp://127.0.0.1:1 within 5 s"),
+])
+def test_bad_or_unreachable_scheduler_is_one_error_line(tmp_path, capsys, address, said):
+    # checked before any work: the (missing) manifest is never read
+    code = main(["study", "cohort", "--manifest", str(tmp_path / "none.csv"), "--scheduler",
+                 address, "--no-progress", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1
+    assert said in err
+
+
+def test_synthetic_femurs_from_the_environment_or_a_clear_error(tmp_path, capsys, monkeypatch):
+    from test_cohort_bases import quick_bases
+
+    import kneenav.cohort.bases as bases
+
+    monkeypatch.setattr(bases, "CHECKOUT_FEMURS", tmp_path / "no-checkout")
+    monkeypatch.delenv(bases.FEMURS_ENV, raising=False)
+    args = ["study", "cohort", "--synthetic", "2", "--points", "150", "--workers", "1",
+            "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    for said in ("--femurs DIR", "KNEENAV_FEMURS=DIR", str(tmp_path / "no-checkout")):
+        assert said in err
+    monkeypatch.setenv(bases.FEMURS_ENV, str(quick_bases(tmp_path / "femurs")))
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert "synthetic cohort: 2 femurs" in text and "deformed from atlasbone, other" in text
+    assert "excluded 1 patient(s) (P01)" in text
+    assert {r["patient"] for r in _lines(tmp_path / "b" / "results.jsonl")} == {"P02"}
