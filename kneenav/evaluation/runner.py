@@ -262,7 +262,7 @@ def run_jobs(
             _run_dask(jobs, scheduler, lambda recs: collect(recs, bar))
         elif workers == 1 or len(jobs) == 1:
             for j in jobs:
-                collect(j(), bar)
+                collect(_call(j), bar)
         else:
             n = min(int(workers or os.cpu_count() or 1), len(jobs))
             pool = ProcessPoolExecutor(max_workers=n)
