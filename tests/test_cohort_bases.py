@@ -3,6 +3,7 @@ exclusion of patients made from an atlas's own bone. Needs only the shipped mesh
 
 from __future__ import annotations
 
+import functools
 import shutil
 
 import numpy as np
@@ -25,18 +26,23 @@ from kneenav.errors import KneenavError
 from kneenav.surface import Surface
 
 
-def quick_bases(folder):
-    """The default atlas's bone (``atlasbone``) and MC22 right (``other``), with landmark
-    files beside them, so no detection runs."""
+@functools.lru_cache(maxsize=1)
+def _other_landmarks():
     from kneenav.anatomy import detect_landmarks
 
+    return detect_landmarks(Surface.load(data_path("MC22_femur_r.ply")))
+
+
+def quick_bases(folder):
+    """The default atlas's bone (``atlasbone``) and MC22 right (``other``), with landmark
+    files beside them, so no detection runs when they are used (MC22's are detected once
+    per test session)."""
     folder.mkdir(parents=True)
     shutil.copy(data_path("LHDL_CT_femur_r.ply"), folder / "atlasbone.ply")
     shutil.copy(data_path("LHDL_CT_femur_r.landmarks.json"),
                 folder / "atlasbone.landmarks.json")
     shutil.copy(data_path("MC22_femur_r.ply"), folder / "other.ply")
-    write_landmarks(detect_landmarks(Surface.load(folder / "other.ply")),
-                    folder / "other.landmarks.json")
+    write_landmarks(_other_landmarks(), folder / "other.landmarks.json")
     return folder
 
 
