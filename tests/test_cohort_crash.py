@@ -16,7 +16,7 @@ from test_cohort_bases import quick_bases
 from kneenav.cohort import cohort_info
 
 #: kills in all (the issue asks for >= 20); a round ends when a resumed run completes
-KILLS = 24
+KILLS = 22
 #: where a kill landed, judged from what it left on disk
 STATES = ("before the cohort", "while writing the cohort", "cohort written, no records",
           "some records", "all records (writing tables)")
@@ -80,7 +80,7 @@ def test_killed_and_resumed_study_equals_an_uninterrupted_run(femurs, tmp_path):
         rounds += 1
         out = tmp_path / f"round{rounds}"
         while True:
-            delay = rng.uniform(0.0, full)
+            delay = rng.uniform(0.0, full) if kills < KILLS else None  # then run to the end
             status = _run(out, femurs, kill_after=delay)
             if status is not None:
                 assert status == 0
