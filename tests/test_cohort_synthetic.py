@@ -164,10 +164,15 @@ def test_cohort_resume_refuses_another_configuration(manifest, tmp_path, monkeyp
         with pytest.raises(KneenavError, match=rf"written by kneenav {was}, this is kneenav "
                                                r"99\.0.*nothing was re-run"):
             cohort_study(entries, atlas, store=store, **kw)
-    with monkeypatch.context() as m:
-        m.setattr(icp_module, "DEFAULT_MAX_ITERATIONS", 7)
-        with pytest.raises(KneenavError, match="other registration defaults"):
-            cohort_study(entries, atlas, store=store, **kw)
+    import kneenav.method as method
+
+    for where, name, value in ((icp_module, "DEFAULT_MAX_ITERATIONS", 7),
+                               (method, "DEFAULT_POLICY", replace(method.DEFAULT_POLICY,
+                                                                  max_rms_mm=9.0))):
+        with monkeypatch.context() as m:
+            m.setattr(where, name, value)
+            with pytest.raises(KneenavError, match="other registration defaults"):
+                cohort_study(entries, atlas, store=store, **kw)
     # identical settings: resumed, identical
     again = cohort_study(entries, atlas, store=store, **kw)
     pd.testing.assert_frame_equal(again.results, first.results)

@@ -27,7 +27,6 @@ fingerprint does not. :func:`registration_record` is the one builder of result r
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import re
@@ -115,20 +114,14 @@ def points_hash(points) -> str:
 
 def registration_defaults() -> dict:
     """The defaults that shape every registration's numbers when a study leaves them unset:
-    ICP tolerance and iteration limit, and the method's acceptance policy and basin search
-    (``kneenav.method``, where present), as JSON-able values."""
+    ICP tolerance and iteration limit, the method's acceptance policy and its basin search,
+    as JSON-able values."""
+    from ..method import DEFAULT_POLICY
+    from ..method.basin import DEFAULT_BASIN_SEARCH
     from ..registration.icp import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
 
-    out = {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS}
-    try:
-        method = importlib.import_module("kneenav.method")
-    except ImportError:  # pragma: no cover - older layout without the method layer
-        method = None
-    for name in ("DEFAULT_POLICY", "DEFAULT_BASIN_SEARCH"):
-        value = getattr(method, name, None)
-        if value is not None:
-            out[name.lower()] = repr(value)
-    return out
+    return {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS,
+            "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH)}
 
 
 def provenance() -> dict:
