@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import pytest
 
+import kneenav
 from kneenav.cli import main
 
 
@@ -15,11 +17,16 @@ def _lines(path):
 
 def test_sensitivity_study_command_writes_and_resumes(tmp_path, capsys):
     out = tmp_path / "sens"
-    args = ["study", "sensitivity", "--synthetic", "2", "--trials", "3", "--points", "300",
+    args = ["study", "sensitivity", "--synthetic", "3", "--trials", "3", "--points", "300",
             "--workers", "1", "--no-progress", "--out", str(out)]
     assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "deformed from LHDL_CT_femur_r, MC22_femur_l, MC22_femur_r" in text
+    assert "excluded 1 patient(s) (P01): deformations of the atlas's own bone" in text
     records = _lines(out / "results.jsonl")
     assert len(records) == 6 and {r["trial"] for r in records} == {0, 1, 2}
+    assert {r["patient"] for r in records} == {"P02", "P03"}
+    assert {r["kneenav_version"] for r in records} == {kneenav.__version__}
     files = {p.name for p in out.rglob("*") if p.is_file()}
     assert any(f.endswith(".csv") for f in files)
     # a re-run finds every trial done: nothing is registered again, the results are the same
@@ -35,7 +42,7 @@ def test_cohort_and_patient_atlas_commands(tmp_path, capsys):
     manifest = next(out.rglob("manifest.csv"))
     ids = pd.read_csv(manifest)["id"].tolist()
     pa = tmp_path / "pa"
-    assert main(["study", "patient-atlas", "--manifest", str(manifest), "--patient", ids[-1],
+    assert main(["study", "patient-atlas", "--manifest", str(manifest), "--patient", ids[0],
                  "--points", "300", "--workers", "1", "--no-progress", "--out", str(pa)]) == 0
     text = capsys.readouterr().out
     assert "t" in text and "F" in text
@@ -75,10 +82,46 @@ def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
 
 def test_sensitivity_prints_both_table1_columns(tmp_path, capsys):
     out = tmp_path / "s"
-    assert main(["study", "sensitivity", "--synthetic", "1", "--trials", "2", "--points",
+    assert main(["study", "sensitivity", "--synthetic", "2", "--trials", "2", "--points",
                  "200", "--workers", "1", "--no-progress", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "all trials" in text and "excluding trials in a worse local minimum" in text
     assert "trials ended in a worse ICP local minimum; flagged when final RMS" in text
     t = pd.read_csv(out / "sensitivity_table1.csv", index_col=0)
     assert t.loc["trials in a worse local minimum"].iloc[0] == 0
+
+
+@pytest.mark.parametrize("address, said", [
+    ("localhost", "not of the form tcp://HOST:PORT"),
+    ("tcp://localhost", "not of the form tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "not of the form tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:1", "no dask scheduler answered at tcp://127.0.0.1:1 within 5 s"),
+])
+def test_bad_or_unreachable_scheduler_is_one_error_line(tmp_path, capsys, address, said):
+    # checked before any work: the (missing) manifest is never read
+    code = main(["study", "cohort", "--manifest", str(tmp_path / "none.csv"), "--scheduler",
+                 address, "--no-progress", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1
+    assert said in err
+
+
+def test_synthetic_femurs_from_the_environment_or_a_clear_error(tmp_path, capsys, monkeypatch):
+    from test_cohort_bases import quick_bases
+
+    import kneenav.cohort.bases as bases
+
+    monkeypatch.setattr(bases, "CHECKOUT_FEMURS", tmp_path / "no-checkout")
+    monkeypatch.delenv(bases.FEMURS_ENV, raising=False)
+    args = ["study", "cohort", "--synthetic", "2", "--points", "150", "--workers", "1",
+            "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    for said in ("--femurs DIR", "KNEENAV_FEMURS=DIR", str(tmp_path / "no-checkout")):
+        assert said in err
+    monkeypatch.setenv(bases.FEMURS_ENV, str(quick_bases(tmp_path / "femurs")))
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert "synthetic cohort: 2 femurs" in text and "deformed from atlasbone, other" in text
+    assert "excluded 1 patient(s) (P01)" in text
+    assert {r["patient"] for r in _lines(tmp_path / "b" / "results.jsonl")} == {"P02"}
