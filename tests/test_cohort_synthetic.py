@@ -231,3 +231,37 @@ def test_cohort_summary_is_a_readable_table(manifest, tmp_path):
     assert lines[1].split() == ["mean", "SD", "min", "max", "n"]
     assert [ln.split()[0] for ln in lines[2:]] == list(TRE_FIELDS)
     assert all(len(ln.split()) == 6 for ln in lines[2:])
+
+
+def test_one_refused_fit_is_that_patients_outcome_not_the_studys_end(manifest, tmp_path,
+                                                                      monkeypatch):
+    """Issue 8.8: a refused fit aborted the whole cohort with a message naming no patient.
+    Now the patient's record holds the refusal (with its rigid stage) and the study goes on."""
+    import kneenav.method.pipeline as pipeline
+
+    entries, atlas = _entries_atlas(manifest)
+    entries = entries[1:3]
+    victim = entries[0].id
+    real = pipeline.next_stage
+
+    def refuse_one(points, surface, rigid, model, **kw):
+        if len(points) == 199:  # the victim's points (see below)
+            raise KneenavError("affine ICP degenerated: test")
+        return real(points, surface, rigid, model, **kw)
+
+    monkeypatch.setattr(pipeline, "next_stage", refuse_one)
+    real_digitize = __import__("kneenav.cohort.runner", fromlist=["digitize"]).digitize
+
+    def digitize(surface, lm, n, rng, **kw):
+        P = real_digitize(surface, lm, n, rng, **kw)
+        return P[:-1] if surface.name == victim else P
+
+    monkeypatch.setattr("kneenav.cohort.runner.digitize", digitize)
+    c = cohort_study(entries, atlas, n_points=200, seed=2, workers=1, progress=False)
+    df = c.results.set_index("patient")
+    assert df.loc[victim, "verdict"] == "rejected"
+    assert df.loc[victim, "failure"] == "affine stage refused: affine ICP degenerated: test"
+    assert np.isnan(df.loc[victim, "knee_ml_mm"])
+    assert np.isfinite(df.loc[victim, "rigid_knee_ml_mm"])
+    other = entries[1].id
+    assert df.loc[other, "verdict"] == "accepted" and np.isfinite(df.loc[other, "knee_ml_mm"])
