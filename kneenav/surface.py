@@ -9,7 +9,6 @@ for the measured comparison with trimesh's proximity query and a nearest-vertex 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import igl
 import numpy as np
@@ -18,11 +17,40 @@ import trimesh
 from .errors import KneenavError
 from .transforms import as_points
 
-__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM"]
+__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "robust_extent_mm"]
 
 #: A whole or distal femur in millimetres is tens to hundreds of mm across; anything
 #: smaller than this is taken to be in metres (or another unit) and refused.
 MIN_EXTENT_MM = 1.0
+
+
+def robust_extent_mm(vertices) -> float:
+    """Largest side of the box holding the 1st-99th percentile of the vertices on each axis.
+
+    One stray vertex (a segmentation speck, a vertex at the origin) cannot make a mesh in
+    metres look like millimetres, as the full bounding box would.
+    """
+    V = np.asarray(vertices, dtype=float)
+    lo, hi = np.percentile(V, [1.0, 99.0], axis=0)
+    return float((hi - lo).max())
+
+
+def _numeric(x, what: str, name: str, kinds: str) -> np.ndarray:
+    """x as a NumPy array of one of the dtype ``kinds``; ragged, non-numeric, complex -> error."""
+    if isinstance(x, (dict, str, bytes, set)) or x is None:
+        raise KneenavError(f"{name}: {what} must be an N x 3 array of numbers, got "
+                           f"{type(x).__name__}")
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as exc:
+        raise KneenavError(f"{name}: {what} must be an N x 3 array of numbers (rows of equal "
+                           f"length): {str(exc)[:120]}") from None
+    if a.dtype.kind == "c":
+        raise KneenavError(f"{name}: {what} are complex numbers; give real coordinates (mm)")
+    if a.dtype.kind not in kinds:
+        want = "integers" if kinds == "iu" else "real numbers"
+        raise KneenavError(f"{name}: {what} must be {want}, got an array of {a.dtype}")
+    return a
 
 
 @dataclass(frozen=True)
@@ -54,8 +82,8 @@ class Surface:
         drop_degenerate: bool | None = None,
         check_units: bool = True,
     ) -> None:
-        V = np.asarray(vertices, dtype=float)
-        F = np.asarray(faces)
+        V = _numeric(vertices, "vertex coordinates", name, "fiu")
+        F = _numeric(faces, "face indices", name, "iu")
         if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
             raise KneenavError(f"{name}: mesh has no vertices (vertex array shape {V.shape})")
         if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
@@ -65,14 +93,15 @@ class Surface:
                 f"{name}: {int((~np.isfinite(V).all(axis=1)).sum())} vertices are NaN or inf; "
                 "repair the mesh before using it"
             )
-        if not np.issubdtype(F.dtype, np.integer):
-            raise KneenavError(f"{name}: face indices must be integers")
+        V = V.astype(float)
+        if F.dtype.kind == "u" and F.size and F.max() > np.iinfo(np.int64).max:
+            raise KneenavError(f"{name}: faces reference vertices that do not exist")
         F = F.astype(np.int64)
         if F.min() < 0 or F.max() >= len(V):
             raise KneenavError(f"{name}: faces reference vertices that do not exist")
         tri = V[F]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        extent = float(np.ptp(V, axis=0).max())
+        extent = robust_extent_mm(V)
         degenerate = area2 <= 1e-12 * max(extent, 1e-300) ** 2
         n_bad = int(degenerate.sum())
         if n_bad:
@@ -91,8 +120,9 @@ class Surface:
         self.dropped_degenerate = n_bad
         if check_units and extent < MIN_EXTENT_MM:
             raise KneenavError(
-                f"{name}: the mesh is only {extent:.4g} units across; kneenav works in "
-                "millimetres and this looks like metres: scale the vertices by 1000"
+                f"{name}: the mesh is only {extent:.4g} units across (1st-99th percentile of "
+                "its vertices); kneenav works in millimetres and this looks like metres: scale "
+                "the vertices by 1000 (and remove stray vertices)"
             )
         self.name = name
         self.vertices = np.ascontiguousarray(V)
@@ -113,10 +143,11 @@ class Surface:
     @classmethod
     def load(cls, path, **kwargs) -> Surface:
         """Read a mesh file (STL/PLY/OBJ/OFF, ...) in millimetres."""
-        from .io import read_mesh
+        from .io import input_file, read_mesh
 
-        kwargs.setdefault("name", Path(path).name)
-        return cls.from_mesh(read_mesh(path), **kwargs)
+        p = input_file(path, "mesh file")
+        kwargs.setdefault("name", p.name)
+        return cls.from_mesh(read_mesh(p), **kwargs)
 
     # ------------------------------------------------------------------ geometry
     @property

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import trimesh
+from conftest import femur_path
 
 from kneenav import KneenavError, Surface
-from kneenav.io import read_points, write_points
+from kneenav.io import read_mesh, read_points, write_points
 
 
 def test_closest_points_are_exact(atlas_surface):
@@ -98,3 +101,76 @@ def test_points_files(tmp_path):
         read_points(tmp_path / "empty.txt")
     with pytest.raises(KneenavError, match="not found"):
         read_points(tmp_path / "nope.csv")
+
+
+# ----------------------------------------------------------------- issue 8.2: STL and round trips
+@pytest.fixture(scope="module")
+def femur_l_round_trips(tmp_path_factory):
+    """MC22_femur_l written by trimesh as STL, OBJ, OFF and (ASCII) PLY."""
+    src = femur_path("MC22_femur_l.ply")
+    raw = trimesh.load(src, process=False)
+    d = tmp_path_factory.mktemp("round_trip")
+    out = {"ply": src}
+    for ext in ("stl", "obj", "off"):
+        raw.export(d / f"femur.{ext}")
+        out[ext] = d / f"femur.{ext}"
+    raw.export(d / "femur_ascii.ply", encoding="ascii")
+    out["ascii ply"] = d / "femur_ascii.ply"
+    raw.export(d / "femur_ascii.stl", file_type="stl_ascii")
+    out["ascii stl"] = d / "femur_ascii.stl"
+    return raw, out
+
+
+def test_indexed_formats_keep_their_vertex_order(femur_l_round_trips):
+    raw, files = femur_l_round_trips
+    for kind in ("ply", "obj", "off", "ascii ply"):
+        s = Surface.load(files[kind])
+        assert len(s.vertices) == len(raw.vertices), kind
+        np.testing.assert_allclose(s.vertices, raw.vertices, atol=1e-6, err_msg=kind)
+
+
+@pytest.mark.parametrize("kind", ["stl", "ascii stl", "obj", "off", "ascii ply"])
+def test_round_trip_loads_closed(femur_l_round_trips, kind):
+    raw, files = femur_l_round_trips
+    mesh = read_mesh(files[kind])
+    assert mesh.is_watertight, f"{kind} loads as an open surface"
+    assert len(mesh.vertices) == len(raw.vertices) and len(mesh.faces) == len(raw.faces)
+
+
+@pytest.mark.parametrize("kind", ["stl", "obj", "off"])
+def test_round_trip_gives_the_same_landmarks(femur_l_round_trips, kind):
+    from kneenav.anatomy import detect_landmarks
+    from kneenav.anatomy.landmarks import POINT_FIELDS
+
+    _raw, files = femur_l_round_trips
+    ref = _ply_landmarks(files["ply"])
+    lm = detect_landmarks(Surface.load(files[kind]))
+    for n in POINT_FIELDS:
+        assert np.linalg.norm(getattr(lm, n) - getattr(ref, n)) < 0.1, (kind, n)
+
+
+@functools.lru_cache(maxsize=1)
+def _ply_landmarks(path):
+    from kneenav.anatomy import detect_landmarks
+
+    return detect_landmarks(Surface.load(path))
+
+
+def test_load_atlas_from_stl(femur_l_round_trips):
+    from kneenav.atlas import load_atlas
+
+    _raw, files = femur_l_round_trips
+    atlas = load_atlas(files["stl"])
+    assert atlas.landmarks.side == "left" and len(atlas.surface.vertices) == 19776
+
+
+def test_merge_duplicate_vertices_merges_only_duplicates():
+    from kneenav.io import merge_duplicate_vertices
+
+    box = trimesh.creation.box(extents=[10, 20, 30])
+    soup = trimesh.Trimesh(box.vertices[box.faces].reshape(-1, 3),
+                           np.arange(3 * len(box.faces)).reshape(-1, 3), process=False)
+    merged = merge_duplicate_vertices(soup)
+    assert len(merged.vertices) == 8 and merged.is_watertight
+    np.testing.assert_allclose(merged.vertices[merged.faces], soup.vertices[soup.faces])
+    assert merge_duplicate_vertices(box) is box
