@@ -87,8 +87,9 @@ def main(argv=None) -> int:
     bar.close()
     print("\n".join(lines))
     n = sum(total.values())
-    print(f"total {n}: " + ", ".join(
-        f"{k} {total[k]} ({100.0 * total[k] / n:.1f}%)" for k in ("ok", "refused", "WRONG", "crash")))
+    kinds = ("ok", "refused", "WRONG", "crash")
+    print(f"total {n}: " + ", ".join(f"{k} {total[k]} ({100.0 * total[k] / n:.1f}%)"
+                                     for k in kinds))
     for r, c in reasons.most_common():
         print(f"  {c:3d} x {r}")
     return 1 if total["WRONG"] or total["crash"] else 0

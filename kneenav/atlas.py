@@ -54,6 +54,13 @@ class Atlas:
         return self.landmarks
 
 
+def _exists(p: Path) -> bool:
+    try:
+        return p.is_file()
+    except OSError:  # e.g. the added suffix makes the name longer than the OS allows
+        return False
+
+
 def _read_landmarks(path) -> FemurLandmarks:
     from .anatomy import files
 
@@ -73,7 +80,7 @@ def load_atlas(mesh, landmarks=None, *, side: str | None = None, detect: bool = 
         lm = landmarks
     elif landmarks is not None:
         lm = _read_landmarks(landmarks)
-    elif not isinstance(mesh, Surface) and landmarks_path_for(mesh).exists():
+    elif not isinstance(mesh, Surface) and _exists(landmarks_path_for(mesh)):
         lm = _read_landmarks(landmarks_path_for(mesh))
     elif detect:
         from .anatomy.detection import detect_landmarks

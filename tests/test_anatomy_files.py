@@ -185,3 +185,106 @@ def test_default_atlas_landmarks_match_detection(atlas):
 
     _same(detect_landmarks(atlas.surface), atlas.landmarks, atol=1e-6)
     assert Path(kneenav.atlas.data_path("LHDL_CT_femur_r.landmarks.json")).is_file()
+
+
+# ----------------------------------------------------------------- issue 8.5: side vs geometry
+@pytest.fixture(scope="module")
+def left_landmarks(atlas):
+    _s, lm, _T = mirror(atlas.surface, atlas.landmarks)
+    assert lm.side == "left"
+    return lm
+
+
+def test_geometric_side(atlas, left_landmarks):
+    assert atlas.landmarks.geometric_side() == "right"
+    assert left_landmarks.geometric_side() == "left"
+    lm = atlas.landmarks
+    # epicondyles along the AP axis: the geometry cannot tell
+    ambiguous = {**{n: getattr(lm, n) for n in POINT_FIELDS},
+                 "lateral_epicondyle": lm.medial_epicondyle + 70.0 * lm.ap_axis}
+    from kneenav.anatomy.landmarks import side_from_points
+
+    assert side_from_points(ambiguous["hip_center"], ambiguous["knee_center"],
+                            ambiguous["medial_epicondyle"], ambiguous["lateral_epicondyle"],
+                            ambiguous["trochlear_groove"], ambiguous["intercondylar_notch"]) is None
+
+
+def test_wrong_side_refused_on_construction(left_landmarks):
+    from dataclasses import replace
+
+    with pytest.raises(KneenavError, match="side='right'.*left femur"):
+        replace(left_landmarks, side="right")
+
+
+@pytest.mark.parametrize("ext", ["json", "csv", "mrk.json"])
+def test_wrong_side_file_refused(left_landmarks, tmp_path, ext):
+    """A landmark file saying "right" on a left femur (issue 8.5): refused, not unmirrored."""
+    f = write_landmarks(left_landmarks, tmp_path / f"left.{ext}")
+    assert read_landmarks(f).side == "left"
+    text = f.read_text()
+    if ext == "json":
+        bad = text.replace('"side": "left"', '"side": "right"')
+    elif ext == "csv":
+        bad = text.replace("side,left,,", "side,right,,")
+    else:
+        bad = text.replace("side=left", "side=right")
+    assert bad != text
+    f.write_text(bad)
+    with pytest.raises(KneenavError, match=f"{f.name}.*left femur"):
+        read_landmarks(f)
+
+
+# ----------------------------------------------------------------- issue 9: bad content
+def test_duplicate_rows_and_labels_refused(atlas, tmp_path):
+    lm = atlas.landmarks
+    f = write_landmarks(lm, tmp_path / "lm.csv")
+    lines = f.read_text().splitlines(keepends=True)
+    f.write_text("".join(lines + [lines[1].replace(lines[1].split(",")[1], "0.0")]))
+    with pytest.raises(KneenavError, match="hip_center.*twice"):
+        read_landmarks(f)
+    m = write_landmarks(lm, tmp_path / "lm.mrk.json")
+    doc = json.loads(m.read_text())
+    cps = doc["markups"][0]["controlPoints"]
+    cps.append({**cps[1], "position": [0.0, 0.0, 0.0]})
+    m.write_text(json.dumps(doc))
+    with pytest.raises(KneenavError, match="knee_center"):
+        read_landmarks(m)
+    j = write_landmarks(lm, tmp_path / "lm.json")
+    text = j.read_text()
+    j.write_text(text.replace('"side":', '"hip_center": [0, 0, 0],\n  "side":', 1))
+    with pytest.raises(KneenavError, match="hip_center.*twice"):
+        read_landmarks(j)
+
+
+def test_truncated_csv_refused(atlas, tmp_path):
+    f = write_landmarks(atlas.landmarks, tmp_path / "lm.csv")
+    text = f.read_text()
+    cut = text[: text.index("ap_depth_mm,") + len("ap_depth_mm,6")]
+    f.write_text(cut)
+    with pytest.raises(KneenavError, match="truncated"):
+        read_landmarks(f)
+    f.write_text(text.replace("hip_center,", "hip_centre,"))
+    with pytest.raises(KneenavError, match="unknown landmark 'hip_centre'"):
+        read_landmarks(f)
+    f.write_text(text.replace("\nside,right,,\n", "\n"))
+    with pytest.raises(KneenavError, match="side"):
+        read_landmarks(f)
+
+
+@pytest.mark.parametrize("field,value", [
+    ("ml_width_mm", None), ("ap_depth_mm", "67.5"), ("ml_width_mm", True),
+    ("ml_width_mm", [80.0]), ("info", [1, 2]), ("side", None), ("hip_center", "abc"),
+    ("knee_center", {"x": 1}),
+])
+def test_wrong_types_refused(atlas, field, value):
+    from dataclasses import replace
+
+    with pytest.raises(KneenavError, match=field.split("_")[0]):
+        replace(atlas.landmarks, **{field: value})
+
+
+def test_long_file_names_refused(tmp_path):
+    long = tmp_path / ("x" * 300 + ".json")
+    for fn in (read_landmarks, kneenav.load_atlas):
+        with pytest.raises(KneenavError, match="cannot be opened"):
+            fn(long)

@@ -41,13 +41,24 @@ mirrored landmarks of the right one. Definitions, in order:
 8. **Knee centre**: the point where the line from the hip centre through the epicondyle
    midpoint (the ISB knee centre) leaves the distal surface of the femur -- i.e. the
    mechanical axis's distal intersection with the bone, between the condyles at the top
-   of the intercondylar notch / distal trochlea.
+   of the intercondylar notch / distal trochlea. Only intersections with the distal femur
+   count. When the line runs through the notch without touching bone (it passes just
+   behind the notch roof), the knee centre is the notch-roof point: the line is moved
+   anteriorly by the least amount (0.25 mm steps) that makes it run through the
+   metaphysis (>= 15 mm of bone) and the point where it leaves the roof is taken
+   (``info['knee_center_from']`` says which).
+10. **Self-check**: the result must be a plausible adult femur
+   (:mod:`kneenav.anatomy.plausibility`: mechanical axis 300-550 mm, epicondylar width
+   55-110 mm, AP axis 70-110 deg to the epicondylar axis, hip and knee centres at their
+   ends of the bone, posterior condyles behind the epicondyles, ...), else KneenavError.
 9. **Distal dimensions** in the final anatomical frame: ``ml_width_mm`` and ``ap_depth_mm``
    are the ML and AP extents of the femur below the transverse plane 10 mm above the
    epicondyles.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,6 +69,7 @@ from trimesh.intersections import mesh_plane
 from ..errors import KneenavError
 from ..surface import Surface
 from .landmarks import SIDES, FemurLandmarks
+from .plausibility import DEFAULT_PLAUSIBILITY, PlausibleFemur, check_plausible
 
 __all__ = ["detect_landmarks", "fit_sphere", "detect_side", "measurements", "MIN_FEMUR_LENGTH_MM"]
 
@@ -219,7 +231,9 @@ def _dip(xs, prof, xc: float, half: float, crest: float):
         return None
     # 3-bin moving average to ignore staircase steps
     sm = prof.copy()
-    sm[1:-1] = np.nanmean(np.c_[prof[:-2], prof[1:-1], prof[2:]], axis=1)
+    with warnings.catch_warnings():  # all-NaN windows (gaps in the outline) stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sm[1:-1] = np.nanmean(np.c_[prof[:-2], prof[1:-1], prof[2:]], axis=1)
     ii = np.flatnonzero(inner)
     k = ii[np.argmin(sm[ii])]
     left = (xs < xs[k]) & (xs >= xc - crest)
@@ -330,13 +344,21 @@ def detect_side(surface_or_mesh) -> str:
     return detect_landmarks(surface_or_mesh).side
 
 
-def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks:
+def detect_landmarks(
+    surface_or_mesh,
+    side: str | None = None,
+    *,
+    plausibility: PlausibleFemur = DEFAULT_PLAUSIBILITY,
+) -> FemurLandmarks:
     """Detect all :class:`FemurLandmarks` on a whole femur mesh (mm) in any pose.
 
     ``side`` ('left'/'right') is checked against the detected laterality when given; a
-    contradiction raises KneenavError (a mirrored mesh or a wrong label). See the module
-    docstring for every definition.
+    contradiction raises KneenavError (a mirrored mesh or a wrong label). The result is
+    checked against ``plausibility`` (adult femur ranges) and refused with a KneenavError
+    naming the bone and the failed check. See the module docstring for every definition.
     """
+    if not isinstance(plausibility, PlausibleFemur):
+        raise KneenavError("plausibility must be a kneenav.anatomy.plausibility.PlausibleFemur")
     if side is not None and side not in SIDES:
         raise KneenavError(f"side must be 'left', 'right' or None, got {side!r}")
     surface = _as_surface(surface_or_mesh)
@@ -482,10 +504,8 @@ def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks
     groove, notch = surface.closest(np.array([groove, notch])).points
 
     # 8. knee centre: where hip -> epicondyle midpoint leaves the distal surface
-    hits, _, _ = mesh.ray.intersects_location([hip], [zc * -1.0], multiple_hits=True)
-    if len(hits) == 0:
-        raise KneenavError(f"{name}: the mechanical axis does not meet the distal femur")
-    knee = hits[np.argmax((hits - hip) @ -zc)]
+    knee, how = _knee_center(surface, hip, zc, ap, D, name)
+    info["knee_center_from"] = how
 
     lm = FemurLandmarks(
         side=side,
@@ -512,7 +532,47 @@ def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks
     from dataclasses import replace
 
     lm = replace(lm, ml_width_mm=ml_w, ap_depth_mm=ap_d, info=info)
+    check_plausible(lm, name, V, plausibility)
     return lm
+
+
+#: a line through the distal femur that stays this long (mm) in bone runs through the
+#: metaphysis to the notch roof rather than grazing the posterior surface of the shaft
+_KNEE_CHORD_MM = 15.0
+
+
+def _knee_center(surface: Surface, hip, zc, ap, D, name: str):
+    """Knee centre on the line hip -> epicondyle midpoint (direction -zc), on the distal femur.
+
+    Only ray hits on the distal femur ``D`` (vertices up to 45 mm above its end) count,
+    never the exit from the femoral head; the farthest of them is where the line leaves the
+    distal surface. When the line runs through the intercondylar notch without touching
+    bone (it passes just behind the notch roof: the notch is open posteriorly), it is moved
+    anteriorly (``ap``) in 0.25 mm steps until it runs through the metaphysis (at least
+    ``_KNEE_CHORD_MM`` in bone) to the notch roof: where it leaves the roof is the knee
+    centre. Returns (point, how).
+    """
+    down = -zc
+    t_top, t_end = float(((D - hip) @ down).min()), float(((D - hip) @ down).max())
+    for shift in np.arange(0.0, 10.01, 0.25):
+        start = hip + shift * ap
+        hits, _, _ = surface.mesh.ray.intersects_location([start], [down], multiple_hits=True)
+        t = np.sort((hits - start) @ down) if len(hits) else np.empty(0)
+        near = (t >= t_top) & (t <= t_end + 1.0)
+        if not near.any():
+            continue
+        t_exit = float(t[near].max())
+        if shift == 0.0:
+            return hip + t_exit * down, "mechanical axis exit"
+        before = t[t < t_exit - 1e-6]
+        chord = t_exit - (float(before.max()) if len(before) else t_top)
+        if chord >= _KNEE_CHORD_MM:
+            return start + t_exit * down, (
+                f"notch roof, {shift:.2f} mm anterior of the mechanical axis")
+    raise KneenavError(
+        f"{name}: the mechanical axis (hip centre -> epicondyle midpoint) does not meet the "
+        "distal femur within 10 mm; the detection failed on this mesh"
+    )
 
 
 def measurements(lm: FemurLandmarks) -> dict:

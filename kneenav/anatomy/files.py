@@ -33,13 +33,14 @@ from __future__ import annotations
 
 import csv
 import io as _io
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import KneenavError
-from ..io import read_json, write_json_atomic
-from .landmarks import POINT_FIELDS, SIDES, FemurLandmarks
+from ..io import input_file, read_json, read_text, write_json_atomic
+from .landmarks import POINT_FIELDS, SIDES, FemurLandmarks, side_from_points
 
 __all__ = ["read_landmarks", "write_landmarks", "landmark_format"]
 
@@ -53,6 +54,8 @@ _AXIS_POINT_2_MM = 100.0
 
 def landmark_format(path) -> str:
     """'slicer', 'json' or 'csv' from the file name; KneenavError for anything else."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise KneenavError(f"a landmark file name must be a path, got {type(path).__name__}")
     name = Path(path).name.lower()
     if name.endswith(".mrk.json"):
         return "slicer"
@@ -84,10 +87,8 @@ def write_landmarks(landmarks: FemurLandmarks, path, *, coordinate_system: str =
 
 def read_landmarks(path) -> FemurLandmarks:
     """Read a landmark file (.json, .csv or .mrk.json); bad or missing files -> KneenavError."""
-    p = Path(path)
-    fmt = landmark_format(p)
-    if not p.is_file():
-        raise KneenavError(f"landmark file not found: {p}")
+    fmt = landmark_format(path)
+    p = input_file(path, "landmark file")
     try:
         if fmt == "json":
             d = read_json(p)
@@ -95,7 +96,7 @@ def read_landmarks(path) -> FemurLandmarks:
                 raise KneenavError(f"{p}: expected a JSON object of landmarks")
             return FemurLandmarks.from_dict(d)
         if fmt == "csv":
-            return _from_csv(p.read_text(errors="replace"))
+            return _from_csv(read_text(p, "landmark file"))
         return _from_slicer(read_json(p))
     except KneenavError as exc:
         msg = str(exc)
@@ -132,24 +133,50 @@ def _to_csv(lm: FemurLandmarks) -> str:
     return buf.getvalue()
 
 
+_CSV_SCALARS = ("side", "ml_width_mm", "ap_depth_mm")
+
+
 def _from_csv(text: str) -> FemurLandmarks:
+    if text.strip() and not text.endswith(("\n", "\r")):
+        # every writer ends its last row with a newline; a file without one was cut short,
+        # possibly mid-number ("ap_depth_mm,6" for 67.6)
+        last = text.splitlines()[-1]
+        raise KneenavError(
+            f"the file ends in the middle of a line ({last[:60]!r}): it looks truncated; "
+            "if it is complete, end it with a newline"
+        )
     d: dict = {}
     info: dict = {}
+    seen: dict = {}
     for lineno, row in enumerate(csv.reader(_io.StringIO(text)), 1):
         if not row or not row[0].strip() or row[0].strip().startswith("#"):
             continue
         name = row[0].strip()
         vals = [c.strip() for c in row[1:]]
-        if name == "name":
+        if name == "name" and lineno == seen.get("name", lineno):
+            seen["name"] = lineno
             continue
+        if name in seen:
+            raise KneenavError(
+                f"line {lineno}: {name!r} appears twice (first on line {seen[name]}); keep one"
+            )
+        seen[name] = lineno
+        known = (*POINT_FIELDS, "anatomic_axis_direction", *_CSV_SCALARS)
+        if name not in known and not name.startswith("info."):
+            raise KneenavError(
+                f"line {lineno}: unknown landmark {name!r}; rows are named {', '.join(known)} "
+                "or info.<diagnostic>"
+            )
         try:
             if name in (*POINT_FIELDS, "anatomic_axis_direction"):
+                if len(vals) < 3 or any(v == "" for v in vals[:3]) or any(vals[3:]):
+                    raise ValueError("needs exactly x, y, z")
                 d[name] = [float(v) for v in vals[:3]]
-                if len(d[name]) != 3:
-                    raise ValueError("needs x, y, z")
             elif name == "side":
                 d[name] = vals[0]
             elif name in ("ml_width_mm", "ap_depth_mm"):
+                if any(vals[1:]):
+                    raise ValueError("needs one value")
                 d[name] = float(vals[0])
             elif name.startswith("info."):
                 info[name[5:]] = float(vals[0])
@@ -214,9 +241,13 @@ def _from_slicer(doc) -> FemurLandmarks:
     pts: dict = {}
     meta = _parse_desc(mk.get("description", ""))
     for cp in mk.get("controlPoints", []):
+        if not isinstance(cp, dict):
+            raise KneenavError("a control point is not a JSON object")
         label = str(cp.get("label", "")).strip()
         if cp.get("positionStatus", "defined") != "defined":
             continue
+        if label in pts:
+            raise KneenavError(f"two control points are labelled {label!r}; keep one")
         pts[label] = np.asarray(cp["position"], dtype=float).reshape(3) * flip
         if label == "hip_center":
             meta = {**_parse_desc(cp.get("description", "")), **meta}
@@ -232,15 +263,20 @@ def _from_slicer(doc) -> FemurLandmarks:
         d["anatomic_axis_direction"] = pts[_AXIS_POINT_2] - d["anatomic_axis_point"]
     else:
         d["anatomic_axis_direction"] = d["hip_center"] - d["knee_center"]
-    # geometry-only provisional record for recomputing side and sizes
-    prov = FemurLandmarks(side="right", ml_width_mm=1.0, ap_depth_mm=1.0, **d)
     side = meta.get("side")
     if side is None:
-        med = prov.to_frame(prov.medial_epicondyle[None])[0, 0]
-        lat = prov.to_frame(prov.lateral_epicondyle[None])[0, 0]
-        side = "right" if lat > med else "left"
+        side = side_from_points(d["hip_center"], d["knee_center"], d["medial_epicondyle"],
+                                d["lateral_epicondyle"], d["trochlear_groove"],
+                                d["intercondylar_notch"])
+        if side is None:
+            raise KneenavError(
+                "the markups give no side and the epicondyles do not tell it (their axis is "
+                "nearly along the AP axis); add 'side=left' or 'side=right' to the description"
+            )
     if side not in SIDES:
         raise KneenavError(f"side={side!r} in the markups description; use left or right")
+    # geometry-only provisional record for recomputing sizes (checks the side too)
+    prov = FemurLandmarks(side=side, ml_width_mm=1.0, ap_depth_mm=1.0, **d)
     try:
         ml = float(meta["ml_width_mm"]) if "ml_width_mm" in meta else prov.epicondylar_width_mm
         if "ap_depth_mm" in meta:

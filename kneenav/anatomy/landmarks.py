@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import KneenavError
 from ..transforms import apply, apply_direction, as_point, as_transform
 
-__all__ = ["FemurLandmarks", "POINT_FIELDS", "SIDES"]
+__all__ = ["FemurLandmarks", "POINT_FIELDS", "SIDES", "side_from_points"]
 
 SIDES = ("left", "right")
 
@@ -51,6 +51,29 @@ def _unit(v) -> np.ndarray:
 
 def _vec(v, name) -> np.ndarray:
     return as_point(v, name=f"landmark {name}")
+
+
+def side_from_points(hip, knee, medial_epicondyle, lateral_epicondyle, groove, notch,
+                     min_fraction: float = 0.25) -> str | None:
+    """'right', 'left' or None (ambiguous) from the landmark geometry alone; see
+    :meth:`FemurLandmarks.geometric_side`."""
+    P = [np.asarray(v, dtype=float) for v in (hip, knee, medial_epicondyle, lateral_epicondyle,
+                                               groove, notch)]
+    z, a = P[0] - P[1], P[4] - P[5]
+    nz = float(np.linalg.norm(z))
+    if not np.isfinite(nz) or nz < 1e-9:
+        return None
+    z = z / nz
+    y = a - np.dot(a, z) * z
+    ny = float(np.linalg.norm(y))
+    if not np.isfinite(ny) or ny < 1e-9:
+        return None
+    x = np.cross(y / ny, z)
+    e = P[3] - P[2]
+    d = float(np.dot(e, x))
+    if not np.isfinite(d) or abs(d) <= min_fraction * float(np.linalg.norm(e)):
+        return None
+    return "right" if d > 0 else "left"
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,10 +113,42 @@ class FemurLandmarks:
             _unit(_vec(self.anatomic_axis_direction, "anatomic_axis_direction")),
         )
         for name in ("ml_width_mm", "ap_depth_mm"):
-            v = float(getattr(self, name))
+            raw = getattr(self, name)
+            if not isinstance(raw, (int, float, np.integer, np.floating)) or isinstance(
+                raw, (bool, np.bool_)
+            ):
+                raise KneenavError(
+                    f"{name} must be a positive length in mm (a number), got {raw!r}"
+                )
+            v = float(raw)
             if not np.isfinite(v) or v <= 0:
                 raise KneenavError(f"{name} must be a positive length in mm, got {v}")
             object.__setattr__(self, name, v)
+        if not isinstance(self.info, dict):
+            raise KneenavError(
+                f"info must be a dict of diagnostics, got {type(self.info).__name__}"
+            )
+        geo = self.geometric_side()
+        if geo is not None and geo != self.side:
+            d = float(np.dot(self.lateral_epicondyle - self.medial_epicondyle, self.frame()[:3, 0]))
+            raise KneenavError(
+                f"landmarks say side={self.side!r} but their geometry is a {geo} femur: the "
+                f"lateral epicondyle lies {abs(d):.0f} mm to the patient's {geo} of the medial "
+                "one (frame from the hip centre, knee centre and AP axis); correct the side, or "
+                "check for swapped epicondyles or a mirrored mesh"
+            )
+
+    # ----------------------------------------------------------------- side
+    def geometric_side(self, min_fraction: float = 0.25) -> str | None:
+        """The side the geometry says: 'right' when the lateral epicondyle lies toward the
+        patient's right of the medial one in the frame of the hip centre, knee centre and
+        AP axis (frame +x), else 'left'. None when the epicondylar axis is within
+        ``min_fraction`` (of its length) of perpendicular to +x: too ambiguous to tell.
+        """
+        return side_from_points(
+            self.hip_center, self.knee_center, self.medial_epicondyle, self.lateral_epicondyle,
+            self.trochlear_groove, self.intercondylar_notch, min_fraction,
+        )
 
     # ----------------------------------------------------------------- axes
     @property
@@ -212,6 +267,8 @@ class FemurLandmarks:
 
     @classmethod
     def from_dict(cls, d: dict) -> FemurLandmarks:
+        if not isinstance(d, dict):
+            raise KneenavError(f"a landmark record must be a JSON object, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
         missing = [n for n in names - {"info"} if n not in d]
         if missing:
