@@ -84,7 +84,8 @@ def output_file(path, what: str = "output file") -> Path:
         is_dir, exists = p.is_dir(), p.exists()
         parent = p.parent if str(p.parent) else Path(".")
         parent_ok = parent.is_dir()
-        os.stat(parent)  # a too-long folder part raises here
+        if exists:
+            os.stat(p)
     except OSError as exc:
         raise KneenavError(
             f"{what} {_describe(p)} cannot be written: {exc.strerror or exc}; give a shorter, "

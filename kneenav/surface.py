@@ -27,8 +27,9 @@ MIN_EXTENT_MM = 1.0
 def robust_extent_mm(vertices) -> float:
     """Largest side of the box holding the 1st-99th percentile of the vertices on each axis.
 
-    One stray vertex (a segmentation speck, a vertex at the origin) cannot make a mesh in
-    metres look like millimetres, as the full bounding box would.
+    A few stray vertices (a segmentation speck, a spike to the origin) cannot make a mesh
+    in metres look like millimetres, as the full bounding box would. ``Surface`` applies
+    it to the vertices its triangles use, so unreferenced vertices never count.
     """
     V = np.asarray(vertices, dtype=float)
     lo, hi = np.percentile(V, [1.0, 99.0], axis=0)
@@ -101,7 +102,7 @@ class Surface:
             raise KneenavError(f"{name}: faces reference vertices that do not exist")
         tri = V[F]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        extent = robust_extent_mm(V)
+        extent = robust_extent_mm(V[np.unique(F)])
         degenerate = area2 <= 1e-12 * max(extent, 1e-300) ** 2
         n_bad = int(degenerate.sum())
         if n_bad:
@@ -121,8 +122,8 @@ class Surface:
         if check_units and extent < MIN_EXTENT_MM:
             raise KneenavError(
                 f"{name}: the mesh is only {extent:.4g} units across (1st-99th percentile of "
-                "its vertices); kneenav works in millimetres and this looks like metres: scale "
-                "the vertices by 1000 (and remove stray vertices)"
+                "its triangles' vertices); kneenav works in millimetres and this looks like "
+                "metres: scale the vertices by 1000 (and remove stray vertices)"
             )
         self.name = name
         self.vertices = np.ascontiguousarray(V)

@@ -174,3 +174,141 @@ def test_merge_duplicate_vertices_merges_only_duplicates():
     assert len(merged.vertices) == 8 and merged.is_watertight
     np.testing.assert_allclose(merged.vertices[merged.faces], soup.vertices[soup.faces])
     assert merge_duplicate_vertices(box) is box
+
+
+# ----------------------------------------------------------------- issue 9: bad input
+@pytest.mark.parametrize("V,F,match", [
+    ([[0, 0, 0], [1, 0]], [[0, 1, 1]], "equal length"),
+    ({"a": 1}, [[0, 1, 2]], "dict"),
+    ([["a", "b", "c"]] * 3, [[0, 1, 2]], "real numbers"),
+    (np.eye(3) * (1 + 1j) * 50, [[0, 1, 2]], "complex"),
+    (np.eye(3) * 50, [[0.0, 1.0, 2.0]], "integers"),
+    (np.eye(3) * 50, None, "NoneType"),
+    ([[0, 0, 0], [50, 0, 0], [0, 50, 0]], [[0, 1, 2], [0, 1]], "equal length"),
+])
+def test_bad_vertex_and_face_arrays(V, F, match):
+    with pytest.raises(KneenavError, match=match):
+        Surface(V, F)
+
+
+def test_metres_with_a_stray_vertex_refused(femur_dir):
+    s = Surface.load(femur_dir / "MC22_femur_l.ply")
+    V_m = s.vertices / 1000.0
+    # an unreferenced stray vertex, and a spike triangle from the bone to the scanner origin
+    V = np.vstack([V_m, [[500.0, 0.0, 0.0], [0.0, 0.0, -800.0]]])
+    F = np.vstack([s.faces, [[0, 1, len(V) - 1]]])
+    for faces in (s.faces, F):
+        with pytest.raises(KneenavError, match="metres"):
+            Surface(V, faces)
+    box = trimesh.creation.box(extents=[40, 50, 400])
+    assert Surface(np.vstack([box.vertices, [[1e6, 0, 0]]]), box.faces).dropped_degenerate == 0
+
+
+def test_long_file_names_refused(tmp_path):
+    long = tmp_path / ("f" * 300 + ".stl")
+    for fn in (Surface.load, read_points, read_mesh):
+        with pytest.raises(KneenavError, match="cannot be opened"):
+            fn(long)
+    from kneenav.io import output_file, read_json
+
+    with pytest.raises(KneenavError, match="cannot be opened"):
+        read_json(long)
+    with pytest.raises(KneenavError, match="longer than the OS allows|cannot be written"):
+        output_file(long)
+    with pytest.raises(KneenavError, match="does not exist"):
+        output_file(tmp_path / "nope" / "r.json")
+    with pytest.raises(KneenavError, match="folder"):
+        output_file(tmp_path)
+    with pytest.raises(KneenavError, match="folder"):
+        read_points(tmp_path)
+    assert output_file(tmp_path / "ok.json") == tmp_path / "ok.json"
+
+
+def test_json_bombs_refused(tmp_path):
+    from kneenav.io import read_json
+
+    f = tmp_path / "deep.json"
+    f.write_text("[" * 100000)
+    with pytest.raises(KneenavError, match="deep.json"):
+        read_json(f)
+    f.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(KneenavError, match="nested too deeply"):
+        read_json(f)
+    f.write_text('{"n": ' + "9" * 5000 + "}")
+    with pytest.raises(KneenavError, match="not valid JSON"):
+        read_json(f)
+    f.write_text('{"a": 1, "a": 2}')
+    with pytest.raises(KneenavError, match="'a' appears twice"):
+        read_json(f)
+    f.write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(KneenavError, match="UTF-8"):
+        read_json(f)
+
+
+def test_points_header_rules(tmp_path):
+    f = tmp_path / "p.csv"
+    f.write_text("1O0.5,2,3\n4,5,6\n")  # a typo in the first row is not a header
+    with pytest.raises(KneenavError, match="p.csv:1: not a number"):
+        read_points(f)
+    f.write_text("id,x,y,z\n1,10,20,30\n2,11,21,31\n")
+    np.testing.assert_allclose(read_points(f), [[10, 20, 30], [11, 21, 31]])
+    f.write_text("label,z,y,x,comment\nA,3,2,1,first\nB,6,5,4,\n")
+    np.testing.assert_allclose(read_points(f), [[1, 2, 3], [4, 5, 6]])
+    f.write_text("id,a,b,c,d\n1,2,3,4,5\n")
+    with pytest.raises(KneenavError, match="none named x, y, z"):
+        read_points(f)
+    f.write_text("x,y,z\n1,,2\n")
+    with pytest.raises(KneenavError, match="not a number"):
+        read_points(f)
+    f.write_text("1+2j,0,0\n")
+    with pytest.raises(KneenavError, match="not a number"):
+        read_points(f)
+
+
+def test_slicer_point_files(tmp_path):
+    import json
+
+    P = np.array([[10.0, 20.0, 30.0], [-5.0, 6.5, 7.0]])
+    ras = P * [-1, -1, 1]
+    doc = {"markups": [{"type": "Fiducial", "coordinateSystem": "RAS", "coordinateUnits": "mm",
+                        "controlPoints": [
+                            {"label": f"F-{i}", "position": list(r), "positionStatus": "defined"}
+                            for i, r in enumerate(ras)]
+                        + [{"label": "skip", "position": [0, 0, 0],
+                            "positionStatus": "undefined"}]}]}
+    m = tmp_path / "pts.mrk.json"
+    m.write_text(json.dumps(doc))
+    np.testing.assert_allclose(read_points(m), P)
+    doc["markups"][0]["coordinateSystem"] = "LPS"
+    m.write_text(json.dumps(doc))
+    np.testing.assert_allclose(read_points(m), ras)
+    fcsv = tmp_path / "pts.fcsv"
+    fcsv.write_text(
+        "# Markups fiducial file version = 4.11\n# CoordinateSystem = RAS\n"
+        "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
+        + "".join(f"vtkMRMLMarkupsFiducialNode_{i},{r[0]},{r[1]},{r[2]},0,0,0,1,1,1,0,F-{i},,\n"
+                  for i, r in enumerate(ras)))
+    np.testing.assert_allclose(read_points(fcsv), P)
+    fcsv.write_text(fcsv.read_text().replace("= RAS", "= LPS"))
+    np.testing.assert_allclose(read_points(fcsv), ras)
+    doc["markups"][0]["controlPoints"] = []
+    m.write_text(json.dumps(doc))
+    with pytest.raises(KneenavError, match="no points"):
+        read_points(m)
+
+
+@pytest.mark.parametrize("kind", ["obj", "off", "ascii ply", "stl", "ascii stl"])
+def test_truncated_meshes_refused(femur_l_round_trips, tmp_path, kind):
+    _raw, files = femur_l_round_trips
+    data = files[kind].read_bytes()
+    for frac in (0.5, 0.999):
+        cut = tmp_path / f"cut_{frac}{files[kind].suffix}"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        with pytest.raises(KneenavError, match="truncated|no triangles|could not read"):
+            Surface.load(cut)
+    if kind in ("off", "ascii ply"):  # cut at a line boundary: the header's counts tell
+        text = data.decode()
+        cut = tmp_path / f"lines{files[kind].suffix}"
+        cut.write_text(text[: text.rindex("\n", 0, len(text) - 40) + 1])
+        with pytest.raises(KneenavError, match="header promises"):
+            Surface.load(cut)
