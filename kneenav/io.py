@@ -220,6 +220,13 @@ def read_mesh(path) -> trimesh.Trimesh:
         raise KneenavError(
             f"{_describe(p)} holds no triangles; give a triangle mesh (STL/PLY/OBJ/OFF)"
         )
+    F = np.asarray(mesh.faces)
+    if F.min() < 0 or F.max() >= len(mesh.vertices):
+        raise KneenavError(
+            f"{_describe(p)}: triangles reference vertices that do not exist (indices "
+            f"{int(F.min())}..{int(F.max())} for {len(mesh.vertices)} vertices); the file is "
+            "damaged"
+        )
     return merge_duplicate_vertices(mesh)
 
 

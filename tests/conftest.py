@@ -40,3 +40,23 @@ def distal_faces(atlas_surface) -> np.ndarray:
 @pytest.fixture(scope="session")
 def distal_points(atlas_surface, distal_faces) -> np.ndarray:
     return atlas_surface.sample(600, np.random.default_rng(1234), distal_faces)
+
+
+# --------------------------------------------------------------------------- hypothesis
+# Profiles for the property-based suites (tests/test_fuzz_*.py): "ci" (default, fixed
+# derandomised examples, fast) and "long" (>= 10,000 cases per test, random):
+#   python -m pytest tests/test_fuzz_readers.py --hypothesis-profile=long
+try:
+    import os as _os
+
+    from hypothesis import HealthCheck as _HealthCheck
+    from hypothesis import settings as _hsettings
+
+    _slow = [_HealthCheck.too_slow, _HealthCheck.data_too_large, _HealthCheck.filter_too_much]
+    _hsettings.register_profile("ci", max_examples=40, derandomize=True, deadline=None,
+                                suppress_health_check=_slow, print_blob=True)
+    _hsettings.register_profile("long", max_examples=10000, deadline=None,
+                                suppress_health_check=_slow, print_blob=True)
+    _hsettings.load_profile(_os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+except ImportError:  # hypothesis is a test dependency; without it the fuzz suites skip
+    pass

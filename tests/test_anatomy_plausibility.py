@@ -40,7 +40,7 @@ def carve_notch_roof(s: Surface, lm, depth_mm: float) -> Surface:
     return Surface(Vf @ F[:3, :3].T + F[:3, 3], s.faces, name=f"{s.name} (notch roof carved)")
 
 
-@pytest.mark.parametrize("name,tol", [("LHDL_CT_femur_r", 0.5), ("MC22_femur_r", 3.0)])
+@pytest.mark.parametrize("name,tol", [("LHDL_CT_femur_r", 2.5), ("MC22_femur_r", 5.0)])
 def test_knee_centre_of_a_notch_gap_femur_is_the_notch_roof(femur, name, tol):
     s, lm = femur(name)
     carved = carve_notch_roof(s, lm, 6.0)

@@ -42,10 +42,11 @@ mirrored landmarks of the right one. Definitions, in order:
    midpoint (the ISB knee centre) leaves the distal surface of the femur -- i.e. the
    mechanical axis's distal intersection with the bone, between the condyles at the top
    of the intercondylar notch / distal trochlea. Only intersections with the distal femur
-   count. When the line runs through the notch without touching bone (it passes just
-   behind the notch roof), the knee centre is the notch-roof point: the line is moved
-   anteriorly by the least amount (0.25 mm steps) that makes it run through the
-   metaphysis (>= 15 mm of bone) and the point where it leaves the roof is taken
+   count. When the line runs through the notch without touching bone or only grazes the
+   posterior surface above it (it passes just behind the notch roof), the knee centre is
+   the notch-roof point: the line is moved anteriorly by the least amount (0.25 mm steps)
+   that makes it run through the metaphysis (>= 12 mm of bone) and the point where it
+   leaves the roof is taken
    (``info['knee_center_from']`` says which).
 10. **Self-check**: the result must be a plausible adult femur
    (:mod:`kneenav.anatomy.plausibility`: mechanical axis 300-550 mm, epicondylar width
@@ -507,22 +508,26 @@ def detect_landmarks(
     knee, how = _knee_center(surface, hip, zc, ap, D, name)
     info["knee_center_from"] = how
 
-    lm = FemurLandmarks(
-        side=side,
-        hip_center=hip,
-        knee_center=knee,
-        medial_epicondyle=med_epi,
-        lateral_epicondyle=lat_epi,
-        medial_posterior_condyle=med_pc,
-        lateral_posterior_condyle=lat_pc,
-        trochlear_groove=groove,
-        intercondylar_notch=notch,
-        anatomic_axis_point=aa_pt,
-        anatomic_axis_direction=aa_dir,
-        ml_width_mm=1.0,
-        ap_depth_mm=1.0,
-        info=info,
-    )
+    try:
+        lm = FemurLandmarks(
+            side=side,
+            hip_center=hip,
+            knee_center=knee,
+            medial_epicondyle=med_epi,
+            lateral_epicondyle=lat_epi,
+            medial_posterior_condyle=med_pc,
+            lateral_posterior_condyle=lat_pc,
+            trochlear_groove=groove,
+            intercondylar_notch=notch,
+            anatomic_axis_point=aa_pt,
+            anatomic_axis_direction=aa_dir,
+            ml_width_mm=1.0,
+            ap_depth_mm=1.0,
+            info=info,
+        )
+    except KneenavError as exc:
+        raise KneenavError(f"{name}: implausible landmarks: {exc}; the detection failed on "
+                           "this mesh") from None
     # 9. distal dimensions in the final frame
     Fp = lm.to_frame(V)
     ze = float(lm.to_frame(epi_mid[None])[0, 2])
@@ -538,7 +543,7 @@ def detect_landmarks(
 
 #: a line through the distal femur that stays this long (mm) in bone runs through the
 #: metaphysis to the notch roof rather than grazing the posterior surface of the shaft
-_KNEE_CHORD_MM = 15.0
+_KNEE_CHORD_MM = 12.0
 
 
 def _knee_center(surface: Surface, hip, zc, ap, D, name: str):
@@ -547,7 +552,8 @@ def _knee_center(surface: Surface, hip, zc, ap, D, name: str):
     Only ray hits on the distal femur ``D`` (vertices up to 45 mm above its end) count,
     never the exit from the femoral head; the farthest of them is where the line leaves the
     distal surface. When the line runs through the intercondylar notch without touching
-    bone (it passes just behind the notch roof: the notch is open posteriorly), it is moved
+    bone, or only grazes the posterior surface above it (less than ``_KNEE_CHORD_MM`` in
+    bone: it passes just behind the notch roof, the notch being open posteriorly), it is moved
     anteriorly (``ap``) in 0.25 mm steps until it runs through the metaphysis (at least
     ``_KNEE_CHORD_MM`` in bone) to the notch roof: where it leaves the roof is the knee
     centre. Returns (point, how).
@@ -562,11 +568,11 @@ def _knee_center(surface: Surface, hip, zc, ap, D, name: str):
         if not near.any():
             continue
         t_exit = float(t[near].max())
-        if shift == 0.0:
-            return hip + t_exit * down, "mechanical axis exit"
         before = t[t < t_exit - 1e-6]
         chord = t_exit - (float(before.max()) if len(before) else t_top)
         if chord >= _KNEE_CHORD_MM:
+            if shift == 0.0:
+                return hip + t_exit * down, "mechanical axis exit"
             return start + t_exit * down, (
                 f"notch roof, {shift:.2f} mm anterior of the mechanical axis")
     raise KneenavError(
