@@ -16,13 +16,12 @@ from kneenav.errors import KneenavError
 #: message fragments that name the kind of a KneenavError, most specific first
 KINDS = (
     "nested too deeply", "appears twice", "twice", "truncated", "cannot be opened",
-    "not found", "is a folder", "not valid JSON", "not a number", "expected 3 values",
-    "no x,y,z", "none named x, y, z", "contains no points", "no triangles",
-    "could not read mesh", "metres", "degenerate", "NaN or inf", "NaN", "complex",
-    "equal length", "real numbers", "integers", "do not exist", "implausible", "open",
-    "missing", "lacks control points", "pieces", "long", "elongated", "femoral head",
-    "anterior from posterior", "notch",
-    "trochlear groove", "shaft", "side", "markups",
+    "longer than the OS", "not found", "is a folder", "implausible", "like metres",
+    "not valid JSON", "not a number", "expected 3 values", "no x,y,z", "none named x, y, z",
+    "contains no points", "no triangles", "could not read mesh", "degenerate", "NaN or inf",
+    "NaN", "complex", "equal length", "real numbers", "integers", "do not exist", "missing",
+    "lacks control points", "open", "pieces", "mm long", "elongated", "femoral head",
+    "anterior from posterior", "notch", "trochlear groove", "shaft", "side", "markups",
     "unknown landmark", "coordinateSystem", "positive length", "bad value", "sphere",
     "mechanical axis", "shape", "must be",
 )
