@@ -124,3 +124,31 @@ def test_cli_landmarks_refuses_with_one_error_line(femur, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("error:")
     assert "small_femur.ply" in err[0] and "mechanical axis" in err[0]
+
+
+def test_noisy_posed_variants_are_right_or_refused(femur):
+    """A few of benchmarks/bench_detection_robustness.py's variants (MC22_femur_l, 0.2 mm
+    noise: 11 of 20 silently wrong before): each is refused or within 5 mm of the truth."""
+    from scipy.spatial.transform import Rotation
+
+    from kneenav.transforms import from_rotation_translation
+
+    s, lm = femur("MC22_femur_l")
+    rng = np.random.default_rng(0)  # 3 of these 4 were 7-383 mm off before
+    outcomes = []
+    for k in range(4):
+        R = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+        T = from_rotation_translation(R, rng.uniform(-300, 300, size=3))
+        moved = s.transformed(T)
+        V = moved.vertices + rng.normal(scale=0.2, size=moved.vertices.shape)
+        ref = lm.transformed(T)
+        try:
+            got = detect_landmarks(Surface(V, moved.faces, name=f"variant {k}"))
+        except KneenavError as exc:
+            assert f"variant {k}" in str(exc)
+            outcomes.append("refused")
+            continue
+        assert np.linalg.norm(got.knee_center - ref.knee_center) < 5.0
+        assert np.linalg.norm(got.hip_center - ref.hip_center) < 5.0
+        outcomes.append("ok")
+    assert outcomes.count("ok") >= 2, outcomes
