@@ -288,3 +288,25 @@ def test_long_file_names_refused(tmp_path):
     for fn in (read_landmarks, kneenav.load_atlas):
         with pytest.raises(KneenavError, match="cannot be opened"):
             fn(long)
+
+
+def test_cli_checks_outputs_before_detecting(tmp_path, capsys):
+    from kneenav.cli import main
+
+    mesh = kneenav.atlas.data_path("LHDL_CT_femur_r.ply")
+    for extra, what in ((["--plot", str(tmp_path / "x.xyz")], "picture format"),
+                        (["--out", str(tmp_path / "nope" / "l.json")], "does not exist"),
+                        (["--out", str(tmp_path)], "unknown landmark file type"),
+                        (["--out", str(tmp_path / "l.txt")], "unknown landmark file type"),
+                        (["--out", str(tmp_path / ("l" * 300 + ".json"))], "cannot be written")):
+        assert main(["landmarks", str(mesh), *extra]) == 2
+        cap = capsys.readouterr()
+        assert cap.out == "", "detection ran before the output path was checked"
+        err = cap.err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and what in err[0], err
+    (tmp_path / "dir.json").mkdir()
+    assert main(["landmarks", str(mesh), "--out", str(tmp_path / "dir.json")]) == 2
+    assert "folder" in capsys.readouterr().err
+    long = tmp_path / ("m" * 300 + ".stl")
+    assert main(["landmarks", str(long)]) == 2
+    assert "cannot be opened" in capsys.readouterr().err

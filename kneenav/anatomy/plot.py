@@ -29,6 +29,27 @@ _COLORS = {
 }
 
 
+def plot_path(path) -> Path:
+    """Check a picture's target before any work: a writable file of a format matplotlib
+    writes (.png, .pdf, .svg, ...); KneenavError otherwise."""
+    from ..io import output_file
+
+    p = output_file(path, "plot file")
+    _check_format(p)
+    return p
+
+
+def _check_format(p: Path) -> None:
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if p.suffix.lower().lstrip(".") not in formats:
+        raise KneenavError(
+            f"plot file {p.name}: unknown picture format {p.suffix or '(none)'}; use one of "
+            + ", ".join(f".{k}" for k in sorted(formats))
+        )
+
+
 def plot_landmarks(surface: Surface, landmarks: FemurLandmarks, path, *, title: str = "") -> Path:
     """Write a PNG with three views of the femur and its landmarks and axes.
 
@@ -40,6 +61,8 @@ def plot_landmarks(surface: Surface, landmarks: FemurLandmarks, path, *, title: 
     """
     if not isinstance(surface, Surface):
         raise KneenavError("plot_landmarks needs a kneenav Surface")
+    out = Path(path)
+    _check_format(out)
     rng = np.random.default_rng(0)
     P = landmarks.to_frame(surface.sample(60000, rng))
     P[:, 0] *= landmarks.side_sign  # lateral to the right on both sides
@@ -105,7 +128,6 @@ def plot_landmarks(surface: Surface, landmarks: FemurLandmarks, path, *, title: 
         f"mech-anat {landmarks.mechanical_anatomic_angle_deg:.1f} deg"
     )
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))
-    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -23,6 +23,17 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # check where the results go before the detection runs
+    if args.out:
+        from ..anatomy.files import landmark_format
+        from ..io import output_file
+
+        landmark_format(args.out)
+        output_file(args.out, "--out")
+    if args.plot:
+        from ..anatomy.plot import plot_path
+
+        plot_path(args.plot)
     surface = Surface.load(args.mesh)
     lm = detect_landmarks(surface, side=args.side)
     m = measurements(lm)
