@@ -3,9 +3,12 @@
 from .detection import detect_landmarks, detect_side, fit_sphere
 from .landmarks import FemurLandmarks
 from .mirror import mirror, reflection
+from .plausibility import PlausibleFemur, check_plausible
 
 __all__ = [
     "FemurLandmarks",
+    "PlausibleFemur",
+    "check_plausible",
     "detect_landmarks",
     "detect_side",
     "fit_sphere",

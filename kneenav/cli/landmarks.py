@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         ("femoral head radius", f"{lm.info['head_radius_mm']:.1f} mm"),
         ("head sphere-fit residual (RMS)", f"{lm.info['head_fit_rms_mm']:.2f} mm"),
         ("mechanical axis length", f"{m['mechanical_axis_length_mm']:.1f} mm"),
+        ("knee centre from", str(lm.info.get("knee_center_from", "-"))),
         ("distal ML width", f"{lm.ml_width_mm:.1f} mm"),
         ("distal AP depth", f"{lm.ap_depth_mm:.1f} mm"),
         ("epicondylar width", f"{m['epicondylar_width_mm']:.1f} mm"),
