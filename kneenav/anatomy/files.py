@@ -15,9 +15,13 @@ coordinates, in mm.
     ap_depth_mm,67.6,,
     info.head_radius_mm,23.0,,         # optional numeric diagnostics
 
+Every row ends with a newline (a file whose last line does not was cut short and is
+refused); a landmark named twice, or a name not listed above, is refused.
+
 **Slicer Markups**: one ``Fiducial`` markup whose control points are labelled by the
-landmark names. ``coordinateSystem`` is honoured on reading (RAS -> LPS negates x and y;
-the mesh coordinates are taken as LPS, which is how Slicer loads STL/PLY/OBJ models);
+landmark names (each label once). ``coordinateSystem`` is honoured on reading (RAS ->
+LPS negates x and y; the mesh coordinates are taken as LPS, which is how Slicer loads
+STL/PLY/OBJ models);
 files are written in LPS, as current Slicer does. Fields that are not points travel as
 follows: the anatomic axis direction as an extra control point ``anatomic_axis_point_2``
 100 mm proximal along the axis; side, ML width and AP depth as ``key=value`` pairs in the
@@ -27,6 +31,10 @@ file may omit all of these: then the axis direction falls back to the mechanical
 from the handedness of (medial, anterior, proximal) given by the epicondyles, the
 Whiteside line and the mechanical axis, and ML width / AP depth are approximated by the
 epicondylar width and the trochlear-groove-to-posterior-condyle distance along the AP axis.
+
+Whatever the format, a declared side that contradicts the geometry (the lateral epicondyle
+on the patient's left of the medial one on a "right" femur, see
+``FemurLandmarks.geometric_side``) is refused rather than silently skipping a mirroring.
 """
 
 from __future__ import annotations
