@@ -17,11 +17,13 @@ import trimesh
 from .errors import KneenavError
 from .transforms import as_points
 
-__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "robust_extent_mm"]
+__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "MAX_COORDINATE_MM", "robust_extent_mm"]
 
 #: A whole or distal femur in millimetres is tens to hundreds of mm across; anything
 #: smaller than this is taken to be in metres (or another unit) and refused.
 MIN_EXTENT_MM = 1.0
+#: no scanner or tracker frame reaches this far (mm); larger coordinates are garbage
+MAX_COORDINATE_MM = 1e6
 
 
 def robust_extent_mm(vertices) -> float:
@@ -100,6 +102,13 @@ class Surface:
         F = F.astype(np.int64)
         if F.min() < 0 or F.max() >= len(V):
             raise KneenavError(f"{name}: faces reference vertices that do not exist")
+        big = float(np.abs(V).max())
+        if big > MAX_COORDINATE_MM:
+            raise KneenavError(
+                f"{name}: a vertex lies {big:.3g} mm from the origin; kneenav works in "
+                f"millimetres within {MAX_COORDINATE_MM:.0g} mm of the scanner origin: check "
+                "the units and remove stray vertices"
+            )
         tri = V[F]
         area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         extent = robust_extent_mm(V[np.unique(F)])

@@ -191,6 +191,16 @@ def test_bad_vertex_and_face_arrays(V, F, match):
         Surface(V, F)
 
 
+def test_absurd_coordinates_refused():
+    """Found by the long fuzz profile: 1e300 mm overflowed the degenerate-triangle test."""
+    V = np.array([[1e300, 0, 0], [0, 0, 0], [0, 0, 0]])
+    with pytest.raises(KneenavError, match="from the origin"):
+        Surface(V, [[0, 1, 1]])
+    box = trimesh.creation.box(extents=[40, 50, 400])
+    with pytest.raises(KneenavError, match="units"):
+        Surface(box.vertices + [2e6, 0, 0], box.faces)
+
+
 def test_metres_with_a_stray_vertex_refused(femur_dir):
     s = Surface.load(femur_dir / "MC22_femur_l.ply")
     V_m = s.vertices / 1000.0
