@@ -197,12 +197,20 @@ def _shaft_line(
     return center, d, cents
 
 
-def _section_2d(mesh, origin, normal, ex, ey) -> np.ndarray:
-    """Cross-section outline as dense 2-D points in the (ex, ey) in-plane basis."""
+def _section_2d(mesh, origin, normal, ex, ey, spacing: float | None = None) -> np.ndarray:
+    """Cross-section outline as dense 2-D points in the (ex, ey) in-plane basis.
+
+    Each segment gives 5 points, or with ``spacing`` (mm) enough that no two are farther
+    apart than that (long segments of coarse meshes otherwise leave profile bins empty).
+    """
     seg = mesh_plane(mesh, normal, origin)
     if len(seg) == 0:
         return np.empty((0, 2))
-    t = np.linspace(0.0, 1.0, 5)[None, :, None]
+    n = 5
+    if spacing is not None:
+        longest = float(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1).max())
+        n = int(np.clip(np.ceil(longest / spacing) + 1, 5, 400))
+    t = np.linspace(0.0, 1.0, n)[None, :, None]
     P = (seg[:, :1] + t * (seg[:, 1:] - seg[:, :1])).reshape(-1, 3) - origin
     return np.c_[P @ ex, P @ ey]
 
@@ -480,29 +488,12 @@ def detect_landmarks(
     # 7. trochlear groove and notch on transverse sections through / below the epicondyles
     zd = float(((D - epi_mid) @ zc).min())
     half_w = 0.5 * float(np.ptp(x))
-    groove = notch = None
-    for dz in np.arange(0.0, -zd, 2.0):
-        o = epi_mid - dz * zc
-        P2 = _section_2d(mesh, o, zc, ml, ap)
-        if len(P2) == 0:
-            continue
-        if groove is None:
-            xs, prof = _profile(P2, -half_w, half_w, front=True)
-            dp = _dip(xs, prof, 0.0, 0.3 * half_w, 0.8 * half_w)
-            if dp is not None and dp[0] > 1.0:
-                groove = o + dp[1] * ml + dp[2] * ap
-        if notch is None:
-            xs, prof = _profile(P2 * [1.0, -1.0], -half_w, half_w, front=True)
-            dp = _dip(xs, prof, 0.0, 0.3 * half_w, 0.8 * half_w)
-            if dp is not None and dp[0] > 3.0:
-                notch = o + dp[1] * ml - dp[2] * ap
-        if groove is not None and notch is not None:
-            break
-    if groove is None or notch is None:
-        missing = "trochlear groove" if groove is None else "intercondylar notch"
-        raise KneenavError(f"{name}: no {missing} found on the distal femur; give a whole femur")
-    # snap to the surface (sections sample the surface already; this removes bin offsets)
-    groove, notch = surface.closest(np.array([groove, notch])).points
+    groove, notch = _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, None, name)
+    lo, hi = plausibility.ap_vs_epicondylar_deg
+    if not lo <= _ap_vs_ml_deg(groove, notch, zc, ml) <= hi:
+        # a coarse or noisy outline can leave a 1 mm profile bin without its anterior
+        # (posterior) points, faking a dip; sample the sections densely and look again
+        groove, notch = _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, 0.2, name)
 
     # 8. knee centre: where hip -> epicondyle midpoint leaves the distal surface
     knee, how = _knee_center(surface, hip, zc, ap, D, name)
@@ -539,6 +530,45 @@ def detect_landmarks(
     lm = replace(lm, ml_width_mm=ml_w, ap_depth_mm=ap_d, info=info)
     check_plausible(lm, name, V, plausibility)
     return lm
+
+
+def _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, spacing, name):
+    """Trochlear groove and intercondylar notch (module doc, step 7), snapped to the surface."""
+    mesh = surface.mesh
+    groove = notch = None
+    for dz in np.arange(0.0, -zd, 2.0):
+        o = epi_mid - dz * zc
+        P2 = _section_2d(mesh, o, zc, ml, ap, spacing)
+        if len(P2) == 0:
+            continue
+        if groove is None:
+            xs, prof = _profile(P2, -half_w, half_w, front=True)
+            dp = _dip(xs, prof, 0.0, 0.3 * half_w, 0.8 * half_w)
+            if dp is not None and dp[0] > 1.0:
+                groove = o + dp[1] * ml + dp[2] * ap
+        if notch is None:
+            xs, prof = _profile(P2 * [1.0, -1.0], -half_w, half_w, front=True)
+            dp = _dip(xs, prof, 0.0, 0.3 * half_w, 0.8 * half_w)
+            if dp is not None and dp[0] > 3.0:
+                notch = o + dp[1] * ml - dp[2] * ap
+        if groove is not None and notch is not None:
+            break
+    if groove is None or notch is None:
+        missing = "trochlear groove" if groove is None else "intercondylar notch"
+        raise KneenavError(f"{name}: no {missing} found on the distal femur; give a whole femur")
+    # snap to the surface (sections sample the surface already; this removes bin offsets)
+    groove, notch = surface.closest(np.array([groove, notch])).points
+    return groove, notch
+
+
+def _ap_vs_ml_deg(groove, notch, zc, ml) -> float:
+    """Angle (deg) of Whiteside's line, in the transverse plane, to the ML direction."""
+    a = groove - notch
+    a = a - np.dot(a, zc) * zc
+    n = float(np.linalg.norm(a))
+    if n < 1e-9:
+        return 0.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(a / n, ml), -1.0, 1.0))))
 
 
 #: a line through the distal femur that stays this long (mm) in bone runs through the
