@@ -152,3 +152,32 @@ def test_noisy_posed_variants_are_right_or_refused(femur):
         assert np.linalg.norm(got.hip_center - ref.hip_center) < 5.0
         outcomes.append("ok")
     assert outcomes.count("ok") >= 2, outcomes
+
+
+@pytest.mark.parametrize("pose", [4, 16])
+def test_sparse_outline_bins_do_not_fake_the_trochlear_groove(femur, pose):
+    """benchmarks/bench_detection_robustness.py's MC22_femur_l poses 4 and 16 at 0.2 mm
+    noise: a 1 mm profile bin without anterior outline points looked like a 35 mm deep
+    groove, Whiteside's line came out 14-166 deg to the epicondylar axis and detection was
+    refused; the dense-section retry finds the groove."""
+    from scipy.spatial.transform import Rotation
+
+    from kneenav.transforms import apply, from_rotation_translation
+
+    s, lm = femur("MC22_femur_l")
+    rng = np.random.default_rng([0, 2, 200])  # the benchmark's stream for this bone / noise
+    for k in range(pose + 1):
+        R = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+        if k % 2 == 1:
+            R = R @ np.diag([1.0, -1.0, -1.0])
+        T = from_rotation_translation(R, rng.uniform(-300, 300, size=3))
+        noise = rng.normal(scale=0.2, size=s.vertices.shape)
+    V = apply(T, s.vertices) + noise
+    F = s.faces if np.linalg.det(T[:3, :3]) > 0 else s.faces[:, ::-1]
+    got = detect_landmarks(Surface(V, F, name=f"pose {pose}"))
+    ref = lm.transformed(T)
+    angle = np.degrees(np.arccos(np.clip(got.ap_axis @ ref.ap_axis, -1, 1)))
+    assert angle < 10.0
+    # the groove lies on the anterior outline (the sections' height follows the detected
+    # epicondyles, which the noise moves by several mm), not beside the notch
+    assert (got.trochlear_groove - got.intercondylar_notch) @ ref.ap_axis > 20.0
