@@ -310,3 +310,16 @@ def test_cli_checks_outputs_before_detecting(tmp_path, capsys):
     long = tmp_path / ("m" * 300 + ".stl")
     assert main(["landmarks", str(long)]) == 2
     assert "cannot be opened" in capsys.readouterr().err
+
+
+def test_csv_with_stray_carriage_returns(atlas, tmp_path):
+    """Found by the long fuzz profile: a '\\r' inside the file raised the csv module's Error."""
+    f = write_landmarks(atlas.landmarks, tmp_path / "lm.csv")
+    text = f.read_text()
+    f.write_bytes(b"\r" + text.encode())
+    _same(read_landmarks(f), atlas.landmarks)
+    f.write_bytes(text.replace("\n", "\r\n").encode())  # Windows line ends
+    _same(read_landmarks(f), atlas.landmarks)
+    f.write_bytes(text.replace("hip_center,1", 'hip_center,"1\r').encode())
+    with pytest.raises(KneenavError):
+        read_landmarks(f)

@@ -156,7 +156,11 @@ def _from_csv(text: str) -> FemurLandmarks:
     d: dict = {}
     info: dict = {}
     seen: dict = {}
-    for lineno, row in enumerate(csv.reader(_io.StringIO(text)), 1):
+    try:  # line by line: a stray carriage return must not trip the csv module
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as exc:
+        raise KneenavError(f"not a readable CSV file ({exc})") from None
+    for lineno, row in enumerate(rows, 1):
         if not row or not row[0].strip() or row[0].strip().startswith("#"):
             continue
         name = row[0].strip()
