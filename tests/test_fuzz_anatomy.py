@@ -24,8 +24,8 @@ from kneenav.anatomy.plausibility import check_plausible  # noqa: E402
 from kneenav.atlas import load_default_atlas  # noqa: E402
 from kneenav.surface import Surface  # noqa: E402
 
-#: detection takes ~1 s on a whole femur: a fiftieth of the profile's examples (>= 6)
-_FEW = max(6, settings.default.max_examples // 50)
+#: detection takes ~1 s on a whole femur: a fiftieth of the profile's examples (>= 4)
+_FEW = max(4, settings.default.max_examples // 50)
 
 
 @functools.lru_cache(maxsize=1)
