@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.landmarks import FemurLandmarks, side_from_points
 from ..anatomy.mirror import sagittal_reflection as mirror_transform
 from ..errors import KneenavError
 
@@ -100,15 +100,18 @@ def geometric_side(landmarks: FemurLandmarks) -> str:
     return "right" if d > 0 else "left"
 
 
-def check_side(landmarks: FemurLandmarks, what: str = "landmarks") -> None:
-    """Refuse landmarks whose declared side contradicts their geometry (a left femur
-    labelled right would skip the mirroring and misalign the axes by ~15 deg)."""
+def check_side(landmarks: FemurLandmarks, what: str = "landmarks",
+               declared: str | None = None) -> None:
+    """Refuse landmarks whose declared side (``declared``, else their own) contradicts
+    their geometry (a left femur labelled right would skip the mirroring and misalign the
+    axes by ~15 deg)."""
+    side = declared or landmarks.side
     geo = geometric_side(landmarks)
-    if geo != landmarks.side:
+    if geo != side:
         x = landmarks.frame()[:3, 0]
         d = float(np.dot(landmarks.lateral_epicondyle - landmarks.medial_epicondyle, x))
         raise KneenavError(
-            f"the {what} say {landmarks.side} but their geometry is a {geo} femur: the "
+            f"the {what} say {side} but their geometry is a {geo} femur: the "
             f"lateral epicondyle lies {abs(d):.0f} mm to the patient's {geo} of the medial "
             "one (frame from the hip centre, knee centre and AP axis). Use the side of the "
             f"operated femur ({geo}?), else re-digitize the epicondyles (swapped?) and the "
@@ -151,8 +154,12 @@ def digitized_landmarks(points: dict, side: str, atlas_landmarks: FemurLandmarks
             f"hip centre is only {length:.0f} mm from the knee centre; a femur is 350-550 mm "
             "long: check the pivoting and the knee-centre landmark"
         )
+    # built with the side its geometry shows (FemurLandmarks refuses a contradiction), so
+    # that check_side reports one in the digitizing surgeon's terms
+    geo = side_from_points(hip, knee, points["medial_epicondyle"], points["lateral_epicondyle"],
+                           points["trochlear_groove"], points["intercondylar_notch"])
     draft = FemurLandmarks(
-        side=side,
+        side=geo or side,
         anatomic_axis_point=knee,
         anatomic_axis_direction=(hip - knee) / length,
         ml_width_mm=1.0,
@@ -160,7 +167,7 @@ def digitized_landmarks(points: dict, side: str, atlas_landmarks: FemurLandmarks
         info={"source": "digitized", "anatomic_axis": "mechanical axis stand-in"},
         **{n: np.asarray(points[n], float) for n in DIGITIZED_LANDMARKS},
     )
-    check_side(draft, "digitized landmarks")
+    check_side(draft, "digitized landmarks", declared=side)
     ml = draft.epicondylar_width_mm * atlas_landmarks.ml_width_mm \
         / atlas_landmarks.epicondylar_width_mm
     ap = _ap_measure(draft) * atlas_landmarks.ap_depth_mm / _ap_measure(atlas_landmarks)
