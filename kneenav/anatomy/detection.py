@@ -41,13 +41,25 @@ mirrored landmarks of the right one. Definitions, in order:
 8. **Knee centre**: the point where the line from the hip centre through the epicondyle
    midpoint (the ISB knee centre) leaves the distal surface of the femur -- i.e. the
    mechanical axis's distal intersection with the bone, between the condyles at the top
-   of the intercondylar notch / distal trochlea.
+   of the intercondylar notch / distal trochlea. Only intersections with the distal femur
+   count. When the line runs through the notch without touching bone or only grazes the
+   posterior surface above it (it passes just behind the notch roof), the knee centre is
+   the notch-roof point: the line is moved anteriorly by the least amount (0.25 mm steps)
+   that makes it run through the metaphysis (>= 12 mm of bone) and the point where it
+   leaves the roof is taken
+   (``info['knee_center_from']`` says which).
+10. **Self-check**: the result must be a plausible adult femur
+   (:mod:`kneenav.anatomy.plausibility`: mechanical axis 300-550 mm, epicondylar width
+   55-110 mm, AP axis 70-110 deg to the epicondylar axis, hip and knee centres at their
+   ends of the bone, posterior condyles behind the epicondyles, ...), else KneenavError.
 9. **Distal dimensions** in the final anatomical frame: ``ml_width_mm`` and ``ap_depth_mm``
    are the ML and AP extents of the femur below the transverse plane 10 mm above the
    epicondyles.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,6 +70,7 @@ from trimesh.intersections import mesh_plane
 from ..errors import KneenavError
 from ..surface import Surface
 from .landmarks import SIDES, FemurLandmarks
+from .plausibility import DEFAULT_PLAUSIBILITY, PlausibleFemur, check_plausible
 
 __all__ = ["detect_landmarks", "fit_sphere", "detect_side", "measurements", "MIN_FEMUR_LENGTH_MM"]
 
@@ -184,12 +197,20 @@ def _shaft_line(
     return center, d, cents
 
 
-def _section_2d(mesh, origin, normal, ex, ey) -> np.ndarray:
-    """Cross-section outline as dense 2-D points in the (ex, ey) in-plane basis."""
+def _section_2d(mesh, origin, normal, ex, ey, spacing: float | None = None) -> np.ndarray:
+    """Cross-section outline as dense 2-D points in the (ex, ey) in-plane basis.
+
+    Each segment gives 5 points, or with ``spacing`` (mm) enough that no two are farther
+    apart than that (long segments of coarse meshes otherwise leave profile bins empty).
+    """
     seg = mesh_plane(mesh, normal, origin)
     if len(seg) == 0:
         return np.empty((0, 2))
-    t = np.linspace(0.0, 1.0, 5)[None, :, None]
+    n = 5
+    if spacing is not None:
+        longest = float(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1).max())
+        n = int(np.clip(np.ceil(longest / spacing) + 1, 5, 400))
+    t = np.linspace(0.0, 1.0, n)[None, :, None]
     P = (seg[:, :1] + t * (seg[:, 1:] - seg[:, :1])).reshape(-1, 3) - origin
     return np.c_[P @ ex, P @ ey]
 
@@ -219,7 +240,9 @@ def _dip(xs, prof, xc: float, half: float, crest: float):
         return None
     # 3-bin moving average to ignore staircase steps
     sm = prof.copy()
-    sm[1:-1] = np.nanmean(np.c_[prof[:-2], prof[1:-1], prof[2:]], axis=1)
+    with warnings.catch_warnings():  # all-NaN windows (gaps in the outline) stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sm[1:-1] = np.nanmean(np.c_[prof[:-2], prof[1:-1], prof[2:]], axis=1)
     ii = np.flatnonzero(inner)
     k = ii[np.argmin(sm[ii])]
     left = (xs < xs[k]) & (xs >= xc - crest)
@@ -330,13 +353,21 @@ def detect_side(surface_or_mesh) -> str:
     return detect_landmarks(surface_or_mesh).side
 
 
-def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks:
+def detect_landmarks(
+    surface_or_mesh,
+    side: str | None = None,
+    *,
+    plausibility: PlausibleFemur = DEFAULT_PLAUSIBILITY,
+) -> FemurLandmarks:
     """Detect all :class:`FemurLandmarks` on a whole femur mesh (mm) in any pose.
 
     ``side`` ('left'/'right') is checked against the detected laterality when given; a
-    contradiction raises KneenavError (a mirrored mesh or a wrong label). See the module
-    docstring for every definition.
+    contradiction raises KneenavError (a mirrored mesh or a wrong label). The result is
+    checked against ``plausibility`` (adult femur ranges) and refused with a KneenavError
+    naming the bone and the failed check. See the module docstring for every definition.
     """
+    if not isinstance(plausibility, PlausibleFemur):
+        raise KneenavError("plausibility must be a kneenav.anatomy.plausibility.PlausibleFemur")
     if side is not None and side not in SIDES:
         raise KneenavError(f"side must be 'left', 'right' or None, got {side!r}")
     surface = _as_surface(surface_or_mesh)
@@ -457,10 +488,57 @@ def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks
     # 7. trochlear groove and notch on transverse sections through / below the epicondyles
     zd = float(((D - epi_mid) @ zc).min())
     half_w = 0.5 * float(np.ptp(x))
+    groove, notch = _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, None, name)
+    lo, hi = plausibility.ap_vs_epicondylar_deg
+    if not lo <= _ap_vs_ml_deg(groove, notch, zc, ml) <= hi:
+        # a coarse or noisy outline can leave a 1 mm profile bin without its anterior
+        # (posterior) points, faking a dip; sample the sections densely and look again
+        groove, notch = _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, 0.2, name)
+
+    # 8. knee centre: where hip -> epicondyle midpoint leaves the distal surface
+    knee, how = _knee_center(surface, hip, zc, ap, D, name)
+    info["knee_center_from"] = how
+
+    try:
+        lm = FemurLandmarks(
+            side=side,
+            hip_center=hip,
+            knee_center=knee,
+            medial_epicondyle=med_epi,
+            lateral_epicondyle=lat_epi,
+            medial_posterior_condyle=med_pc,
+            lateral_posterior_condyle=lat_pc,
+            trochlear_groove=groove,
+            intercondylar_notch=notch,
+            anatomic_axis_point=aa_pt,
+            anatomic_axis_direction=aa_dir,
+            ml_width_mm=1.0,
+            ap_depth_mm=1.0,
+            info=info,
+        )
+    except KneenavError as exc:
+        raise KneenavError(f"{name}: implausible landmarks: {exc}; the detection failed on "
+                           "this mesh") from None
+    # 9. distal dimensions in the final frame
+    Fp = lm.to_frame(V)
+    ze = float(lm.to_frame(epi_mid[None])[0, 2])
+    low = Fp[:, 2] < ze + 10.0
+    ml_w, ap_d = float(np.ptp(Fp[low, 0])), float(np.ptp(Fp[low, 1]))
+    info.update(measurements(lm))
+    from dataclasses import replace
+
+    lm = replace(lm, ml_width_mm=ml_w, ap_depth_mm=ap_d, info=info)
+    check_plausible(lm, name, V, plausibility)
+    return lm
+
+
+def _groove_and_notch(surface, epi_mid, zc, ml, ap, zd, half_w, spacing, name):
+    """Trochlear groove and intercondylar notch (module doc, step 7), snapped to the surface."""
+    mesh = surface.mesh
     groove = notch = None
     for dz in np.arange(0.0, -zd, 2.0):
         o = epi_mid - dz * zc
-        P2 = _section_2d(mesh, o, zc, ml, ap)
+        P2 = _section_2d(mesh, o, zc, ml, ap, spacing)
         if len(P2) == 0:
             continue
         if groove is None:
@@ -480,39 +558,57 @@ def detect_landmarks(surface_or_mesh, side: str | None = None) -> FemurLandmarks
         raise KneenavError(f"{name}: no {missing} found on the distal femur; give a whole femur")
     # snap to the surface (sections sample the surface already; this removes bin offsets)
     groove, notch = surface.closest(np.array([groove, notch])).points
+    return groove, notch
 
-    # 8. knee centre: where hip -> epicondyle midpoint leaves the distal surface
-    hits, _, _ = mesh.ray.intersects_location([hip], [zc * -1.0], multiple_hits=True)
-    if len(hits) == 0:
-        raise KneenavError(f"{name}: the mechanical axis does not meet the distal femur")
-    knee = hits[np.argmax((hits - hip) @ -zc)]
 
-    lm = FemurLandmarks(
-        side=side,
-        hip_center=hip,
-        knee_center=knee,
-        medial_epicondyle=med_epi,
-        lateral_epicondyle=lat_epi,
-        medial_posterior_condyle=med_pc,
-        lateral_posterior_condyle=lat_pc,
-        trochlear_groove=groove,
-        intercondylar_notch=notch,
-        anatomic_axis_point=aa_pt,
-        anatomic_axis_direction=aa_dir,
-        ml_width_mm=1.0,
-        ap_depth_mm=1.0,
-        info=info,
+def _ap_vs_ml_deg(groove, notch, zc, ml) -> float:
+    """Angle (deg) of Whiteside's line, in the transverse plane, to the ML direction."""
+    a = groove - notch
+    a = a - np.dot(a, zc) * zc
+    n = float(np.linalg.norm(a))
+    if n < 1e-9:
+        return 0.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(a / n, ml), -1.0, 1.0))))
+
+
+#: a line through the distal femur that stays this long (mm) in bone runs through the
+#: metaphysis to the notch roof rather than grazing the posterior surface of the shaft
+_KNEE_CHORD_MM = 12.0
+
+
+def _knee_center(surface: Surface, hip, zc, ap, D, name: str):
+    """Knee centre on the line hip -> epicondyle midpoint (direction -zc), on the distal femur.
+
+    Only ray hits on the distal femur ``D`` (vertices up to 45 mm above its end) count,
+    never the exit from the femoral head; the farthest of them is where the line leaves the
+    distal surface. When the line runs through the intercondylar notch without touching
+    bone, or only grazes the posterior surface above it (less than ``_KNEE_CHORD_MM`` in
+    bone: it passes just behind the notch roof, the notch being open posteriorly), it is moved
+    anteriorly (``ap``) in 0.25 mm steps until it runs through the metaphysis (at least
+    ``_KNEE_CHORD_MM`` in bone) to the notch roof: where it leaves the roof is the knee
+    centre. Returns (point, how).
+    """
+    down = -zc
+    t_top, t_end = float(((D - hip) @ down).min()), float(((D - hip) @ down).max())
+    for shift in np.arange(0.0, 10.01, 0.25):
+        start = hip + shift * ap
+        hits, _, _ = surface.mesh.ray.intersects_location([start], [down], multiple_hits=True)
+        t = np.sort((hits - start) @ down) if len(hits) else np.empty(0)
+        near = (t >= t_top) & (t <= t_end + 1.0)
+        if not near.any():
+            continue
+        t_exit = float(t[near].max())
+        before = t[t < t_exit - 1e-6]
+        chord = t_exit - (float(before.max()) if len(before) else t_top)
+        if chord >= _KNEE_CHORD_MM:
+            if shift == 0.0:
+                return hip + t_exit * down, "mechanical axis exit"
+            return start + t_exit * down, (
+                f"notch roof, {shift:.2f} mm anterior of the mechanical axis")
+    raise KneenavError(
+        f"{name}: the mechanical axis (hip centre -> epicondyle midpoint) does not meet the "
+        "distal femur within 10 mm; the detection failed on this mesh"
     )
-    # 9. distal dimensions in the final frame
-    Fp = lm.to_frame(V)
-    ze = float(lm.to_frame(epi_mid[None])[0, 2])
-    low = Fp[:, 2] < ze + 10.0
-    ml_w, ap_d = float(np.ptp(Fp[low, 0])), float(np.ptp(Fp[low, 1]))
-    info.update(measurements(lm))
-    from dataclasses import replace
-
-    lm = replace(lm, ml_width_mm=ml_w, ap_depth_mm=ap_d, info=info)
-    return lm
 
 
 def measurements(lm: FemurLandmarks) -> dict:

@@ -15,9 +15,13 @@ coordinates, in mm.
     ap_depth_mm,67.6,,
     info.head_radius_mm,23.0,,         # optional numeric diagnostics
 
+Every row ends with a newline (a file whose last line does not was cut short and is
+refused); a landmark named twice, or a name not listed above, is refused.
+
 **Slicer Markups**: one ``Fiducial`` markup whose control points are labelled by the
-landmark names. ``coordinateSystem`` is honoured on reading (RAS -> LPS negates x and y;
-the mesh coordinates are taken as LPS, which is how Slicer loads STL/PLY/OBJ models);
+landmark names (each label once). ``coordinateSystem`` is honoured on reading (RAS ->
+LPS negates x and y; the mesh coordinates are taken as LPS, which is how Slicer loads
+STL/PLY/OBJ models);
 files are written in LPS, as current Slicer does. Fields that are not points travel as
 follows: the anatomic axis direction as an extra control point ``anatomic_axis_point_2``
 100 mm proximal along the axis; side, ML width and AP depth as ``key=value`` pairs in the
@@ -27,19 +31,24 @@ file may omit all of these: then the axis direction falls back to the mechanical
 from the handedness of (medial, anterior, proximal) given by the epicondyles, the
 Whiteside line and the mechanical axis, and ML width / AP depth are approximated by the
 epicondylar width and the trochlear-groove-to-posterior-condyle distance along the AP axis.
+
+Whatever the format, a declared side that contradicts the geometry (the lateral epicondyle
+on the patient's left of the medial one on a "right" femur, see
+``FemurLandmarks.geometric_side``) is refused rather than silently skipping a mirroring.
 """
 
 from __future__ import annotations
 
 import csv
 import io as _io
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import KneenavError
-from ..io import read_json, write_json_atomic
-from .landmarks import POINT_FIELDS, SIDES, FemurLandmarks
+from ..io import input_file, read_json, read_text, write_json_atomic
+from .landmarks import POINT_FIELDS, SIDES, FemurLandmarks, side_from_points
 
 __all__ = ["read_landmarks", "write_landmarks", "landmark_format"]
 
@@ -53,6 +62,8 @@ _AXIS_POINT_2_MM = 100.0
 
 def landmark_format(path) -> str:
     """'slicer', 'json' or 'csv' from the file name; KneenavError for anything else."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise KneenavError(f"a landmark file name must be a path, got {type(path).__name__}")
     name = Path(path).name.lower()
     if name.endswith(".mrk.json"):
         return "slicer"
@@ -84,10 +95,8 @@ def write_landmarks(landmarks: FemurLandmarks, path, *, coordinate_system: str =
 
 def read_landmarks(path) -> FemurLandmarks:
     """Read a landmark file (.json, .csv or .mrk.json); bad or missing files -> KneenavError."""
-    p = Path(path)
-    fmt = landmark_format(p)
-    if not p.is_file():
-        raise KneenavError(f"landmark file not found: {p}")
+    fmt = landmark_format(path)
+    p = input_file(path, "landmark file")
     try:
         if fmt == "json":
             d = read_json(p)
@@ -95,7 +104,7 @@ def read_landmarks(path) -> FemurLandmarks:
                 raise KneenavError(f"{p}: expected a JSON object of landmarks")
             return FemurLandmarks.from_dict(d)
         if fmt == "csv":
-            return _from_csv(p.read_text(errors="replace"))
+            return _from_csv(read_text(p, "landmark file"))
         return _from_slicer(read_json(p))
     except KneenavError as exc:
         msg = str(exc)
@@ -132,24 +141,54 @@ def _to_csv(lm: FemurLandmarks) -> str:
     return buf.getvalue()
 
 
+_CSV_SCALARS = ("side", "ml_width_mm", "ap_depth_mm")
+
+
 def _from_csv(text: str) -> FemurLandmarks:
+    if text.strip() and not text.endswith(("\n", "\r")):
+        # every writer ends its last row with a newline; a file without one was cut short,
+        # possibly mid-number ("ap_depth_mm,6" for 67.6)
+        last = text.splitlines()[-1]
+        raise KneenavError(
+            f"the file ends in the middle of a line ({last[:60]!r}): it looks truncated; "
+            "if it is complete, end it with a newline"
+        )
     d: dict = {}
     info: dict = {}
-    for lineno, row in enumerate(csv.reader(_io.StringIO(text)), 1):
+    seen: dict = {}
+    try:  # line by line: a stray carriage return must not trip the csv module
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as exc:
+        raise KneenavError(f"not a readable CSV file ({exc})") from None
+    for lineno, row in enumerate(rows, 1):
         if not row or not row[0].strip() or row[0].strip().startswith("#"):
             continue
         name = row[0].strip()
         vals = [c.strip() for c in row[1:]]
-        if name == "name":
+        if name == "name" and lineno == seen.get("name", lineno):
+            seen["name"] = lineno
             continue
+        if name in seen:
+            raise KneenavError(
+                f"line {lineno}: {name!r} appears twice (first on line {seen[name]}); keep one"
+            )
+        seen[name] = lineno
+        known = (*POINT_FIELDS, "anatomic_axis_direction", *_CSV_SCALARS)
+        if name not in known and not name.startswith("info."):
+            raise KneenavError(
+                f"line {lineno}: unknown landmark {name!r}; rows are named {', '.join(known)} "
+                "or info.<diagnostic>"
+            )
         try:
             if name in (*POINT_FIELDS, "anatomic_axis_direction"):
+                if len(vals) < 3 or any(v == "" for v in vals[:3]) or any(vals[3:]):
+                    raise ValueError("needs exactly x, y, z")
                 d[name] = [float(v) for v in vals[:3]]
-                if len(d[name]) != 3:
-                    raise ValueError("needs x, y, z")
             elif name == "side":
                 d[name] = vals[0]
             elif name in ("ml_width_mm", "ap_depth_mm"):
+                if any(vals[1:]):
+                    raise ValueError("needs one value")
                 d[name] = float(vals[0])
             elif name.startswith("info."):
                 info[name[5:]] = float(vals[0])
@@ -214,9 +253,13 @@ def _from_slicer(doc) -> FemurLandmarks:
     pts: dict = {}
     meta = _parse_desc(mk.get("description", ""))
     for cp in mk.get("controlPoints", []):
+        if not isinstance(cp, dict):
+            raise KneenavError("a control point is not a JSON object")
         label = str(cp.get("label", "")).strip()
         if cp.get("positionStatus", "defined") != "defined":
             continue
+        if label in pts:
+            raise KneenavError(f"two control points are labelled {label!r}; keep one")
         pts[label] = np.asarray(cp["position"], dtype=float).reshape(3) * flip
         if label == "hip_center":
             meta = {**_parse_desc(cp.get("description", "")), **meta}
@@ -232,15 +275,20 @@ def _from_slicer(doc) -> FemurLandmarks:
         d["anatomic_axis_direction"] = pts[_AXIS_POINT_2] - d["anatomic_axis_point"]
     else:
         d["anatomic_axis_direction"] = d["hip_center"] - d["knee_center"]
-    # geometry-only provisional record for recomputing side and sizes
-    prov = FemurLandmarks(side="right", ml_width_mm=1.0, ap_depth_mm=1.0, **d)
     side = meta.get("side")
     if side is None:
-        med = prov.to_frame(prov.medial_epicondyle[None])[0, 0]
-        lat = prov.to_frame(prov.lateral_epicondyle[None])[0, 0]
-        side = "right" if lat > med else "left"
+        side = side_from_points(d["hip_center"], d["knee_center"], d["medial_epicondyle"],
+                                d["lateral_epicondyle"], d["trochlear_groove"],
+                                d["intercondylar_notch"])
+        if side is None:
+            raise KneenavError(
+                "the markups give no side and the epicondyles do not tell it (their axis is "
+                "nearly along the AP axis); add 'side=left' or 'side=right' to the description"
+            )
     if side not in SIDES:
         raise KneenavError(f"side={side!r} in the markups description; use left or right")
+    # geometry-only provisional record for recomputing sizes (checks the side too)
+    prov = FemurLandmarks(side=side, ml_width_mm=1.0, ap_depth_mm=1.0, **d)
     try:
         ml = float(meta["ml_width_mm"]) if "ml_width_mm" in meta else prov.epicondylar_width_mm
         if "ap_depth_mm" in meta:

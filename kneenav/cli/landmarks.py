@@ -23,6 +23,17 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # check where the results go before the detection runs
+    if args.out:
+        from ..anatomy.files import landmark_format
+        from ..io import output_file
+
+        landmark_format(args.out)
+        output_file(args.out, "--out")
+    if args.plot:
+        from ..anatomy.plot import plot_path
+
+        plot_path(args.plot)
     surface = Surface.load(args.mesh)
     lm = detect_landmarks(surface, side=args.side)
     m = measurements(lm)
@@ -31,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         ("femoral head radius", f"{lm.info['head_radius_mm']:.1f} mm"),
         ("head sphere-fit residual (RMS)", f"{lm.info['head_fit_rms_mm']:.2f} mm"),
         ("mechanical axis length", f"{m['mechanical_axis_length_mm']:.1f} mm"),
+        ("knee centre from", str(lm.info.get("knee_center_from", "-"))),
         ("distal ML width", f"{lm.ml_width_mm:.1f} mm"),
         ("distal AP depth", f"{lm.ap_depth_mm:.1f} mm"),
         ("epicondylar width", f"{m['epicondylar_width_mm']:.1f} mm"),
