@@ -56,12 +56,15 @@ def test_register_from_digitized_landmarks(atlas_surface, distal_faces, tmp_path
     err = tf.apply(T @ G, atlas.landmarks.knee_center[None]) - atlas.landmarks.knee_center
     assert np.linalg.norm(err) < 0.1  # mm: the atlas's own bone, posed, comes back exactly
     # the same file labelled left: its geometry contradicts it -> exit 2, before any ICP
-    from dataclasses import replace
-
-    write_landmarks(replace(atlas.landmarks.transformed(G), side="left"), tmp_path / "l2.json")
+    d = json.loads((tmp_path / "lm.json").read_text())
+    d["side"] = "left"
+    (tmp_path / "l2.json").write_text(json.dumps(d))
     assert main(["register", str(tmp_path / "p.csv"), "--landmarks",
                  str(tmp_path / "l2.json")]) == 2
     assert "geometry is a right femur" in capsys.readouterr().err
+    assert main(["register", str(tmp_path / "p.csv"), "--landmarks", str(tmp_path / "lm.json"),
+                 "--side", "left"]) == 2
+    assert "--side is left" in capsys.readouterr().err
 
 
 def test_register_with_init_file(atlas_surface, distal_faces, tmp_path, capsys):

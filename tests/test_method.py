@@ -134,7 +134,7 @@ def test_wrong_side_landmarks_are_refused(atlas, patient):
     """Issue 8.5: a landmark file saying right on a left femur skipped the mirroring."""
     s, lm = patient
     _, llm, _ = mirror(s, lm)
-    with pytest.raises(KneenavError, match="say right but their geometry is a left femur"):
+    with pytest.raises(KneenavError, match="side='right' but their geometry is a left femur"):
         initial_alignment(replace(llm, side="right"), atlas.landmarks)
     with pytest.raises(KneenavError, match="different units"):
         initial_alignment(replace(lm, ml_width_mm=lm.ml_width_mm / 10), atlas.landmarks)

@@ -9,10 +9,9 @@ import time
 import numpy as np
 
 from ..errors import KneenavError
-from ..io import read_json, read_points
+from ..io import output_file, read_json, read_points
 from ..registration import RegistrationResult
 from ..transforms import as_transform
-from .paths import check_output_file
 
 #: exit status of a registration that ran but was rejected by the verdict
 REJECTED_STATUS = 1
@@ -102,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
     from ..method import check_side, run_method
 
     if args.out:
-        check_output_file(args.out, "--out", (".json",))
+        output_file(args.out, "--out")
+        if not args.out.lower().endswith(".json"):
+            raise KneenavError(f"--out {args.out} must be a .json file")
     if args.landmarks and args.init:
         raise KneenavError("give --landmarks or --init, not both")
     pts = read_points(args.points)

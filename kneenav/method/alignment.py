@@ -92,12 +92,9 @@ DIGITIZED_LANDMARKS = (
 
 
 def geometric_side(landmarks: FemurLandmarks) -> str:
-    """The side the landmark *geometry* says: in the frame of the hip centre, knee centre
-    and AP axis (x toward the patient's right) the lateral epicondyle lies to the right of
-    the medial one on a right femur, to the left on a left one."""
-    x = landmarks.frame()[:3, 0]
-    d = float(np.dot(landmarks.lateral_epicondyle - landmarks.medial_epicondyle, x))
-    return "right" if d > 0 else "left"
+    """The side the landmark *geometry* says (:meth:`FemurLandmarks.geometric_side`); the
+    declared side when the geometry is too ambiguous to tell."""
+    return landmarks.geometric_side() or landmarks.side
 
 
 def check_side(landmarks: FemurLandmarks, what: str = "landmarks",
