@@ -104,7 +104,8 @@ def bone_field(volume: Volume, thresholds_hu=(DEFAULT_THRESHOLD_HU,), *,
 def _component_stats(mesh: trimesh.Trimesh) -> list[tuple[trimesh.Trimesh, ComponentStats]]:
     out = []
     for part in mesh.split(only_watertight=False):
-        vol = float(part.volume)
+        with np.errstate(all="ignore"):  # flat specks have no centre of mass; harmless
+            vol = float(part.volume)
         if vol < 0:  # marching cubes' winding is fixed per mesh; keep every piece outward
             part.invert()
             vol = -vol
