@@ -220,9 +220,10 @@ def simulate_fracture(
     if crop_mm is not None:
         region = np.abs((surface.vertices - center) @ axis) <= max(crop_mm, 40.0) + reach
     sdf = _Field(surface, band_mm=tissue.shaft_cortex_mm + 2 * voxel_mm, region=region)
-    motion, tries = np.eye(4), 0
+    motions, tries = {}, 0
     if cuts:
-        motion, tries = _displace(surface, sdf, cuts, center, axis, displacement, rng, max_tries)
+        motions, tries = _displace(surface, sdf, cuts, center, axis, displacement, rng, max_tries)
+    motion = motions.get(2, np.eye(4))
 
     # ---------------- the scan grid (axis-aligned in the mesh's own frame = LPS)
     V = surface.vertices
@@ -241,7 +242,7 @@ def simulate_fracture(
     if shape is not None and ((n - 1) * voxel_mm < hi - lo).any():
         raise KneenavError(f"a {tuple(shape)} grid of {voxel_mm} mm voxels cannot hold the bone "
                            f"({np.round(hi - lo).tolist()} mm); use larger voxels")
-    hu, labels = _voxelise(surface, sdf, cuts, motion, center, knee, axis, length, tissue,
+    hu, labels = _voxelise(surface, sdf, cuts, motions, center, knee, axis, length, tissue,
                            origin, n, voxel_mm, crop_mm)
     if psf_mm > 0:
         hu = ndimage.gaussian_filter(hu, psf_mm / voxel_mm, truncate=3.0)
@@ -254,6 +255,8 @@ def simulate_fracture(
                                                                -1, 1)))),
             "fracture_center": center.tolist(), "tries": tries, "voxel_mm": voxel_mm,
             "psf_mm": psf_mm, "noise_hu": noise_hu}
+    if 3 in motions:
+        info["wedge_reduction"] = invert(motions[3]).tolist()
     return FractureCase(ct, ct.with_array(labels), invert(motion), fracture, displacement,
                         cuts, axis, info)
 
@@ -300,62 +303,79 @@ def fcl_object(mesh, T=None):
     return fcl.CollisionObject(m, fcl.Transform(T[:3, :3], T[:3, 3]))
 
 
-def _collides(objects: dict, motion: np.ndarray) -> bool:
+def _collides(objects: dict, motions: dict, moving: int) -> bool:
+    """Does piece ``moving`` (at its motion) overlap any other piece (at theirs)?"""
     import fcl
 
-    distal = objects[2]
-    distal.setTransform(fcl.Transform(motion[:3, :3], motion[:3, 3]))
     for lab, o in objects.items():
-        if lab != 2 and fcl.collide(o, distal, fcl.CollisionRequest(), fcl.CollisionResult()):
+        M = motions.get(lab, np.eye(4))
+        o.setTransform(fcl.Transform(M[:3, :3], M[:3, 3]))
+    for lab, o in objects.items():
+        if lab != moving and fcl.collide(o, objects[moving], fcl.CollisionRequest(),
+                                         fcl.CollisionResult()):
             return True
     return False
 
 
 def _displace(surface, sdf, cuts, center, axis, displacement, rng, max_tries):
-    """A random rigid motion of the distal fragment within the class's limits, no overlap."""
+    """Random rigid motions of the moved pieces within the class's limits, no overlap.
+
+    The distal fragment (2) moves by up to the class's limits; a wedge (3) is pushed out
+    out of the shaft by 2-8 mm and tilted by 1-3 deg, as a butterfly fragment is.
+    """
     t_max, r_max = DISPLACEMENTS[displacement]
     lo = 0.2 if displacement == "small" else 0.25
     meshes = _fragment_meshes(sdf, cuts, center, axis, reach=40.0)
     objects = {k: fcl_object(m) for k, m in meshes.items()}
     for tries in range(1, max_tries + 1):
         R = rotation_about_axis(random_unit_vector(rng), rng.uniform(lo, 1.0) * r_max, center)
-        t_len = rng.uniform(lo, 0.8) * t_max
-        t = random_unit_vector(rng) * t_len
-        for _ in range(40):
+        t = random_unit_vector(rng) * rng.uniform(lo, 0.8) * t_max
+        motions = None
+        while np.linalg.norm(t) <= t_max:
             M = R.copy()
             M[:3, 3] += t
-            if np.linalg.norm(t) > t_max:
+            if not _collides(objects, {2: M}, 2):
+                motions = {2: M}
                 break
-            if not _collides(objects, M):
-                return M, tries
             t = t - 0.5 * axis  # pull the distal fragment away from the proximal one
+        if motions is None:
+            continue
+        if 3 not in objects:
+            return motions, tries
+        c3 = meshes[3].vertices.mean(0)
+        out = (c3 - center) - ((c3 - center) @ axis) * axis
+        out /= np.linalg.norm(out)
+        for _ in range(10):
+            W = rotation_about_axis(random_unit_vector(rng), rng.uniform(1.0, 3.0), c3)
+            for push in np.arange(2.0, 8.0 + 1e-9, 0.5):
+                M3 = W.copy()
+                M3[:3, 3] += push * out
+                if not _collides(objects, {**motions, 3: M3}, 3):
+                    return {**motions, 3: M3}, tries
     raise KneenavError(f"no overlap-free {displacement} displacement found in {max_tries} tries")
 
 
-def _voxelise(surface, sdf, cuts, motion, center, knee, axis, length, tissue, origin, n, h,
+def _voxelise(surface, sdf, cuts, motions, center, knee, axis, length, tissue, origin, n, h,
               crop_mm):
     ijk = [np.arange(int(k)) for k in n]
     hu = np.full(tuple(int(k) for k in n[::-1]), tissue.air_hu, np.float32)
     labels = np.zeros(hu.shape, np.uint8)
-    inv = invert(motion)
     Rsoft = None
     for kz in range(0, int(n[2]), 32):  # slabs of slices keep memory flat on big grids
         ks = np.arange(kz, min(kz + 32, int(n[2])))
         K, J, I = np.meshgrid(ks, ijk[1], ijk[0], indexing="ij")
         X = origin + h * np.stack([I, J, K], -1).reshape(-1, 3)
         occ, depth = {}, {}
-        for lab, Y in ((1, X), (2, apply(inv, X)))[:2 if cuts else 1]:
+        for k in _pieces(cuts, X[:1]):
+            Y = apply(invert(motions[k]), X) if k in motions else X
             d_bone = sdf(Y)
             near = np.flatnonzero(d_bone < h)  # the cut only matters inside the bone
-            pieces = _pieces(cuts, Y[near])
-            labs = [lab] if lab == 2 else [k for k in pieces if k != 2]
-            for k in labs:
-                dist = d_bone.copy()
-                dist[near] = np.maximum(d_bone[near], pieces[k])
-                if crop_mm is not None:
-                    dist = np.maximum(dist, np.abs((Y - center) @ axis) - crop_mm)
-                occ[k] = np.clip(0.5 - dist / h, 0.0, 1.0)
-                depth[k] = (-d_bone, (Y - knee) @ axis / length)
+            dist = d_bone.copy()
+            dist[near] = np.maximum(d_bone[near], _pieces(cuts, Y[near])[k])
+            if crop_mm is not None:
+                dist = np.maximum(dist, np.abs((Y - center) @ axis) - crop_mm)
+            occ[k] = np.clip(0.5 - dist / h, 0.0, 1.0)
+            depth[k] = (-d_bone, (Y - knee) @ axis / length)
         total = np.clip(sum(occ.values()), 0.0, 1.0)
         bone_hu = np.zeros(len(X), np.float32)
         for k, o in occ.items():

@@ -1,0 +1,213 @@
+"""Which bone belongs to which fragment: labelling the pieces of a broken bone in a CT.
+
+Two interchangeable strategies label the bone voxels:
+
+- :class:`SliceSweep`, the published method: slice by slice, each 2-D piece of bone takes
+  the label of its nearest neighbours in the previous slice (within ``radius_mm``), a new
+  label when it has none; labels that meet are merged.
+- :class:`SplitComponents` (default): seeds are the connected components of the bone after
+  an opening that cuts thin bridges, raising the threshold until the broken ends separate
+  (the crack between touching fragments is darker than solid cortex); every bone voxel then
+  goes to the seed its grey-value watershed reaches, so the border follows the crack.
+
+Fragments are numbered by volume, largest first. Pieces smaller than ``min_volume_mm3``
+(default :data:`MIN_FRAGMENT_MM3`, 500 mm^3 = 0.5 ml, e.g. a flake of cortex) are flagged
+``small`` and left out of the reduction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..errors import KneenavError
+from ..volume import Volume
+from .surface import bone_field
+
+__all__ = ["MIN_FRAGMENT_MM3", "Fragments", "SliceSweep", "SplitComponents",
+           "identify_fragments", "label_agreement"]
+
+#: fragments below this volume (mm^3) are flagged small and left out of the reduction
+MIN_FRAGMENT_MM3 = 500.0
+
+
+@dataclass(frozen=True, eq=False)
+class Fragments:
+    """Fragment labels of a CT (0 = not bone, 1 = the largest fragment, ...)."""
+
+    labels: Volume
+    volumes_mm3: tuple[float, ...]  #: per label 1..n
+    small: tuple[bool, ...]  #: per label: below the size limit, left out of the reduction
+    method: str
+
+    @property
+    def main(self) -> tuple[int, ...]:
+        """Labels of the fragments that take part in the reduction (largest first)."""
+        return tuple(i + 1 for i, s in enumerate(self.small) if not s)
+
+
+def _ordered(raw: np.ndarray, voxel_mm3: float, min_volume_mm3: float):
+    ids, counts = np.unique(raw[raw > 0], return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    lut = np.zeros(int(raw.max()) + 1, np.int32)
+    lut[ids[order]] = np.arange(1, len(ids) + 1)
+    vols = tuple(float(c * voxel_mm3) for c in counts[order])
+    return lut[raw], vols, tuple(v < min_volume_mm3 for v in vols)
+
+
+class SliceSweep:
+    """The paper's sweep along the slices with a nearest-neighbour (KD-tree) label transfer."""
+
+    name = "slice-sweep"
+
+    def __init__(self, radius_mm: float = 1.5) -> None:
+        if not radius_mm > 0:
+            raise KneenavError("radius_mm must be a positive distance in mm")
+        self.radius_mm = float(radius_mm)
+
+    def __call__(self, volume: Volume, mask: np.ndarray) -> np.ndarray:
+        sx, sy, _ = volume.spacing
+        parent: list[int] = [0]
+
+        def find(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        out = np.zeros(mask.shape, np.int32)
+        prev_tree, prev_lab = None, None
+        for k in range(mask.shape[0]):
+            comp, n = ndimage.label(mask[k])
+            if n == 0:
+                prev_tree = None
+                continue
+            jj, ii = np.nonzero(comp)
+            xy = np.stack([ii * sx, jj * sy], 1)
+            lab_here = np.zeros(len(xy), np.int32)
+            if prev_tree is not None:
+                d, idx = prev_tree.query(xy, distance_upper_bound=self.radius_mm)
+                hit = np.isfinite(d)
+                near = np.zeros(len(xy), np.int32)
+                near[hit] = prev_lab[idx[hit]]
+            else:
+                near = np.zeros(len(xy), np.int32)
+            c = comp[jj, ii]
+            for piece in range(1, n + 1):
+                sel = c == piece
+                found = {find(int(x)) for x in np.unique(near[sel]) if x > 0}
+                if not found:
+                    parent.append(len(parent))
+                    lab = len(parent) - 1
+                else:
+                    lab = min(found)
+                    for other in found:
+                        parent[other] = lab
+                lab_here[sel] = lab
+            out[k, jj, ii] = lab_here
+            prev_tree, prev_lab = cKDTree(xy), lab_here
+        roots = np.array([find(i) for i in range(len(parent))], np.int32)
+        return roots[out]
+
+
+class SplitComponents:
+    """Connected components after an opening, threshold raised until the pieces separate."""
+
+    name = "split-components"
+
+    def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1400.0,
+                 step_hu: float = 100.0) -> None:
+        if not opening_mm >= 0:
+            raise KneenavError("opening_mm must be a non-negative radius in mm")
+        self.opening_mm = float(opening_mm)
+        self.max_threshold_hu = float(max_threshold_hu)
+        self.step_hu = float(step_hu)
+
+    def _ball(self, volume: Volume) -> np.ndarray:
+        r = [max(int(np.floor(self.opening_mm / s)), 0) for s in volume.spacing[::-1]]
+        g = np.ogrid[tuple(slice(-n, n + 1) for n in r)]
+        s = volume.spacing[::-1]
+        return sum((gi * si) ** 2 for gi, si in zip(g, s, strict=True)) <= self.opening_mm**2 + 1e-9
+
+    def __call__(self, volume: Volume, mask: np.ndarray, threshold_hu: float,
+                 min_volume_mm3: float) -> np.ndarray:
+        from skimage.segmentation import watershed
+
+        v = np.asarray(volume.array, np.float32)
+        voxel = float(np.prod(volume.spacing))
+        ball = self._ball(volume)
+        seeds, n_best = None, 0
+        # the threshold that separates the most sizeable pieces (the lowest such one)
+        for t in np.arange(threshold_hu, self.max_threshold_hu + 1e-9, self.step_hu):
+            m = v >= t
+            if ball.size > 1:
+                m = ndimage.binary_opening(m, ball)
+            lab, n = ndimage.label(m)
+            if not n:
+                break
+            counts = np.bincount(lab.ravel())[1:]
+            big = np.flatnonzero(counts * voxel >= min_volume_mm3) + 1
+            if len(big) > n_best:
+                keep = np.zeros(n + 1, np.int32)
+                keep[big] = np.arange(1, len(big) + 1)
+                seeds, n_best = keep[lab], len(big)
+        if seeds is None or seeds.max() == 0:
+            seeds, _ = ndimage.label(mask)
+        smooth = ndimage.gaussian_filter(v, 0.7)
+        out = watershed(-smooth, markers=seeds, mask=mask).astype(np.int32)
+        # pieces no seed reaches (flakes below the size limit) keep labels of their own
+        rest, n_rest = ndimage.label(mask & (out == 0))
+        out[rest > 0] = rest[rest > 0] + out.max()
+        return out
+
+
+def identify_fragments(volume: Volume, threshold_hu: float = 700.0, *, method=None,
+                       min_volume_mm3: float = MIN_FRAGMENT_MM3) -> Fragments:
+    """Label the fragments of the bone in a CT (see the module docstring for the methods)."""
+    method = SplitComponents() if method is None else method
+    full_mask = bone_field(volume, threshold_hu) >= 0
+    # work inside the bone's bounding box (a whole CT is mostly air and soft tissue)
+    box = tuple(slice(max(s.start - 2, 0), s.stop + 2) for s in ndimage.find_objects(
+        full_mask.astype(np.int8))[0])
+    sub = Volume(volume.array[box], volume.spacing, volume.origin, volume.direction)
+    mask = full_mask[box]
+    if isinstance(method, SplitComponents):
+        raw_sub = method(sub, mask, threshold_hu, min_volume_mm3)
+    else:
+        raw_sub = method(sub, mask)
+    raw = np.zeros(volume.array.shape, np.int32)
+    raw[box] = raw_sub
+    # voxels a seed never reached (rare: isolated specks) stay unlabelled
+    labels, vols, small = _ordered(raw, float(np.prod(volume.spacing)), min_volume_mm3)
+    if not vols:
+        raise KneenavError(f"no bone above {threshold_hu:g} HU to split into fragments")
+    return Fragments(volume.with_array(labels.astype(np.int16)), vols, small, method.name)
+
+
+def label_agreement(points_lps: np.ndarray, predicted: Volume, truth: Volume) -> float:
+    """Fraction of points (e.g. surface vertices) whose fragment matches the truth.
+
+    Each point takes the label of the nearest labelled voxel in either volume; predicted
+    labels are matched to truth labels by their largest overlap.
+    """
+    def nearest_label(vol: Volume) -> np.ndarray:
+        lab = np.asarray(vol.array)
+        idx = ndimage.distance_transform_edt(lab == 0, return_distances=False,
+                                             return_indices=True)
+        ijk = np.rint(points_lps @ vol.lps_to_ijk[:3, :3].T + vol.lps_to_ijk[:3, 3]).astype(int)
+        ijk = np.clip(ijk, 0, np.array(lab.shape[::-1]) - 1)
+        k, j, i = ijk[:, 2], ijk[:, 1], ijk[:, 0]
+        return lab[idx[0][k, j, i], idx[1][k, j, i], idx[2][k, j, i]]
+
+    p, t = nearest_label(predicted), nearest_label(truth)
+    both = (predicted.array > 0) & (truth.array > 0)
+    pa, ta = predicted.array[both].astype(np.int64), truth.array[both].astype(np.int64)
+    mapping = {}
+    for lab in np.unique(pa):
+        vals, counts = np.unique(ta[pa == lab], return_counts=True)
+        mapping[int(lab)] = int(vals[np.argmax(counts)])
+    mapped = np.array([mapping.get(int(x), -1) for x in p])
+    return float(np.mean(mapped == t))
