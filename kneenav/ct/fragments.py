@@ -27,7 +27,7 @@ from ..errors import KneenavError
 from ..volume import Volume
 from .surface import bone_field
 
-__all__ = ["MIN_FRAGMENT_MM3", "Fragments", "SliceSweep", "SplitComponents",
+__all__ = ["MIN_FRAGMENT_MM3", "Fragments", "SliceSweep", "SplitComponents", "fragment_surface",
            "identify_fragments", "label_agreement"]
 
 #: fragments below this volume (mm^3) are flagged small and left out of the reduction
@@ -211,3 +211,28 @@ def label_agreement(points_lps: np.ndarray, predicted: Volume, truth: Volume) ->
         mapping[int(lab)] = int(vals[np.argmax(counts)])
     mapped = np.array([mapping.get(int(x), -1) for x in p])
     return float(np.mean(mapped == t))
+
+
+def fragment_surface(volume: Volume, fragments: Fragments, label: int,
+                     threshold_hu: float = 700.0, *, fill: bool = False):
+    """Marching-cubes surface (trimesh, LPS mm) of one fragment, grey values kept.
+
+    The iso-surface is taken on the CT values within two voxels of the fragment's labels and
+    away from every other fragment, so touching fragments get surfaces of their own. The
+    marrow canal is not filled (``fill=False``): the broken end shows the true fracture
+    faces of the cortex rather than a cap where the canal happens to close.
+    """
+    from .surface import bone_surface
+
+    lab = np.asarray(fragments.labels.array)
+    if not 1 <= label <= len(fragments.volumes_mm3):
+        raise KneenavError(f"no fragment {label}: the CT has {len(fragments.volumes_mm3)}")
+    own = lab == label
+    box = tuple(slice(max(s.start - 3, 0), s.stop + 3)
+                for s in ndimage.find_objects(own.astype(np.int8))[0])
+    own_b, lab_b = own[box], lab[box]
+    near = ndimage.binary_dilation(own_b, iterations=2) & ((lab_b == 0) | own_b)
+    v = np.where(near, np.asarray(volume.array[box], np.float32), np.float32(-1000.0))
+    origin = volume.ijk_to_lps @ np.array([box[2].start, box[1].start, box[0].start, 1.0])
+    sub = Volume(v, volume.spacing, origin[:3], volume.direction)
+    return bone_surface(sub, threshold_hu, fill=fill).mesh

@@ -116,12 +116,15 @@ def _component_stats(mesh: trimesh.Trimesh) -> list[tuple[trimesh.Trimesh, Compo
 
 def bone_surface(volume: Volume, thresholds_hu=(DEFAULT_THRESHOLD_HU,), *,
                  smooth_sigma_mm: float | None = None,
-                 min_component_mm3: float = MIN_COMPONENT_MM3) -> BoneSurface:
-    """Marching-cubes bone surface of a CT, placed in patient LPS (mm), specks removed."""
+                 min_component_mm3: float = MIN_COMPONENT_MM3, fill: bool = True) -> BoneSurface:
+    """Marching-cubes bone surface of a CT, placed in patient LPS (mm), specks removed.
+
+    ``fill=False`` keeps the inner surfaces (marrow canal, an open broken end) as they are.
+    """
     from skimage.measure import marching_cubes
 
     ts = tuple(float(t) for t in np.atleast_1d(np.asarray(thresholds_hu, dtype=float)))
-    field = bone_field(volume, ts, smooth_sigma_mm=smooth_sigma_mm)
+    field = bone_field(volume, ts, smooth_sigma_mm=smooth_sigma_mm, fill=fill)
     # a background border closes pieces that touch the edge of the scan
     field = np.pad(field, 1, mode="constant", constant_values=-_INSIDE)
     try:

@@ -1,0 +1,277 @@
+"""Virtual reduction of a long-bone shaft fracture from the patient's CT alone.
+
+The chain (Zhang et al.'s, measured here on ground truth): fragments are identified in the
+CT (:mod:`kneenav.ct.fragments`), each main fragment gets its marching-cubes surface, and
+its *fracture surface* is cut out: the points at its broken end whose normals lie within
+:data:`FRACTURE_NORMAL_DEG` of the shaft axis (the cortex outside and the canal wall inside,
+perpendicular to the axis, are dropped). The distal fragment's fracture surface is registered
+to the proximal one: NDT first (coarse, no correspondences, from several starts about the
+shaft) and point-to-plane ICP to finish, with exact closest points on the proximal surface.
+The result is the 4 x 4 that carries the distal fragment from its scanned pose to its reduced
+pose (CT patient coordinates, LPS, mm), the robot's six parameters, the interpenetration and
+gap of the reduced fragments (python-fcl and signed distances) and per-stage times.
+
+Which fragment is proximal: the one whose centre lies further superior (+z in LPS).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from ..ct.fragments import Fragments, fragment_surface, identify_fragments
+from ..errors import KneenavError
+from ..registration.ndt import ndt
+from ..registration.point_to_plane import point_to_plane_icp
+from ..registration.result import RegistrationResult
+from ..surface import Surface
+from ..transforms import apply, invert, rotation_about_axis
+from ..volume import Volume
+from .robot import RobotParameters, anatomical_frame, patient_frame, robot_parameters
+
+__all__ = ["REDUCTION_THRESHOLD_HU", "FRACTURE_NORMAL_DEG", "FRACTURE_DEPTH_MM",
+           "MAX_INTERPENETRATION_MM", "FractureSurface", "Reduction", "fracture_surface",
+           "register_fragments", "reduce_fracture", "contact"]
+
+#: iso-level for fragment surfaces: half way between soft tissue (~40 HU) and cortex
+#: (~1,500 HU), where a blurred edge lies at its true position (300 HU would sit ~0.5 mm
+#: outside every face and make the two faces overlap by twice that when reduced)
+REDUCTION_THRESHOLD_HU = 700.0
+#: fracture-surface normals lie within this angle of the shaft axis
+FRACTURE_NORMAL_DEG = 60.0
+#: ... on the last this many mm of the fragment towards the other one
+FRACTURE_DEPTH_MM = 30.0
+#: reduced fragments overlapping more than this (mm) are flagged
+MAX_INTERPENETRATION_MM = 0.5
+#: start rotations (deg) about the shaft axis tried by the coarse stage
+START_ANGLES_DEG = (0.0, -25.0, 25.0)
+#: points used by the fine (ICP) and the coarse (NDT) stage
+MAX_POINTS = 3000
+MAX_NDT_POINTS = 800
+
+
+@dataclass(frozen=True, eq=False)
+class FractureSurface:
+    """One fragment's broken end: points and outward normals (LPS mm) and the shaft axis."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    axis: np.ndarray  #: unit shaft axis, pointing out of the broken end
+    surface: Surface  #: the fracture-surface triangles (exact closest points)
+
+
+def _principal_axis(V: np.ndarray) -> np.ndarray:
+    c = V.mean(axis=0)
+    return np.linalg.svd(V - c, full_matrices=False)[2][0]
+
+
+def fracture_surface(mesh: trimesh.Trimesh, towards, *, max_angle_deg=FRACTURE_NORMAL_DEG,
+                     depth_mm=FRACTURE_DEPTH_MM) -> FractureSurface:
+    """The broken end of a fragment's surface that faces the point ``towards`` (mm)."""
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    a = _principal_axis(V)
+    c = V.mean(axis=0)
+    if (np.asarray(towards) - c) @ a < 0:
+        a = -a
+    s = (V - c) @ a
+    Fn = np.asarray(mesh.face_normals)
+    fc = V[F].mean(axis=1)
+    keep = ((fc - c) @ a > s.max() - depth_mm) & (Fn @ a > np.cos(np.radians(max_angle_deg)))
+    if keep.sum() < 20:
+        raise KneenavError(
+            "no fracture surface found at the fragment's broken end (fewer than 20 faces "
+            f"with normals within {max_angle_deg:g} deg of the shaft axis)"
+        )
+    sub = Surface(V, F[keep], name="fracture surface", check_units=False)
+    used = np.unique(F[keep])
+    return FractureSurface(V[used], np.asarray(mesh.vertex_normals)[used], a, sub)
+
+
+@dataclass(frozen=True, eq=False)
+class Reduction:
+    """A planned reduction of the distal fragment onto the proximal one."""
+
+    transform: np.ndarray  #: distal fragment: scanned pose -> reduced pose (LPS mm)
+    robot: RobotParameters
+    coarse: RegistrationResult | None
+    fine: RegistrationResult
+    distal_points: np.ndarray  #: distal fracture-surface points, scanned pose
+    interpenetration_mm: float  #: median depth of the overlapping vertices (see contact)
+    deepest_mm: float  #: deepest vertex of either fragment inside the other
+    gap_mm: float
+    times_s: dict
+    fragments: Fragments | None = None
+    meshes: dict = field(default_factory=dict, repr=False)  #: label -> scanned mesh
+    proximal: int = 1
+    distal: int = 2
+
+    @property
+    def flagged(self) -> bool:
+        """The reduced fragments interpenetrate by more than MAX_INTERPENETRATION_MM."""
+        return self.interpenetration_mm > MAX_INTERPENETRATION_MM
+
+    def to_dict(self) -> dict:
+        return {
+            "transform": self.transform.tolist(),
+            "convention": "carries the distal fragment from its scanned pose to its reduced "
+                          "pose; CT patient coordinates (LPS, mm)",
+            "robot": self.robot.to_dict(),
+            "proximal_fragment": self.proximal,
+            "distal_fragment": self.distal,
+            "interpenetration_mm": self.interpenetration_mm,
+            "deepest_vertex_mm": self.deepest_mm,
+            "gap_mm": self.gap_mm,
+            "interpenetration_flag": self.flagged,
+            "fine_rms_mm": self.fine.rms,
+            "coarse": None if self.coarse is None else self.coarse.model,
+            "times_s": dict(self.times_s),
+            "fragments_mm3": None if self.fragments is None else list(
+                self.fragments.volumes_mm3),
+        }
+
+
+def _subsample(P: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return P if len(P) <= n else P[rng.choice(len(P), n, replace=False)]
+
+
+def _starts(dist: FractureSurface, prox: FractureSurface) -> list[np.ndarray]:
+    """Scanned pose, and the shaft axes aligned with the ends together, turned about it."""
+    out = [np.eye(4)]
+    cd, cp = dist.points.mean(axis=0), prox.points.mean(axis=0)
+    a, b = dist.axis, -prox.axis  # reduced: the distal end faces the proximal end
+    v = np.cross(a, b)
+    ang = np.degrees(np.arctan2(np.linalg.norm(v), a @ b))
+    R = rotation_about_axis(v if np.linalg.norm(v) > 1e-9 else [1.0, 0, 0], ang, cd)
+    R[:3, 3] += cp - cd
+    for deg in START_ANGLES_DEG:
+        out.append(rotation_about_axis(b, deg, cp) @ R)
+    return out
+
+
+def _pose_score(T, P, target: Surface) -> float:
+    """Share of points on the target surface minus the share deep inside it."""
+    d = target.signed_distance(apply(T, P))
+    return float(np.mean(np.abs(d) < 1.0) - np.mean(d < -1.0))
+
+
+def register_fragments(dist: FractureSurface, prox: FractureSurface, *, coarse: bool = True,
+                       rng: np.random.Generator) -> tuple[np.ndarray, RegistrationResult | None,
+                                                          RegistrationResult]:
+    """Distal fracture surface onto the proximal one: (transform, coarse result, fine result)."""
+    P = _subsample(dist.points, MAX_POINTS, rng)
+    Y = _subsample(prox.points, 4 * MAX_POINTS, rng)
+    P_coarse = _subsample(P, MAX_NDT_POINTS, rng)
+    best = None
+    for T0 in _starts(dist, prox):
+        c_res = ndt(P_coarse, Y, init=T0) if coarse else None
+        T1 = T0 if c_res is None else c_res.transform
+        try:
+            f_res = point_to_plane_icp(P, prox.surface, init=T1, max_distance_mm=1.5)
+        except KneenavError:
+            continue
+        score = _pose_score(f_res.transform, P, prox.surface)
+        if best is None or score > best[0]:
+            best = (score, f_res.transform, c_res, f_res)
+    if best is None:
+        raise KneenavError("no start pose gave a fit of the fracture surfaces")
+    return best[1], best[2], best[3]
+
+
+def contact(proximal: trimesh.Trimesh, distal: trimesh.Trimesh) -> tuple[float, float, float]:
+    """(interpenetration depth, deepest vertex, gap) in mm of two fragment meshes as placed.
+
+    python-fcl decides whether they collide and measures the gap when they do not. The
+    depth is how far the vertices of one mesh that lie inside the other reach (signed
+    distances): the median over those vertices of either mesh, the larger of the two. CT
+    surfaces of rough faces interpenetrate at their noise level even when exactly reduced
+    (on the synthetic truth: median 0.16-0.18 mm, deepest vertex 0.9-1.0 mm), so the median
+    measures a systematic overlap and the deepest vertex is reported beside it.
+    """
+    import fcl
+
+    from ..ct.simulate import fcl_object
+
+    a, b = fcl_object(proximal), fcl_object(distal)
+    if not fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()):
+        gap = float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
+        return 0.0, 0.0, gap
+    depth = deepest = 0.0
+    for mesh, other in ((proximal, distal), (distal, proximal)):
+        d = -Surface.from_mesh(mesh, check_units=False).signed_distance(other.vertices)
+        d = d[d > 0]
+        if len(d):
+            depth = max(depth, float(np.median(d)))
+            deepest = max(deepest, float(d.max()))
+    return depth, deepest, 0.0
+
+
+def reduce_fracture(
+    ct: Volume,
+    *,
+    threshold_hu: float = REDUCTION_THRESHOLD_HU,
+    coarse: bool = True,
+    frame: str = "patient",
+    rng: np.random.Generator | None = None,
+    fragments: Fragments | None = None,
+    progress=None,
+) -> Reduction:
+    """Plan the reduction of the two main fragments of a shaft fracture in ``ct``.
+
+    ``coarse=False`` skips NDT (point-to-plane ICP alone, from the same starts);
+    ``frame`` is ``"patient"`` or ``"anatomical"`` (see :mod:`kneenav.fracture.robot`).
+    ``progress(stage)`` is called as each stage starts.
+    """
+    if frame not in ("patient", "anatomical"):
+        raise KneenavError(f"frame must be 'patient' or 'anatomical', got {frame!r}")
+    rng = np.random.default_rng(0) if rng is None else rng
+    times: dict[str, float] = {}
+
+    def stage(name):
+        if progress is not None:
+            progress(name)
+        times[name] = time.perf_counter()
+
+    def done(name):
+        times[name] = time.perf_counter() - times[name]
+
+    stage("fragments")
+    fr = identify_fragments(ct, threshold_hu) if fragments is None else fragments
+    done("fragments")
+    if len(fr.main) < 2:
+        raise KneenavError(
+            f"found {len(fr.main)} main fragment(s) in the CT; a reduction needs two (is the "
+            "bone broken and the threshold right?)"
+        )
+    stage("surfaces")
+    a, b = fr.main[:2]
+    meshes = {lab: fragment_surface(ct, fr, lab, threshold_hu) for lab in (a, b)}
+    prox_lab, dist_lab = (a, b) if meshes[a].vertices[:, 2].mean() > \
+        meshes[b].vertices[:, 2].mean() else (b, a)
+    cp, cd = meshes[prox_lab].vertices.mean(axis=0), meshes[dist_lab].vertices.mean(axis=0)
+    prox = fracture_surface(meshes[prox_lab], cd)
+    dist = fracture_surface(meshes[dist_lab], cp)
+    done("surfaces")
+    stage("registration")
+    T, c_res, f_res = register_fragments(dist, prox, coarse=coarse, rng=rng)
+    done("registration")
+    stage("contact")
+    reduced = meshes[dist_lab].copy()
+    reduced.apply_transform(T)
+    depth, deepest, gap = contact(meshes[prox_lab], reduced)
+    done("contact")
+    pivot = dist.points.mean(axis=0)
+    rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, prox.axis * -1)
+    robot = robot_parameters(T, rf)
+    return Reduction(T, robot, c_res, f_res, dist.points, depth, deepest, gap, times, fr,
+                     meshes, prox_lab, dist_lab)
+
+
+def reduction_errors(T_est, T_true, points) -> tuple[float, float]:
+    """(mean point error mm, rotation error deg) of an estimated reduction on ``points``."""
+    from ..transforms import rotation_angle_deg
+
+    d = np.linalg.norm(apply(T_est, points) - apply(T_true, points), axis=1)
+    return float(d.mean()), rotation_angle_deg(T_est @ invert(T_true))
