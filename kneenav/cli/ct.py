@@ -1,0 +1,180 @@
+"""``kneenav ct mesh|simulate|reduce``: CT bone surfaces, synthetic fractures, reductions."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KneenavError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "ct", help="CT: bone surfaces, synthetic fractured CTs, planned fracture reductions",
+        description="From a CT scan (NIfTI, NRRD, MetaImage or a DICOM folder; patient "
+        "coordinates LPS, mm, HU) to bone surfaces and a planned shaft-fracture reduction.")
+    sub = p.add_subparsers(dest="ct_command", metavar="ACTION")
+
+    m = sub.add_parser("mesh", help="marching-cubes bone surface of a CT (STL/PLY)")
+    m.add_argument("ct", help="CT file or DICOM series folder")
+    m.add_argument("--threshold", type=float, nargs="+", default=[300.0], metavar="HU",
+                   help="bone threshold(s) in HU, combined by union (default 300)")
+    m.add_argument("--smooth", type=float, metavar="MM", help="Gaussian smoothing first (mm)")
+    m.add_argument("--format", choices=("stl", "ply"), default="stl")
+    m.add_argument("--out", required=True, help="output folder")
+    m.set_defaults(func=run_mesh)
+
+    s = sub.add_parser("simulate", help="synthetic fractured CT of a femur mesh with truth")
+    s.add_argument("femur", help="whole-femur mesh (STL/PLY), mm")
+    s.add_argument("--fracture", choices=("oblique", "transverse", "wedge"), default="oblique")
+    s.add_argument("--displacement", choices=("small", "large"), default="small")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--voxel", type=float, default=0.8, metavar="MM", help="voxel size (0.8)")
+    s.add_argument("--crop", type=float, metavar="MM",
+                   help="keep only the shaft within this distance of the fracture")
+    s.add_argument("--full-size", action="store_true",
+                   help="a 512 x 512 x 637 scan grid, like a clinical CT")
+    s.add_argument("--noise", type=float, default=20.0, metavar="HU")
+    s.add_argument("--out", required=True, help="output folder")
+    s.set_defaults(func=run_simulate)
+
+    r = sub.add_parser("reduce", help="plan the reduction of a shaft fracture")
+    r.add_argument("ct", help="CT file or DICOM series folder")
+    r.add_argument("--threshold", type=float, default=None, metavar="HU",
+                   help="fragment surface iso-level (default 700: between soft tissue and "
+                   "cortex)")
+    r.add_argument("--frame", choices=("patient", "anatomical"), default="patient",
+                   help="axes of the robot parameters")
+    r.add_argument("--no-ndt", action="store_true", help="point-to-plane ICP alone")
+    r.add_argument("--truth", help="truth.json of a simulated case: print the error")
+    r.add_argument("--out", required=True, help="output folder")
+    r.set_defaults(func=run_reduce)
+    p.set_defaults(func=lambda a: p.print_help() or 2)
+
+
+def _out(path) -> Path:
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise KneenavError(f"--out {p} is a file; give a folder")
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def run_mesh(args: argparse.Namespace) -> int:
+    from ..ct import bone_surface, write_mesh
+    from ..volume import read_volume
+
+    out = _out(args.out)
+    t0 = time.perf_counter()
+    vol = read_volume(args.ct)
+    t1 = time.perf_counter()
+    bs = bone_surface(vol, args.threshold, smooth_sigma_mm=args.smooth)
+    t2 = time.perf_counter()
+    path = write_mesh(bs.mesh, out / f"bone.{args.format}")
+    print(f"{args.ct}: {vol.shape_xyz[0]} x {vol.shape_xyz[1]} x {vol.shape_xyz[2]} voxels, "
+          f"spacing {np.round(vol.spacing, 4).tolist()} mm")
+    print(f"threshold(s) {list(bs.thresholds_hu)} HU: {len(bs.components)} piece(s), "
+          f"{bs.removed_specks} speck(s) removed")
+    for i, c in enumerate(bs.components, 1):
+        print(f"  piece {i}: area {c.area_mm2:10.1f} mm^2   volume {c.volume_mm3:12.1f} mm^3")
+    print(f"times: read {t1 - t0:.2f} s, surface {t2 - t1:.2f} s; written {path}")
+    return 0
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from ..ct.simulate import simulate_fracture
+    from ..io import write_json_atomic
+    from ..surface import Surface
+    from ..volume import write_volume
+
+    out = _out(args.out)
+    surface = Surface.load(args.femur)
+    t0 = time.perf_counter()
+    case = simulate_fracture(surface, args.fracture, args.displacement,
+                             rng=np.random.default_rng(args.seed), voxel_mm=args.voxel,
+                             crop_mm=args.crop, noise_hu=args.noise,
+                             shape=(512, 512, 637) if args.full_size else None)
+    write_volume(case.ct, out / "ct.nii.gz")
+    write_volume(case.labels, out / "labels.nii.gz")
+    truth = {**case.truth_dict(), "femur": str(args.femur), "seed": args.seed}
+    write_json_atomic(out / "truth.json", truth)
+    print(f"{args.fracture} fracture, {args.displacement} displacement "
+          f"({case.info['translation_mm']:.1f} mm, {case.info['rotation_deg']:.1f} deg): "
+          f"CT {case.ct.shape_xyz} voxels of {args.voxel} mm in {time.perf_counter() - t0:.1f} s")
+    print(f"written {out / 'ct.nii.gz'}, {out / 'labels.nii.gz'}, {out / 'truth.json'}")
+    return 0
+
+
+def write_itk_transform(T: np.ndarray, path) -> Path:
+    """ITK .tfm of a reduction for 3D Slicer (LPS; ITK files hold the inverse, resampling
+    direction, so Slicer moves a model under it by T itself)."""
+    import SimpleITK as sitk
+
+    from ..transforms import invert
+
+    Ti = invert(T)
+    tf = sitk.AffineTransform(3)
+    tf.SetMatrix(tuple(Ti[:3, :3].ravel()))
+    tf.SetTranslation(tuple(Ti[:3, 3]))
+    sitk.WriteTransform(tf, str(path))
+    return Path(path)
+
+
+def run_reduce(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from ..ct import write_mesh
+    from ..fracture.reduction import REDUCTION_THRESHOLD_HU, reduce_fracture, reduction_errors
+    from ..fracture.reduction_plot import plot_reduction
+    from ..io import read_json, write_json_atomic
+    from ..volume import read_volume
+
+    out = _out(args.out)
+    truth = None
+    if args.truth:
+        truth = read_json(args.truth)
+        if not isinstance(truth, dict) or "transform" not in truth:
+            raise KneenavError(f"{args.truth} has no 'transform'; give a kneenav truth.json")
+    t0 = time.perf_counter()
+    vol = read_volume(args.ct)
+    t_read = time.perf_counter() - t0
+    bar = tqdm(total=5, desc="read", unit="stage", dynamic_ncols=True, initial=0)
+
+    def progress(stage):
+        bar.update(1)
+        bar.set_description(stage)
+
+    red = reduce_fracture(vol, threshold_hu=args.threshold or REDUCTION_THRESHOLD_HU,
+                          coarse=not args.no_ndt, frame=args.frame, progress=progress)
+    bar.update(1)
+    bar.set_description("written")
+    d = {**red.to_dict(), "ct": str(args.ct), "frame": args.frame,
+         "times_s": {"read": t_read, **red.times_s}}
+    write_json_atomic(out / "reduction.json", d)
+    write_itk_transform(red.transform, out / "reduction.tfm")
+    write_mesh(red.meshes[red.proximal], out / "proximal.stl")
+    write_mesh(red.meshes[red.distal], out / "distal_scanned.stl")
+    reduced = red.meshes[red.distal].copy()
+    reduced.apply_transform(red.transform)
+    write_mesh(reduced, out / "distal_reduced.stl")
+    plot_reduction(red, out / "before_after.png")
+    bar.close()
+    p = red.robot
+    print(f"robot parameters ({args.frame} frame, about the distal fracture centre): "
+          f"alpha {p.alpha:.2f}, beta {p.beta:.2f}, gamma {p.gamma:.2f} deg; "
+          f"tx {p.tx:.2f}, ty {p.ty:.2f}, tz {p.tz:.2f} mm")
+    print(f"interpenetration {red.interpenetration_mm:.2f} mm (deepest vertex "
+          f"{red.deepest_mm:.2f}), gap {red.gap_mm:.2f} mm"
+          + ("  FLAG: fragments overlap > 0.5 mm" if red.flagged else ""))
+    print("times: " + ", ".join(f"{k} {v:.2f} s" for k, v in d["times_s"].items())
+          + f"; total {sum(d['times_s'].values()):.2f} s")
+    if truth is not None:
+        e_mm, e_deg = reduction_errors(red.transform, np.asarray(truth["transform"], float),
+                                       red.distal_points)
+        print(f"error vs truth: {e_mm:.3f} mm (fracture-surface points, mean), {e_deg:.3f} deg")
+    print(f"written {out / 'reduction.json'}, reduction.tfm, proximal.stl, distal_scanned.stl, "
+          "distal_reduced.stl, before_after.png")
+    return 0

@@ -1,0 +1,77 @@
+"""``kneenav ct mesh|simulate|reduce``: files written, conventions, error lines and exit 2."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import femur_path
+
+from kneenav.cli import main
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    rc = main(["ct", "simulate", str(femur_path("LHDL_CT_femur_r.ply")), "--fracture",
+               "transverse", "--displacement", "small", "--seed", "4", "--crop", "40",
+               "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_simulate_writes_ct_labels_truth(simulated):
+    from kneenav.volume import read_volume
+
+    ct, labels = read_volume(simulated / "ct.nii.gz"), read_volume(simulated / "labels.nii.gz")
+    assert ct.array.shape == labels.array.shape
+    np.testing.assert_allclose(ct.ijk_to_lps, labels.ijk_to_lps)
+    truth = json.loads((simulated / "truth.json").read_text())
+    assert np.asarray(truth["transform"]).shape == (4, 4) and truth["seed"] == 4
+
+
+def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
+    import SimpleITK as sitk
+
+    rc = main(["ct", "reduce", str(simulated / "ct.nii.gz"), "--truth",
+               str(simulated / "truth.json"), "--frame", "anatomical", "--out", str(tmp_path)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "error vs truth" in out and "robot parameters (anatomical frame" in out
+    d = json.loads((tmp_path / "reduction.json").read_text())
+    T = np.asarray(d["transform"])
+    tj = json.loads((simulated / "truth.json").read_text())
+    truth, c = np.asarray(tj["transform"]), np.asarray(tj["fracture_center"])
+    # same convention as truth.json: both carry the fracture centre to the same place
+    assert np.linalg.norm((T[:3, :3] @ c + T[:3, 3]) - (truth[:3, :3] @ c + truth[:3, 3])) < 1
+    assert {"alpha", "beta", "gamma", "tx", "ty", "tz"} <= set(d["robot"])
+    for name in ("reduction.tfm", "proximal.stl", "distal_scanned.stl", "distal_reduced.stl",
+                 "before_after.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # the ITK file holds the resampling (inverse) direction, as 3D Slicer expects
+    tf = sitk.ReadTransform(str(tmp_path / "reduction.tfm"))
+    p = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(tf.TransformPoint(tuple(T[:3, :3] @ p + T[:3, 3])), p, atol=1e-6)
+
+
+def test_mesh(simulated, tmp_path, capsys):
+    assert main(["ct", "mesh", str(simulated / "ct.nii.gz"), "--threshold", "700", "300",
+                 "--format", "ply", "--out", str(tmp_path)]) == 0
+    assert "piece 1" in capsys.readouterr().out
+    assert (tmp_path / "bone.ply").stat().st_size > 0
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["ct", "mesh", "/nonexistent/ct.nii.gz", "--out", "{tmp}"], "CT not found"),
+    (["ct", "reduce", "/nonexistent/ct.nii.gz", "--out", "{tmp}"], "CT not found"),
+    (["ct", "mesh", "{file}", "--out", "{file}"], "is a file"),
+    (["ct", "reduce", "{ct}", "--truth", "{file}", "--out", "{tmp}"], "not valid JSON"),
+])
+def test_errors(simulated, tmp_path, capsys, argv, match):
+    f = tmp_path / "x.txt"
+    f.write_text("not json")
+    argv = [a.format(tmp=tmp_path / "o", file=f, ct=simulated / "ct.nii.gz") for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and match in err
