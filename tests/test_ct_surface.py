@@ -121,3 +121,18 @@ def test_export(tmp_path, suffix):
     assert back.volume == pytest.approx(bs.volume_mm3, rel=1e-5)
     with pytest.raises(KneenavError, match="cannot write"):
         write_mesh(bs.mesh, tmp_path / "bone.obj")
+
+
+def test_crop_to_bone_keeps_patient_coordinates():
+    from kneenav.ct import crop_to_bone
+
+    arr = np.full((30, 40, 50), 40.0, np.float32)
+    arr[10:15, 20:25, 30:35] = 1500.0
+    D = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    v = Volume(arr, (0.5, 0.7, 0.9), (1.0, 2.0, 3.0), D)
+    c = crop_to_bone(v, 300, margin=2)
+    assert c.array.shape == (9, 9, 9)
+    # the same voxel lands at the same LPS point
+    np.testing.assert_allclose(c.ijk_to_lps @ [2, 2, 2, 1], v.ijk_to_lps @ [30, 20, 10, 1])
+    with pytest.raises(KneenavError, match="no voxel reaches"):
+        crop_to_bone(v, 5000)

@@ -11,6 +11,7 @@ from .surface import (
     ComponentStats,
     bone_field,
     bone_surface,
+    crop_to_bone,
     write_mesh,
 )
 
@@ -20,5 +21,6 @@ __all__ = [
     "ComponentStats",
     "bone_field",
     "bone_surface",
+    "crop_to_bone",
     "write_mesh",
 ]

@@ -242,8 +242,11 @@ def simulate_fracture(
     if shape is not None and ((n - 1) * voxel_mm < hi - lo).any():
         raise KneenavError(f"a {tuple(shape)} grid of {voxel_mm} mm voxels cannot hold the bone "
                            f"({np.round(hi - lo).tolist()} mm); use larger voxels")
+    b_lo = np.floor((pts.min(0) - 2.0 - origin) / voxel_mm).astype(int) - 1
+    b_hi = np.ceil((pts.max(0) + 2.0 - origin) / voxel_mm).astype(int) + 2
+    box = (np.clip(b_lo, 0, n), np.clip(b_hi, 0, n))
     hu, labels = _voxelise(surface, sdf, cuts, motions, center, knee, axis, length, tissue,
-                           origin, n, voxel_mm, crop_mm)
+                           origin, n, voxel_mm, crop_mm, box)
     if psf_mm > 0:
         hu = ndimage.gaussian_filter(hu, psf_mm / voxel_mm, truncate=3.0)
     if noise_hu > 0:
@@ -356,14 +359,26 @@ def _displace(surface, sdf, cuts, center, axis, displacement, rng, max_tries):
 
 
 def _voxelise(surface, sdf, cuts, motions, center, knee, axis, length, tissue, origin, n, h,
-              crop_mm):
-    ijk = [np.arange(int(k)) for k in n]
-    hu = np.full(tuple(int(k) for k in n[::-1]), tissue.air_hu, np.float32)
+              crop_mm, box):
+    """HU and label volumes; the bone is evaluated only inside ``box`` (voxel index range)."""
+    n = [int(k) for k in n]
+    hu = np.empty(n[::-1], np.float32)
     labels = np.zeros(hu.shape, np.uint8)
-    Rsoft = None
-    for kz in range(0, int(n[2]), 32):  # slabs of slices keep memory flat on big grids
-        ks = np.arange(kz, min(kz + 32, int(n[2])))
-        K, J, I = np.meshgrid(ks, ijk[1], ijk[0], indexing="ij")
+    r_bone = np.linalg.norm(np.cross(surface.vertices - center, axis), axis=1).max()
+    r_soft2 = np.float32((r_bone + tissue.soft_tissue_mm) ** 2)
+    dxyz = [(origin[a] - center[a] + h * np.arange(n[a])).astype(np.float32) for a in range(3)]
+    (i0, j0, k0), (i1, j1, k1) = box
+    for kz in range(0, n[2], 32):  # slabs of slices keep memory flat on big grids
+        ks = np.arange(kz, min(kz + 32, n[2]))
+        dx, dy, dz = dxyz[0][None, None, :], dxyz[1][None, :, None], dxyz[2][ks][:, None, None]
+        along = axis[0] * dx + axis[1] * dy + axis[2] * dz
+        r2 = dx * dx + dy * dy + dz * dz - along * along
+        hu[ks[0]:ks[-1] + 1] = np.where(r2 < r_soft2, np.float32(tissue.soft_tissue_hu),
+                                        np.float32(tissue.air_hu))
+        kin = ks[(ks >= k0) & (ks < k1)]
+        if not len(kin) or i1 <= i0 or j1 <= j0:
+            continue
+        K, J, I = np.meshgrid(kin, np.arange(j0, j1), np.arange(i0, i1), indexing="ij")
         X = origin + h * np.stack([I, J, K], -1).reshape(-1, 3)
         occ, depth = {}, {}
         for k in _pieces(cuts, X[:1]):
@@ -387,18 +402,14 @@ def _voxelise(surface, sdf, cuts, motions, center, knee, axis, length, tissue, o
             inner = tissue.marrow_hu + frac_end * (tissue.cancellous_hu - tissue.marrow_hu)
             val = np.where(dep < cort, tissue.cortex_hu, inner)
             bone_hu += o * val
-        if Rsoft is None:
-            r_bone = np.linalg.norm(np.cross(surface.vertices - center, axis), axis=1).max()
-            Rsoft = r_bone + tissue.soft_tissue_mm
-        r = np.linalg.norm(np.cross(X - center, axis), axis=1)
-        back = np.where(r < Rsoft, tissue.soft_tissue_hu, tissue.air_hu).astype(np.float32)
-        vals = bone_hu + (1.0 - total) * back
-        hu[ks[0]:ks[-1] + 1] = vals.reshape(K.shape)
+        sub = (slice(kin[0], kin[-1] + 1), slice(j0, j1), slice(i0, i1))
+        back = hu[sub].reshape(-1)
+        hu[sub] = (bone_hu + (1.0 - total) * back).reshape(K.shape)
         lab_arr = np.zeros(len(X), np.uint8)
         best = np.full(len(X), 0.5)
         for k, o in occ.items():
             win = o >= best
             lab_arr[win] = k
             best = np.maximum(best, o)
-        labels[ks[0]:ks[-1] + 1] = lab_arr.reshape(K.shape)
+        labels[sub] = lab_arr.reshape(K.shape)
     return hu, labels

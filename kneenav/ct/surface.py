@@ -19,7 +19,7 @@ from ..errors import KneenavError
 from ..volume import Volume
 
 __all__ = ["DEFAULT_THRESHOLD_HU", "MIN_COMPONENT_MM3", "BoneSurface", "ComponentStats",
-           "bone_field", "bone_surface", "write_mesh"]
+           "bone_field", "bone_surface", "crop_to_bone", "write_mesh"]
 
 #: bone is generally above 300 HU (the paper used 1200 HU for the cortical tibia)
 DEFAULT_THRESHOLD_HU = 300.0
@@ -144,6 +144,25 @@ def bone_surface(volume: Volume, thresholds_hu=(DEFAULT_THRESHOLD_HU,), *,
         )
     merged = trimesh.util.concatenate([m for m, _ in kept])
     return BoneSurface(merged, tuple(s for _, s in kept), ts, len(parts) - len(kept))
+
+
+def crop_to_bone(volume: Volume, threshold_hu: float = DEFAULT_THRESHOLD_HU,
+                 margin: int = 4) -> Volume:
+    """The part of a CT holding every voxel above the threshold, plus ``margin`` voxels.
+
+    Geometry is kept (the origin moves with the crop), so LPS coordinates are unchanged; a
+    whole 512 x 512 x 637 CT is mostly air and soft tissue around a bone this crop keeps.
+    """
+    above = np.asarray(volume.array) >= threshold_hu
+    idx = []
+    for ax in range(3):
+        hit = np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))
+        if not len(hit):
+            raise KneenavError(f"no voxel reaches {threshold_hu:g} HU; lower the threshold")
+        idx.append(slice(max(hit[0] - margin, 0), hit[-1] + margin + 1))
+    k, j, i = idx
+    origin = volume.ijk_to_lps @ np.array([i.start, j.start, k.start, 1.0])
+    return Volume(volume.array[k, j, i], volume.spacing, origin[:3], volume.direction)
 
 
 def write_mesh(mesh: trimesh.Trimesh, path) -> Path:

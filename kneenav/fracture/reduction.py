@@ -23,6 +23,7 @@ import numpy as np
 import trimesh
 
 from ..ct.fragments import Fragments, fragment_surface, identify_fragments
+from ..ct.surface import crop_to_bone
 from ..errors import KneenavError
 from ..registration.ndt import ndt
 from ..registration.point_to_plane import point_to_plane_icp
@@ -238,7 +239,11 @@ def reduce_fracture(
         times[name] = time.perf_counter() - times[name]
 
     stage("fragments")
-    fr = identify_fragments(ct, threshold_hu) if fragments is None else fragments
+    if fragments is None:
+        ct = crop_to_bone(ct, threshold_hu)
+        fr = identify_fragments(ct, threshold_hu)
+    else:
+        fr = fragments
     done("fragments")
     if len(fr.main) < 2:
         raise KneenavError(

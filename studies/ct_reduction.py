@@ -1,0 +1,105 @@
+"""Accuracy of the CT fracture-reduction chain on synthetic truth, and the NDT ablation.
+
+30 cases: 3 femurs x 3 fractures (oblique, transverse, wedge) x small/large displacement at
+20 HU noise, plus 12 at 60 HU noise (3 femurs x oblique/transverse x small/large). Each case
+is reduced twice: NDT + point-to-plane ICP (the chain) and point-to-plane ICP alone from the
+same start poses. Errors: mean distance of the distal fracture-surface points under the
+estimated vs the true reduction (mm) and the rotation between them (deg). A reduction
+succeeds when both are within 1 mm and 1 deg.
+
+    python studies/ct_reduction.py --out DIR [--quick]
+
+prints a table per case and the summary; writes DIR/ct_reduction.csv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from kneenav import Surface
+from kneenav.anatomy import detect_landmarks
+from kneenav.ct.simulate import simulate_fracture
+from kneenav.fracture.reduction import reduce_fracture, reduction_errors
+
+FEMURS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "femurs"
+NAMES = ("LHDL_CT_femur_r.ply", "MC22_femur_r.ply", "MC22_femur_l.ply")
+SUCCESS_MM, SUCCESS_DEG = 1.0, 1.0
+
+
+def cases(quick: bool):
+    out = [(f, fr, d, 20.0) for f in NAMES for fr in ("oblique", "transverse", "wedge")
+           for d in ("small", "large")]
+    out += [(f, fr, d, 60.0) for f in NAMES for fr in ("oblique", "transverse")
+            for d in ("small", "large")]
+    return out[::5] if quick else out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--quick", action="store_true", help="every fifth case only")
+    ap.add_argument("--crop", type=float, default=40.0, help="shaft kept around the fracture")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    surfaces, landmarks = {}, {}
+    rows = []
+    todo = cases(args.quick)
+    for i, (name, fracture, disp, noise) in enumerate(tqdm(todo, desc="cases", unit="case")):
+        if name not in surfaces:
+            surfaces[name] = Surface.load(FEMURS / name)
+            landmarks[name] = detect_landmarks(surfaces[name])
+        case = simulate_fracture(surfaces[name], fracture, disp, rng=np.random.default_rng(i),
+                                 voxel_mm=0.8, crop_mm=args.crop, noise_hu=noise,
+                                 landmarks=landmarks[name])
+        for method, coarse in (("ndt+icp", True), ("icp", False)):
+            t0 = time.perf_counter()
+            try:
+                red = reduce_fracture(case.ct, coarse=coarse)
+                e_mm, e_deg = reduction_errors(red.transform, case.reduction, red.distal_points)
+                flag, depth, err = red.flagged, red.interpenetration_mm, ""
+                reg_s = red.times_s["registration"]
+            except Exception as exc:  # a refused case is an outcome of the trial
+                e_mm = e_deg = depth = reg_s = float("nan")
+                flag, err = True, f"{type(exc).__name__}: {exc}"
+            rows.append(dict(femur=name.split(".")[0], fracture=fracture, displacement=disp,
+                             noise_hu=noise, method=method,
+                             translation_mm=case.info["translation_mm"],
+                             rotation_deg=case.info["rotation_deg"], error_mm=e_mm,
+                             error_deg=e_deg, success=bool(e_mm <= SUCCESS_MM
+                                                           and e_deg <= SUCCESS_DEG),
+                             flagged=flag, interpenetration_mm=depth,
+                             registration_s=reg_s, total_s=time.perf_counter() - t0,
+                             error=err))
+    df = pd.DataFrame(rows)
+    df.to_csv(out / "ct_reduction.csv", index=False)
+    pd.set_option("display.width", 200)
+    print(df.drop(columns=["error"]).round(3).to_string(index=False))
+    print(f"\nsuccess: error <= {SUCCESS_MM} mm and <= {SUCCESS_DEG} deg")
+    g = df.groupby(["method", "displacement"])
+    summary = g.agg(cases=("success", "size"), success_rate=("success", "mean"),
+                    mean_error_mm=("error_mm", "mean"), median_error_mm=("error_mm", "median"),
+                    mean_error_deg=("error_deg", "mean"),
+                    median_error_deg=("error_deg", "median"),
+                    flagged=("flagged", "mean"), registration_s=("registration_s", "median"),
+                    total_s=("total_s", "median"))
+    print(summary.round(3).to_string())
+    print("\nby fracture (ndt+icp):")
+    print(df[df.method == "ndt+icp"].groupby(["fracture", "displacement"]).agg(
+        success_rate=("success", "mean"), mean_error_mm=("error_mm", "mean"),
+        mean_error_deg=("error_deg", "mean")).round(3).to_string())
+    ok = df[df.success]
+    print("\nsuccessful cases only:")
+    print(ok.groupby(["method", "displacement"]).agg(
+        n=("success", "size"), mean_error_mm=("error_mm", "mean"),
+        mean_error_deg=("error_deg", "mean")).round(3).to_string())
+
+
+if __name__ == "__main__":
+    main()
