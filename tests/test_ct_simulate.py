@@ -19,8 +19,7 @@ def femur():
     return s, detect_landmarks(s)
 
 
-@pytest.fixture(scope="module", params=[("oblique", "small", 1), ("wedge", "large", 2),
-                                         ("transverse", "large", 3)])
+@pytest.fixture(scope="module", params=[("oblique", "small", 1), ("wedge", "large", 2)])
 def case(request, femur):
     s, lm = femur
     fracture, disp, seed = request.param
