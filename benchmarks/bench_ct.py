@@ -11,6 +11,7 @@ ICP alone vs NDT + ICP for the registration.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import tempfile
 import time
@@ -39,18 +40,25 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--femur", default="LHDL_CT_femur_r.ply")
     ap.add_argument("--keep", help="folder to keep the synthetic CT in")
+    ap.add_argument("--reuse", action="store_true", help="reuse the CT and truth in --keep")
     args = ap.parse_args()
     folder = Path(args.keep or tempfile.mkdtemp(prefix="bench_ct_"))
     folder.mkdir(parents=True, exist_ok=True)
-    surface = Surface.load(FEMURS / args.femur)
-    case, t_sim = timed(simulate_fracture, surface, "oblique", "small",
-                        rng=np.random.default_rng(0), voxel_mm=0.8, shape=(512, 512, 637))
-    print(f"synthetic CT {case.ct.shape_xyz} voxels of 0.8 mm, {args.femur}, oblique/small "
-          f"({case.info['translation_mm']:.1f} mm, {case.info['rotation_deg']:.1f} deg): "
-          f"simulated in {t_sim:.1f} s (not part of the pipeline)")
     nii, niigz = folder / "ct.nii", folder / "ct.nii.gz"
-    write_volume(case.ct, nii)
-    write_volume(case.ct, niigz)
+    if args.reuse and (folder / "truth.json").is_file():
+        truth = np.asarray(json.loads((folder / "truth.json").read_text())["transform"])
+        print(f"reusing {nii}")
+    else:
+        surface = Surface.load(FEMURS / args.femur)
+        case, t_sim = timed(simulate_fracture, surface, "oblique", "small",
+                            rng=np.random.default_rng(0), voxel_mm=0.8, shape=(512, 512, 637))
+        print(f"synthetic CT {case.ct.shape_xyz} voxels of 0.8 mm, {args.femur}, oblique/small "
+              f"({case.info['translation_mm']:.1f} mm, {case.info['rotation_deg']:.1f} deg): "
+              f"simulated in {t_sim:.1f} s (not part of the pipeline)")
+        write_volume(case.ct, nii)
+        write_volume(case.ct, niigz)
+        (folder / "truth.json").write_text(json.dumps(case.truth_dict()))
+        truth = case.reduction
 
     stages: dict[str, list[float]] = {}
     errs = []
@@ -61,7 +69,7 @@ def main() -> None:
         for k, v in red.times_s.items():
             stages.setdefault(k, []).append(v)
         stages.setdefault("total read -> robot parameters", []).append(t_read + t_all)
-        errs.append(reduction_errors(red.transform, case.reduction, red.distal_points))
+        errs.append(reduction_errors(red.transform, truth, red.distal_points))
     _, t_gz = timed(read_volume, niigz)
     print(f"\nmedian of {args.repeats} runs, read to robot parameters:")
     for k, v in stages.items():

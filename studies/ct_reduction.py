@@ -8,8 +8,11 @@ estimated vs the true reduction (mm) and the rotation between them (deg). A redu
 succeeds when both are within 1 mm and 1 deg.
 
     python studies/ct_reduction.py --out DIR [--quick]
+    python studies/ct_reduction.py --surface
 
-prints a table per case and the summary; writes DIR/ct_reduction.csv.
+prints a table per case and the summary; writes DIR/ct_reduction.csv. ``--surface`` instead
+scans each unbroken femur (0.8 mm) and prints the marching-cubes area and volume against the
+source mesh's at 300 HU and at 770 HU (half way from soft tissue to cortex).
 """
 
 from __future__ import annotations
@@ -40,12 +43,31 @@ def cases(quick: bool):
     return out[::5] if quick else out
 
 
+def surface_accuracy() -> None:
+    from kneenav.ct import bone_surface
+
+    for name in NAMES:
+        s = Surface.load(FEMURS / name)
+        case = simulate_fracture(s, "none", rng=np.random.default_rng(0), voxel_mm=0.8)
+        for t in (300.0, 770.0):
+            bs = bone_surface(case.ct, t)
+            c = bs.components[0]
+            print(f"{name:22s} {t:5.0f} HU: area {100 * (c.area_mm2 / s.mesh.area - 1):+6.2f}%"
+                  f"  volume {100 * (c.volume_mm3 / s.mesh.volume - 1):+6.2f}%")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--surface", action="store_true", help="surface accuracy only")
+    ap.add_argument("--out")
     ap.add_argument("--quick", action="store_true", help="every fifth case only")
     ap.add_argument("--crop", type=float, default=40.0, help="shaft kept around the fracture")
     args = ap.parse_args()
+    if args.surface:
+        surface_accuracy()
+        return
+    if not args.out:
+        ap.error("--out is required")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     surfaces, landmarks = {}, {}

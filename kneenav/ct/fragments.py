@@ -6,9 +6,10 @@ Two interchangeable strategies label the bone voxels:
   the label of its nearest neighbours in the previous slice (within ``radius_mm``), a new
   label when it has none; labels that meet are merged.
 - :class:`SplitComponents` (default): seeds are the connected components of the bone after
-  an opening that cuts thin bridges, raising the threshold until the broken ends separate
-  (the crack between touching fragments is darker than solid cortex); every bone voxel then
-  goes to the seed its grey-value watershed reaches, so the border follows the crack.
+  an opening that cuts thin bridges, at the threshold (raised in steps) where the second
+  largest piece is largest, i.e. where the broken ends separate (the crack between touching
+  fragments is darker than solid cortex); every bone voxel then goes to the seed its
+  grey-value watershed reaches, so the border follows the crack.
 
 Fragments are numbered by volume, largest first. Pieces smaller than ``min_volume_mm3``
 (default :data:`MIN_FRAGMENT_MM3`, 500 mm^3 = 0.5 ml, e.g. a flake of cortex) are flagged
@@ -118,13 +119,15 @@ class SplitComponents:
 
     name = "split-components"
 
-    def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1400.0,
-                 step_hu: float = 100.0) -> None:
+    def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1500.0,
+                 step_hu: float = 150.0, seed_fraction: float = 0.05) -> None:
         if not opening_mm >= 0:
             raise KneenavError("opening_mm must be a non-negative radius in mm")
         self.opening_mm = float(opening_mm)
         self.max_threshold_hu = float(max_threshold_hu)
         self.step_hu = float(step_hu)
+        #: seeds smaller than this fraction of the second-largest piece are not fragments
+        self.seed_fraction = float(seed_fraction)
 
     def _ball(self, volume: Volume) -> np.ndarray:
         r = [max(int(np.floor(self.opening_mm / s)), 0) for s in volume.spacing[::-1]]
@@ -139,8 +142,10 @@ class SplitComponents:
         v = np.asarray(volume.array, np.float32)
         voxel = float(np.prod(volume.spacing))
         ball = self._ball(volume)
-        seeds, n_best = None, 0
-        # the threshold that separates the most sizeable pieces (the lowest such one)
+        # the threshold at which the second-largest piece is largest: where the broken ends
+        # come apart, before thin cortex elsewhere falls apart too; among thresholds within
+        # 80% of that, the one with the most sizeable pieces (a wedge), the lowest first
+        trials = []
         for t in np.arange(threshold_hu, self.max_threshold_hu + 1e-9, self.step_hu):
             m = v >= t
             if ball.size > 1:
@@ -148,12 +153,26 @@ class SplitComponents:
             lab, n = ndimage.label(m)
             if not n:
                 break
-            counts = np.bincount(lab.ravel())[1:]
-            big = np.flatnonzero(counts * voxel >= min_volume_mm3) + 1
-            if len(big) > n_best:
-                keep = np.zeros(n + 1, np.int32)
-                keep[big] = np.arange(1, len(big) + 1)
-                seeds, n_best = keep[lab], len(big)
+            counts = np.bincount(lab.ravel())[1:] * voxel
+            second = float(np.sort(counts)[-2]) if n > 1 else 0.0
+            floor = max(min_volume_mm3, self.seed_fraction * second)
+            big = np.flatnonzero(counts >= floor) + 1
+            trials.append((second, len(big), t))
+        seeds = None
+        if trials:
+            top = max(tr[0] for tr in trials)
+            _, _, t = max((tr for tr in trials if tr[0] >= 0.8 * top),
+                          key=lambda tr: (tr[1], -tr[2]))
+            m = v >= t
+            if ball.size > 1:
+                m = ndimage.binary_opening(m, ball)
+            lab, n = ndimage.label(m)
+            counts = np.bincount(lab.ravel())[1:] * voxel
+            second = float(np.sort(counts)[-2]) if n > 1 else 0.0
+            big = np.flatnonzero(counts >= max(min_volume_mm3, self.seed_fraction * second)) + 1
+            keep = np.zeros(n + 1, np.int32)
+            keep[big] = np.arange(1, len(big) + 1)
+            seeds = keep[lab]
         if seeds is None or seeds.max() == 0:
             seeds, _ = ndimage.label(mask)
         smooth = ndimage.gaussian_filter(v, 0.7)

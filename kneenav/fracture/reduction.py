@@ -181,8 +181,18 @@ def register_fragments(dist: FractureSurface, prox: FractureSurface, *, coarse: 
     return best[1], best[2], best[3]
 
 
-def contact(proximal: trimesh.Trimesh, distal: trimesh.Trimesh) -> tuple[float, float, float]:
+def _around(mesh: trimesh.Trimesh, point, radius_mm: float) -> trimesh.Trimesh:
+    keep = np.linalg.norm(mesh.triangles_center - np.asarray(point), axis=1) <= radius_mm
+    if not keep.any():
+        return mesh
+    return mesh.submesh([np.flatnonzero(keep)], append=True)
+
+
+def contact(proximal: trimesh.Trimesh, distal: trimesh.Trimesh, near=None,
+            radius_mm: float = 60.0) -> tuple[float, float, float]:
     """(interpenetration depth, deepest vertex, gap) in mm of two fragment meshes as placed.
+
+    ``near`` (a point, mm) limits both meshes to ``radius_mm`` around it (the fracture).
 
     python-fcl decides whether they collide and measures the gap when they do not. The
     depth is how far the vertices of one mesh that lie inside the other reach (signed
@@ -195,6 +205,8 @@ def contact(proximal: trimesh.Trimesh, distal: trimesh.Trimesh) -> tuple[float, 
 
     from ..ct.simulate import fcl_object
 
+    if near is not None:  # only the surroundings of the fracture can touch
+        proximal, distal = _around(proximal, near, radius_mm), _around(distal, near, radius_mm)
     a, b = fcl_object(proximal), fcl_object(distal)
     if not fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()):
         gap = float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
@@ -265,7 +277,7 @@ def reduce_fracture(
     stage("contact")
     reduced = meshes[dist_lab].copy()
     reduced.apply_transform(T)
-    depth, deepest, gap = contact(meshes[prox_lab], reduced)
+    depth, deepest, gap = contact(meshes[prox_lab], reduced, near=prox.points.mean(axis=0))
     done("contact")
     pivot = dist.points.mean(axis=0)
     rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, prox.axis * -1)
