@@ -124,6 +124,11 @@ def bone_surface(volume: Volume, thresholds_hu=(DEFAULT_THRESHOLD_HU,), *,
     from skimage.measure import marching_cubes
 
     ts = tuple(float(t) for t in np.atleast_1d(np.asarray(thresholds_hu, dtype=float)))
+    if ts and np.isfinite(ts).all() and (smooth_sigma_mm is None or smooth_sigma_mm > 0):
+        # a whole CT is mostly air and soft tissue: work on the box around the bone
+        reach = 0 if smooth_sigma_mm is None else int(np.ceil(4 * smooth_sigma_mm
+                                                              / min(volume.spacing)))
+        volume = crop_to_bone(volume, min(ts), margin=2 + reach)
     field = bone_field(volume, ts, smooth_sigma_mm=smooth_sigma_mm, fill=fill)
     # a background border closes pieces that touch the edge of the scan
     field = np.pad(field, 1, mode="constant", constant_values=-_INSIDE)
