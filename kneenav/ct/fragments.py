@@ -146,14 +146,19 @@ class SplitComponents:
         # come apart, before thin cortex elsewhere falls apart too; among thresholds within
         # 80% of that, the one with the most sizeable pieces (a wedge), the lowest first
         trials = []
+        # the threshold is chosen on a 2x coarser copy when the bone is big (8x fewer voxels)
+        coarse = min(v.shape) >= 64
+        vc = v[::2, ::2, ::2] if coarse else v
+        ball_c = self._ball(Volume(vc, tuple(2 * x for x in volume.spacing))) if coarse else ball
+        voxel_c = voxel * (8 if coarse else 1)
         for t in np.arange(threshold_hu, self.max_threshold_hu + 1e-9, self.step_hu):
-            m = v >= t
-            if ball.size > 1:
-                m = ndimage.binary_opening(m, ball)
+            m = vc >= t
+            if ball_c.size > 1:
+                m = ndimage.binary_opening(m, ball_c)
             lab, n = ndimage.label(m)
             if not n:
                 break
-            counts = np.bincount(lab.ravel())[1:] * voxel
+            counts = np.bincount(lab.ravel())[1:] * voxel_c
             second = float(np.sort(counts)[-2]) if n > 1 else 0.0
             floor = max(min_volume_mm3, self.seed_fraction * second)
             big = np.flatnonzero(counts >= floor) + 1

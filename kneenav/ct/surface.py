@@ -158,10 +158,10 @@ def crop_to_bone(volume: Volume, threshold_hu: float = DEFAULT_THRESHOLD_HU,
     Geometry is kept (the origin moves with the crop), so LPS coordinates are unchanged; a
     whole 512 x 512 x 637 CT is mostly air and soft tissue around a bone this crop keeps.
     """
-    above = np.asarray(volume.array) >= threshold_hu
+    a = np.asarray(volume.array)
     idx = []
     for ax in range(3):
-        hit = np.flatnonzero(above.any(axis=tuple(a for a in range(3) if a != ax)))
+        hit = np.flatnonzero(a.max(axis=tuple(x for x in range(3) if x != ax)) >= threshold_hu)
         if not len(hit):
             raise KneenavError(f"no voxel reaches {threshold_hu:g} HU; lower the threshold")
         idx.append(slice(max(hit[0] - margin, 0), hit[-1] + margin + 1))
