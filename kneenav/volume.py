@@ -8,6 +8,8 @@ so that NIfTI's RAS storage, NRRD space fields and DICOM orientation tags all ar
 
 from __future__ import annotations
 
+import contextlib
+import locale
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +87,17 @@ class Volume:
         return Volume(a, self.spacing, self.origin, self.direction)
 
 
+@contextlib.contextmanager
+def _keep_locale():
+    """GDCM (SimpleITK's DICOM reader) resets the C locale; put the caller's back."""
+    saved = {c: locale.setlocale(c) for c in (locale.LC_CTYPE, locale.LC_NUMERIC)}
+    try:
+        yield
+    finally:
+        for c, v in saved.items():
+            locale.setlocale(c, v)
+
+
 def _sitk():
     import SimpleITK as sitk
 
@@ -119,31 +132,36 @@ def read_volume(path) -> Volume:
     if not p.exists():
         raise KneenavError(f"CT not found: {p}")
     if p.is_dir():
-        ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(p))
-        if not ids:
-            raise KneenavError(f"{p} is a folder without a DICOM series; give a CT file or folder")
-        if len(ids) > 1:
-            raise KneenavError(
-                f"{p} holds {len(ids)} DICOM series; put the CT series in a folder of its own"
-            )
-        files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(p), ids[0])
-        if len(files) < 2:
-            raise KneenavError(f"the DICOM series in {p} has a single slice; a CT needs several")
-        reader = sitk.ImageSeriesReader()
-        reader.SetFileNames(files)
-        try:
-            img = reader.Execute()
-        except RuntimeError as exc:
-            raise KneenavError(
-                f"could not read the DICOM series in {p}: {_first_line(exc)}"
-            ) from None
-        return _to_volume(img, str(p))
+        with _keep_locale():
+            return _read_dicom(sitk, p)
     try:
         img = sitk.ReadImage(str(p))
     except RuntimeError as exc:
         raise KneenavError(
             f"could not read {p} as an image ({_first_line(exc)}); give NIfTI, NRRD, MetaImage "
             "or a DICOM series folder"
+        ) from None
+    return _to_volume(img, str(p))
+
+
+def _read_dicom(sitk, p: Path) -> Volume:
+    ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(p))
+    if not ids:
+        raise KneenavError(f"{p} is a folder without a DICOM series; give a CT file or folder")
+    if len(ids) > 1:
+        raise KneenavError(
+            f"{p} holds {len(ids)} DICOM series; put the CT series in a folder of its own"
+        )
+    files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(p), ids[0])
+    if len(files) < 2:
+        raise KneenavError(f"the DICOM series in {p} has a single slice; a CT needs several")
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(files)
+    try:
+        img = reader.Execute()
+    except RuntimeError as exc:
+        raise KneenavError(
+            f"could not read the DICOM series in {p}: {_first_line(exc)}"
         ) from None
     return _to_volume(img, str(p))
 
@@ -192,24 +210,34 @@ def write_dicom_series(volume: Volume, folder) -> list[Path]:
     writer.KeepOriginalImageUIDOn()
     series = "1.2.826.0.1.3680043.2.1125." + str(zlib.crc32(str(out.resolve()).encode()))
     paths = []
+    with _keep_locale():
+        _write_slices(sitk, img, writer, tags_for=lambda k: _slice_tags(img, k, volume, series,
+                                                                         orient),
+                      out=out, paths=paths)
+    return paths
+
+
+def _slice_tags(img, k: int, volume: Volume, series: str, orient: str) -> dict:
+    pos = img.TransformIndexToPhysicalPoint((0, 0, k))
+    return {
+        "0008|0060": "CT",
+        "0020|000e": series,
+        "0020|000d": series + ".1",
+        "0020|0037": orient,
+        "0020|0032": "\\".join(f"{v:.10g}" for v in pos),
+        "0020|0013": str(k + 1),
+        "0018|0050": f"{volume.spacing[2]:.10g}",
+        "0028|1052": "0",
+        "0028|1053": "1",
+    }
+
+
+def _write_slices(sitk, img, writer, tags_for, out: Path, paths: list) -> None:
     for k in range(img.GetDepth()):
         s = img[:, :, k]
-        pos = img.TransformIndexToPhysicalPoint((0, 0, k))
-        tags = {
-            "0008|0060": "CT",
-            "0020|000e": series,
-            "0020|000d": series + ".1",
-            "0020|0037": orient,
-            "0020|0032": "\\".join(f"{v:.10g}" for v in pos),
-            "0020|0013": str(k + 1),
-            "0018|0050": f"{volume.spacing[2]:.10g}",
-            "0028|1052": "0",
-            "0028|1053": "1",
-        }
-        for key, val in tags.items():
+        for key, val in tags_for(k).items():
             s.SetMetaData(key, val)
         f = out / f"slice{k:04d}.dcm"
         writer.SetFileName(str(f))
         writer.Execute(s)
         paths.append(f)
-    return paths

@@ -118,3 +118,13 @@ def test_bad_geometry(kwargs, match):
 def test_write_refuses_unknown_format(tmp_path, oblique_volume):
     with pytest.raises(KneenavError, match="cannot write"):
         write_volume(oblique_volume, tmp_path / "ct.png")
+
+
+def test_dicom_leaves_the_locale_alone(tmp_path, oblique_volume):
+    """Regression: GDCM reset the C locale, after which subprocess output decoded as ASCII."""
+    import locale
+
+    before = locale.setlocale(locale.LC_CTYPE)
+    write_dicom_series(oblique_volume, tmp_path / "s")
+    read_volume(tmp_path / "s")
+    assert locale.setlocale(locale.LC_CTYPE) == before

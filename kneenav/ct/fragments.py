@@ -33,6 +33,8 @@ __all__ = ["MIN_FRAGMENT_MM3", "Fragments", "SliceSweep", "SplitComponents", "fr
 
 #: fragments below this volume (mm^3) are flagged small and left out of the reduction
 MIN_FRAGMENT_MM3 = 500.0
+#: bone boxes of at least this many voxels choose their split threshold on a 2x coarser copy
+COARSE_SEARCH_VOXELS = 4_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,8 +148,9 @@ class SplitComponents:
         # come apart, before thin cortex elsewhere falls apart too; among thresholds within
         # 80% of that, the one with the most sizeable pieces (a wedge), the lowest first
         trials = []
-        # the threshold is chosen on a 2x coarser copy when the bone is big (8x fewer voxels)
-        coarse = min(v.shape) >= 64
+        # the threshold is chosen on a 2x coarser copy of a big bone box (a whole femur; 8x
+        # fewer voxels); a scan of the shaft alone is searched at full resolution
+        coarse = v.size >= COARSE_SEARCH_VOXELS
         vc = v[::2, ::2, ::2] if coarse else v
         ball_c = self._ball(Volume(vc, tuple(2 * x for x in volume.spacing))) if coarse else ball
         voxel_c = voxel * (8 if coarse else 1)
