@@ -16,7 +16,7 @@ def test_lower_layers_never_import_higher_ones():
     if exe is None:
         pytest.fail("import-linter is not installed: pip install -e '.[test]'")
     out = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT,
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, encoding="utf-8")
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -25,5 +25,5 @@ def test_ruff_clean():
     if exe is None:
         pytest.fail("ruff is not installed: pip install -e '.[test]'")
     out = subprocess.run([exe, "check", "kneenav", "tests", "benchmarks", "studies"], cwd=ROOT,
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, encoding="utf-8")
     assert out.returncode == 0, out.stdout

@@ -25,6 +25,8 @@ from .models import (
     RigidModel,
     get_model,
 )
+from .ndt import ndt
+from .point_to_plane import PointToPlaneModel, point_to_plane_icp
 from .result import RegistrationResult
 
 __all__ = [
@@ -34,6 +36,9 @@ __all__ = [
     "AffineSolver",
     "Fitter",
     "MODELS",
+    "PointToPlaneModel",
+    "ndt",
+    "point_to_plane_icp",
     "RIGID",
     "RegistrationModel",
     "RigidModel",

@@ -17,7 +17,7 @@ from ..errors import KneenavError
 from ..transforms import apply
 from .horn import check_not_collinear
 from .icp import icp
-from .models import Fitter, RegistrationModel, rigid_plane_update
+from .models import MODELS, Fitter, RegistrationModel, rigid_plane_update
 from .result import RegistrationResult
 
 __all__ = ["PointToPlaneModel", "POINT_TO_PLANE", "point_to_plane_icp"]
@@ -57,6 +57,7 @@ class PointToPlaneModel(RegistrationModel):
 
 
 POINT_TO_PLANE = PointToPlaneModel()
+MODELS.setdefault(POINT_TO_PLANE.name, POINT_TO_PLANE)  # register(..., model="point-to-plane")
 
 
 def point_to_plane_icp(points, surface, init=None, **options) -> RegistrationResult:
