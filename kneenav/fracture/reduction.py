@@ -262,6 +262,16 @@ def reduce_fracture(
             f"found {len(fr.main)} main fragment(s) in the CT; a reduction needs two (is the "
             "bone broken and the threshold right?)"
         )
+    if len(fr.main) > 2:
+        # measured: with a third (wedge / butterfly) fragment between them only about a
+        # third of the distal fracture surface faces the proximal one, and the pose chosen
+        # was wrong in 6 of 6 simulated cases: refuse rather than plan a wrong reduction
+        raise KneenavError(
+            f"found {len(fr.main)} main fragments (a wedge or comminuted fracture); reduction "
+            "to the fracture surfaces plans two-fragment fractures only. Reduce to an atlas "
+            "or the mirrored contralateral femur instead (not built yet), or pass fragments= "
+            "with the two pieces to align"
+        )
     stage("surfaces")
     a, b = fr.main[:2]
     meshes = {lab: fragment_surface(ct, fr, lab, threshold_hu) for lab in (a, b)}
