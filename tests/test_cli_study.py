@@ -6,15 +6,21 @@ import json
 
 import pandas as pd
 import pytest
+from conftest import FEMURS
 
 import kneenav
 from kneenav.cli import main
+
+#: --synthetic without --femurs derives the cohort from the shared femurs beside the checkout
+needs_shared = pytest.mark.skipif(not FEMURS.is_dir(),
+                                  reason=f"shared femur meshes not available in {FEMURS}")
 
 
 def _lines(path):
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
+@needs_shared
 def test_sensitivity_study_command_writes_and_resumes(tmp_path, capsys):
     out = tmp_path / "sens"
     args = ["study", "sensitivity", "--synthetic", "3", "--trials", "3", "--points", "300",
@@ -35,6 +41,7 @@ def test_sensitivity_study_command_writes_and_resumes(tmp_path, capsys):
     capsys.readouterr()
 
 
+@needs_shared
 def test_cohort_and_patient_atlas_commands(tmp_path, capsys):
     out = tmp_path / "cohort"
     assert main(["study", "cohort", "--synthetic", "3", "--points", "300", "--workers", "1",
@@ -55,6 +62,7 @@ def test_study_errors(tmp_path, capsys):
     assert "error:" in capsys.readouterr().err
 
 
+@needs_shared
 def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
     out = tmp_path / "c"
     base = ["study", "cohort", "--points", "200", "--workers", "1", "--no-progress",
@@ -80,6 +88,7 @@ def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
     assert _lines(out / "results.jsonl") == before
 
 
+@needs_shared
 def test_sensitivity_prints_both_table1_columns(tmp_path, capsys):
     out = tmp_path / "s"
     assert main(["study", "sensitivity", "--synthetic", "2", "--trials", "2", "--points",
