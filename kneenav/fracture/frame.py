@@ -1,0 +1,118 @@
+"""The fracture frame (Crookshank et al. 2014) and planar cross-sections of bone pieces.
+
+Frame axes, for a femur with landmarks (``fracture_frame``), right-handed on either side:
+
+* z: the shaft (anatomic) axis, pointing proximally;
+* x: the posterior condylar line projected perpendicular to z, pointing toward the
+  **patient's right** (lateral on a right femur, medial on a left, as kneenav's anatomical
+  frame; the clinical signs in :mod:`kneenav.fracture.decompose` use the side to restore
+  their meaning);
+* y = z x x: anterior.
+
+For a case the origin moves to the centre of the most distal *full* cross-section of the
+proximal fragment (:func:`full_section_level`, :func:`section_centroid`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from ..anatomy.landmarks import FemurLandmarks
+from ..errors import KneenavError
+from ..surface import Surface
+
+__all__ = [
+    "fracture_frame",
+    "section_area",
+    "section_centroid",
+    "fracture_faces",
+    "full_section_level",
+]
+
+
+def fracture_frame(landmarks: FemurLandmarks) -> np.ndarray:
+    """4 x 4 fracture frame -> mesh coordinates (columns x, y, z, origin at the knee centre)."""
+    z = np.asarray(landmarks.anatomic_axis_direction, float)
+    x = landmarks.side_sign * landmarks.posterior_condylar_axis
+    x = x - (x @ z) * z
+    n = np.linalg.norm(x)
+    if n < 1e-6:
+        raise KneenavError("the posterior condylar line is parallel to the shaft axis: the "
+                           "landmarks are broken; re-detect them")
+    x /= n
+    y = np.cross(z, x)
+    F = np.eye(4)
+    F[:3, 0], F[:3, 1], F[:3, 2], F[:3, 3] = x, y, z, landmarks.knee_center
+    return F
+
+
+def _as_trimesh(mesh) -> trimesh.Trimesh:
+    if isinstance(mesh, Surface):
+        return mesh.mesh
+    if isinstance(mesh, trimesh.Trimesh):
+        return mesh
+    raise KneenavError(f"expected a bone mesh (trimesh or Surface), got {type(mesh).__name__}")
+
+
+def _section(mesh, origin, normal):
+    sec = _as_trimesh(mesh).section(plane_origin=np.asarray(origin, float),
+                                     plane_normal=np.asarray(normal, float))
+    if sec is None:
+        return None, None
+    planar, to_3d = sec.to_2D()
+    return planar, to_3d
+
+
+def section_area(mesh, origin, normal) -> float:
+    """Area (mm^2) of the mesh's planar cross-section (0 where the plane misses it)."""
+    planar, _ = _section(mesh, origin, normal)
+    return 0.0 if planar is None else float(planar.area)
+
+
+def section_centroid(mesh, origin, normal) -> np.ndarray:
+    """Area centroid (mm, 3D) of the planar cross-section through ``origin``."""
+    planar, to_3d = _section(mesh, origin, normal)
+    if planar is None or planar.area <= 0:
+        raise KneenavError("the cross-section plane misses the bone piece: no full section")
+    polys = planar.polygons_full
+    a = np.array([p.area for p in polys])
+    c = np.array([[p.centroid.x, p.centroid.y] for p in polys])
+    c2 = (a[:, None] * c).sum(0) / a.sum()
+    return trimesh.transform_points(np.array([[c2[0], c2[1], 0.0]]), to_3d)[0]
+
+
+def fracture_faces(mesh, reference: Surface, transform=None, tol_mm: float = 1.0) -> np.ndarray:
+    """Faces of a piece that are fracture (or cut) surface, not periosteal bone surface.
+
+    A face whose centroid lies more than ``tol_mm`` inside the intact ``reference`` bone
+    (the intact femur, or the registered atlas; ``transform`` maps the piece into the
+    reference's coordinates) cannot be outer bone surface. Returns a boolean face mask.
+    """
+    m = _as_trimesh(mesh)
+    c = m.triangles_center
+    if transform is not None:
+        c = trimesh.transform_points(c, transform)
+    return reference.signed_distance(c) < -tol_mm
+
+
+def full_section_level(z_vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray,
+                       end: str) -> float:
+    """Frame-z level (mm) of the piece's full cross-section next to its fracture.
+
+    ``z_vertices`` are the piece's vertex z in the fracture frame, ``mask`` its fracture
+    faces. ``end="distal"`` (proximal fragment): the fracture surface at the lower end of
+    the piece, the level just above its highest point; ``end="proximal"`` (distal
+    fragment): the level just below the lowest point of the fracture surface at its upper
+    end. Fracture faces in the other half of the piece (a field-of-view cut) are ignored.
+    """
+    if end not in ("distal", "proximal"):
+        raise KneenavError(f"end must be 'distal' or 'proximal', got {end!r}")
+    fz = z_vertices[faces]  # F x 3
+    mid = 0.5 * (z_vertices.min() + z_vertices.max())
+    fc = fz.mean(axis=1)
+    sel = mask & ((fc < mid) if end == "distal" else (fc > mid))
+    if not sel.any():
+        raise KneenavError(f"no fracture surface found at the {end} end of the fragment: is it "
+                           "the right piece (proximal/distal swapped?) and a closed mesh?")
+    return float(fz[sel].max()) if end == "distal" else float(fz[sel].min())
