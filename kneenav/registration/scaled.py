@@ -1,0 +1,174 @@
+"""The scaled-rigid (9-DOF) registration model: rotation, translation and one scale per axis.
+
+``T = [diag(s) R | t] @ T0``: after the start pose ``T0``, a rotation, then one scale along
+each axis of the **model's** frame (no shear), then a translation. When the model (an atlas)
+is given in its own anatomical frame, the three scales keep their anatomical meaning (ML,
+AP, shaft length), which an affine fit's singular values do not. Each ICP step is the exact
+weighted least-squares fit (:func:`scaled_rigid_fit`: Horn's similarity solution refined by
+damped Gauss-Newton over rotation and log-scales; the translation is eliminated by centring).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..errors import KneenavError
+from ..transforms import apply, as_points, invert
+from .affine import AffineSolver
+from .horn import _horn_unchecked, _weights
+from .models import AFFINE_SCALE_RANGE, Fitter, RegistrationModel
+
+__all__ = ["scaled_rigid_fit", "axis_scales", "ScaledRigidModel", "SCALED"]
+
+_MAX_STEPS = 100
+
+
+def _skew_rows(Q: np.ndarray) -> np.ndarray:
+    """N x 3 x 3 cross-product matrices [q]x."""
+    z = np.zeros(len(Q))
+    return np.stack([np.stack([z, -Q[:, 2], Q[:, 1]], 1),
+                     np.stack([Q[:, 2], z, -Q[:, 0]], 1),
+                     np.stack([-Q[:, 1], Q[:, 0], z], 1)], 1)
+
+
+def _solve(a, b, w, R=None, s=None):
+    """(R, s, t) minimising sum w |s * (R a) + t - b|^2 (no input checks)."""
+    ca, cb = w @ a, w @ b
+    A, B = a - ca, b - cb
+    if R is None:
+        H = _horn_unchecked(a, b, w, scale=True)
+        k = np.cbrt(abs(np.linalg.det(H[:3, :3])))
+        R, s = H[:3, :3] / k, np.full(3, k)
+    sw = np.sqrt(w)[:, None]
+
+    def cost(R, s):
+        r = (A @ R.T) * s - B
+        return float(np.sum(w[:, None] * r * r))
+
+    c = cost(R, s)
+    lam = 1e-9
+    scale2 = float(np.sum(w[:, None] * A * A)) or 1.0
+    for _ in range(_MAX_STEPS):
+        Q = A @ R.T
+        r = (Q * s - B) * sw
+        Jw = -s[None, :, None] * _skew_rows(Q)  # d r / d omega (left-multiplied rotation)
+        Js = np.zeros((len(A), 3, 3))
+        Js[:, [0, 1, 2], [0, 1, 2]] = Q * s  # d r / d log s
+        J = (np.concatenate([Jw, Js], axis=2) * sw[:, :, None]).reshape(-1, 6)
+        g = J.T @ r.reshape(-1)
+        H = J.T @ J
+        while True:
+            try:
+                step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-30), g)
+            except np.linalg.LinAlgError:
+                step = np.zeros(6)
+            R_n = Rotation.from_rotvec(step[:3]).as_matrix() @ R
+            s_n = s * np.exp(step[3:])
+            c_n = cost(R_n, s_n)
+            if c_n <= c or lam > 1e6:
+                break
+            lam *= 10.0
+        if c_n > c:
+            break
+        done = np.abs(step).max() < 1e-13 or c - c_n <= 1e-16 * scale2
+        R, s, c = R_n, s_n, c_n
+        lam = max(lam / 10.0, 1e-12)
+        if done:
+            break
+    t = cb - s * (R @ ca)
+    return R, s, t
+
+
+def _matrix(R, s, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = s[:, None] * R
+    T[:3, 3] = t
+    return T
+
+
+def scaled_rigid_fit(source, target, weights=None) -> np.ndarray:
+    """Best 4 x 4 ``[diag(s) R | t]`` minimising sum w |T source - target|^2 (9 DOF).
+
+    The scales act along the *target's* axes after the rotation; no shear, no reflection.
+    Needs >= 4 non-coplanar source points (a scale along a plane's normal is undetermined).
+    """
+    a = as_points(source, name="source points", min_count=4)
+    b = as_points(target, name="target points", min_count=4)
+    if a.shape != b.shape:
+        raise KneenavError(f"source and target must pair up: shapes {a.shape} and {b.shape}")
+    w = _weights(weights, len(a))
+    AffineSolver(a)  # refuses coplanar source points
+    return _matrix(*_solve(a, b, w))
+
+
+def axis_scales(T, T0=None) -> np.ndarray:
+    """The three model-axis scales of a scaled-rigid pose ``T`` reached from start ``T0``."""
+    step = np.asarray(T, float) if T0 is None else np.asarray(T, float) @ invert(T0)
+    return np.linalg.norm(step[:3, :3], axis=1)
+
+
+class _ScaledFitter(Fitter):
+    def __init__(self, P: np.ndarray, T0: np.ndarray) -> None:
+        self.T0 = T0
+        self.X0 = apply(T0, P)
+        self.w = np.full(len(P), 1.0 / len(P))
+        self.Rs = None  # warm start: the previous step's rotation and scales
+
+    def fit(self, C, N, sel):
+        X, w = (self.X0, self.w) if sel is None else (
+            self.X0[sel], np.full(len(sel), 1.0 / len(sel)))
+        Cs = C if sel is None else C[sel]
+        R, s, t = _solve(X, Cs, w, *(self.Rs or (None, None)))
+        self.Rs = (R, s)
+        return _matrix(R, s, t) @ self.T0
+
+    def plane_step(self, T, P, C, N):
+        # linearised point-to-plane in the model's own parameters, so the step stays in the
+        # family: rotate (omega), rescale (log s) and translate the current pose
+        L = T @ invert(self.T0)
+        s = np.linalg.norm(L[:3, :3], axis=1)
+        R = L[:3, :3] / s[:, None]
+        Q = apply(self.T0, P) @ R.T
+        X = Q * s + L[:3, 3]
+        J = np.hstack([np.cross(Q, N * s), N * (Q * s), N])
+        r = np.einsum("ij,ij->i", C - X, N)
+        JtJ = J.T @ J
+        JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
+        try:
+            sol = np.linalg.solve(JtJ, J.T @ r)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.isfinite(sol).all():
+            return None
+        R_n = Rotation.from_rotvec(sol[:3]).as_matrix() @ R
+        s_n = s * np.exp(sol[3:6])
+        # the translation absorbs the rotation/scale about the model origin
+        t_n = L[:3, 3] + sol[6:]
+        return _matrix(R_n, s_n, t_n) @ self.T0
+
+
+class ScaledRigidModel(RegistrationModel):
+    """Rotation, translation and one scale per model axis, no shear (9 DOF)."""
+
+    name = "scaled"
+    min_points = 4
+    rigid = False
+
+    def check_points(self, P):
+        AffineSolver(P)  # refuses fewer than 4 or coplanar points
+
+    def fitter(self, P, T0):
+        return _ScaledFitter(P, T0)
+
+    def check_result(self, T, T0):
+        s = axis_scales(T, T0)
+        if s.min() < AFFINE_SCALE_RANGE[0] or s.max() > AFFINE_SCALE_RANGE[1]:
+            raise KneenavError(
+                f"scaled-rigid ICP degenerated: it scaled the model axes by "
+                f"{np.round(s, 3).tolist()} (outside {AFFINE_SCALE_RANGE}); the points do "
+                "not constrain three scales (too short or flat a piece): use model='rigid'"
+            )
+
+
+SCALED = ScaledRigidModel()

@@ -1,0 +1,84 @@
+"""The 9-DOF scaled-rigid model: closed-form recovery, ICP recovery, monotone RMS, errors."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kneenav import Surface
+from kneenav.errors import KneenavError
+from kneenav.registration import icp, register
+from kneenav.registration.scaled import SCALED, ScaledRigidModel, axis_scales, scaled_rigid_fit
+from kneenav.transforms import apply, invert
+
+
+def _T(rng, scales):
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(scales)[:, None] * Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = rng.uniform(-50, 50, 3)
+    return T
+
+
+def test_recovers_known_9dof_transform():
+    rng = np.random.default_rng(0)
+    for scales in ([1.1, 0.9, 1.05], [0.7, 1.3, 1.0], [1.0, 1.0, 1.0]):
+        T = _T(rng, scales)
+        a = rng.normal(scale=[40, 20, 100], size=(300, 3))
+        b = apply(T, a)
+        est = scaled_rigid_fit(a, b)
+        assert np.abs(apply(est, a) - b).max() < 1e-3
+        np.testing.assert_allclose(axis_scales(est), scales, atol=1e-8)
+        w = rng.uniform(0.1, 1.0, len(a))
+        assert np.abs(apply(scaled_rigid_fit(a, b, w), a) - b).max() < 1e-3
+
+
+def test_least_squares_with_noise_beats_similarity():
+    rng = np.random.default_rng(1)
+    T = _T(rng, [1.2, 0.85, 1.0])
+    a = rng.normal(scale=[40, 30, 80], size=(500, 3))
+    b = apply(T, a) + rng.normal(scale=0.5, size=a.shape)
+    est = scaled_rigid_fit(a, b)
+    from kneenav import horn
+
+    sim = horn(a, b, scale=True)
+    assert np.sum((apply(est, a) - b) ** 2) < np.sum((apply(sim, a) - b) ** 2)
+    np.testing.assert_allclose(axis_scales(est), [1.2, 0.85, 1.0], atol=0.01)
+
+
+def test_icp_recovers_scaled_pose(atlas_surface):
+    import fast_simplification
+
+    V, F = fast_simplification.simplify(atlas_surface.vertices, atlas_surface.faces, 0.8)
+    S = Surface(V, F)
+    rng = np.random.default_rng(2)
+    T_true = _T(rng, [1.06, 0.95, 1.03])
+    P = apply(invert(T_true), S.sample(800, rng))
+    # a rigid start: the true rotation, no scales, turned by ~2 deg about the bone's centre
+    c = apply(T_true, P).mean(axis=0)
+    T_start = np.eye(4)
+    T_start[:3, :3] = Rotation.from_rotvec([0.03, -0.02, 0.02]).as_matrix() @ (
+        T_true[:3, :3] / axis_scales(T_true)[:, None])
+    T_start[:3, 3] = c - T_start[:3, :3] @ P.mean(axis=0)
+    res = icp(P, S, init=T_start, model=SCALED, max_iterations=300, tolerance=1e-9)
+    assert res.model == "scaled"
+    assert np.all(np.diff(res.rms_history) <= 1e-12)
+    assert res.rms < 0.05
+    assert np.abs(apply(res.transform, P) - apply(T_true, P)).max() < 0.3
+    np.testing.assert_allclose(axis_scales(res.transform, T_start), [1.06, 0.95, 1.03],
+                               atol=5e-3)
+    staged = register(P, S, init=T_start, model=ScaledRigidModel())
+    assert staged.rigid_stage is not None and staged.rms <= staged.rigid_stage.rms + 1e-12
+
+
+def test_errors():
+    rng = np.random.default_rng(3)
+    flat = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]
+    with pytest.raises(KneenavError, match="coplanar"):
+        scaled_rigid_fit(flat, flat)
+    with pytest.raises(KneenavError, match="pair up"):
+        scaled_rigid_fit(rng.normal(size=(5, 3)), rng.normal(size=(6, 3)))
+    with pytest.raises(KneenavError, match="at least 4"):
+        scaled_rigid_fit(rng.normal(size=(3, 3)), rng.normal(size=(3, 3)))
+    with pytest.raises(KneenavError, match="weights"):
+        scaled_rigid_fit(rng.normal(size=(5, 3)), rng.normal(size=(5, 3)), weights=[-1] * 5)
+    with pytest.raises(KneenavError, match="degenerated"):
+        SCALED.check_result(np.diag([3.0, 1, 1, 1]), np.eye(4))
