@@ -85,15 +85,23 @@ def section_centroid(mesh, origin, normal) -> np.ndarray:
 def fracture_faces(mesh, reference: Surface, transform=None, tol_mm: float = 1.0) -> np.ndarray:
     """Faces of a piece that are fracture (or cut) surface, not periosteal bone surface.
 
-    A face whose centroid lies more than ``tol_mm`` inside the intact ``reference`` bone
-    (the intact femur, or the registered atlas; ``transform`` maps the piece into the
-    reference's coordinates) cannot be outer bone surface. Returns a boolean face mask.
+    A face cannot be outer bone surface when its centroid lies more than ``tol_mm`` inside
+    the intact ``reference`` bone (the intact femur, or the registered atlas;
+    ``transform`` maps the piece into the reference's coordinates), or lies inside it at
+    all (by more than a tenth of that) while facing more than 60 deg away from the
+    reference surface there (the rim of a cut face). Returns a boolean face mask.
     """
     m = _as_trimesh(mesh)
-    c = m.triangles_center
+    c = np.asarray(m.triangles_center, float)
+    n = np.asarray(m.face_normals, float)
     if transform is not None:
         c = trimesh.transform_points(c, transform)
-    return reference.signed_distance(c) < -tol_mm
+        n = n @ np.asarray(transform, float)[:3, :3].T
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+    sd = reference.signed_distance(c)
+    cp = reference.closest(c)
+    facing = np.einsum("ij,ij->i", n, cp.normals)
+    return (sd < -tol_mm) | ((sd < -0.1 * tol_mm) & (facing < 0.5))
 
 
 def full_section_level(z_vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray,

@@ -14,7 +14,8 @@ import trimesh
 
 from ..errors import KneenavError
 
-__all__ = ["leg_length_mm", "mesh_volume_mm3", "voxel_volume_mm3"]
+__all__ = ["leg_length_mm", "leg_length_profile_mm", "mesh_volume_mm3", "voxel_volume_mm3",
+           "area_profile"]
 
 
 def mesh_volume_mm3(meshes) -> float:
@@ -47,3 +48,41 @@ def leg_length_mm(volume_mm3: float, areas_mm2) -> float:
     if not np.isfinite(volume_mm3) or volume_mm3 < 0:
         raise KneenavError(f"the comminution volume must be >= 0 mm^3, got {volume_mm3}")
     return float(volume_mm3 / a.mean())
+
+
+def area_profile(mesh: trimesh.Trimesh, origin, normal, offsets_mm) -> np.ndarray:
+    """Cross-section areas (mm^2) of a mesh on the planes ``origin + offset * normal``."""
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    paths = mesh.section_multiplane(plane_origin=np.asarray(origin, float), plane_normal=n,
+                                    heights=np.asarray(offsets_mm, float))
+    return np.array([0.0 if p is None else float(p.area) for p in paths])
+
+
+def leg_length_profile_mm(volume_mm3: float, depths_mm, areas_mm2, cos_tilt: float = 1.0) -> float:
+    """Missing length (mm) along the shaft whose bone holds the comminution volume.
+
+    ``areas_mm2`` are the bone's section areas on planes parallel to the proximal fracture
+    surface at ``depths_mm`` (ascending, from 0 at that surface) below it: the registered
+    atlas's, calibrated to the patient's own gap-bordering sections. The depth at which the
+    accumulated volume equals the comminution's, divided by ``cos_tilt`` (the cosine of the
+    fracture plane's tilt from transverse), is the length along the shaft. Exact for any
+    shaft shape and a planar oblique fracture when the atlas is the patient's own femur,
+    where the two-section mean of :func:`leg_length_mm` assumes a straight taper.
+    """
+    d = np.asarray(depths_mm, float)
+    a = np.asarray(areas_mm2, float)
+    if d.ndim != 1 or len(d) < 2 or a.shape != d.shape or not (np.diff(d) > 0).all():
+        raise KneenavError("the area profile must hold >= 2 areas at ascending depths")
+    if not (0.1 <= cos_tilt <= 1.0):
+        raise KneenavError(f"the fracture plane's tilt cosine must lie in [0.1, 1], got {cos_tilt}")
+    if not np.isfinite(volume_mm3) or volume_mm3 < 0:
+        raise KneenavError(f"the comminution volume must be >= 0 mm^3, got {volume_mm3}")
+    if (a[:2] <= 0).any():
+        raise KneenavError("the atlas has no bone section at the top of the gap: is the "
+                           "proximal fragment registered to it?")
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(d))])
+    if volume_mm3 > cum[-1]:
+        raise KneenavError(f"the comminution ({volume_mm3:.0f} mm^3) is more bone than the "
+                           f"atlas holds over {d[-1]:.0f} mm of shaft below the fracture")
+    return float(np.interp(volume_mm3, cum, d) / cos_tilt)

@@ -167,7 +167,10 @@ def simulate_fracture(
     """
     if not isinstance(femur, Surface):
         raise KneenavError("simulate_fracture needs the intact femur as a kneenav Surface")
-    if not femur.is_watertight:
+    whole = femur.mesh.copy()
+    if not whole.is_watertight:  # a zero-area sliver dropped on loading leaves a null hole
+        whole.fill_holes()
+    if not whole.is_watertight:
         raise KneenavError(f"{femur.name}: the intact femur must be a closed mesh to be cut")
     if comminution_pieces not in (1, 2, 3):
         raise KneenavError(f"comminution_pieces must be 1, 2 or 3, got {comminution_pieces}")
@@ -180,7 +183,7 @@ def simulate_fracture(
     side = landmarks.side
     F = fracture_frame(landmarks)  # frame -> mesh
     Fi = invert(F)
-    whole = _transformed(femur.mesh, Fi)  # work in frame coordinates
+    whole = _transformed(whole, Fi)  # work in frame coordinates
     intact = Surface.from_mesh(whole, check_units=False)
     z_lo, z_hi = whole.vertices[:, 2].min(), whole.vertices[:, 2].max()
     length = z_hi - z_lo

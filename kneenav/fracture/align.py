@@ -1,0 +1,156 @@
+"""Automatic initial alignment and multi-start registration of a fragment to an atlas part.
+
+No manual step: the fragment's principal (long) axis is laid along the atlas's shaft axis
+(pointing away from the other fragment, which lies distal to a proximal fragment and
+proximal to a distal one), its centroid on the centroid of the atlas slab of the same
+length at each candidate level (the femoral head or the condyles when the fragment reaches
+the end of the bone, else along the diaphysis), and turned about the shaft at evenly spaced
+periaxial angles, which a near-cylindrical shaft leaves ambiguous. Every start is screened
+by a short trimmed rigid ICP on few points; the best are refined; the lowest RMS wins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from ..errors import KneenavError
+from ..registration import RIGID, RegistrationResult, icp
+from ..surface import Surface
+from ..transforms import apply
+
+__all__ = ["Start", "principal_axes", "starts", "multistart", "crop", "sample", "reaches_end",
+           "coarse"]
+
+#: trimmed fraction kept while the fracture surfaces are not yet known
+SCREEN_TRIM = 0.8
+
+
+@dataclass(frozen=True)
+class Start:
+    transform: np.ndarray  # fragment -> atlas part, rigid
+    level_mm: float  # atlas z of the slab centre
+    periaxial_deg: float
+
+
+def sample(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator, faces=None) -> np.ndarray:
+    """Area-uniform points on a piece (optionally only on the faces in the mask)."""
+    m = mesh if faces is None else mesh.submesh([np.flatnonzero(faces)], append=True)
+    if len(m.faces) == 0:
+        raise KneenavError("the fragment has no bone surface left to register")
+    pts, _ = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(2**31)))
+    return np.asarray(pts, float)
+
+
+def principal_axes(points: np.ndarray, away_from) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, 3 x 3 axes as rows, long axis first) with the long axis pointing away
+    from ``away_from`` (the other fragment's centroid)."""
+    c = points.mean(axis=0)
+    _, _, Vt = np.linalg.svd(points - c, full_matrices=False)
+    if (np.asarray(away_from, float) - c) @ Vt[0] > 0:
+        Vt[0] = -Vt[0]
+    Vt[2] = np.cross(Vt[0], Vt[1])
+    return c, Vt
+
+
+def reaches_end(points: np.ndarray, away_from, ratio: float = 1.5) -> bool:
+    """True when the fragment's far end is an epiphysis (femoral head and trochanters, or
+    the condyles): at least ``ratio`` times as wide as its end at the fracture (shaft)."""
+    c, ax = principal_axes(points, away_from)
+    q = (points - c) @ ax.T
+    u = (q[:, 0] - q[:, 0].min()) / max(np.ptp(q[:, 0]), 1e-9)
+
+    def width(sel):
+        return float(np.ptp(q[sel][:, 1:], axis=0).max()) if sel.sum() > 5 else 0.0
+
+    near = width(u < 0.15)  # the shaft at the fracture
+    return near > 0 and width(u > 0.85) > ratio * near
+
+
+def crop(surface: Surface, z_lo: float, z_hi: float, name: str = "atlas part") -> Surface:
+    """The faces of a surface (in the fracture frame) lying between two z levels."""
+    z = surface.vertices[surface.faces][:, :, 2]
+    keep = (z.max(axis=1) >= z_lo) & (z.min(axis=1) <= z_hi)
+    if keep.sum() < 100:
+        raise KneenavError(f"the atlas has no surface between z = {z_lo:.0f} and {z_hi:.0f} mm: "
+                           "the fragment does not overlap it")
+    used = np.unique(surface.faces[keep])
+    remap = np.full(len(surface.vertices), -1)
+    remap[used] = np.arange(len(used))
+    return Surface(surface.vertices[used], remap[surface.faces[keep]], name=name,
+                   check_units=False)
+
+
+def starts(points: np.ndarray, away_from, atlas_points: np.ndarray, levels, n_angles: int,
+           proximal_up: bool) -> list[Start]:
+    """Candidate rigid starts: long axis along z (+z toward the fragment's far end when
+    ``proximal_up``), centroid on the atlas slab centroid at each level, n periaxial turns."""
+    c, ax = principal_axes(points, away_from)
+    u = (points - c) @ ax[0]
+    length = float(np.ptp(u))
+    za = atlas_points[:, 2]
+    out = []
+    for level in levels:
+        slab = atlas_points[np.abs(za - level) <= length / 2]
+        if len(slab) < 10:
+            continue
+        target = slab.mean(axis=0)
+        for k in range(n_angles):
+            phi = 2 * np.pi * k / n_angles
+            e1 = ax[0] if proximal_up else -ax[0]
+            e2 = np.cos(phi) * ax[1] + np.sin(phi) * ax[2]
+            e3 = np.cross(e1, e2)
+            R = np.vstack([e2, e3, e1])  # e1 -> z, e2 -> x
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = target - R @ c
+            out.append(Start(T, float(level), float(np.degrees(phi))))
+    if not out:
+        raise KneenavError("no candidate start pose: the fragment is longer than the atlas")
+    return out
+
+
+def coarse(surface: Surface, faces: int = 3000) -> Surface:
+    """A decimated copy of a surface for screening starts (fast-simplification)."""
+    import fast_simplification
+
+    if len(surface.faces) <= faces:
+        return surface
+    V, F = fast_simplification.simplify(surface.vertices, surface.faces,
+                                        1.0 - faces / len(surface.faces))
+    return Surface(V, F, name=surface.name + " (coarse)", check_units=False,
+                   drop_degenerate=True)
+
+
+def multistart(points_screen: np.ndarray, points: np.ndarray, surface: Surface,
+               candidates: list[Start], keep: int = 3,
+               screen_surface: Surface | None = None) -> tuple[RegistrationResult, Start]:
+    """Screen every start with a short rigid ICP (on ``screen_surface``, a coarse copy,
+    when given), refine the best ``keep`` with trimmed rigid ICP on ``surface``; lowest
+    trimmed RMS wins. Returns (refined rigid result on ``points``, its start)."""
+    screened = []
+    S = surface if screen_surface is None else screen_surface
+    for st in candidates:
+        try:
+            r = icp(points_screen, S, init=st.transform, model=RIGID, max_iterations=12,
+                    trim_fraction=SCREEN_TRIM, tolerance=1e-4)
+        except KneenavError:
+            continue
+        screened.append((r.rms, r, st))
+    if not screened:
+        raise KneenavError("every automatic start failed to register the fragment")
+    screened.sort(key=lambda x: x[0])
+    best = None
+    for _, r, st in screened[:keep]:
+        ref = icp(points, surface, init=r.transform, model=RIGID, max_iterations=60,
+                  trim_fraction=SCREEN_TRIM, tolerance=1e-6)
+        if best is None or ref.rms < best[0].rms:
+            best = (ref, st)
+    return best
+
+
+def rms_on(surface: Surface, T, points) -> float:
+    sq, _, _ = surface.closest_raw(np.ascontiguousarray(apply(T, points)))
+    return float(np.sqrt(np.mean(sq)))

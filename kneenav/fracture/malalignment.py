@@ -1,0 +1,351 @@
+"""The 6-DOF malalignment of a femoral shaft fracture from one scan, fully automatic.
+
+Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
+
+1. the atlas, in its fracture frame, is registered to the proximal fragment: automatic
+   multi-start rigid alignment (:mod:`kneenav.fracture.align`), then 9-DOF scaled-rigid ICP
+   (:class:`kneenav.registration.scaled.ScaledRigidModel`) to the atlas cropped to the
+   fragment's extent, on the fragment's bone surface only (its fracture faces, found as the
+   faces lying inside the registered atlas, are left out and the fit repeated);
+2. the fit without its scales maps every piece into the atlas frame, and the atlas is
+   scaled to the patient (patient millimetres throughout); the origin moves to the centre of
+   the proximal fragment's most distal full cross-section;
+3. the distal fragment is registered rigidly to the atlas's part below the fracture, with
+   its own multi-start (anchored at the condyles and at the gap the comminution implies);
+4. that registration's inverse is the displacement of the distal fragment, decomposed into
+   the six signed clinical DOF (:mod:`kneenav.fracture.decompose`); leg length is the
+   comminution volume over the mean gap-bordering section area; after reduction the
+   fragments are checked for interpenetration (python-fcl).
+
+A left fracture is mirrored onto a right atlas (and back): the clinical signs keep their
+meaning on either side.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from ..anatomy.mirror import reflection
+from ..atlas import Atlas, load_default_atlas
+from ..errors import KneenavError
+from ..registration import RIGID, icp
+from ..registration.scaled import SCALED, axis_scales
+from ..surface import Surface
+from ..transforms import apply, invert
+from .align import coarse, crop, multistart, reaches_end, sample, starts
+from .collision import Contact, contact
+from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
+from .frame import (
+    fracture_faces,
+    fracture_frame,
+    full_section_level,
+    section_area,
+    section_centroid,
+)
+from .leg_length import area_profile, leg_length_mm, leg_length_profile_mm, mesh_volume_mm3
+from .simulate import FRACTURE_FACE_TOL_MM, FULL_SECTION_OFFSET_MM
+
+__all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
+
+#: the longest missing segment the leg-length profile searches (mm)
+MAX_GAP_MM = 150.0
+#: a fragment showing less than this along its long axis cannot be registered reliably
+MIN_FRAGMENT_MM = 30.0
+
+
+@dataclass(frozen=True, eq=False)
+class MalalignmentResult:
+    """The measured malalignment of the distal fragment and how it was obtained.
+
+    Transforms: ``input_to_frame`` maps the input (scan) coordinates rigidly into the case
+    frame (patient mm; x toward the atlas side's right, y anterior, z proximal, origin at
+    the proximal fragment's most distal full section; for a mirrored case it includes the
+    mirror); ``distal_reduction`` maps the distal fragment, in the case frame, to its
+    neutral position; ``displacement`` is its inverse (the malalignment as a motion).
+    """
+
+    malalignment: Malalignment
+    leg_length_mm: float
+    leg_length_sections_mm: float
+    side: str
+    tolerances: dict
+    within_tolerance: dict
+    proximal_rms_mm: float
+    distal_rms_mm: float
+    scales: tuple
+    input_to_frame: np.ndarray
+    distal_reduction: np.ndarray
+    displacement: np.ndarray
+    proximal_to_atlas: np.ndarray
+    atlas: str
+    mirrored: bool
+    section_areas_mm2: tuple
+    comminution_volume_mm3: float
+    after_reduction: Contact
+    time_s: float
+    timings: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
+        return {
+            **self.malalignment.as_dict(),
+            "leg_length_mm": self.leg_length_mm,
+            "leg_length_sections_mm": self.leg_length_sections_mm,
+            "side": self.side,
+            "within_tolerance": dict(self.within_tolerance),
+            "tolerances": dict(self.tolerances),
+            "proximal_rms_mm": self.proximal_rms_mm,
+            "distal_rms_mm": self.distal_rms_mm,
+            "scales": list(self.scales),
+            "atlas": self.atlas,
+            "mirrored": self.mirrored,
+            "section_areas_mm2": list(self.section_areas_mm2),
+            "comminution_volume_mm3": self.comminution_volume_mm3,
+            "after_reduction": {"overlap": self.after_reduction.overlap,
+                                "depth_mm": self.after_reduction.depth_mm,
+                                "gap_mm": self.after_reduction.gap_mm},
+            "input_to_frame": self.input_to_frame.tolist(),
+            "distal_reduction": self.distal_reduction.tolist(),
+            "displacement": self.displacement.tolist(),
+            "proximal_to_atlas": self.proximal_to_atlas.tolist(),
+            "time_s": self.time_s,
+            "timings": dict(self.timings),
+        }
+
+
+def score(estimate: dict, truth: dict) -> dict:
+    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance."""
+    keys = [*DOF, "leg_length_mm"]
+    missing = [k for k in keys if k not in estimate or k not in truth]
+    if missing:
+        raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
+    err = {k: float(estimate[k]) - float(truth[k]) for k in keys}
+    return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}
+
+
+def _mesh(piece, name: str) -> trimesh.Trimesh:
+    if isinstance(piece, Surface):
+        piece = piece.mesh
+    if not isinstance(piece, trimesh.Trimesh) or len(piece.faces) == 0:
+        raise KneenavError(f"the {name} must be a triangle mesh (STL/PLY/OBJ), got "
+                           f"{type(piece).__name__}")
+    if not piece.is_watertight:
+        raise KneenavError(f"the {name} mesh is not closed (watertight); segment it as a solid "
+                           "piece with its fracture surface")
+    return piece
+
+
+def _moved(mesh: trimesh.Trimesh, T) -> trimesh.Trimesh:
+    m = mesh.copy()
+    m.apply_transform(T)  # trimesh flips the winding of a reflection
+    return m
+
+
+_ATLAS_CACHE: dict = {}
+
+
+def _atlas_in_frame(atlas: Atlas) -> tuple[Surface, Surface]:
+    """The atlas in its fracture frame, and a coarse copy for screening (cached)."""
+    key = id(atlas)
+    if key not in _ATLAS_CACHE:
+        F = fracture_frame(atlas.require_landmarks())
+        A = atlas.surface.transformed(invert(F))
+        _ATLAS_CACHE.clear()
+        _ATLAS_CACHE[key] = (atlas, A, coarse(A))
+    return _ATLAS_CACHE[key][1:]
+
+
+def _levels(z_lo: float, z_hi: float, length: float, end: str, flush_only: bool,
+            step: float = 25.0) -> list:
+    """Slab centres to try: flush with the bone's end (only that when the fragment reaches
+    it), else also along the diaphysis."""
+    L = z_hi - z_lo
+    if length >= L - 1.0:
+        return [0.5 * (z_lo + z_hi)]
+    if flush_only:  # the epiphysis is in view; allow for a shorter patient
+        flush = z_hi - length / 2 if end == "top" else z_lo + length / 2
+        return [flush, flush - step if end == "top" else flush + step]
+    if end == "top":
+        flush = z_hi - length / 2
+        lo, hi = z_lo + 0.3 * L + length / 2, flush
+    else:
+        flush = z_lo + length / 2
+        lo, hi = flush, z_hi - 0.3 * L - length / 2
+    levels = [flush] + list(np.arange(hi, lo, -step) if end == "top" else np.arange(lo, hi, step))
+    return sorted(set(np.round(levels, 3)), key=lambda v: abs(v - flush))
+
+
+def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
+    """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
+    to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
+    if volume <= 0:
+        return 0.0
+    sel = mask_p & (prox_w.triangles_center[:, 2] < 0.5 * sum(prox_w.bounds[:, 2]))
+    w = prox_w.area_faces[sel]
+    c = np.average(prox_w.triangles_center[sel], axis=0, weights=w)
+    n = -np.average(prox_w.face_normals[sel], axis=0, weights=w)  # into the gap's far side
+    n = -n / np.linalg.norm(n) if n[2] < 0 else n / np.linalg.norm(n)  # pointing proximal
+    depths = np.arange(0.0, MAX_GAP_MM + 1.0, 1.0)
+    A_gap = crop(A_w, c[2] - MAX_GAP_MM - 30.0, c[2] + 30.0).mesh
+    areas = area_profile(A_gap, c, n, -depths)
+    # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
+    zs = np.array([z for z, _ in sections])
+    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
+                      for z, a in sections])
+    z_at = c[2] - depths / max(n[2], 1e-3)
+    order = np.argsort(zs)
+    k = np.interp(z_at, zs[order], ratio[order])
+    return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))
+
+
+def _scale(s) -> np.ndarray:
+    S = np.eye(4)
+    S[:3, :3] = np.diag(s)
+    return S
+
+
+def malalignment(
+    proximal,
+    distal,
+    comminution,
+    side: str,
+    atlas: Atlas | None = None,
+    *,
+    rng: np.random.Generator | None = None,
+    n_points: int = 600,
+    n_angles: int = 8,
+) -> MalalignmentResult:
+    """Measure the distal fragment's malalignment from the three pieces of one scan.
+
+    ``proximal``, ``distal``: closed meshes (trimesh or Surface) in scan coordinates (mm);
+    ``comminution``: a closed mesh or a list of them (the bone missing between the
+    fragments; an empty list means none); ``side``: "left" or "right"; ``atlas``: an
+    intact femur with landmarks (default: the embedded LHDL CT right femur). ``rng``
+    draws the surface samples (default seed 0: deterministic).
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    side_sign(side)  # refuses anything but left/right
+    rng = np.random.default_rng(0) if rng is None else rng
+    prox = _mesh(proximal, "proximal fragment")
+    dist = _mesh(distal, "distal fragment")
+    if isinstance(comminution, (trimesh.Trimesh, Surface)):
+        comminution = [comminution]
+    comm = [_mesh(c, f"comminution piece {i}") for i, c in enumerate(comminution)]
+    atlas = load_default_atlas() if atlas is None else atlas
+    if not isinstance(atlas, Atlas):
+        raise KneenavError(f"atlas must be a kneenav Atlas, got {type(atlas).__name__}")
+    A, A_coarse = _atlas_in_frame(atlas)
+    atlas_side = atlas.require_landmarks().side
+    mirrored = atlas_side != side
+    M = reflection((0, 0, 0), (1, 0, 0)) if mirrored else np.eye(4)
+    if mirrored:
+        prox, dist, comm = _moved(prox, M), _moved(dist, M), [_moved(c, M) for c in comm]
+    for name, m in (("proximal", prox), ("distal", dist)):
+        length = float(np.ptp((m.vertices - m.vertices.mean(0)) @ np.linalg.svd(
+            m.vertices - m.vertices.mean(0), full_matrices=False)[2][0]))
+        if length < MIN_FRAGMENT_MM:
+            raise KneenavError(f"the {name} fragment shows only {length:.0f} mm of bone; at "
+                               f"least {MIN_FRAGMENT_MM:.0f} mm are needed to register it")
+    A_pts = A.sample(4000, np.random.default_rng(1))
+    z_lo, z_hi = A.bounds[:, 2]
+    timings["setup_s"] = time.perf_counter() - t_start
+
+    # 1. atlas to the proximal fragment: multi-start rigid, then 9 DOF on the bone surface
+    t = time.perf_counter()
+    Pp = sample(prox, n_points, rng)
+    cd = dist.vertices.mean(axis=0)
+    u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
+                                                           full_matrices=False)[2][0]))
+    levels = _levels(z_lo, z_hi, u_len, "top", reaches_end(Pp, cd))
+    cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
+    rigid, _ = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse)
+    timings["proximal_starts"] = len(cand)
+    timings["proximal_multistart_s"] = time.perf_counter() - t
+    Xp = apply(rigid.transform, Pp)
+    A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
+    T9 = icp(Pp, A_prox, init=rigid.transform, model=SCALED, trim_fraction=0.85,
+             max_iterations=100).transform
+    bone_p = ~fracture_faces(prox, A, T9, FRACTURE_FACE_TOL_MM)
+    Pp_bone = sample(prox, n_points, rng, bone_p)
+    # restart from the first fit's rigid part, so the result stays [diag(s) R | t] @ rigid
+    start = _scale(1.0 / axis_scales(T9)) @ T9
+    res9 = icp(Pp_bone, A_prox, init=start, model=SCALED, max_iterations=200, tolerance=1e-9)
+    T9 = res9.transform
+    s = axis_scales(T9, start)
+    timings["proximal_s"] = time.perf_counter() - t
+
+    # 2. pieces rigidly into the atlas frame, the atlas scaled to the patient
+    to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
+    A_w = A.transformed(_scale(1.0 / s))
+    prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
+    mask_p = fracture_faces(prox_w, A_w, None, FRACTURE_FACE_TOL_MM)
+    h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
+    level_p = h_p + FULL_SECTION_OFFSET_MM
+    origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
+    area_p = section_area(prox_w, [0, 0, level_p], [0, 0, 1])
+    volume = mesh_volume_mm3(comm) if comm else 0.0
+    gap_guess = volume / area_p
+
+    # 3. the distal fragment to the atlas below the fracture
+    t = time.perf_counter()
+    A_dist = crop(A_w, -np.inf, h_p, "atlas (distal part)")
+    Pd = sample(dist_w, n_points, rng)
+    d_len = float(np.ptp((Pd - Pd.mean(0)) @ np.linalg.svd(Pd - Pd.mean(0),
+                                                           full_matrices=False)[2][0]))
+    zd_lo = A_dist.bounds[0, 2]
+    levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
+    if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
+        levels.append(h_p - gap_guess - d_len / 2)
+    cand = starts(Pd, prox_w.vertices.mean(axis=0), A_dist.sample(4000, np.random.default_rng(2)),
+                  levels, n_angles, proximal_up=False)
+    A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p)
+    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse)
+    bone_d = ~fracture_faces(dist_w, A_dist, rigid_d.transform, FRACTURE_FACE_TOL_MM)
+    Pd_bone = sample(dist_w, n_points, rng, bone_d)
+    res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
+                tolerance=1e-9)
+    Td = res_d.transform
+    timings["distal_s"] = time.perf_counter() - t
+
+    # 4. decomposition about the case origin, leg length, contact after reduction
+    Tc = np.eye(4)
+    Tc[:3, 3] = -origin
+    D_case = recentre(invert(Td), origin)
+    m = decompose(D_case, atlas_side)
+    dist_red = _moved(dist_w, Td)
+    mask_d = fracture_faces(dist_red, A_w, None, FRACTURE_FACE_TOL_MM)
+    h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
+    area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
+    leg_sections = leg_length_mm(volume, [area_p, area_d])
+    leg = _leg_length(volume, prox_w, mask_p, A_w,
+                      [(level_p, area_p), (h_d - FULL_SECTION_OFFSET_MM, area_d)])
+    after = contact(prox_w, dist_red)
+    vals = {**m.as_dict(), "leg_length_mm": leg}
+    ok = {k: abs(vals[k]) <= TOLERANCES[k] for k in TOLERANCES}
+    return MalalignmentResult(
+        malalignment=m,
+        leg_length_mm=leg,
+        leg_length_sections_mm=leg_sections,
+        side=side,
+        tolerances=dict(TOLERANCES),
+        within_tolerance=ok,
+        proximal_rms_mm=res9.rms,
+        distal_rms_mm=res_d.rms,
+        scales=tuple(float(v) for v in s),
+        input_to_frame=Tc @ to_w @ M,
+        distal_reduction=Tc @ Td @ invert(Tc),
+        displacement=D_case,
+        proximal_to_atlas=T9 @ M,
+        atlas=atlas.name,
+        mirrored=mirrored,
+        section_areas_mm2=(area_p, area_d),
+        comminution_volume_mm3=volume,
+        after_reduction=after,
+        time_s=time.perf_counter() - t_start,
+        timings=timings,
+    )

@@ -1,0 +1,80 @@
+"""The automatic malalignment pipeline: the oracle (the patient's own intact femur as the
+atlas) must reproduce the simulator's truth to 0.5 mm / 0.5 deg in every DOF."""
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import femur_path
+
+from kneenav import Surface
+from kneenav.anatomy.detection import detect_landmarks
+from kneenav.anatomy.mirror import mirror
+from kneenav.atlas import Atlas
+from kneenav.errors import KneenavError
+from kneenav.fracture.decompose import DOF, TOLERANCES
+from kneenav.fracture.malalignment import malalignment, score
+from kneenav.fracture.simulate import simulate_fracture
+
+
+@pytest.fixture(scope="module")
+def right():
+    s = Surface.load(femur_path("MC22_femur_r.ply"))
+    lm = detect_landmarks(s)
+    return s, lm, Atlas(s, lm, "MC22_r (oracle)")
+
+
+def _check_oracle(case, result):
+    sc = score(result.as_dict(), case.truth)
+    for k in DOF:
+        assert abs(sc["error"][k]) <= 0.5, (k, sc["error"])
+    assert abs(sc["error"]["leg_length_mm"]) <= 0.5
+    assert all(sc["within_tolerance"].values())
+    assert not result.after_reduction.overlap
+    np.testing.assert_allclose(result.scales, 1.0, atol=2e-3)
+    assert result.proximal_rms_mm < 0.1 and result.distal_rms_mm < 0.1
+
+
+@pytest.mark.parametrize("seed, pieces, fov", [(1, 2, 305.0), (4, 3, None)])
+def test_oracle_right(right, seed, pieces, fov):
+    s, lm, atlas = right
+    case = simulate_fracture(s, lm, np.random.default_rng(seed), comminution_pieces=pieces,
+                             fov_mm=fov)
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "right", atlas)
+    _check_oracle(case, r)
+    d = r.as_dict()
+    assert set(DOF) <= set(d) and d["side"] == "right" and not d["mirrored"]
+    for k in TOLERANCES:
+        assert d["within_tolerance"][k] == (abs(d[k]) <= TOLERANCES[k])
+
+
+def test_oracle_left_through_a_mirrored_atlas():
+    s = Surface.load(femur_path("MC22_femur_l.ply"))
+    lm = detect_landmarks(s)
+    assert lm.side == "left"
+    ms, mlm, _ = mirror(s, lm)  # the same bone as a right atlas
+    case = simulate_fracture(s, lm, np.random.default_rng(7), oblique_deg=20.0)
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "left",
+                     Atlas(ms, mlm, "MC22_l mirrored"))
+    assert r.mirrored
+    _check_oracle(case, r)
+
+
+def test_errors(right):
+    s, lm, atlas = right
+    case = simulate_fracture(s, lm, np.random.default_rng(2))
+    comm = list(case.comminution)
+    with pytest.raises(KneenavError, match="side"):
+        malalignment(case.proximal, case.distal, comm, "up", atlas)
+    with pytest.raises(KneenavError, match="Atlas"):
+        malalignment(case.proximal, case.distal, comm, "right", atlas=s)
+    open_mesh = case.distal.copy()
+    open_mesh.update_faces(np.arange(len(open_mesh.faces) - 3))
+    with pytest.raises(KneenavError, match="not closed"):
+        malalignment(case.proximal, open_mesh, comm, "right", atlas)
+    stub = trimesh.creation.cylinder(radius=12.0, height=20.0)
+    with pytest.raises(KneenavError, match="30 mm"):
+        malalignment(case.proximal, stub, comm, "right", atlas)
+    with pytest.raises(KneenavError, match="triangle mesh"):
+        malalignment(case.proximal, np.zeros((3, 3)), comm, "right", atlas)
+    with pytest.raises(KneenavError, match="missing"):
+        score({"x_mm": 1.0}, case.truth)
