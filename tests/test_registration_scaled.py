@@ -31,6 +31,23 @@ def test_recovers_known_9dof_transform():
         assert np.abs(apply(scaled_rigid_fit(a, b, w), a) - b).max() < 1e-3
 
 
+def test_tied_axis_takes_the_mean_scale():
+    rng = np.random.default_rng(4)
+    T = _T(rng, [1.1, 0.9, np.sqrt(1.1 * 0.9)])
+    a = rng.normal(scale=[40, 20, 100], size=(300, 3))
+    est = scaled_rigid_fit(a, apply(T, a), free_axes=(True, True, False))
+    assert np.abs(apply(est, a) - apply(T, a)).max() < 1e-3
+    T2 = _T(rng, [1.1, 0.9, 1.3])  # a z scale it may not fit
+    est2 = scaled_rigid_fit(a, apply(T2, a), free_axes=(True, True, False))
+    sc = axis_scales(est2)
+    assert sc[2] == pytest.approx(np.sqrt(sc[0] * sc[1]))
+    assert ScaledRigidModel((True, True, False)).free_axes == (True, True, False)
+    with pytest.raises(AttributeError):
+        SCALED.free_axes = (False, False, False)
+    with pytest.raises(KneenavError, match="free_axes"):
+        ScaledRigidModel((False, False, False))
+
+
 def test_least_squares_with_noise_beats_similarity():
     rng = np.random.default_rng(1)
     T = _T(rng, [1.2, 0.85, 1.0])

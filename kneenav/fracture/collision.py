@@ -33,11 +33,10 @@ class Contact:
     gap_mm: float
 
 
-def overlaps(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
+def overlaps(a: trimesh.Trimesh, b: trimesh.Trimesh, _models=None) -> bool:
     """True when the two closed meshes' surfaces intersect (fcl BVH collision)."""
-    req = fcl.CollisionRequest()
-    res = fcl.CollisionResult()
-    return bool(fcl.collide(_model(a), _model(b), req, res))
+    ma, mb = _models or (_model(a), _model(b))
+    return bool(fcl.collide(ma, mb, fcl.CollisionRequest(), fcl.CollisionResult()))
 
 
 def _depth(a: trimesh.Trimesh, b: trimesh.Trimesh) -> float:
@@ -52,11 +51,12 @@ def _inside(point: np.ndarray, mesh: trimesh.Trimesh) -> bool:
 
 def contact(a: trimesh.Trimesh, b: trimesh.Trimesh) -> Contact:
     """Overlap, penetration depth and gap (mm) between two closed bone meshes."""
-    crossing = overlaps(a, b)
+    models = (_model(a), _model(b))
+    crossing = overlaps(a, b, models)
     # no crossing surfaces but one piece wholly inside the other is an overlap too
     if crossing or _inside(np.asarray(a.vertices[0], float), b) or _inside(
             np.asarray(b.vertices[0], float), a):
         return Contact(True, max(_depth(a, b), _depth(b, a)), 0.0)
     res = fcl.DistanceResult()
-    gap = fcl.distance(_model(a), _model(b), fcl.DistanceRequest(), res)
+    gap = fcl.distance(*models, fcl.DistanceRequest(), res)
     return Contact(False, 0.0, float(max(gap, 0.0)))

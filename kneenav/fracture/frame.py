@@ -82,26 +82,39 @@ def section_centroid(mesh, origin, normal) -> np.ndarray:
     return trimesh.transform_points(np.array([[c2[0], c2[1], 0.0]]), to_3d)[0]
 
 
-def fracture_faces(mesh, reference: Surface, transform=None, tol_mm: float = 1.0) -> np.ndarray:
-    """Faces of a piece that are fracture (or cut) surface, not periosteal bone surface.
+#: a cut face is a coplanar patch at least this large (mm^2; a shaft section is 300-700) ...
+MIN_CAP_AREA_MM2 = 150.0
+#: ... whose faces lie on average this deep inside the intact bone (mm)
+DEEP_MM = 3.0
 
-    A face cannot be outer bone surface when its centroid lies more than ``tol_mm`` inside
-    the intact ``reference`` bone (the intact femur, or the registered atlas;
-    ``transform`` maps the piece into the reference's coordinates), or lies inside it at
-    all (by more than a tenth of that) while facing more than 60 deg away from the
-    reference surface there (the rim of a cut face). Returns a boolean face mask.
+
+def fracture_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
+    """Faces of a piece that are its planar fracture (or cut) surfaces, not bone surface.
+
+    A cut face is a patch of adjacent coplanar faces (trimesh facets) of at least
+    ``MIN_CAP_AREA_MM2`` whose faces lie, area-weighted, more than ``DEEP_MM`` inside the
+    intact ``reference`` bone (the intact femur, or the registered atlas; ``transform``
+    maps the piece into the reference's coordinates): it spans the bone's interior. Flat
+    terraces of a voxel-staircase surface lie on the bone surface and are not taken. The
+    fracture surfaces must be planar (osteotomy cuts, or a segmentation closed by planar
+    caps). Returns a boolean face mask.
     """
     m = _as_trimesh(mesh)
-    c = np.asarray(m.triangles_center, float)
-    n = np.asarray(m.face_normals, float)
+    mask = np.zeros(len(m.faces), dtype=bool)
+    big = [f for f, a in zip(m.facets, m.facets_area, strict=True) if a >= MIN_CAP_AREA_MM2]
+    if not big:
+        return mask
+    idx = np.concatenate(big)
+    c = np.asarray(m.triangles_center[idx], float)
     if transform is not None:
         c = trimesh.transform_points(c, transform)
-        n = n @ np.asarray(transform, float)[:3, :3].T
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-    sd = reference.signed_distance(c)
-    cp = reference.closest(c)
-    facing = np.einsum("ij,ij->i", n, cp.normals)
-    return (sd < -tol_mm) | ((sd < -0.1 * tol_mm) & (facing < 0.5))
+    depth = np.zeros(len(m.faces))
+    depth[idx] = -reference.signed_distance(c)
+    w = m.area_faces
+    for f in big:
+        if np.average(depth[f], weights=w[f]) > DEEP_MM:
+            mask[f] = True
+    return mask
 
 
 def full_section_level(z_vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray,

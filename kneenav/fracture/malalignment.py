@@ -33,7 +33,7 @@ from ..anatomy.mirror import reflection
 from ..atlas import Atlas, load_default_atlas
 from ..errors import KneenavError
 from ..registration import RIGID, icp
-from ..registration.scaled import SCALED, axis_scales
+from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
 from .align import coarse, crop, multistart, reaches_end, sample, starts
@@ -47,7 +47,7 @@ from .frame import (
     section_centroid,
 )
 from .leg_length import area_profile, leg_length_mm, leg_length_profile_mm, mesh_volume_mm3
-from .simulate import FRACTURE_FACE_TOL_MM, FULL_SECTION_OFFSET_MM
+from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
@@ -189,7 +189,7 @@ def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
     c = np.average(prox_w.triangles_center[sel], axis=0, weights=w)
     n = -np.average(prox_w.face_normals[sel], axis=0, weights=w)  # into the gap's far side
     n = -n / np.linalg.norm(n) if n[2] < 0 else n / np.linalg.norm(n)  # pointing proximal
-    depths = np.arange(0.0, MAX_GAP_MM + 1.0, 1.0)
+    depths = np.arange(0.0, MAX_GAP_MM + 2.0, 2.0)
     A_gap = crop(A_w, c[2] - MAX_GAP_MM - 30.0, c[2] + 30.0).mesh
     areas = area_profile(A_gap, c, n, -depths)
     # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
@@ -261,20 +261,23 @@ def malalignment(
     cd = dist.vertices.mean(axis=0)
     u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
                                                            full_matrices=False)[2][0]))
-    levels = _levels(z_lo, z_hi, u_len, "top", reaches_end(Pp, cd))
+    head = reaches_end(Pp, cd)
+    levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     rigid, _ = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse)
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     Xp = apply(rigid.transform, Pp)
     A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
-    T9 = icp(Pp, A_prox, init=rigid.transform, model=SCALED, trim_fraction=0.85,
+    # a piece of shaft alone cannot fix the length scale: tie it to the width scales
+    model = ScaledRigidModel((True, True, head))
+    T9 = icp(Pp, A_prox, init=rigid.transform, model=model, trim_fraction=0.85,
              max_iterations=100).transform
-    bone_p = ~fracture_faces(prox, A, T9, FRACTURE_FACE_TOL_MM)
+    bone_p = ~fracture_faces(prox, A, T9)
     Pp_bone = sample(prox, n_points, rng, bone_p)
     # restart from the first fit's rigid part, so the result stays [diag(s) R | t] @ rigid
     start = _scale(1.0 / axis_scales(T9)) @ T9
-    res9 = icp(Pp_bone, A_prox, init=start, model=SCALED, max_iterations=200, tolerance=1e-9)
+    res9 = icp(Pp_bone, A_prox, init=start, model=model, max_iterations=200, tolerance=1e-9)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = time.perf_counter() - t
@@ -283,7 +286,7 @@ def malalignment(
     to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
     A_w = A.transformed(_scale(1.0 / s))
     prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
-    mask_p = fracture_faces(prox_w, A_w, None, FRACTURE_FACE_TOL_MM)
+    mask_p = fracture_faces(prox_w, A_w, None)
     h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
     level_p = h_p + FULL_SECTION_OFFSET_MM
     origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
@@ -305,7 +308,7 @@ def malalignment(
                   levels, n_angles, proximal_up=False)
     A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p)
     rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse)
-    bone_d = ~fracture_faces(dist_w, A_dist, rigid_d.transform, FRACTURE_FACE_TOL_MM)
+    bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
                 tolerance=1e-9)
@@ -318,7 +321,7 @@ def malalignment(
     D_case = recentre(invert(Td), origin)
     m = decompose(D_case, atlas_side)
     dist_red = _moved(dist_w, Td)
-    mask_d = fracture_faces(dist_red, A_w, None, FRACTURE_FACE_TOL_MM)
+    mask_d = fracture_faces(dist_red, A_w, None)
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
     leg_sections = leg_length_mm(volume, [area_p, area_d])

@@ -28,7 +28,7 @@ from .decompose import Malalignment, decompose, displacement, recentre
 from .frame import fracture_faces, fracture_frame, full_section_level, section_centroid
 
 __all__ = ["FractureCase", "simulate_fracture", "draw_malalignment", "load_case", "cut",
-           "GAP_RANGE_MM", "FULL_SECTION_OFFSET_MM", "FRACTURE_FACE_TOL_MM"]
+           "GAP_RANGE_MM", "FULL_SECTION_OFFSET_MM"]
 
 #: the paper's fracture gaps (mm)
 GAP_RANGE_MM = (7.5, 76.0)
@@ -39,8 +39,6 @@ TABLE_I = {"x_mm": (0.8, 68.6), "y_mm": (0.35, 54.3), "flexion_extension_deg": (
 Z_RANGE_MM = (-5.0, 15.0)
 #: the full cross-section sits this far beyond the highest point of the fracture surface
 FULL_SECTION_OFFSET_MM = 0.5
-#: a face more than this deep inside the intact bone is fracture surface
-FRACTURE_FACE_TOL_MM = 1.0
 #: shortest visible fragment in the paper's scans (mm)
 MIN_VISIBLE_MM = 42.0
 NAMES = ("proximal", "distal")
@@ -200,7 +198,7 @@ def simulate_fracture(
     distal0 = cut(whole, lo, -n)
     segment = cut(cut(whole, lo, n), up, -n)
 
-    mask = fracture_faces(proximal, intact, tol_mm=FRACTURE_FACE_TOL_MM)
+    mask = fracture_faces(proximal, intact)
     h = full_section_level(proximal.vertices[:, 2], proximal.faces, mask, "distal")
     origin = section_centroid(proximal, [0, 0, h + FULL_SECTION_OFFSET_MM], [0, 0, 1])
 

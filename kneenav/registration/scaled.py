@@ -32,14 +32,27 @@ def _skew_rows(Q: np.ndarray) -> np.ndarray:
                      np.stack([-Q[:, 1], Q[:, 0], z], 1)], 1)
 
 
-def _solve(a, b, w, R=None, s=None):
-    """(R, s, t) minimising sum w |s * (R a) + t - b|^2 (no input checks)."""
+def _tie_matrix(free) -> np.ndarray:
+    """3 x k map from the free log-scales to all three (a tied axis: their mean)."""
+    free = np.asarray(free, bool)
+    k = int(free.sum())
+    B = np.zeros((3, k))
+    B[np.flatnonzero(free), np.arange(k)] = 1.0
+    B[~free] = 1.0 / k
+    return B
+
+
+def _solve(a, b, w, R=None, s=None, free=(True, True, True)):
+    """(R, s, t) minimising sum w |s * (R a) + t - b|^2 (no input checks); axes not
+    ``free`` take the geometric mean of the free scales."""
+    Bt = _tie_matrix(free)
     ca, cb = w @ a, w @ b
     A, B = a - ca, b - cb
     if R is None:
         H = _horn_unchecked(a, b, w, scale=True)
         k = np.cbrt(abs(np.linalg.det(H[:3, :3])))
         R, s = H[:3, :3] / k, np.full(3, k)
+    s = np.exp(Bt @ np.linalg.lstsq(Bt, np.log(s), rcond=None)[0])
     sw = np.sqrt(w)[:, None]
 
     def cost(R, s):
@@ -55,16 +68,16 @@ def _solve(a, b, w, R=None, s=None):
         Jw = -s[None, :, None] * _skew_rows(Q)  # d r / d omega (left-multiplied rotation)
         Js = np.zeros((len(A), 3, 3))
         Js[:, [0, 1, 2], [0, 1, 2]] = Q * s  # d r / d log s
-        J = (np.concatenate([Jw, Js], axis=2) * sw[:, :, None]).reshape(-1, 6)
+        J = (np.concatenate([Jw, Js @ Bt], axis=2) * sw[:, :, None]).reshape(-1, 3 + len(Bt.T))
         g = J.T @ r.reshape(-1)
         H = J.T @ J
         while True:
             try:
                 step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-30), g)
             except np.linalg.LinAlgError:
-                step = np.zeros(6)
+                step = np.zeros(len(g))
             R_n = Rotation.from_rotvec(step[:3]).as_matrix() @ R
-            s_n = s * np.exp(step[3:])
+            s_n = s * np.exp(Bt @ step[3:])
             c_n = cost(R_n, s_n)
             if c_n <= c or lam > 1e6:
                 break
@@ -87,11 +100,13 @@ def _matrix(R, s, t) -> np.ndarray:
     return T
 
 
-def scaled_rigid_fit(source, target, weights=None) -> np.ndarray:
+def scaled_rigid_fit(source, target, weights=None, free_axes=(True, True, True)) -> np.ndarray:
     """Best 4 x 4 ``[diag(s) R | t]`` minimising sum w |T source - target|^2 (9 DOF).
 
     The scales act along the *target's* axes after the rotation; no shear, no reflection.
-    Needs >= 4 non-coplanar source points (a scale along a plane's normal is undetermined).
+    An axis not in ``free_axes`` takes the geometric mean of the free axes' scales (e.g. a
+    bone's length scale tied to its width where only a piece of shaft is seen). Needs >= 4
+    non-coplanar source points (a scale along a plane's normal is undetermined).
     """
     a = as_points(source, name="source points", min_count=4)
     b = as_points(target, name="target points", min_count=4)
@@ -99,7 +114,14 @@ def scaled_rigid_fit(source, target, weights=None) -> np.ndarray:
         raise KneenavError(f"source and target must pair up: shapes {a.shape} and {b.shape}")
     w = _weights(weights, len(a))
     AffineSolver(a)  # refuses coplanar source points
-    return _matrix(*_solve(a, b, w))
+    return _matrix(*_solve(a, b, w, free=_free(free_axes)))
+
+
+def _free(free_axes) -> tuple:
+    f = tuple(bool(v) for v in free_axes)
+    if len(f) != 3 or not any(f):
+        raise KneenavError(f"free_axes must be 3 booleans with at least one True, got {free_axes}")
+    return f
 
 
 def axis_scales(T, T0=None) -> np.ndarray:
@@ -109,7 +131,8 @@ def axis_scales(T, T0=None) -> np.ndarray:
 
 
 class _ScaledFitter(Fitter):
-    def __init__(self, P: np.ndarray, T0: np.ndarray) -> None:
+    def __init__(self, P: np.ndarray, T0: np.ndarray, free: tuple) -> None:
+        self.free = free
         self.T0 = T0
         self.X0 = apply(T0, P)
         self.w = np.full(len(P), 1.0 / len(P))
@@ -119,11 +142,13 @@ class _ScaledFitter(Fitter):
         X, w = (self.X0, self.w) if sel is None else (
             self.X0[sel], np.full(len(sel), 1.0 / len(sel)))
         Cs = C if sel is None else C[sel]
-        R, s, t = _solve(X, Cs, w, *(self.Rs or (None, None)))
+        R, s, t = _solve(X, Cs, w, *(self.Rs or (None, None)), free=self.free)
         self.Rs = (R, s)
         return _matrix(R, s, t) @ self.T0
 
     def plane_step(self, T, P, C, N):
+        if not all(self.free):
+            return None
         # linearised point-to-plane in the model's own parameters, so the step stays in the
         # family: rotate (omega), rescale (log s) and translate the current pose
         L = T @ invert(self.T0)
@@ -149,17 +174,30 @@ class _ScaledFitter(Fitter):
 
 
 class ScaledRigidModel(RegistrationModel):
-    """Rotation, translation and one scale per model axis, no shear (9 DOF)."""
+    """Rotation, translation and one scale per model axis, no shear (9 DOF).
+
+    ``free_axes`` (x, y, z of the model): an axis set False takes the geometric mean of
+    the others' scales (7 or 8 DOF), for pieces that cannot constrain it.
+    """
 
     name = "scaled"
     min_points = 4
     rigid = False
 
+    def __init__(self, free_axes=(True, True, True)) -> None:
+        object.__setattr__(self, "free_axes", _free(free_axes))
+
+    def __setattr__(self, name, value):
+        raise AttributeError("ScaledRigidModel is immutable")
+
+    def __repr__(self) -> str:
+        return f"ScaledRigidModel(free_axes={self.free_axes})"
+
     def check_points(self, P):
         AffineSolver(P)  # refuses fewer than 4 or coplanar points
 
     def fitter(self, P, T0):
-        return _ScaledFitter(P, T0)
+        return _ScaledFitter(P, T0, self.free_axes)
 
     def check_result(self, T, T0):
         s = axis_scales(T, T0)
