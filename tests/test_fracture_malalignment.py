@@ -43,7 +43,7 @@ def test_oracle_right(right, seed, pieces, fov):
     _check_oracle(case, r)
     d = r.as_dict()
     assert set(DOF) <= set(d) and d["side"] == "right" and not d["mirrored"]
-    for k in TOLERANCES:
+    for k in DOF:
         assert d["within_tolerance"][k] == (abs(d[k]) <= TOLERANCES[k])
 
 

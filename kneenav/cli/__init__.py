@@ -14,7 +14,7 @@ import sys
 from ..errors import KneenavError
 
 #: sub-command modules, in help order
-COMMANDS = ("demo", "register", "landmarks", "study", "serve")
+COMMANDS = ("demo", "register", "landmarks", "study", "serve", "fracture")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -71,6 +71,7 @@ class MalalignmentResult:
     malalignment: Malalignment
     leg_length_mm: float
     leg_length_sections_mm: float
+    z_registration_mm: float
     side: str
     tolerances: dict
     within_tolerance: dict
@@ -95,6 +96,7 @@ class MalalignmentResult:
             **self.malalignment.as_dict(),
             "leg_length_mm": self.leg_length_mm,
             "leg_length_sections_mm": self.leg_length_sections_mm,
+            "z_registration_mm": self.z_registration_mm,
             "side": self.side,
             "within_tolerance": dict(self.within_tolerance),
             "tolerances": dict(self.tolerances),
@@ -179,16 +181,25 @@ def _levels(z_lo: float, z_hi: float, length: float, end: str, flush_only: bool,
     return sorted(set(np.round(levels, 3)), key=lambda v: abs(v - flush))
 
 
+def _cap_plane(mesh, mask, end: str) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, unit normal pointing proximal) of a fragment's fracture surface at its
+    ``end`` ("distal": the lower half of the piece, "proximal": the upper half)."""
+    mid = 0.5 * sum(mesh.bounds[:, 2])
+    zc = mesh.triangles_center[:, 2]
+    sel = mask & ((zc < mid) if end == "distal" else (zc > mid))
+    w = mesh.area_faces[sel]
+    c = np.average(mesh.triangles_center[sel], axis=0, weights=w)
+    n = np.average(mesh.face_normals[sel], axis=0, weights=w)
+    n = n / np.linalg.norm(n)
+    return c, (n if n[2] > 0 else -n)
+
+
 def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
     """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
     to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
     if volume <= 0:
         return 0.0
-    sel = mask_p & (prox_w.triangles_center[:, 2] < 0.5 * sum(prox_w.bounds[:, 2]))
-    w = prox_w.area_faces[sel]
-    c = np.average(prox_w.triangles_center[sel], axis=0, weights=w)
-    n = -np.average(prox_w.face_normals[sel], axis=0, weights=w)  # into the gap's far side
-    n = -n / np.linalg.norm(n) if n[2] < 0 else n / np.linalg.norm(n)  # pointing proximal
+    c, n = _cap_plane(prox_w, mask_p, "distal")
     depths = np.arange(0.0, MAX_GAP_MM + 2.0, 2.0)
     A_gap = crop(A_w, c[2] - MAX_GAP_MM - 30.0, c[2] + 30.0).mesh
     areas = area_profile(A_gap, c, n, -depths)
@@ -200,6 +211,12 @@ def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
     order = np.argsort(zs)
     k = np.interp(z_at, zs[order], ratio[order])
     return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))
+
+
+def _translation(t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
 
 
 def _scale(s) -> np.ndarray:
@@ -316,10 +333,7 @@ def malalignment(
     timings["distal_s"] = time.perf_counter() - t
 
     # 4. decomposition about the case origin, leg length, contact after reduction
-    Tc = np.eye(4)
-    Tc[:3, 3] = -origin
-    D_case = recentre(invert(Td), origin)
-    m = decompose(D_case, atlas_side)
+    Tc = _translation(-origin)
     dist_red = _moved(dist_w, Td)
     mask_d = fracture_faces(dist_red, A_w, None)
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
@@ -327,13 +341,26 @@ def malalignment(
     leg_sections = leg_length_mm(volume, [area_p, area_d])
     leg = _leg_length(volume, prox_w, mask_p, A_w,
                       [(level_p, area_p), (h_d - FULL_SECTION_OFFSET_MM, area_d)])
+    # the axial position from the leg length, not from the atlas's length: the reduced
+    # fragment's fracture plane sits ``leg`` below the proximal one (measured at the
+    # proximal fracture surface's centre)
+    c_p, _ = _cap_plane(prox_w, mask_p, "distal")
+    c_d, n_d = _cap_plane(dist_red, mask_d, "proximal")
+    z_b = c_d[2] - (n_d[:2] @ (c_p[:2] - c_d[:2])) / n_d[2]
+    axial = (c_p[2] - z_b) - leg
+    z_registration = decompose(recentre(invert(Td), origin), atlas_side).z_mm
+    Td = _translation([0.0, 0.0, axial]) @ Td
+    dist_red = _moved(dist_red, _translation([0.0, 0.0, axial]))
+    D_case = recentre(invert(Td), origin)
+    m = decompose(D_case, atlas_side)
+    timings["axial_correction_mm"] = float(axial)
     after = contact(prox_w, dist_red)
-    vals = {**m.as_dict(), "leg_length_mm": leg}
-    ok = {k: abs(vals[k]) <= TOLERANCES[k] for k in TOLERANCES}
+    ok = {k: abs(getattr(m, k)) <= TOLERANCES[k] for k in DOF}
     return MalalignmentResult(
         malalignment=m,
         leg_length_mm=leg,
         leg_length_sections_mm=leg_sections,
+        z_registration_mm=z_registration,
         side=side,
         tolerances=dict(TOLERANCES),
         within_tolerance=ok,

@@ -1,0 +1,122 @@
+"""``kneenav fracture simulate|malalignment``: virtual fractures and their 6-DOF malalignment."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KneenavError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fracture",
+        help="femoral shaft fractures: simulate one, or measure the distal malalignment",
+        description="Femoral shaft fractures (Crookshank et al. 2014, fully automatic).",
+    )
+    sub = p.add_subparsers(dest="fracture_command", metavar="ACTION")
+    s = sub.add_parser("simulate", help="cut a virtual comminuted fracture with known truth",
+                       description="Osteotomy between two cut planes of an intact femur, the "
+                       "comminution kept, the distal fragment displaced by a known "
+                       "malalignment (Table I ranges); writes the pieces and truth.json.")
+    s.add_argument("femur", help="intact femur mesh (STL/PLY/OBJ, mm)")
+    s.add_argument("--gap", type=float, default=None, metavar="MM",
+                   help="removed length along the shaft, 7.5-76 mm (default: drawn)")
+    s.add_argument("--oblique", type=float, default=None, metavar="DEG",
+                   help="tilt of the cut planes, 0 = transverse (default: drawn 0-30)")
+    s.add_argument("--pieces", type=int, default=1, help="comminution pieces, 1-3")
+    s.add_argument("--fov", type=float, default=None, metavar="MM",
+                   help="crop the fragments to a scan this long around the fracture (305)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--format", choices=("ply", "stl"), default="ply")
+    s.add_argument("--out", required=True, help="output directory")
+    s.set_defaults(func=run_simulate)
+
+    m = sub.add_parser("malalignment", help="measure the distal fragment's 6-DOF malalignment",
+                       description="Register an atlas to the proximal fragment (9 DOF) and the "
+                       "distal fragment to the atlas (6 DOF), no manual step; print the six "
+                       "signed DOF (+lateral, +anterior, +proximal, +extension, +varus, "
+                       "+external) and leg length with pass/fail against the clinical "
+                       "tolerances.")
+    m.add_argument("--proximal", required=True, help="proximal fragment mesh (closed, mm)")
+    m.add_argument("--distal", required=True, help="distal fragment mesh (closed, mm)")
+    m.add_argument("--comminution", nargs="*", default=[], metavar="MESH",
+                   help="comminution piece meshes (closed, mm)")
+    m.add_argument("--side", required=True, choices=("left", "right"))
+    m.add_argument("--atlas", help="intact femur atlas mesh (default: embedded LHDL CT femur)")
+    m.add_argument("--truth", help="a truth.json to score the measurement against")
+    m.add_argument("--out", help="directory for malalignment.json and malalignment.png")
+    m.set_defaults(func=run_malalignment)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from ..anatomy.detection import detect_landmarks
+    from ..fracture.simulate import simulate_fracture
+    from ..surface import Surface
+
+    femur = Surface.load(args.femur)
+    lm = detect_landmarks(femur)
+    case = simulate_fracture(femur, lm, np.random.default_rng(args.seed), gap_mm=args.gap,
+                             oblique_deg=args.oblique, comminution_pieces=args.pieces,
+                             fov_mm=args.fov)
+    out = case.save(args.out, fmt=args.format)
+    t = case.truth
+    print(f"{femur.name} ({t['side']}): gap {t['gap_mm']:.1f} mm, oblique {t['oblique_deg']:.1f}"
+          f" deg, {t['comminution_pieces']} comminution piece(s), shortest visible fragment "
+          f"{t['shortest_visible_mm']:.0f} mm")
+    _table(t)
+    print(f"pieces and truth.json written to {out}")
+    return 0
+
+
+def _table(values: dict, truth: dict | None = None, within: dict | None = None) -> None:
+    from ..fracture.decompose import DOF, LABELS, TOLERANCES
+
+    head = f"  {'DOF':40s} {'value':>9s} {'tolerance':>9s}"
+    head += f" {'within':>7s}" if within is not None else ""
+    head += f" {'truth':>9s} {'error':>8s}" if truth is not None else ""
+    print(head)
+    for k in [*DOF, "leg_length_mm"]:
+        row = f"  {LABELS[k]:40s} {values[k]:9.2f} {TOLERANCES[k]:9.1f}"
+        if within is not None:
+            row += f" {('yes' if within[k] else 'NO') if k in within else '-':>7s}"
+        if truth is not None:
+            row += f" {truth[k]:9.2f} {values[k] - truth[k]:8.2f}"
+        print(row)
+
+
+def run_malalignment(args: argparse.Namespace) -> int:
+    from ..atlas import load_atlas, load_default_atlas
+    from ..fracture.malalignment import malalignment
+    from ..fracture.plot import plot_reduction
+    from ..io import read_mesh
+
+    prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
+    comm = [read_mesh(c) for c in args.comminution]
+    atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
+    truth = None
+    if args.truth:
+        try:
+            truth = json.loads(Path(args.truth).read_text())
+        except (OSError, ValueError) as exc:
+            raise KneenavError(f"cannot read the truth file {args.truth}: {exc}") from None
+    r = malalignment(prox, dist, comm, args.side, atlas)
+    d = r.as_dict()
+    print(f"atlas {r.atlas}{' (mirrored case)' if r.mirrored else ''}: proximal RMS "
+          f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
+          f"distal RMS {r.distal_rms_mm:.2f} mm, {r.time_s:.1f} s")
+    _table(d, truth, r.within_tolerance)
+    a = r.after_reduction
+    state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
+    print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "malalignment.json").write_text(json.dumps(d, indent=2))
+        png = plot_reduction(prox, dist, comm, r, out / "malalignment.png")
+        print(f"malalignment.json and {png.name} written to {out}")
+    return 0

@@ -1,0 +1,39 @@
+"""``kneenav fracture simulate|malalignment`` end to end, and its user errors."""
+
+import json
+
+from conftest import femur_path
+
+from kneenav.cli import main
+from kneenav.fracture.decompose import DOF
+
+
+def test_simulate_then_measure(tmp_path, capsys):
+    femur = femur_path("MC22_femur_r.ply")
+    case = tmp_path / "case"
+    assert main(["fracture", "simulate", str(femur), "--gap", "20", "--seed", "3",
+                 "--pieces", "2", "--out", str(case)]) == 0
+    truth = json.loads((case / "truth.json").read_text())
+    assert set(DOF) <= set(truth) and truth["gap_mm"] == 20.0
+    out = tmp_path / "m"
+    rc = main(["fracture", "malalignment", "--proximal", str(case / "proximal.ply"),
+               "--distal", str(case / "distal.ply"), "--comminution",
+               *[str(p) for p in sorted(case.glob("comminution_*.ply"))],
+               "--side", "right", "--atlas", str(femur), "--truth", str(case / "truth.json"),
+               "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "varus/valgus" in text and "error" in text
+    est = json.loads((out / "malalignment.json").read_text())
+    for k in DOF:  # the patient's own femur as the atlas: the oracle
+        assert abs(est[k] - truth[k]) <= 0.5
+    assert (out / "malalignment.png").stat().st_size > 10_000
+
+
+def test_user_errors(tmp_path, capsys):
+    assert main(["fracture", "malalignment", "--proximal", str(tmp_path / "none.ply"),
+                 "--distal", str(tmp_path / "none.ply"), "--side", "left"]) == 2
+    assert capsys.readouterr().err.startswith("error:")
+    assert main(["fracture", "simulate", str(femur_path("MC22_femur_r.ply")), "--gap", "2",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "gap_mm" in capsys.readouterr().err
+    assert main(["fracture"]) == 2
