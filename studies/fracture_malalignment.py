@@ -1,0 +1,272 @@
+"""The femoral shaft fracture study (Crookshank et al. 2014, fully automatic).
+
+9 femurs (MC22 right and left, and synthetic femurs derived from the shared ones) x 3
+fracture configurations = 27 virtual cases with exact ground truth, each measured with:
+
+* ``own``: the patient's own intact femur as the atlas (the oracle that tests the software);
+* ``LHDL``: the smooth CT femur (the default atlas), like the paper's synthetic atlas;
+* ``MC22_r``: an MRI femur, like the paper's cadaveric atlas (skipped for MC22_r itself);
+* ``contralateral``: for MC22 right/left, the other side's femur, mirrored automatically;
+* ``best``: of LHDL and MC22_r, the atlas with the lower proximal RMS (no truth used).
+
+Per arm and DOF: mean +- SD of the absolute error, paired t-test LHDL vs MC22_r (alpha
+0.05), Pearson correlation of each error with the gap and the shortest visible fragment,
+repeatability (9 cases re-run with different surface samples: mean and max absolute
+difference), femoral version (proxy) of patient and atlas beside the rotation error, time
+per case, and a figure (error vs gap per DOF, one colour per atlas). Resumable: records go
+to OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
+
+    python studies/fracture_malalignment.py --out results/fracture            # 27 cases
+    python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kneenav.evaluation.runner import ResultStore, run_jobs
+
+DOFS = ("x_mm", "y_mm", "z_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg",
+        "leg_length_mm")
+PAPER = {"x_mm": 1.71, "y_mm": 2.24, "varus_valgus_deg": 3.45, "flexion_extension_deg": 1.86,
+         "rotation_deg": 3.4, "leg_length_mm": 1.41}
+#: (gap range mm, oblique range deg, comminution pieces, field of view mm)
+CONFIGURATIONS = (
+    ((7.5, 25.0), (0.0, 0.0), 1, None),
+    ((25.0, 50.0), (10.0, 30.0), 2, 305.0),
+    ((50.0, 76.0), (0.0, 20.0), 3, 305.0),
+)
+
+_CACHE: dict = {}
+
+
+def patients(n_synthetic: int, seed: int) -> dict:
+    """id -> (Surface, landmarks, base bone name): MC22 right/left and synthetic femurs."""
+    key = ("patients", n_synthetic, seed)
+    if key not in _CACHE:
+        from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+
+        bases = base_femurs()
+        out = {name: (s, lm, name) for name, s, lm in bases if name.startswith("MC22")}
+        for f in synthetic_cohort(n_synthetic, seed, bases=bases, prefix="S"):
+            out[f.id] = (f.surface, f.landmarks, f.base)
+        _CACHE[key] = out
+    return _CACHE[key]
+
+
+def atlas_for(name: str, patient):
+    from kneenav.anatomy.mirror import mirror  # noqa: F401  (mirroring happens in the pipeline)
+    from kneenav.atlas import Atlas, load_atlas, load_default_atlas
+    from kneenav.cohort.synthetic import FEMURS
+
+    surface, lm, base = patient
+    if name == "own":
+        return Atlas(surface, lm, "own")
+    key = ("atlas", name)
+    if key not in _CACHE:
+        if name == "LHDL":
+            _CACHE[key] = load_default_atlas()
+        elif name == "MC22_r":
+            _CACHE[key] = load_atlas(FEMURS / "MC22_femur_r.ply", side="right")
+        elif name == "MC22_l":
+            _CACHE[key] = load_atlas(FEMURS / "MC22_femur_l.ply", side="left")
+        else:
+            raise ValueError(name)
+    return _CACHE[key]
+
+
+class CaseJob:
+    """One fracture case measured with one atlas (picklable; one record)."""
+
+    n_records = 1
+
+    def __init__(self, pid, config, arm, atlas_name, n_synthetic, seed, rep=0):
+        self.pid, self.config, self.arm, self.atlas_name = pid, config, arm, atlas_name
+        self.n_synthetic, self.seed, self.rep = n_synthetic, seed, rep
+        self.key = f"{pid}/c{config}/{arm}/r{rep}"
+
+    def __call__(self) -> list[dict]:
+        from kneenav.errors import KneenavError
+        from kneenav.fracture.frame import version_deg
+        from kneenav.fracture.malalignment import malalignment, score
+        from kneenav.fracture.simulate import simulate_fracture
+
+        pat = patients(self.n_synthetic, self.seed)[self.pid]
+        surface, lm, base = pat
+        ckey = ("case", self.pid, self.config, self.seed)
+        if ckey not in _CACHE:
+            (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[self.config]
+            rng = np.random.default_rng([self.seed, self.config, sum(map(ord, self.pid))])
+            _CACHE[ckey] = simulate_fracture(surface, lm, rng, gap_mm=rng.uniform(g0, g1),
+                                             oblique_deg=rng.uniform(o0, o1),
+                                             comminution_pieces=pieces, fov_mm=fov)
+        case = _CACHE[ckey]
+        atlas = atlas_for(self.atlas_name, pat)
+        rec = {"key": self.key, "patient": self.pid, "base": base, "config": self.config,
+               "arm": self.arm, "atlas": self.atlas_name, "rep": self.rep, "side": lm.side,
+               "gap_mm": case.truth["gap_mm"], "oblique_deg": case.truth["oblique_deg"],
+               "shortest_visible_mm": case.truth["shortest_visible_mm"],
+               "truth": {k: case.truth[k] for k in DOFS},
+               "patient_version_deg": version_deg(lm),
+               "atlas_version_deg": version_deg(atlas.landmarks)}
+        t = time.perf_counter()
+        try:
+            r = malalignment(case.proximal, case.distal, list(case.comminution), lm.side, atlas,
+                             rng=np.random.default_rng(self.rep))
+        except KneenavError as exc:
+            rec.update(ok=False, reason=str(exc), time_s=time.perf_counter() - t)
+            return [rec]
+        d = r.as_dict()
+        rec.update(ok=True, estimate={k: d[k] for k in DOFS},
+                   error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
+                   distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
+                   overlap_after=r.after_reduction.overlap)
+        return [rec]
+
+
+def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
+    ids = ["MC22_femur_r", "MC22_femur_l"] + [f"S{i + 1:02d}" for i in range(n_synthetic)]
+    configs = range(len(CONFIGURATIONS))
+    if quick:
+        ids, configs = ids[:3], [1]
+    out = []
+    for pid in ids:
+        for c in configs:
+            out.append(CaseJob(pid, c, "own", "own", n_synthetic, seed))
+            out.append(CaseJob(pid, c, "LHDL", "LHDL", n_synthetic, seed))
+            if pid != "MC22_femur_r":
+                out.append(CaseJob(pid, c, "MC22_r", "MC22_r", n_synthetic, seed))
+            if pid.startswith("MC22"):
+                other = "MC22_l" if pid.endswith("_r") else "MC22_r"
+                out.append(CaseJob(pid, c, "contralateral", other, n_synthetic, seed))
+    # repeatability: the first 9 LHDL cases again with other surface samples
+    rep = [j for j in out if j.arm == "LHDL"][:9]
+    out += [CaseJob(j.pid, j.config, "LHDL", "LHDL", n_synthetic, seed, rep=1) for j in rep]
+    return out
+
+
+def analyse(records: list[dict], out: Path) -> dict:
+    import pandas as pd
+    from scipy import stats
+
+    ok = [r for r in records if r["ok"]]
+    rows = [{"patient": r["patient"], "config": r["config"], "arm": r["arm"], "rep": r["rep"],
+             "gap_mm": r["gap_mm"], "shortest_visible_mm": r["shortest_visible_mm"],
+             "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
+             "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
+             **{k: r["error"][k] for k in DOFS}} for r in ok]
+    df = pd.DataFrame(rows)
+    base = df[df.rep == 0]
+    # best of LHDL / MC22_r by the proximal fit (no truth used)
+    two = base[base.arm.isin(["LHDL", "MC22_r"])]
+    best = two.loc[two.groupby(["patient", "config"]).proximal_rms_mm.idxmin()].copy()
+    best["arm"] = "best"
+    arms = pd.concat([base, best])
+    summary = {"cases": int(base[base.arm == "own"].shape[0]),
+               "failed": [{"key": r["key"], "reason": r["reason"]} for r in records
+                          if not r["ok"]], "arms": {}}
+    for arm, g in arms.groupby("arm"):
+        a = g[list(DOFS)].abs()
+        summary["arms"][arm] = {"n": len(g), **{k: [float(a[k].mean()), float(a[k].std())]
+                                                for k in DOFS},
+                                "max": {k: float(a[k].max()) for k in DOFS},
+                                "time_s_median": float(g.time_s.median())}
+    # paired t-test LHDL vs MC22_r on |error|
+    p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
+    summary["ttest_LHDL_vs_MC22_r"] = {}
+    for k in DOFS:
+        sub = p[k].dropna().abs()
+        if len(sub) > 2:
+            t, pv = stats.ttest_rel(sub["LHDL"], sub["MC22_r"])
+            summary["ttest_LHDL_vs_MC22_r"][k] = {"t": float(t), "p": float(pv),
+                                                  "significant": bool(pv < 0.05)}
+    summary["pearson"] = {}
+    for arm, g in base.groupby("arm"):
+        if len(g) > 2:
+            summary["pearson"][arm] = {
+                k: {"gap": float(stats.pearsonr(g.gap_mm, g[k].abs())[0]),
+                    "shortest_visible": float(stats.pearsonr(g.shortest_visible_mm,
+                                                             g[k].abs())[0])}
+                for k in DOFS if g[k].abs().std() > 0}
+    r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
+    r1 = df[(df.arm == "LHDL") & (df.rep == 1)].set_index(["patient", "config"])
+    common = r0.index.intersection(r1.index)
+    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
+    summary["repeatability"] = {k: {"mean": float(diff[k].mean()), "max": float(diff[k].max())}
+                                for k in DOFS} if len(common) else {}
+    summary["rotation_vs_version"] = base[base.arm != "own"][
+        ["patient", "config", "arm", "version_diff_deg", "rotation_deg"]].round(2).to_dict(
+        "records")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _figure(base, out / "error_vs_gap.png")
+    return summary
+
+
+def _figure(df, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
+    for ax, k in zip(axes.ravel(), DOFS, strict=False):
+        for arm, g in df.groupby("arm"):
+            ax.scatter(g.gap_mm, g[k], s=14, label=arm)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_title(k)
+        ax.set_xlabel("gap (mm)")
+    axes.ravel()[-1].axis("off")
+    axes.ravel()[0].legend(fontsize=8)
+    fig.suptitle("malalignment error (estimate - truth) vs fracture gap")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def print_summary(s: dict) -> None:
+    print(f"{s['cases']} cases per arm; failed runs: {len(s['failed'])}")
+    for f in s["failed"]:
+        print(f"  FAILED {f['key']}: {f['reason']}")
+    head = f"{'arm':14s}" + "".join(f"{k:>24s}" for k in DOFS) + f"{'s/case':>8s}"
+    print(head)
+    print(f"{'paper':14s}" + "".join(
+        f"{PAPER[k]:>24.2f}" if k in PAPER else f"{'-':>24s}" for k in DOFS))
+    for arm, a in s["arms"].items():
+        print(f"{arm:14s}" + "".join(f"{a[k][0]:>10.2f} +- {a[k][1]:5.2f} ({a['max'][k]:5.1f})"
+                                     for k in DOFS) + f"{a['time_s_median']:8.2f}")
+    print("(mean +- SD (max) of |error| per DOF)")
+    if s["repeatability"]:
+        print("repeatability (LHDL, mean / max |difference|): " + ", ".join(
+            f"{k} {v['mean']:.3f}/{v['max']:.3f}" for k, v in s["repeatability"].items()))
+    for k, v in s["ttest_LHDL_vs_MC22_r"].items():
+        print(f"paired t-test LHDL vs MC22_r {k}: t={v['t']:.2f} p={v['p']:.3f}"
+              f"{' (significant)' if v['significant'] else ''}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--synthetic", type=int, default=7, help="synthetic femurs (default 7)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
+    ap.add_argument("--quick", action="store_true", help="3 cases, for a smoke test")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = ResultStore(out / "results.jsonl")
+    todo = [j for j in jobs(args.synthetic, args.seed, args.quick) if j.key not in store]
+    run_jobs(todo, store, workers=args.workers, scheduler=args.scheduler, desc="fracture cases")
+    summary = analyse(store.records(), out)
+    print_summary(summary)
+    print(f"summary.json and error_vs_gap.png written to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
