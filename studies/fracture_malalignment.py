@@ -125,7 +125,8 @@ class CaseJob:
         rec.update(ok=True, estimate={k: d[k] for k in DOFS},
                    error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
-                   overlap_after=r.after_reduction.overlap)
+                   overlap_after=r.after_reduction.overlap,
+                   rotation_ambiguous=r.rotation_ambiguous)
         return [rec]
 
 
@@ -158,6 +159,7 @@ def analyse(records: list[dict], out: Path) -> dict:
     rows = [{"patient": r["patient"], "config": r["config"], "arm": r["arm"], "rep": r["rep"],
              "gap_mm": r["gap_mm"], "shortest_visible_mm": r["shortest_visible_mm"],
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
+             "rotation_ambiguous": r["rotation_ambiguous"],
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              **{k: r["error"][k] for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
@@ -175,7 +177,8 @@ def analyse(records: list[dict], out: Path) -> dict:
         summary["arms"][arm] = {"n": len(g), **{k: [float(a[k].mean()), float(a[k].std())]
                                                 for k in DOFS},
                                 "max": {k: float(a[k].max()) for k in DOFS},
-                                "time_s_median": float(g.time_s.median())}
+                                "time_s_median": float(g.time_s.median()),
+                                "rotation_ambiguous": int(g.rotation_ambiguous.sum())}
     # paired t-test LHDL vs MC22_r on |error|
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
@@ -240,6 +243,8 @@ def print_summary(s: dict) -> None:
         print(f"{arm:14s}" + "".join(f"{a[k][0]:>10.2f} +- {a[k][1]:5.2f} ({a['max'][k]:5.1f})"
                                      for k in DOFS) + f"{a['time_s_median']:8.2f}")
     print("(mean +- SD (max) of |error| per DOF)")
+    print("rotation flagged ambiguous (no femoral head in view): " + ", ".join(
+        f"{arm} {a['rotation_ambiguous']}/{a['n']}" for arm, a in s["arms"].items()))
     if s["repeatability"]:
         print("repeatability (LHDL, mean / max |difference|): " + ", ".join(
             f"{k} {v['mean']:.3f}/{v['max']:.3f}" for k, v in s["repeatability"].items()))

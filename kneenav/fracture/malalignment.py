@@ -53,6 +53,8 @@ __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
 #: the longest missing segment the leg-length profile searches (mm)
 MAX_GAP_MM = 150.0
+#: the distal fragment may use this much atlas above the proximal fracture (mm)
+DISTAL_MARGIN_MM = 50.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
 
@@ -87,6 +89,9 @@ class MalalignmentResult:
     section_areas_mm2: tuple
     comminution_volume_mm3: float
     after_reduction: Contact
+    #: True when proximal fits turned apart about the shaft fit the proximal fragment about
+    #: equally well (a piece of shaft without the femoral head): rotation is then unreliable
+    rotation_ambiguous: bool
     time_s: float
     timings: dict = field(default_factory=dict)
 
@@ -114,6 +119,7 @@ class MalalignmentResult:
             "distal_reduction": self.distal_reduction.tolist(),
             "displacement": self.displacement.tolist(),
             "proximal_to_atlas": self.proximal_to_atlas.tolist(),
+            "rotation_ambiguous": self.rotation_ambiguous,
             "time_s": self.time_s,
             "timings": dict(self.timings),
         }
@@ -281,13 +287,80 @@ def malalignment(
     head = reaches_end(Pp, cd)
     levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
-    rigid, _ = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse)
+    # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
+    # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
+    proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
+                                     keep=3)[: 1 if head else 3]
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
+    ambiguous = _ambiguous(proximal_candidates)
+    best, failure = None, None
+    for rigid, _ in proximal_candidates:
+        try:
+            out = _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
+                           rng, atlas_side, timings)
+        except KneenavError as exc:
+            failure = exc
+            continue
+        if best is None or out["cost"] < best["cost"]:
+            best = out
+    if best is None:
+        raise failure
+    b = best
+    ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
+    Tc = b["Tc"]
+    return MalalignmentResult(
+        malalignment=b["m"],
+        leg_length_mm=b["leg"],
+        leg_length_sections_mm=b["leg_sections"],
+        z_registration_mm=b["z_registration"],
+        side=side,
+        tolerances=dict(TOLERANCES),
+        within_tolerance=ok,
+        proximal_rms_mm=b["res9"].rms,
+        distal_rms_mm=b["res_d"].rms,
+        scales=tuple(float(v) for v in b["s"]),
+        input_to_frame=Tc @ b["to_w"] @ M,
+        distal_reduction=Tc @ b["Td"] @ invert(Tc),
+        displacement=b["D_case"],
+        proximal_to_atlas=b["T9"] @ M,
+        atlas=atlas.name,
+        mirrored=mirrored,
+        section_areas_mm2=(b["area_p"], b["area_d"]),
+        comminution_volume_mm3=b["volume"],
+        after_reduction=b["after"],
+        rotation_ambiguous=ambiguous,
+        time_s=time.perf_counter() - t_start,
+        timings=timings,
+    )
+
+
+#: proximal fits within this RMS ratio of the best ...
+AMBIGUOUS_RMS_RATIO = 1.15
+#: ... but turned by more than this about the shaft make the rotation ambiguous (deg)
+AMBIGUOUS_TURN_DEG = 10.0
+
+
+def _ambiguous(candidates) -> bool:
+    best = candidates[0][0]
+    for r, _ in candidates[1:]:
+        if r.rms <= AMBIGUOUS_RMS_RATIO * best.rms:
+            Rrel = r.transform[:3, :3] @ best.transform[:3, :3].T
+            turn = np.degrees(np.arctan2(Rrel[1, 0], Rrel[0, 0]))
+            if abs(turn) > AMBIGUOUS_TURN_DEG:
+                return True
+    return False
+
+
+def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
+             atlas_side, timings) -> dict:
+    """Steps 1 (9 DOF) to 4 from one rigid proximal alignment."""
+    t = time.perf_counter()
     Xp = apply(rigid.transform, Pp)
     A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
-    # a piece of shaft alone cannot fix the length scale: tie it to the width scales
-    model = ScaledRigidModel((True, True, head))
+    # a piece of shaft alone fixes neither the length scale nor, with another person's
+    # shaft, an AP/ML aspect: one isotropic scale then; all three with the femoral head
+    model = ScaledRigidModel((True, True, True) if head else (True, False, False))
     T9 = icp(Pp, A_prox, init=rigid.transform, model=model, trim_fraction=0.85,
              max_iterations=100).transform
     bone_p = ~fracture_faces(prox, A, T9)
@@ -297,7 +370,7 @@ def malalignment(
     res9 = icp(Pp_bone, A_prox, init=start, model=model, max_iterations=200, tolerance=1e-9)
     T9 = res9.transform
     s = axis_scales(T9, start)
-    timings["proximal_s"] = time.perf_counter() - t
+    timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
 
     # 2. pieces rigidly into the atlas frame, the atlas scaled to the patient
     to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
@@ -313,7 +386,8 @@ def malalignment(
 
     # 3. the distal fragment to the atlas below the fracture
     t = time.perf_counter()
-    A_dist = crop(A_w, -np.inf, h_p, "atlas (distal part)")
+    # the atlas below the fracture, with room for an atlas shorter than the patient
+    A_dist = crop(A_w, -np.inf, h_p + DISTAL_MARGIN_MM, "atlas (distal part)")
     Pd = sample(dist_w, n_points, rng)
     d_len = float(np.ptp((Pd - Pd.mean(0)) @ np.linalg.svd(Pd - Pd.mean(0),
                                                            full_matrices=False)[2][0]))
@@ -323,14 +397,14 @@ def malalignment(
         levels.append(h_p - gap_guess - d_len / 2)
     cand = starts(Pd, prox_w.vertices.mean(axis=0), A_dist.sample(4000, np.random.default_rng(2)),
                   levels, n_angles, proximal_up=False)
-    A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p)
-    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse)
+    A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p + DISTAL_MARGIN_MM)
+    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse)[0]
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
                 tolerance=1e-9)
     Td = res_d.transform
-    timings["distal_s"] = time.perf_counter() - t
+    timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
 
     # 4. decomposition about the case origin, leg length, contact after reduction
     Tc = _translation(-origin)
@@ -355,27 +429,7 @@ def malalignment(
     m = decompose(D_case, atlas_side)
     timings["axial_correction_mm"] = float(axial)
     after = contact(prox_w, dist_red)
-    ok = {k: abs(getattr(m, k)) <= TOLERANCES[k] for k in DOF}
-    return MalalignmentResult(
-        malalignment=m,
-        leg_length_mm=leg,
-        leg_length_sections_mm=leg_sections,
-        z_registration_mm=z_registration,
-        side=side,
-        tolerances=dict(TOLERANCES),
-        within_tolerance=ok,
-        proximal_rms_mm=res9.rms,
-        distal_rms_mm=res_d.rms,
-        scales=tuple(float(v) for v in s),
-        input_to_frame=Tc @ to_w @ M,
-        distal_reduction=Tc @ Td @ invert(Tc),
-        displacement=D_case,
-        proximal_to_atlas=T9 @ M,
-        atlas=atlas.name,
-        mirrored=mirrored,
-        section_areas_mm2=(area_p, area_d),
-        comminution_volume_mm3=volume,
-        after_reduction=after,
-        time_s=time.perf_counter() - t_start,
-        timings=timings,
-    )
+    return {"cost": res9.rms**2 + res_d.rms**2, "m": m, "leg": leg,
+            "leg_sections": leg_sections, "z_registration": z_registration, "res9": res9,
+            "res_d": res_d, "s": s, "to_w": to_w, "Tc": Tc, "Td": Td, "D_case": D_case,
+            "T9": T9, "area_p": area_p, "area_d": area_d, "volume": volume, "after": after}
