@@ -51,6 +51,8 @@ from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
+#: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
+SCALE_RANGE = (0.8, 1.25)
 #: the longest missing segment the leg-length profile searches (mm)
 MAX_GAP_MM = 150.0
 #: the distal fragment may use this much atlas above the proximal fracture (mm)
@@ -284,13 +286,13 @@ def malalignment(
     cd = dist.vertices.mean(axis=0)
     u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
                                                            full_matrices=False)[2][0]))
-    head = reaches_end(Pp, cd)
+    head = reaches_end(Pp, cd) and not _far_end_cut(prox, cd)
     levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
     # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
     proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
-                                     keep=3)[: 1 if head else 3]
+                                     keep=5)[: 1 if head else 3]
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
@@ -335,6 +337,24 @@ def malalignment(
     )
 
 
+def _far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
+    """True when the fragment's far end is a planar cut (the edge of the field of view),
+    not an epiphysis: a large coplanar patch in its far 15 %."""
+    from .frame import MIN_CAP_AREA_MM2
+
+    V = np.asarray(mesh.vertices)
+    c = V.mean(axis=0)
+    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    if (np.asarray(away_from) - c) @ e > 0:
+        e = -e
+    u = (V - c) @ e
+    lim = u.max() - 0.15 * np.ptp(u)
+    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
+        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
+            return True
+    return False
+
+
 #: proximal fits within this RMS ratio of the best ...
 AMBIGUOUS_RMS_RATIO = 1.15
 #: ... but turned by more than this about the shaft make the rotation ambiguous (deg)
@@ -361,13 +381,32 @@ def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
     # a piece of shaft alone fixes neither the length scale nor, with another person's
     # shaft, an AP/ML aspect: one isotropic scale then; all three with the femoral head
     model = ScaledRigidModel((True, True, True) if head else (True, False, False))
-    T9 = icp(Pp, A_prox, init=rigid.transform, model=model, trim_fraction=0.85,
-             max_iterations=100).transform
-    bone_p = ~fracture_faces(prox, A, T9)
+    # the cut faces are deep inside the atlas already in the rigid pose: fit the 9 DOF to the
+    # bone surface alone, untrimmed (trimmed scaled ICP can shrink into a false minimum)
+    bone_p = ~fracture_faces(prox, A, rigid.transform)
     Pp_bone = sample(prox, n_points, rng, bone_p)
-    # restart from the first fit's rigid part, so the result stays [diag(s) R | t] @ rigid
-    start = _scale(1.0 / axis_scales(T9)) @ T9
-    res9 = icp(Pp_bone, A_prox, init=start, model=model, max_iterations=200, tolerance=1e-9)
+    start = rigid.transform
+    res9 = None
+    for m_try in (model, ScaledRigidModel((True, False, False))):
+        try:
+            res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
+                       tolerance=1e-9)
+        except KneenavError:
+            continue
+        sc = axis_scales(res9.transform, start)
+        if SCALE_RANGE[0] <= sc.min() and sc.max() <= SCALE_RANGE[1]:
+            break
+        res9 = None
+    if res9 is None:
+        raise KneenavError("the atlas could not be scaled to the proximal fragment within "
+                           f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
+    bone2 = ~fracture_faces(prox, A, res9.transform)
+    if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
+        Pp_bone = sample(prox, n_points, rng, bone2)
+        # from the fit's rigid part, so the result stays [diag(s) R | t] @ rigid start
+        start = _scale(1.0 / axis_scales(res9.transform, start)) @ res9.transform
+        res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
+                   tolerance=1e-9)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
@@ -398,7 +437,8 @@ def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
     cand = starts(Pd, prox_w.vertices.mean(axis=0), A_dist.sample(4000, np.random.default_rng(2)),
                   levels, n_angles, proximal_up=False)
     A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p + DISTAL_MARGIN_MM)
-    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse)[0]
+    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                            keep=5)[0]
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
