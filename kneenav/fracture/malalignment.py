@@ -401,12 +401,17 @@ def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
         raise KneenavError("the atlas could not be scaled to the proximal fragment within "
                            f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
     bone2 = ~fracture_faces(prox, A, res9.transform)
+    first_start = start
     if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
         Pp_bone = sample(prox, n_points, rng, bone2)
         # from the fit's rigid part, so the result stays [diag(s) R | t] @ rigid start
         start = _scale(1.0 / axis_scales(res9.transform, start)) @ res9.transform
-        res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
-                   tolerance=1e-9)
+        try:
+            res9b = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
+                        tolerance=1e-9)
+            res9 = res9b
+        except KneenavError:  # degenerate refit: keep the first fit and its start
+            start = first_start
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
