@@ -28,6 +28,7 @@ from .models import (
 from .ndt import ndt
 from .point_to_plane import PointToPlaneModel, point_to_plane_icp
 from .result import RegistrationResult
+from .scaled import SCALED, ScaledRigidModel, axis_scales, scaled_rigid_fit
 
 __all__ = [
     "AFFINE",
@@ -37,6 +38,10 @@ __all__ = [
     "Fitter",
     "MODELS",
     "PointToPlaneModel",
+    "SCALED",
+    "ScaledRigidModel",
+    "axis_scales",
+    "scaled_rigid_fit",
     "ndt",
     "point_to_plane_icp",
     "RIGID",

@@ -1,0 +1,480 @@
+"""The 6-DOF malalignment of a femoral shaft fracture from one scan, fully automatic.
+
+Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
+
+1. the atlas, in its fracture frame, is registered to the proximal fragment: automatic
+   multi-start rigid alignment (:mod:`kneenav.fracture.align`), then 9-DOF scaled-rigid ICP
+   (:class:`kneenav.registration.scaled.ScaledRigidModel`) to the atlas cropped to the
+   fragment's extent, on the fragment's bone surface only (its fracture faces, found as the
+   faces lying inside the registered atlas, are left out and the fit repeated);
+2. the fit without its scales maps every piece into the atlas frame, and the atlas is
+   scaled to the patient (patient millimetres throughout); the origin moves to the centre of
+   the proximal fragment's most distal full cross-section;
+3. the distal fragment is registered rigidly to the atlas's part below the fracture, with
+   its own multi-start (anchored at the condyles and at the gap the comminution implies);
+4. that registration's inverse is the displacement of the distal fragment, decomposed into
+   the six signed clinical DOF (:mod:`kneenav.fracture.decompose`); leg length is the
+   comminution volume over the mean gap-bordering section area; after reduction the
+   fragments are checked for interpenetration (python-fcl).
+
+A left fracture is mirrored onto a right atlas (and back): the clinical signs keep their
+meaning on either side.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from ..anatomy.mirror import reflection
+from ..atlas import Atlas, load_default_atlas
+from ..errors import KneenavError
+from ..registration import RIGID, icp
+from ..registration.scaled import ScaledRigidModel, axis_scales
+from ..surface import Surface
+from ..transforms import apply, invert
+from .align import coarse, crop, multistart, reaches_end, sample, starts
+from .collision import Contact, contact
+from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
+from .frame import (
+    fracture_faces,
+    fracture_frame,
+    full_section_level,
+    section_area,
+    section_centroid,
+)
+from .leg_length import area_profile, leg_length_mm, leg_length_profile_mm, mesh_volume_mm3
+from .simulate import FULL_SECTION_OFFSET_MM
+
+__all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
+
+#: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
+SCALE_RANGE = (0.8, 1.25)
+#: the longest missing segment the leg-length profile searches (mm)
+MAX_GAP_MM = 150.0
+#: the distal fragment may use this much atlas above the proximal fracture (mm)
+DISTAL_MARGIN_MM = 50.0
+#: a fragment showing less than this along its long axis cannot be registered reliably
+MIN_FRAGMENT_MM = 30.0
+
+
+@dataclass(frozen=True, eq=False)
+class MalalignmentResult:
+    """The measured malalignment of the distal fragment and how it was obtained.
+
+    Transforms: ``input_to_frame`` maps the input (scan) coordinates rigidly into the case
+    frame (patient mm; x toward the atlas side's right, y anterior, z proximal, origin at
+    the proximal fragment's most distal full section; for a mirrored case it includes the
+    mirror); ``distal_reduction`` maps the distal fragment, in the case frame, to its
+    neutral position; ``displacement`` is its inverse (the malalignment as a motion).
+    """
+
+    malalignment: Malalignment
+    leg_length_mm: float
+    leg_length_sections_mm: float
+    z_registration_mm: float
+    side: str
+    tolerances: dict
+    within_tolerance: dict
+    proximal_rms_mm: float
+    distal_rms_mm: float
+    scales: tuple
+    input_to_frame: np.ndarray
+    distal_reduction: np.ndarray
+    displacement: np.ndarray
+    proximal_to_atlas: np.ndarray
+    atlas: str
+    mirrored: bool
+    section_areas_mm2: tuple
+    comminution_volume_mm3: float
+    after_reduction: Contact
+    #: True when proximal fits turned apart about the shaft fit the proximal fragment about
+    #: equally well (a piece of shaft without the femoral head): rotation is then unreliable
+    rotation_ambiguous: bool
+    time_s: float
+    timings: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
+        return {
+            **self.malalignment.as_dict(),
+            "leg_length_mm": self.leg_length_mm,
+            "leg_length_sections_mm": self.leg_length_sections_mm,
+            "z_registration_mm": self.z_registration_mm,
+            "side": self.side,
+            "within_tolerance": dict(self.within_tolerance),
+            "tolerances": dict(self.tolerances),
+            "proximal_rms_mm": self.proximal_rms_mm,
+            "distal_rms_mm": self.distal_rms_mm,
+            "scales": list(self.scales),
+            "atlas": self.atlas,
+            "mirrored": self.mirrored,
+            "section_areas_mm2": list(self.section_areas_mm2),
+            "comminution_volume_mm3": self.comminution_volume_mm3,
+            "after_reduction": {"overlap": self.after_reduction.overlap,
+                                "depth_mm": self.after_reduction.depth_mm,
+                                "gap_mm": self.after_reduction.gap_mm},
+            "input_to_frame": self.input_to_frame.tolist(),
+            "distal_reduction": self.distal_reduction.tolist(),
+            "displacement": self.displacement.tolist(),
+            "proximal_to_atlas": self.proximal_to_atlas.tolist(),
+            "rotation_ambiguous": self.rotation_ambiguous,
+            "time_s": self.time_s,
+            "timings": dict(self.timings),
+        }
+
+
+def score(estimate: dict, truth: dict) -> dict:
+    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance."""
+    keys = [*DOF, "leg_length_mm"]
+    missing = [k for k in keys if k not in estimate or k not in truth]
+    if missing:
+        raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
+    err = {k: float(estimate[k]) - float(truth[k]) for k in keys}
+    return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}
+
+
+def _mesh(piece, name: str) -> trimesh.Trimesh:
+    if isinstance(piece, Surface):
+        piece = piece.mesh
+    if not isinstance(piece, trimesh.Trimesh) or len(piece.faces) == 0:
+        raise KneenavError(f"the {name} must be a triangle mesh (STL/PLY/OBJ), got "
+                           f"{type(piece).__name__}")
+    if not piece.is_watertight:
+        raise KneenavError(f"the {name} mesh is not closed (watertight); segment it as a solid "
+                           "piece with its fracture surface")
+    return piece
+
+
+def _moved(mesh: trimesh.Trimesh, T) -> trimesh.Trimesh:
+    m = mesh.copy()
+    m.apply_transform(T)  # trimesh flips the winding of a reflection
+    return m
+
+
+_ATLAS_CACHE: dict = {}
+
+
+def _atlas_in_frame(atlas: Atlas) -> tuple[Surface, Surface]:
+    """The atlas in its fracture frame, and a coarse copy for screening (cached)."""
+    key = id(atlas)
+    if key not in _ATLAS_CACHE:
+        F = fracture_frame(atlas.require_landmarks())
+        A = atlas.surface.transformed(invert(F))
+        _ATLAS_CACHE.clear()
+        _ATLAS_CACHE[key] = (atlas, A, coarse(A))
+    return _ATLAS_CACHE[key][1:]
+
+
+def _levels(z_lo: float, z_hi: float, length: float, end: str, flush_only: bool,
+            step: float = 25.0) -> list:
+    """Slab centres to try: flush with the bone's end (only that when the fragment reaches
+    it), else also along the diaphysis."""
+    L = z_hi - z_lo
+    if length >= L - 1.0:
+        return [0.5 * (z_lo + z_hi)]
+    if flush_only:  # the epiphysis is in view; allow for a shorter patient
+        flush = z_hi - length / 2 if end == "top" else z_lo + length / 2
+        return [flush, flush - step if end == "top" else flush + step]
+    if end == "top":
+        flush = z_hi - length / 2
+        lo, hi = z_lo + 0.3 * L + length / 2, flush
+    else:
+        flush = z_lo + length / 2
+        lo, hi = flush, z_hi - 0.3 * L - length / 2
+    levels = [flush] + list(np.arange(hi, lo, -step) if end == "top" else np.arange(lo, hi, step))
+    return sorted(set(np.round(levels, 3)), key=lambda v: abs(v - flush))
+
+
+def _cap_plane(mesh, mask, end: str) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, unit normal pointing proximal) of a fragment's fracture surface at its
+    ``end`` ("distal": the lower half of the piece, "proximal": the upper half)."""
+    mid = 0.5 * sum(mesh.bounds[:, 2])
+    zc = mesh.triangles_center[:, 2]
+    sel = mask & ((zc < mid) if end == "distal" else (zc > mid))
+    w = mesh.area_faces[sel]
+    c = np.average(mesh.triangles_center[sel], axis=0, weights=w)
+    n = np.average(mesh.face_normals[sel], axis=0, weights=w)
+    n = n / np.linalg.norm(n)
+    return c, (n if n[2] > 0 else -n)
+
+
+def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
+    """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
+    to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
+    if volume <= 0:
+        return 0.0
+    c, n = _cap_plane(prox_w, mask_p, "distal")
+    depths = np.arange(0.0, MAX_GAP_MM + 2.0, 2.0)
+    A_gap = crop(A_w, c[2] - MAX_GAP_MM - 30.0, c[2] + 30.0).mesh
+    areas = area_profile(A_gap, c, n, -depths)
+    # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
+    zs = np.array([z for z, _ in sections])
+    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
+                      for z, a in sections])
+    z_at = c[2] - depths / max(n[2], 1e-3)
+    order = np.argsort(zs)
+    k = np.interp(z_at, zs[order], ratio[order])
+    return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))
+
+
+def _translation(t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+def _scale(s) -> np.ndarray:
+    S = np.eye(4)
+    S[:3, :3] = np.diag(s)
+    return S
+
+
+def malalignment(
+    proximal,
+    distal,
+    comminution,
+    side: str,
+    atlas: Atlas | None = None,
+    *,
+    rng: np.random.Generator | None = None,
+    n_points: int = 600,
+    n_angles: int = 8,
+) -> MalalignmentResult:
+    """Measure the distal fragment's malalignment from the three pieces of one scan.
+
+    ``proximal``, ``distal``: closed meshes (trimesh or Surface) in scan coordinates (mm);
+    ``comminution``: a closed mesh or a list of them (the bone missing between the
+    fragments; an empty list means none); ``side``: "left" or "right"; ``atlas``: an
+    intact femur with landmarks (default: the embedded LHDL CT right femur). ``rng``
+    draws the surface samples (default seed 0: deterministic).
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    side_sign(side)  # refuses anything but left/right
+    rng = np.random.default_rng(0) if rng is None else rng
+    prox = _mesh(proximal, "proximal fragment")
+    dist = _mesh(distal, "distal fragment")
+    if isinstance(comminution, (trimesh.Trimesh, Surface)):
+        comminution = [comminution]
+    comm = [_mesh(c, f"comminution piece {i}") for i, c in enumerate(comminution)]
+    atlas = load_default_atlas() if atlas is None else atlas
+    if not isinstance(atlas, Atlas):
+        raise KneenavError(f"atlas must be a kneenav Atlas, got {type(atlas).__name__}")
+    A, A_coarse = _atlas_in_frame(atlas)
+    atlas_side = atlas.require_landmarks().side
+    mirrored = atlas_side != side
+    M = reflection((0, 0, 0), (1, 0, 0)) if mirrored else np.eye(4)
+    if mirrored:
+        prox, dist, comm = _moved(prox, M), _moved(dist, M), [_moved(c, M) for c in comm]
+    for name, m in (("proximal", prox), ("distal", dist)):
+        length = float(np.ptp((m.vertices - m.vertices.mean(0)) @ np.linalg.svd(
+            m.vertices - m.vertices.mean(0), full_matrices=False)[2][0]))
+        if length < MIN_FRAGMENT_MM:
+            raise KneenavError(f"the {name} fragment shows only {length:.0f} mm of bone; at "
+                               f"least {MIN_FRAGMENT_MM:.0f} mm are needed to register it")
+    A_pts = A.sample(4000, np.random.default_rng(1))
+    z_lo, z_hi = A.bounds[:, 2]
+    timings["setup_s"] = time.perf_counter() - t_start
+
+    # 1. atlas to the proximal fragment: multi-start rigid, then 9 DOF on the bone surface
+    t = time.perf_counter()
+    Pp = sample(prox, n_points, rng)
+    cd = dist.vertices.mean(axis=0)
+    u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
+                                                           full_matrices=False)[2][0]))
+    head = reaches_end(Pp, cd) and not _far_end_cut(prox, cd)
+    levels = _levels(z_lo, z_hi, u_len, "top", head)
+    cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
+    # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
+    # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
+    proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
+                                     keep=5)[: 1 if head else 3]
+    timings["proximal_starts"] = len(cand)
+    timings["proximal_multistart_s"] = time.perf_counter() - t
+    ambiguous = _ambiguous(proximal_candidates)
+    best, failure = None, None
+    for rigid, _ in proximal_candidates:
+        try:
+            out = _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
+                           rng, atlas_side, timings)
+        except KneenavError as exc:
+            failure = exc
+            continue
+        if best is None or out["cost"] < best["cost"]:
+            best = out
+    if best is None:
+        raise failure
+    b = best
+    ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
+    Tc = b["Tc"]
+    return MalalignmentResult(
+        malalignment=b["m"],
+        leg_length_mm=b["leg"],
+        leg_length_sections_mm=b["leg_sections"],
+        z_registration_mm=b["z_registration"],
+        side=side,
+        tolerances=dict(TOLERANCES),
+        within_tolerance=ok,
+        proximal_rms_mm=b["res9"].rms,
+        distal_rms_mm=b["res_d"].rms,
+        scales=tuple(float(v) for v in b["s"]),
+        input_to_frame=Tc @ b["to_w"] @ M,
+        distal_reduction=Tc @ b["Td"] @ invert(Tc),
+        displacement=b["D_case"],
+        proximal_to_atlas=b["T9"] @ M,
+        atlas=atlas.name,
+        mirrored=mirrored,
+        section_areas_mm2=(b["area_p"], b["area_d"]),
+        comminution_volume_mm3=b["volume"],
+        after_reduction=b["after"],
+        rotation_ambiguous=ambiguous,
+        time_s=time.perf_counter() - t_start,
+        timings=timings,
+    )
+
+
+def _far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
+    """True when the fragment's far end is a planar cut (the edge of the field of view),
+    not an epiphysis: a large coplanar patch in its far 15 %."""
+    from .frame import MIN_CAP_AREA_MM2
+
+    V = np.asarray(mesh.vertices)
+    c = V.mean(axis=0)
+    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    if (np.asarray(away_from) - c) @ e > 0:
+        e = -e
+    u = (V - c) @ e
+    lim = u.max() - 0.15 * np.ptp(u)
+    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
+        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
+            return True
+    return False
+
+
+#: proximal fits within this RMS ratio of the best ...
+AMBIGUOUS_RMS_RATIO = 1.15
+#: ... but turned by more than this about the shaft make the rotation ambiguous (deg)
+AMBIGUOUS_TURN_DEG = 10.0
+
+
+def _ambiguous(candidates) -> bool:
+    best = candidates[0][0]
+    for r, _ in candidates[1:]:
+        if r.rms <= AMBIGUOUS_RMS_RATIO * best.rms:
+            Rrel = r.transform[:3, :3] @ best.transform[:3, :3].T
+            turn = np.degrees(np.arctan2(Rrel[1, 0], Rrel[0, 0]))
+            if abs(turn) > AMBIGUOUS_TURN_DEG:
+                return True
+    return False
+
+
+def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
+             atlas_side, timings) -> dict:
+    """Steps 1 (9 DOF) to 4 from one rigid proximal alignment."""
+    t = time.perf_counter()
+    Xp = apply(rigid.transform, Pp)
+    A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
+    # a piece of shaft alone fixes neither the length scale nor, with another person's
+    # shaft, an AP/ML aspect: one isotropic scale then; all three with the femoral head
+    model = ScaledRigidModel((True, True, True) if head else (True, False, False))
+    # the cut faces are deep inside the atlas already in the rigid pose: fit the 9 DOF to the
+    # bone surface alone, untrimmed (trimmed scaled ICP can shrink into a false minimum)
+    bone_p = ~fracture_faces(prox, A, rigid.transform)
+    Pp_bone = sample(prox, n_points, rng, bone_p)
+    start = rigid.transform
+    res9 = None
+    for m_try in (model, ScaledRigidModel((True, False, False))):
+        try:
+            res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
+                       tolerance=1e-9)
+        except KneenavError:
+            continue
+        sc = axis_scales(res9.transform, start)
+        if SCALE_RANGE[0] <= sc.min() and sc.max() <= SCALE_RANGE[1]:
+            break
+        res9 = None
+    if res9 is None:
+        raise KneenavError("the atlas could not be scaled to the proximal fragment within "
+                           f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
+    bone2 = ~fracture_faces(prox, A, res9.transform)
+    first_start = start
+    if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
+        Pp_bone = sample(prox, n_points, rng, bone2)
+        # from the fit's rigid part, so the result stays [diag(s) R | t] @ rigid start
+        start = _scale(1.0 / axis_scales(res9.transform, start)) @ res9.transform
+        try:
+            res9b = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
+                        tolerance=1e-9)
+            res9 = res9b
+        except KneenavError:  # degenerate refit: keep the first fit and its start
+            start = first_start
+    T9 = res9.transform
+    s = axis_scales(T9, start)
+    timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
+
+    # 2. pieces rigidly into the atlas frame, the atlas scaled to the patient
+    to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
+    A_w = A.transformed(_scale(1.0 / s))
+    prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
+    mask_p = fracture_faces(prox_w, A_w, None)
+    h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
+    level_p = h_p + FULL_SECTION_OFFSET_MM
+    origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
+    area_p = section_area(prox_w, [0, 0, level_p], [0, 0, 1])
+    volume = mesh_volume_mm3(comm) if comm else 0.0
+    gap_guess = volume / area_p
+
+    # 3. the distal fragment to the atlas below the fracture
+    t = time.perf_counter()
+    # the atlas below the fracture, with room for an atlas shorter than the patient
+    A_dist = crop(A_w, -np.inf, h_p + DISTAL_MARGIN_MM, "atlas (distal part)")
+    Pd = sample(dist_w, n_points, rng)
+    d_len = float(np.ptp((Pd - Pd.mean(0)) @ np.linalg.svd(Pd - Pd.mean(0),
+                                                           full_matrices=False)[2][0]))
+    zd_lo = A_dist.bounds[0, 2]
+    levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
+    if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
+        levels.append(h_p - gap_guess - d_len / 2)
+    cand = starts(Pd, prox_w.vertices.mean(axis=0), A_dist.sample(4000, np.random.default_rng(2)),
+                  levels, n_angles, proximal_up=False)
+    A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p + DISTAL_MARGIN_MM)
+    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                            keep=5)[0]
+    bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
+    Pd_bone = sample(dist_w, n_points, rng, bone_d)
+    res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
+                tolerance=1e-9)
+    Td = res_d.transform
+    timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
+
+    # 4. decomposition about the case origin, leg length, contact after reduction
+    Tc = _translation(-origin)
+    dist_red = _moved(dist_w, Td)
+    mask_d = fracture_faces(dist_red, A_w, None)
+    h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
+    area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
+    leg_sections = leg_length_mm(volume, [area_p, area_d])
+    leg = _leg_length(volume, prox_w, mask_p, A_w,
+                      [(level_p, area_p), (h_d - FULL_SECTION_OFFSET_MM, area_d)])
+    # the axial position from the leg length, not from the atlas's length: the reduced
+    # fragment's fracture plane sits ``leg`` below the proximal one (measured at the
+    # proximal fracture surface's centre)
+    c_p, _ = _cap_plane(prox_w, mask_p, "distal")
+    c_d, n_d = _cap_plane(dist_red, mask_d, "proximal")
+    z_b = c_d[2] - (n_d[:2] @ (c_p[:2] - c_d[:2])) / n_d[2]
+    axial = (c_p[2] - z_b) - leg
+    z_registration = decompose(recentre(invert(Td), origin), atlas_side).z_mm
+    Td = _translation([0.0, 0.0, axial]) @ Td
+    dist_red = _moved(dist_red, _translation([0.0, 0.0, axial]))
+    D_case = recentre(invert(Td), origin)
+    m = decompose(D_case, atlas_side)
+    timings["axial_correction_mm"] = float(axial)
+    after = contact(prox_w, dist_red)
+    return {"cost": res9.rms**2 + res_d.rms**2, "m": m, "leg": leg,
+            "leg_sections": leg_sections, "z_registration": z_registration, "res9": res9,
+            "res_d": res_d, "s": s, "to_w": to_w, "Tc": Tc, "Td": Td, "D_case": D_case,
+            "T9": T9, "area_p": area_p, "area_d": area_d, "volume": volume, "after": after}
