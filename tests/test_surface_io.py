@@ -80,7 +80,7 @@ def test_mesh_errors(tmp_path):
 
 
 def test_real_femur_with_a_sliver_loads(femur_dir):
-    s = Surface.load(femur_dir / "MC22_femur_l.ply")
+    s = Surface.load(femur_path("MC22_femur_l.ply"))
     assert s.dropped_degenerate == 1 and 400 < s.extent_mm < 500
 
 
@@ -202,7 +202,7 @@ def test_absurd_coordinates_refused():
 
 
 def test_metres_with_a_stray_vertex_refused(femur_dir):
-    s = Surface.load(femur_dir / "MC22_femur_l.ply")
+    s = Surface.load(femur_path("MC22_femur_l.ply"))
     V_m = s.vertices / 1000.0
     # an unreferenced stray vertex, and a spike triangle from the bone to the scanner origin
     V = np.vstack([V_m, [[500.0, 0.0, 0.0], [0.0, 0.0, -800.0]]])
