@@ -113,6 +113,12 @@ def run_malalignment(args: argparse.Namespace) -> int:
     a = r.after_reduction
     state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
+    if getattr(r, "rotation_ambiguous", False):
+        print("warning: the periaxial rotation is AMBIGUOUS (proximal fits turned apart fit "
+              "about equally well): do not use rotation_deg")
+    print("caution: research use only. With another person's atlas the measured mean errors "
+          "are 3-25 mm/deg per DOF on 27 simulated cases (README, 'Femoral shaft fractures'); "
+          "the pass/fail column compares the estimate, not the truth, with the tolerances")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
