@@ -45,7 +45,7 @@ from ..evaluation import (
 )
 from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, registration_record
 from ..evaluation.sensitivity import POINTS_STREAM
-from ..method import run_method
+from ..method import AtlasView, run_method
 from ..surface import Surface
 from .bases import atlas_bone_patients, exclusion_note
 from .manifest import ManifestEntry
@@ -124,7 +124,7 @@ class CohortJob:
         for a in self.atlases:
             m, failure = None, None
             try:
-                m = run_method(P, _AtlasView(a.mesh.surface(), a.landmarks, a.id),
+                m = run_method(P, AtlasView(a.mesh.surface(), a.landmarks, a.id),
                                landmarks=lm, model=self.model, **self.options)
             except KneenavError as exc:
                 failure = f"patient {self.entry.id}: {exc}"  # recorded; the study goes on
@@ -133,14 +133,6 @@ class CohortJob:
                 a.landmarks, len(P), a.fingerprint, failure=failure, side=lm.side))
         return out
 
-
-@dataclass(frozen=True)
-class _AtlasView:
-    """An atlas as the method needs it (surface, landmarks, name) inside a worker."""
-
-    surface: object
-    landmarks: FemurLandmarks
-    name: str
 
 
 @dataclass(frozen=True, eq=False)

@@ -105,9 +105,9 @@ class SensitivityJob:
         return len(self.trials)
 
     def __call__(self) -> list[dict]:
-        from ..method import run_method
+        from ..method import AtlasView, run_method
 
-        atlas = _AtlasView(self.atlas_mesh.surface(), self.atlas_landmarks, self.atlas_id)
+        atlas = AtlasView(self.atlas_mesh.surface(), self.atlas_landmarks, self.atlas_id)
         center = self.atlas_landmarks.knee_center
         out = []
         for k in self.trials:
@@ -126,14 +126,6 @@ class SensitivityJob:
                 self.fingerprint, failure=failure, trial=int(k), perturbation=D.tolist()))
         return out
 
-
-@dataclass(frozen=True)
-class _AtlasView:
-    """An atlas as the method needs it (surface, landmarks, name) inside a worker."""
-
-    surface: object
-    landmarks: FemurLandmarks
-    name: str
 
 
 @dataclass(frozen=True, eq=False)

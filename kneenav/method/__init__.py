@@ -15,10 +15,11 @@ from .alignment import (
     mirror_transform,
 )
 from .basin import BasinCheck, BasinSearch, check_basin
-from .pipeline import MethodResult, Stage, run_method
+from .pipeline import AtlasView, MethodResult, Stage, run_method
 from .verdict import DEFAULT_POLICY, PROTOCOL_REGIONS, QualityPolicy, RegionQuality, Verdict, assess
 
 __all__ = [
+    "AtlasView",
     "BasinCheck",
     "BasinSearch",
     "DEFAULT_POLICY",

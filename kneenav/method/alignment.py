@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..anatomy.landmarks import FemurLandmarks, side_from_points
+from ..anatomy.landmarks import POINT_FIELDS, FemurLandmarks, side_from_points
 from ..anatomy.mirror import sagittal_reflection as mirror_transform
 from ..errors import KneenavError
 
@@ -79,16 +79,7 @@ def initial_alignment(
 
 #: landmarks digitized with the stylus for the initial alignment, with the hip centre (from
 #: pivoting): every point field but the anatomic-axis point
-DIGITIZED_LANDMARKS = (
-    "hip_center",
-    "knee_center",
-    "medial_epicondyle",
-    "lateral_epicondyle",
-    "medial_posterior_condyle",
-    "lateral_posterior_condyle",
-    "trochlear_groove",
-    "intercondylar_notch",
-)
+DIGITIZED_LANDMARKS = tuple(n for n in POINT_FIELDS if n != "anatomic_axis_point")
 
 
 def geometric_side(landmarks: FemurLandmarks) -> str:

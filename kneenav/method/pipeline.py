@@ -28,10 +28,20 @@ from .alignment import initial_alignment
 from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, check_basin
 from .verdict import DEFAULT_POLICY, QualityPolicy, Verdict, assess
 
-__all__ = ["Stage", "MethodResult", "run_method", "START_SOURCES"]
+__all__ = ["Stage", "MethodResult", "AtlasView", "run_method", "START_SOURCES"]
 
 #: how a start pose was obtained
 START_SOURCES = ("landmarks", "given", "warm", "none")
+
+
+@dataclass(frozen=True, eq=False)
+class AtlasView:
+    """An atlas as the method needs it (surface, landmarks, name), e.g. inside a study
+    worker that rebuilt the surface from plain arrays."""
+
+    surface: object
+    landmarks: FemurLandmarks | None
+    name: str
 
 
 @dataclass(frozen=True, eq=False)
