@@ -141,6 +141,7 @@ class Surface:
         self.face_normals = np.asarray(self.mesh.face_normals, dtype=float)
         self._tree = igl.AABB()
         self._tree.init(self.vertices, self.faces)
+        self._extent = float(np.ptp(self.vertices, axis=0).max())  # every ICP checks units
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -168,7 +169,7 @@ class Surface:
     @property
     def extent_mm(self) -> float:
         """Largest bounding-box side (mm)."""
-        return float(np.ptp(self.vertices, axis=0).max())
+        return self._extent
 
     @property
     def vertex_normals(self) -> np.ndarray:

@@ -38,8 +38,8 @@ class BasinSearch:
     axes: tuple[str, ...] = ("x",)
     angle_deg: float = 35.0
     n_points: int = 200
-    max_iterations: int = 60
-    tolerance: float = 1e-4
+    max_iterations: int = 15
+    tolerance: float = 1e-3
     #: a restart must lower the subsample RMS by this fraction (and 0.05 mm) to count
     min_gain: float = 0.05
 
