@@ -32,12 +32,25 @@ __all__ = [
 ]
 
 
+def _real(x, name: str, what: str) -> np.ndarray:
+    """``x`` as a float64 array; complex (even with a zero imaginary part: a sign of a wrong
+    computation upstream) and boolean values are refused, never silently cast."""
+    try:
+        a = np.asarray(x)
+        if a.dtype.kind == "c":
+            raise KneenavError(f"{name} are complex numbers: they must be {what}, real")
+        if a.dtype.kind == "b":
+            raise KneenavError(f"{name} are true/false values: they must be {what}")
+        return a.astype(float)
+    except (TypeError, ValueError, OverflowError) as exc:
+        if isinstance(exc, KneenavError):
+            raise
+        raise KneenavError(f"{name} must be {what} ({str(exc)[:120]})") from None
+
+
 def as_points(points, *, name: str = "points", min_count: int = 1) -> np.ndarray:
     """Validate an N x 3 array of finite coordinates in millimetres and return it as float64."""
-    try:
-        p = np.asarray(points, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise KneenavError(f"{name} must be numeric N x 3 coordinates in mm ({exc})") from None
+    p = _real(points, name, "numeric N x 3 coordinates in mm")
     if p.ndim == 1 and p.shape[0] == 3:
         p = p[None, :]
     if p.ndim != 2 or p.shape[1] != 3:
@@ -58,10 +71,7 @@ def as_points(points, *, name: str = "points", min_count: int = 1) -> np.ndarray
 
 def as_point(v, *, name: str = "point") -> np.ndarray:
     """Validate one point (or direction) of 3 finite coordinates in mm; returns shape (3,)."""
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise KneenavError(f"{name} must be 3 finite coordinates (mm); got {v!r}") from None
+    a = _real(v, name, "3 finite coordinates (mm)")
     if a.size != 3:
         raise KneenavError(f"{name} must be one point: 3 coordinates (mm); got shape {a.shape}")
     a = a.reshape(3)
@@ -72,10 +82,7 @@ def as_point(v, *, name: str = "point") -> np.ndarray:
 
 def as_transform(T, *, name: str = "transform") -> np.ndarray:
     """Validate a finite, invertible 4 x 4 homogeneous matrix with bottom row [0 0 0 1]."""
-    try:
-        M = np.asarray(T, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise KneenavError(f"{name} must be a numeric 4 x 4 matrix ({exc})") from None
+    M = _real(T, name, "a numeric 4 x 4 matrix")
     if M.shape != (4, 4):
         raise KneenavError(f"{name} must be a 4 x 4 homogeneous matrix; got shape {M.shape}")
     if not np.isfinite(M).all():

@@ -122,3 +122,19 @@ def test_damaged_result_files_are_refused(field, value, match):
         RegistrationResult.from_dict({"transform": np.eye(4).tolist()})
     with pytest.raises(KneenavError, match="invalid"):
         RegistrationResult.from_json("{" + "[" * 100000)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.ones((5, 3)) * (1 + 0j), "complex"),
+    (np.ones((5, 3)) * (1 + 2j), "complex"),
+    (np.ones((5, 3), dtype=bool), "true/false"),
+    ([[10**400, 0, 0]] * 5, "numeric"),
+])
+def test_complex_boolean_and_overflowing_coordinates_are_refused(bad, match):
+    """Issue 9.2: complex coordinates lost their imaginary part (a ComplexWarning only)."""
+    with pytest.raises(KneenavError, match=match):
+        register(bad, BOX, None, model="rigid")
+    with pytest.raises(KneenavError, match=match):
+        tf.as_points(bad)
+    with pytest.raises(KneenavError, match="complex"):
+        tf.as_transform(np.eye(4) * (1 + 1j))

@@ -4,11 +4,12 @@ Rigid ICP from the method's start converges, on these regions, to one of two min
 right one, or one rotated ~32-37 deg about the **transepicondylar axis** with an RMS of
 ~4 mm against ~1 mm (2,800 perturbed trials on 2 real and 12 synthetic femurs: all 40 false
 minima sampled from the 396 that bare ICP reached were that rotation, about +x of the atlas
-frame, 0.91-1.0 of the axis along x). Such a registration used to return ``converged=True``. The check restarts rigid ICP,
-on a subsample of the points, from the converged pose turned by +-``angle_deg`` about the
-chosen atlas axes through the knee centre; a restart that reaches a clearly lower RMS is
-refined on all points, and the lower of the two full minima wins. The outcome (every
-restart's RMS and which one won) is reported in :class:`BasinCheck`.
+frame, 0.91-1.0 of the axis along x). Such a registration used to return
+``converged=True``. The check restarts rigid ICP, on a subsample of the points, from the
+converged pose turned by +-``angle_deg`` about the chosen atlas axes through the knee
+centre; a restart that reaches a clearly lower RMS is refined on all points, and the lower
+of the two full minima wins. The outcome (every restart's RMS and which one won) is
+reported in :class:`BasinCheck`.
 """
 
 from __future__ import annotations
