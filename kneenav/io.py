@@ -30,6 +30,8 @@ __all__ = [
     "read_json",
     "parse_json",
     "write_json_atomic",
+    "write_text_atomic",
+    "fsync_dir",
 ]
 
 
@@ -404,17 +406,39 @@ def read_json(path) -> object:
     return parse_json(text, _describe(p))
 
 
-def write_json_atomic(path, obj) -> None:
-    """Write JSON so that a crash leaves either the old file or the new one, never half of one."""
+def fsync_dir(path) -> None:
+    """Make a rename or a new file in folder ``path`` durable (best effort where the OS
+    cannot fsync a folder)."""
+    try:
+        fd = os.open(str(path), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write text so that a crash leaves either the old file or the new one, never half of
+    one: a fsync'd temporary file beside it, renamed over it, and the folder fsync'd."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
     try:
         with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2)
+            fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_dir(p.parent)
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write JSON atomically (see :func:`write_text_atomic`)."""
+    write_text_atomic(path, json.dumps(obj, indent=2))

@@ -27,12 +27,13 @@ import fcntl
 import json
 import os
 import re
-import tempfile
 import threading
 import weakref
 from pathlib import Path
 
 from ..errors import KneenavError
+from ..io import fsync_dir as _fsync_dir
+from ..io import write_text_atomic as _write_atomic
 
 __all__ = ["Journal", "load_state", "replay", "COMPACT_BYTES", "MAX_EVENTS"]
 
@@ -51,33 +52,6 @@ def _loads(text, where: str):
         return json.loads(text)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, >4300-digit ints, nesting
         raise KneenavError(f"{where} is not valid JSON: {str(exc)[:200]}") from None
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 def _close_fds(fds: dict) -> None:

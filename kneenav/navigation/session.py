@@ -150,6 +150,7 @@ class NavigationSession:
         self.pivot: PivotResult | None = None
         self.registration: RegistrationResult | None = None
         self.registration_info: dict = {}
+        self.method_result = None  #: the last kneenav.method.MethodResult (not persisted)
         self.revision = 0
         self.events: list[str] = []
         self._journal: Journal | None = None
@@ -200,6 +201,7 @@ class NavigationSession:
         self.regions.clear()
         self.pivot = None
         self.registration = None
+        self.method_result = None
         self.registration_info = {}
         self._changed("reset")
 
