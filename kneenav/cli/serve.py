@@ -32,6 +32,20 @@ def add_parser(subparsers) -> None:
                         "on disk (an fsync'd journal line, FILE.journal) before it is "
                         "acknowledged; one server at a time may hold it (FILE.lock)")
     p.add_argument("--model", choices=("affine", "rigid"), default="affine")
+    t = p.add_argument_group(
+        "tracker (PlusServer)",
+        "connect as an OpenIGTLink client to a tracker server (PlusServer) and take the stylus "
+        "and femur-marker TRANSFORMs from it, reconnecting with back-off when it drops; Slicer "
+        "still connects to --port")
+    t.add_argument("--tracker", metavar="HOST:PORT",
+                   help="the tracker's OpenIGTLink server, e.g. localhost:18945 (default: none, "
+                        "tracker data come from clients of --port)")
+    t.add_argument("--stylus-device", metavar="NAME", default=None,
+                   help="PLUS transform giving the stylus tip in the femur reference frame "
+                        "(default StylusTipToReference)")
+    t.add_argument("--reference-device", metavar="NAME", default=None,
+                   help="PLUS transform giving the femur reference marker in the camera frame "
+                        "(default ReferenceToTracker)")
     p.set_defaults(func=run)
 
 
@@ -43,6 +57,7 @@ def run(args) -> int:
 
     if not 0 <= args.port <= 65535:
         raise KneenavError(f"--port must be 0-65535, got {args.port}")
+    tracker = _tracker_options(args)
     atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
     if atlas.landmarks is None:
         from ..anatomy.detection import detect_landmarks
@@ -58,10 +73,47 @@ def run(args) -> int:
         side = args.side or atlas.landmarks.side
         session = NavigationSession(atlas, side, path, model=args.model)
     try:
-        server = NavigationServer(session, port=args.port, host=args.host, log=print).start()
-        print(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
-              f"{session.side} femur); Ctrl-C to stop")
-        server.serve_forever()
+        server = NavigationServer(session, port=args.port, host=args.host, log=_log).start()
+        _log(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
+             f"{session.side} femur); Ctrl-C to stop")
+        link = None
+        if tracker is not None:
+            from ..navigation.tracker import TrackerClient
+
+            host, port, names = tracker
+            if port == server.port and host in ("127.0.0.1", "localhost", args.host):
+                server.stop()
+                raise KneenavError(f"--tracker {host}:{port} is this server's own port: give "
+                                   "PlusServer's port (e.g. 18945) or move --port")
+            link = TrackerClient(server, host, port, log=_log, **names).start()
+        try:
+            server.serve_forever()
+        finally:
+            if link is not None:
+                link.stop()
+                _log(link.status().summary())
     finally:
         session.close()
     return 0
+
+
+def _log(text: str) -> None:
+    print(text, flush=True)  # flushed: the log is read live (pipes, journald)
+
+
+def _tracker_options(args):
+    """(host, port, device names) for --tracker, or None; device names need --tracker."""
+    from ..errors import KneenavError
+    from ..navigation.tracker import check_device_name, parse_address
+
+    names = {k: v for k, v in (("stylus_device", args.stylus_device),
+                               ("reference_device", args.reference_device)) if v is not None}
+    if args.tracker is None:
+        if names:
+            raise KneenavError("--stylus-device / --reference-device name PLUS transforms: "
+                               "give --tracker HOST:PORT too")
+        return None
+    for k, v in names.items():
+        check_device_name(v, "--" + k.replace("_", "-"))
+    host, port = parse_address(args.tracker)
+    return host, port, names

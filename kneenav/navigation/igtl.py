@@ -448,6 +448,16 @@ class NavigationServer:
         finally:
             self.stop()
 
+    def feed(self, message) -> None:
+        """Queue a message received elsewhere (a tracker link) as if a client had sent it;
+        waits while the queue is full (backpressure), returns at once once stopped."""
+        while not self._stop.is_set():
+            try:
+                self._inbox.put(message, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
     def __enter__(self):
         return self.start() if self._srv is None else self
 

@@ -1,0 +1,283 @@
+"""The tracker link (``kneenav serve --tracker``): a pyigtl server plays PlusServer, a pyigtl
+client plays 3D Slicer; the simulated surgery end to end, through a PLUS restart."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyigtl
+import pytest
+
+from kneenav.cli import main
+from kneenav.errors import KneenavError
+from kneenav.navigation import NavigationSession
+from kneenav.navigation import demo as sim
+from kneenav.navigation.igtl import FEMUR_MARKER, STYLUS, NavigationServer
+from kneenav.navigation.tracker import TrackerClient, check_device_name, parse_address
+
+#: a smaller protocol than the demo's (350 points): every check of the verdict still applies
+REGIONS = {"anterior": 80, "patellar_groove": 30, "medial": 50, "lateral": 50,
+           "posterior_medial_condyle": 40, "posterior_lateral_condyle": 40,
+           "distal_medial_condyle": 30, "distal_lateral_condyle": 30}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tips(points) -> list[np.ndarray]:
+    out = []
+    for p in np.asarray(points, dtype=float):
+        M = np.eye(4)
+        M[:3, 3] = p
+        out.append(M)
+    return out
+
+
+class _Plus:
+    """pyigtl's server playing PlusServer: streams tool TRANSFORMs to the connected client."""
+
+    def __init__(self, port: int):
+        saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.srv = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
+        for s, h in saved.items():  # pyigtl installs its own; keep pytest's
+            signal.signal(s, h)
+        self.port = port
+
+    def stream(self, device: str, matrices, batch: int = 50) -> None:
+        """Send every pose; returns once all are written to the socket (pyigtl's queue
+        holds at most 100, so wait on each batch)."""
+        t0 = time.monotonic()
+        while not self.srv.is_connected():
+            assert time.monotonic() - t0 < 10, "the tracker link never connected"
+            time.sleep(0.005)
+        for i, M in enumerate(matrices):
+            self.srv.send_message(pyigtl.TransformMessage(M, device_name=device),
+                                  wait=i % batch == batch - 1 or i == len(matrices) - 1)
+
+    def stop(self) -> None:
+        self.srv.stop()
+
+
+def _strings(replies, device="KneenavStatus"):
+    return [m.string for m in replies if m.message_type == "STRING" and m.device_name == device]
+
+
+@pytest.fixture()
+def surgery(tmp_path):
+    session = NavigationSession(sim.demo_atlas(), "right", tmp_path / "session.json")
+    server = NavigationServer(session, port=0).start()
+    plus = _Plus(_free_port())
+    lines: list[str] = []
+    link = TrackerClient(server, "127.0.0.1", plus.port, min_backoff_s=0.02, max_backoff_s=0.2,
+                         log=lines.append).start()
+    slicer = sim._Client(server.port)
+    state = {"plus": plus}
+    yield server, link, slicer, state, lines
+    slicer.close()
+    link.stop()
+    state["plus"].stop()
+    server.stop()
+    session.close()
+
+
+def test_simulated_surgery_through_plus_survives_a_plus_restart(surgery, tmp_path):
+    server, link, slicer, state, lines = surgery
+    patient = sim.simulated_patient(5)
+    rng = np.random.default_rng(5)
+    used = 0
+
+    def stream(device, matrices):  # PLUS streams; wait until the link has fed them all
+        nonlocal used
+        state["plus"].stream(device, matrices)
+        used += len(matrices)
+        assert link.wait_for(lambda s: s.transforms == used), link.status()
+
+    assert link.wait_for(lambda s: s.state == "connected")
+    # kinematic hip centre from streamed femur-marker poses
+    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+    slicer.command("pivot start")
+    stream(FEMUR_MARKER, list(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng)))
+    hc = [m for m in slicer.command("pivot stop") if m.device_name == "HipCenter"]
+    assert hc and np.linalg.norm(np.asarray(hc[0].positions[0]) - hip) < 2.0
+    # landmarks: the stylus rests on each, Slicer says which
+    for name, p in sim.digitize_landmarks(patient, 1.0, rng).items():
+        stream(STYLUS, _tips([p]))
+        assert _strings(slicer.command(f"landmark {name}")), name
+    # a tool kneenav does not use is skipped, not answered with errors
+    state["plus"].stream("StylusToTracker", [np.eye(4)] * 3)
+    assert link.wait_for(lambda s: s.ignored == 3)
+    pts = sim.digitize_regions(patient, REGIONS, 0.3, rng)
+    for i, (region, P) in enumerate(pts.items()):
+        assert _strings(slicer.command(f"collect {region}"))
+        if i != 2:
+            stream(STYLUS, _tips(P))
+            continue
+        # PLUS restarts mid-collection: what arrived stays, collection resumes
+        half = len(P) // 2
+        stream(STYLUS, _tips(P[:half]))
+        state["plus"].stop()
+        assert link.wait_for(lambda s: s.state == "waiting" and s.drops == 1), link.status()
+        status = _strings(slicer.command("status"))[-1]
+        assert f"{region} {half}" in status and f"collecting {region}" in status, status
+        state["plus"] = _Plus(state["plus"].port)
+        assert link.wait_for(lambda s: s.connections == 2 and s.state == "connected")
+        stream(STYLUS, _tips(P[half:]))
+    status = _strings(slicer.command("status"))[-1]
+    for region, P in pts.items():
+        assert f"{region} {len(P)}" in status, status
+    slicer.command("collect stop")
+    replies = slicer.command("register")
+    assert not _strings(replies, "KneenavError"), _strings(replies, "KneenavError")
+    q = json.loads(_strings(replies, "KneenavQuality")[-1])
+    assert q["accepted"], q
+    T = [m.matrix for m in replies if m.device_name == "AtlasToReference"][-1]
+    allp = np.vstack(list(pts.values()))
+    d = sim.demo_atlas().surface.closest(sim.apply(np.linalg.inv(T), allp)).distances
+    assert np.sqrt(np.mean(d**2)) < 1.25  # inter-subject RMS on the anatomy regions
+    assert not _strings(replies, "KneenavError")
+    st = link.status()
+    assert (st.connections, st.drops, st.transforms, st.ignored, st.rejected) == \
+        (2, 1, used, 3, 0), st
+    assert any("lost 127.0.0.1" in x and "collection resumes" in x for x in lines), lines
+    assert any("ignoring TRANSFORM 'StylusToTracker'" in x for x in lines), lines
+    assert "2 connections, 1 drops" in st.summary()
+    assert server.session.n_points == len(allp)
+
+
+class _Sink:
+    def __init__(self):
+        self.got = []
+
+    def feed(self, message):
+        self.got.append((message.device_name, np.asarray(message.matrix)))
+
+
+def test_renamed_devices_crc_invalid_status_and_other_types():
+    """PLUS names of the user's choice; a bad CRC, an out-of-view tool (header v2
+    TransformStatus), NaN, other types and devices are dropped; the good ones pass."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    sink = _Sink()
+    link = TrackerClient(sink, "127.0.0.1", listener.getsockname()[1],
+                         stylus_device="PointerTipToFemur", reference_device="FemurToCamera",
+                         min_backoff_s=0.02, max_backoff_s=0.05).start()
+    try:
+        conn, _ = listener.accept()
+        tip = np.eye(4)
+        tip[:3, 3] = [1.5, -2.0, 30.0]
+        good = pyigtl.TransformMessage(tip, device_name="PointerTipToFemur").pack()
+        bad_crc = bytearray(good)
+        bad_crc[-1] ^= 0xFF  # body changed, CRC not
+        v2 = pyigtl.TransformMessage(tip, device_name="PointerTipToFemur")
+        v2.header_version, v2.metadata = 2, {"TransformStatus": "INVALID"}
+        v2_ok = pyigtl.TransformMessage(2 * np.eye(4), device_name="FemurToCamera")
+        v2_ok.header_version, v2_ok.metadata = 2, {"TransformStatus": "OK"}
+        nan = np.eye(4)
+        nan[0, 3] = np.nan
+        conn.sendall(bytes(bad_crc) + v2.pack()
+                     + pyigtl.TransformMessage(nan, device_name="PointerTipToFemur").pack()
+                     + pyigtl.StringMessage("hello", device_name="PointerTipToFemur").pack()
+                     + pyigtl.ImageMessage(np.zeros((2, 3, 4), np.uint8),
+                                           device_name="Video").pack()
+                     + pyigtl.TransformMessage(tip, device_name=STYLUS).pack()  # not renamed
+                     + good + v2_ok.pack())
+        assert link.wait_for(lambda s: s.transforms == 2), link.status()
+        st = link.status()
+        assert (st.rejected, st.ignored) == (1, 5), st
+        assert [d for d, _ in sink.got] == [STYLUS, FEMUR_MARKER]
+        np.testing.assert_allclose(sink.got[0][1], tip)
+        np.testing.assert_allclose(sink.got[1][1], np.diag([2, 2, 2, 1]))
+        # a stalled or closed connection is a drop, and the link comes back
+        conn.close()
+        assert link.wait_for(lambda s: s.drops == 1)
+        conn, _ = listener.accept()
+        conn.sendall(good)
+        assert link.wait_for(lambda s: s.transforms == 3 and s.connections == 2)
+        conn.close()
+    finally:
+        link.stop()
+        listener.close()
+
+
+def test_back_off_while_plus_is_not_up_yet():
+    port = _free_port()
+    lines: list[str] = []
+    link = TrackerClient(_Sink(), "127.0.0.1", port, min_backoff_s=0.01, max_backoff_s=0.08,
+                         log=lines.append).start()
+    try:
+        assert link.wait_for(lambda s: s.state == "waiting" and s.retry_s == 0.08)
+        assert len(lines) == 1 and "cannot reach 127.0.0.1" in lines[0], lines  # said once
+        plus = _Plus(port)
+        try:
+            assert link.wait_for(lambda s: s.state == "connected")
+        finally:
+            plus.stop()
+    finally:
+        link.stop()
+    assert "connected to" in lines[-1] or any("connected to" in x for x in lines)
+
+
+def test_addresses_and_device_names_are_checked():
+    assert parse_address("localhost:18945") == ("localhost", 18945)
+    assert parse_address("18945") == ("127.0.0.1", 18945)
+    assert parse_address("[::1]:18945") == ("::1", 18945)
+    for bad in ("localhost", "host:0", "host:70000", ":18945", "host:x"):
+        with pytest.raises(KneenavError, match="HOST:PORT"):
+            parse_address(bad)
+    for bad in ("", "x" * 21, "Stylus\u00e9", "a\nb"):
+        with pytest.raises(KneenavError, match="1-20 printable ASCII"):
+            check_device_name(bad, "--stylus-device")
+    with pytest.raises(KneenavError, match="both"):
+        TrackerClient(_Sink(), "h", 1, stylus_device="A", reference_device="A")
+    with pytest.raises(KneenavError, match="NavigationServer"):
+        TrackerClient(object(), "h", 1)
+
+
+def test_cli_refuses_tracker_mistakes(capsys):
+    assert main(["serve", "--stylus-device", "PointerTipToFemur"]) == 2
+    assert "give --tracker HOST:PORT" in capsys.readouterr().err
+    assert main(["serve", "--tracker", "plus-host"]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err
+
+
+def test_kneenav_serve_tracker_command(tmp_path):
+    """The command itself: PLUS streams, Slicer collects, the log says the link state."""
+    plus = _Plus(_free_port())
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kneenav", "serve", "--port", str(port), "--session",
+         str(tmp_path / "s.json"), "--tracker", f"127.0.0.1:{plus.port}"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    slicer = None
+    try:
+        t0 = time.monotonic()
+        while not plus.srv.is_connected():  # the tracker link connects once serving
+            assert proc.poll() is None and time.monotonic() - t0 < 60, proc.stdout.read()
+            time.sleep(0.02)
+        slicer = sim._Client(port)
+        assert _strings(slicer.command("collect anterior"))
+        P = sim.digitize_regions(sim.simulated_patient(2), {"anterior": 40}, 0.3)["anterior"]
+        plus.stream(STYLUS, _tips(P))
+        deadline = time.monotonic() + 10
+        while "anterior 40" not in (s := _strings(slicer.command("status"))[-1]):
+            assert time.monotonic() < deadline, s  # the link feeds asynchronously
+    finally:
+        if slicer is not None:
+            slicer.close()
+        plus.stop()
+        proc.send_signal(signal.SIGINT)
+        try:
+            out = proc.communicate(timeout=10)[0]
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out = proc.communicate()[0]
+    assert f"tracker: connected to 127.0.0.1:{plus.port} (connection 1)" in out, out
+    assert "anterior: +" in out and "40 transforms used" in out, out
