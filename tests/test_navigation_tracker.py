@@ -180,9 +180,11 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
         v2.header_version, v2.metadata = 2, {"TransformStatus": "INVALID"}
         v2_ok = pyigtl.TransformMessage(2 * np.eye(4), device_name="FemurToCamera")
         v2_ok.header_version, v2_ok.metadata = 2, {"TransformStatus": "OK"}
+        v2_hidden = pyigtl.TransformMessage(tip, device_name="FemurToCamera")
+        v2_hidden.header_version, v2_hidden.metadata = 2, {"TransformValid": "false"}
         nan = np.eye(4)
         nan[0, 3] = np.nan
-        conn.sendall(bytes(bad_crc) + v2.pack()
+        conn.sendall(bytes(bad_crc) + v2.pack() + v2_hidden.pack()
                      + pyigtl.TransformMessage(nan, device_name="PointerTipToFemur").pack()
                      + pyigtl.StringMessage("hello", device_name="PointerTipToFemur").pack()
                      + pyigtl.ImageMessage(np.zeros((2, 3, 4), np.uint8),
@@ -191,7 +193,7 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
                      + good + v2_ok.pack())
         assert link.wait_for(lambda s: s.transforms == 2), link.status()
         st = link.status()
-        assert (st.rejected, st.ignored) == (1, 5), st
+        assert (st.rejected, st.ignored) == (1, 6), st
         assert [d for d, _ in sink.got] == [STYLUS, FEMUR_MARKER]
         np.testing.assert_allclose(sink.got[0][1], tip)
         np.testing.assert_allclose(sink.got[1][1], np.diag([2, 2, 2, 1]))
@@ -246,6 +248,10 @@ def test_cli_refuses_tracker_mistakes(capsys):
     assert "give --tracker HOST:PORT" in capsys.readouterr().err
     assert main(["serve", "--tracker", "plus-host"]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
+    assert main(["serve", "--port", "18950", "--tracker", "localhost:18950"]) == 2
+    assert "this server's own port" in capsys.readouterr().err
+    assert main(["serve", "--tracker", "h:1", "--reference-device", "x" * 21]) == 2
+    assert "--reference-device must be a device name" in capsys.readouterr().err
 
 
 def test_kneenav_serve_tracker_command(tmp_path):

@@ -17,7 +17,8 @@ def add_parser(subparsers) -> None:
             "save); sends AtlasToReference and ResectionToReference TRANSFORMs (only for an "
             "accepted registration) and "
             "KneenavStatus / KneenavQuality / KneenavError STRINGs. Coordinates: femur "
-            "reference frame, mm."
+            "reference frame, mm. With --tracker it also connects to a PlusServer and takes "
+            "the two TRANSFORMs from it."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -37,13 +38,13 @@ def add_parser(subparsers) -> None:
         "connect as an OpenIGTLink client to a tracker server (PlusServer) and take the stylus "
         "and femur-marker TRANSFORMs from it, reconnecting with back-off when it drops; Slicer "
         "still connects to --port")
-    t.add_argument("--tracker", metavar="HOST:PORT",
-                   help="the tracker's OpenIGTLink server, e.g. localhost:18945 (default: none, "
+    t.add_argument("--tracker", metavar="HOST:PORT", default=argparse.SUPPRESS,
+                   help="the tracker's OpenIGTLink server, e.g. localhost:18945 (without it, "
                         "tracker data come from clients of --port)")
-    t.add_argument("--stylus-device", metavar="NAME", default=None,
+    t.add_argument("--stylus-device", metavar="NAME", default=argparse.SUPPRESS,
                    help="PLUS transform giving the stylus tip in the femur reference frame "
                         "(default StylusTipToReference)")
-    t.add_argument("--reference-device", metavar="NAME", default=None,
+    t.add_argument("--reference-device", metavar="NAME", default=argparse.SUPPRESS,
                    help="PLUS transform giving the femur reference marker in the camera frame "
                         "(default ReferenceToTracker)")
     p.set_defaults(func=run)
@@ -81,10 +82,6 @@ def run(args) -> int:
             from ..navigation.tracker import TrackerClient
 
             host, port, names = tracker
-            if port == server.port and host in ("127.0.0.1", "localhost", args.host):
-                server.stop()
-                raise KneenavError(f"--tracker {host}:{port} is this server's own port: give "
-                                   "PlusServer's port (e.g. 18945) or move --port")
             link = TrackerClient(server, host, port, log=_log, **names).start()
         try:
             server.serve_forever()
@@ -106,9 +103,9 @@ def _tracker_options(args):
     from ..errors import KneenavError
     from ..navigation.tracker import check_device_name, parse_address
 
-    names = {k: v for k, v in (("stylus_device", args.stylus_device),
-                               ("reference_device", args.reference_device)) if v is not None}
-    if args.tracker is None:
+    names = {k: getattr(args, k) for k in ("stylus_device", "reference_device")
+             if hasattr(args, k)}
+    if not hasattr(args, "tracker"):
         if names:
             raise KneenavError("--stylus-device / --reference-device name PLUS transforms: "
                                "give --tracker HOST:PORT too")
@@ -116,4 +113,7 @@ def _tracker_options(args):
     for k, v in names.items():
         check_device_name(v, "--" + k.replace("_", "-"))
     host, port = parse_address(args.tracker)
+    if port == args.port and host in ("127.0.0.1", "localhost", args.host):
+        raise KneenavError(f"--tracker {host}:{port} is this server's own port: give "
+                           "PlusServer's port (e.g. 18945) or move --port")
     return host, port, names

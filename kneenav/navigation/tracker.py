@@ -11,7 +11,8 @@ message received whole before a drop has been handed to the server, whose state 
 ``collect`` region, the session) does not depend on the link: collection resumes when PLUS
 comes back. Each message's CRC is checked (a failed one is dropped and counted); other
 message types and device names are skipped unread; a TRANSFORM whose header-v2 metadata
-says ``TransformStatus`` is not ``OK`` (tool out of view) or that holds NaN/inf is ignored.
+(as PLUS sends it) says ``TransformStatus`` is not ``OK`` or ``TransformValid`` is false
+(tool out of view), or that holds NaN/inf, is ignored.
 Link state changes are logged, one line each.
 """
 
@@ -292,8 +293,10 @@ class TrackerClient:
             self._count("rejected")
             self._report(("bad", dev), f"malformed TRANSFORM {dev!r} ({exc}); dropped")
             return False
-        status = str(msg.metadata.get("TransformStatus", "OK")).upper()
-        if status != "OK" or M.shape != (4, 4) or not np.isfinite(M).all():
+        meta = msg.metadata or {}
+        status = str(meta.get("TransformStatus", "OK")).strip().upper()
+        valid = str(meta.get("TransformValid", "true")).strip().lower() not in ("0", "false")
+        if status != "OK" or not valid or M.shape != (4, 4) or not np.isfinite(M).all():
             self._count("ignored")
             self._report(("invalid", dev), f"ignoring {dev!r} while it is invalid "
                          f"(TransformStatus {status}, or NaN/inf): is the tool in view?")
