@@ -243,6 +243,28 @@ def test_addresses_and_device_names_are_checked():
         TrackerClient(object(), "h", 1)
 
 
+def test_the_plus_config_sends_what_kneenav_takes():
+    """The PlusServer config the README shows (tests/igtl_cpp/PlusDeviceSet_Server_kneenav.xml):
+    the two transforms kneenav takes, from the two tools, on a port that is not kneenav's."""
+    import xml.etree.ElementTree as ET
+    from pathlib import Path
+
+    from kneenav.navigation.igtl import DEFAULT_PORT
+
+    root = ET.parse(Path(__file__).parent / "igtl_cpp" / "PlusDeviceSet_Server_kneenav.xml")
+    srv = root.find("PlusOpenIGTLinkServer")
+    assert int(srv.get("ListeningPort")) != DEFAULT_PORT
+    assert srv.get("SendValidTransformsOnly").lower() == "true"
+    names = {t.get("Name") for t in srv.iter("Transform")}
+    assert names == {STYLUS, FEMUR_MARKER}
+    tools = {d.get("Id") for d in root.iter("DataSource") if d.get("Type") == "Tool"}
+    assert tools == {"Stylus", "Reference"}  # StylusTip -> Stylus -> Tracker <- Reference
+    channel = srv.get("OutputChannelId")
+    assert channel in {c.get("Id") for c in root.iter("OutputChannel")}
+    tip = root.find("CoordinateDefinitions/Transform")
+    assert (tip.get("From"), tip.get("To")) == ("StylusTip", "Stylus")
+
+
 def test_cli_refuses_tracker_mistakes(capsys):
     assert main(["serve", "--stylus-device", "PointerTipToFemur"]) == 2
     assert "give --tracker HOST:PORT" in capsys.readouterr().err

@@ -206,7 +206,8 @@ class TrackerClient:
                 self._st.update(state="connected", last_error=None)
                 self._cond.notify_all()
             self._say(f"connected to {self.address} (connection {n}); taking "
-                      + " and ".join(f"{k!r} as {v!r}" for k, v in self.names.items()))
+                      + " and ".join(repr(k) if k == v else f"{k!r} as {v!r}"
+                                     for k, v in self.names.items()))
             used = 0
             try:
                 while not self._stop.is_set():
