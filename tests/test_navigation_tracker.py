@@ -16,10 +16,16 @@ import pytest
 
 from kneenav.cli import main
 from kneenav.errors import KneenavError
-from kneenav.navigation import NavigationSession
+from kneenav.navigation import NavigationSession, igtl, tracker
 from kneenav.navigation import demo as sim
 from kneenav.navigation.igtl import FEMUR_MARKER, STYLUS, NavigationServer
-from kneenav.navigation.tracker import TrackerClient, check_device_name, parse_address
+from kneenav.navigation.tracker import (
+    STYLUS_MARKER,
+    TrackerClient,
+    check_device_name,
+    device_map,
+    parse_address,
+)
 
 #: a smaller protocol than the demo's (350 points): every check of the verdict still applies
 REGIONS = {"anterior": 80, "patellar_groove": 30, "medial": 50, "lateral": 50,
@@ -209,6 +215,34 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
         listener.close()
 
 
+def test_stylus_marker_for_kneenav_calibration_replaces_the_tip(monkeypatch):
+    """With --stylus-marker-device the stylus marker's pose is fed (for 'stylus-pivot') and a
+    PLUS tip transform is not: one stylus source, or each touch would count twice."""
+    if not hasattr(igtl, "STYLUS_MARKER"):
+        with pytest.raises(KneenavError, match="needs a kneenav with stylus pivot"):
+            device_map(stylus_marker_device="StylusToReference")
+        monkeypatch.setattr(tracker, "server_takes_stylus_marker", lambda: True)
+    assert device_map() == {STYLUS: STYLUS, FEMUR_MARKER: FEMUR_MARKER}
+    with pytest.raises(KneenavError, match="not both"):
+        device_map("PointerTip", stylus_marker_device="Pointer")
+    listener = socket.create_server(("127.0.0.1", 0))
+    sink = _Sink()
+    link = TrackerClient(sink, "127.0.0.1", listener.getsockname()[1],
+                         stylus_marker_device="PointerToFemur").start()
+    try:
+        conn, _ = listener.accept()
+        pose = np.eye(4)
+        pose[:3, 3] = [5.0, 6.0, 7.0]
+        conn.sendall(pyigtl.TransformMessage(pose, device_name=STYLUS).pack()
+                     + pyigtl.TransformMessage(pose, device_name="PointerToFemur").pack())
+        assert link.wait_for(lambda s: s.transforms == 1 and s.ignored == 1), link.status()
+        assert [d for d, _ in sink.got] == [STYLUS_MARKER]
+        conn.close()
+    finally:
+        link.stop()
+        listener.close()
+
+
 def test_back_off_while_plus_is_not_up_yet():
     port = _free_port()
     lines: list[str] = []
@@ -274,6 +308,12 @@ def test_cli_refuses_tracker_mistakes(capsys):
     assert "this server's own port" in capsys.readouterr().err
     assert main(["serve", "--tracker", "h:1", "--reference-device", "x" * 21]) == 2
     assert "--reference-device must be a device name" in capsys.readouterr().err
+    assert main(["serve", "--tracker", "h:1", "--stylus-device", "A",
+                 "--stylus-marker-device", "B"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["serve", "--tracker", "h:1", "--stylus-device", "A",
+                 "--reference-device", "A"]) == 2
+    assert "name the two PLUS transforms" in capsys.readouterr().err
 
 
 def test_kneenav_serve_tracker_command(tmp_path):

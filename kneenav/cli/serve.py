@@ -44,6 +44,10 @@ def add_parser(subparsers) -> None:
     t.add_argument("--stylus-device", metavar="NAME", default=argparse.SUPPRESS,
                    help="PLUS transform giving the stylus tip in the femur reference frame "
                         "(default StylusTipToReference)")
+    t.add_argument("--stylus-marker-device", metavar="NAME", default=argparse.SUPPRESS,
+                   help="instead of a calibrated tip, take this PLUS transform (the stylus "
+                        "marker in the reference frame, e.g. StylusToReference) and calibrate "
+                        "the tip with 'stylus-pivot start|stop'")
     t.add_argument("--reference-device", metavar="NAME", default=argparse.SUPPRESS,
                    help="PLUS transform giving the femur reference marker in the camera frame "
                         "(default ReferenceToTracker)")
@@ -101,17 +105,16 @@ def _log(text: str) -> None:
 def _tracker_options(args):
     """(host, port, device names) for --tracker, or None; device names need --tracker."""
     from ..errors import KneenavError
-    from ..navigation.tracker import check_device_name, parse_address
+    from ..navigation.tracker import device_map, parse_address
 
-    names = {k: getattr(args, k) for k in ("stylus_device", "reference_device")
-             if hasattr(args, k)}
+    names = {k: getattr(args, k) for k in ("stylus_device", "stylus_marker_device",
+                                            "reference_device") if hasattr(args, k)}
     if not hasattr(args, "tracker"):
         if names:
-            raise KneenavError("--stylus-device / --reference-device name PLUS transforms: "
-                               "give --tracker HOST:PORT too")
+            raise KneenavError("--stylus-device / --stylus-marker-device / --reference-device "
+                               "name PLUS transforms: give --tracker HOST:PORT too")
         return None
-    for k, v in names.items():
-        check_device_name(v, "--" + k.replace("_", "-"))
+    device_map(**names)  # checked before the atlas loads
     host, port = parse_address(args.tracker)
     if port == args.port and host in ("127.0.0.1", "localhost", args.host):
         raise KneenavError(f"--tracker {host}:{port} is this server's own port: give "

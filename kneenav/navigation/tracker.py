@@ -1,8 +1,9 @@
 """OpenIGTLink *client* for a tracker server such as PlusServer.
 
 PLUS streams tool poses as TRANSFORMs named in its ``FromToTo`` convention. The link takes the
-stylus tip (``StylusTipToReference``: the tip in the femur reference frame) and the femur
-marker (``ReferenceToTracker``: reference -> camera, for pivoting), both names configurable,
+stylus tip (``StylusTipToReference``: the tip in the femur reference frame; or the stylus
+marker's pose ``StylusToReference`` for the server's own stylus calibration) and the femur
+marker (``ReferenceToTracker``: reference -> camera, for pivoting), names configurable,
 and feeds them to a :class:`~kneenav.navigation.igtl.NavigationServer` under the server's own
 names, as if a client had sent them; Slicer keeps talking to the server on its own port.
 
@@ -30,9 +31,15 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
+from . import igtl
 from .igtl import FEMUR_MARKER, STYLUS
 
-__all__ = ["TrackerClient", "TrackerStatus", "parse_address", "check_device_name"]
+#: the stylus marker's own pose, for the server's stylus pivot calibration (``stylus-pivot``);
+#: :data:`igtl.STYLUS_MARKER` where the server takes it (:func:`server_takes_stylus_marker`)
+STYLUS_MARKER = getattr(igtl, "STYLUS_MARKER", "StylusToReference")
+
+__all__ = ["TrackerClient", "TrackerStatus", "parse_address", "check_device_name",
+           "device_map", "server_takes_stylus_marker", "STYLUS_MARKER"]
 
 #: a TRANSFORM body (header v2 metadata included) larger than this is skipped unread
 MAX_TRANSFORM_BODY = 2**16
@@ -64,6 +71,36 @@ def check_device_name(name: str, what: str) -> str:
         raise KneenavError(f"{what} must be a device name of 1-20 printable ASCII characters "
                            f"(PLUS's FromToTo name, e.g. {STYLUS}), got {name!r}")
     return name
+
+
+def device_map(stylus_device: str | None = None, reference_device: str = FEMUR_MARKER,
+               stylus_marker_device: str | None = None) -> dict[str, str]:
+    """PLUS's transform names -> the server's: the stylus as a calibrated tip
+    (``stylus_device``, default :data:`STYLUS`) or as its marker (``stylus_marker_device``,
+    fed as :data:`STYLUS_MARKER` for the server to calibrate), never both (each touch would
+    count twice), and the femur reference marker."""
+    if stylus_device is not None and stylus_marker_device is not None:
+        raise KneenavError("give --stylus-device (a calibrated tip) or --stylus-marker-device "
+                           "(kneenav calibrates it), not both")
+    if stylus_marker_device is None:
+        stylus = check_device_name(stylus_device or STYLUS, "--stylus-device"), STYLUS
+    else:
+        if not server_takes_stylus_marker():
+            raise KneenavError("--stylus-marker-device needs a kneenav with stylus pivot "
+                               "calibration (stylus-pivot); calibrate the tip in PLUS and use "
+                               "--stylus-device")
+        stylus = (check_device_name(stylus_marker_device, "--stylus-marker-device"),
+                  STYLUS_MARKER)
+    reference_device = check_device_name(reference_device, "--reference-device")
+    if stylus[0] == reference_device:
+        raise KneenavError(f"the stylus and --reference-device are both {reference_device!r}: "
+                           "name the two PLUS transforms")
+    return {stylus[0]: stylus[1], reference_device: FEMUR_MARKER}
+
+
+def server_takes_stylus_marker() -> bool:
+    """Whether this kneenav's server calibrates the stylus itself (``stylus-pivot``)."""
+    return hasattr(igtl, "STYLUS_MARKER")
 
 
 @dataclass(frozen=True)
@@ -99,25 +136,23 @@ class _Lost(Exception):
 
 class TrackerClient:
     """Connect to a tracker's OpenIGTLink server and feed its stylus and femur-marker
-    TRANSFORMs into ``server`` (anything with ``feed(message)``, e.g. a NavigationServer)."""
+    TRANSFORMs into ``server`` (anything with ``feed(message)``, e.g. a NavigationServer);
+    the device names as :func:`device_map` takes them."""
 
-    def __init__(self, server, host: str, port: int, *, stylus_device: str = STYLUS,
-                 reference_device: str = FEMUR_MARKER, min_backoff_s: float = 0.1,
-                 max_backoff_s: float = 5.0, connect_timeout_s: float = 2.0,
-                 body_timeout_s: float = 5.0, log=None) -> None:
+    def __init__(self, server, host: str, port: int, *, stylus_device: str | None = None,
+                 reference_device: str = FEMUR_MARKER, stylus_marker_device: str | None = None,
+                 min_backoff_s: float = 0.1, max_backoff_s: float = 5.0,
+                 connect_timeout_s: float = 2.0, body_timeout_s: float = 5.0,
+                 log=None) -> None:
         if not callable(getattr(server, "feed", None)):
             raise KneenavError(f"the tracker link feeds a NavigationServer, got "
                                f"{type(server).__name__}")
-        stylus_device = check_device_name(stylus_device, "--stylus-device")
-        reference_device = check_device_name(reference_device, "--reference-device")
-        if stylus_device == reference_device:
-            raise KneenavError(f"--stylus-device and --reference-device are both "
-                               f"{stylus_device!r}: name the two PLUS transforms")
+        names = device_map(stylus_device, reference_device, stylus_marker_device)
         if not 0 < min_backoff_s <= max_backoff_s:
             raise KneenavError("back-off must satisfy 0 < min_backoff_s <= max_backoff_s")
         self.server = server
         self.host, self.port = str(host), int(port)
-        self.names = {stylus_device: STYLUS, reference_device: FEMUR_MARKER}
+        self.names = names
         self.min_backoff_s, self.max_backoff_s = float(min_backoff_s), float(max_backoff_s)
         self.connect_timeout_s, self.body_timeout_s = connect_timeout_s, body_timeout_s
         self.log = log
