@@ -241,6 +241,12 @@ def test_cpp_plus_and_cpp_slicer_run_the_surgery_with_kneenav_serve(programs, tm
             n_points, n_polygons, n_strips, _, _, _, bad = (
                 int(v) for v in model[-1][2].split()[:7])
             assert n_points > 1000 and n_polygons + n_strips > 1000 and bad == 0, model[-1]
+            for dev in getattr(igtl, "SCENE_DEVICES", ()):  # all of what Slicer shows
+                got = [x for x in received if x[1] == dev and x[0] in ("TRANSFORM", "POLYDATA")]
+                assert got, f"{dev} was not received"
+                if got[-1][0] == "POLYDATA":
+                    n, *_, bad = (int(v) for v in got[-1][2].split()[:7])
+                    assert n > 0 and bad == 0, got[-1]
         # a TRANSFORM from the "Slicer" side too: the stylus on the lateral epicondyle
         tip = patient.to_reference(patient.landmarks.lateral_epicondyle[None])[0]
         slicer.say("tip " + " ".join(f"{x:.4f}" for x in tip))

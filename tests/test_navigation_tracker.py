@@ -25,6 +25,7 @@ from kneenav.navigation.tracker import (
     check_device_name,
     device_map,
     parse_address,
+    server_takes_stylus_marker,
 )
 
 #: a smaller protocol than the demo's (350 points): every check of the verdict still applies
@@ -241,6 +242,59 @@ def test_stylus_marker_for_kneenav_calibration_replaces_the_tip(monkeypatch):
     finally:
         link.stop()
         listener.close()
+
+
+def _stylus_poses(tips, offset, rng, cone_deg=25.0) -> list[np.ndarray]:
+    """Stylus marker poses (marker -> reference) whose tip ``offset`` is at each of ``tips``."""
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for p in np.atleast_2d(tips):
+        R = Rotation.from_rotvec(rng.normal(0, np.radians(cone_deg) / 2, 3)).as_matrix()
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R, p - R @ offset
+        out.append(M)
+    return out
+
+
+@pytest.mark.skipif(not server_takes_stylus_marker(),
+                    reason="this kneenav's server has no stylus pivot calibration (stylus-pivot)")
+def test_kneenav_calibrates_the_plus_stylus_and_collects_with_it(tmp_path):
+    """--stylus-marker-device: PLUS streams only the stylus marker; 'stylus-pivot' calibrates
+    the tip and the marker poses then collect tips, through a PLUS restart."""
+    session = NavigationSession(sim.demo_atlas(), "right", tmp_path / "s.json")
+    server = NavigationServer(session, port=0).start()
+    plus = _Plus(_free_port())
+    link = TrackerClient(server, "127.0.0.1", plus.port, stylus_marker_device="StylusToReference",
+                         min_backoff_s=0.02, max_backoff_s=0.2).start()
+    slicer = sim._Client(server.port)
+    rng = np.random.default_rng(3)
+    offset = np.array([2.0, -1.0, -160.0])  # the tip in the marker frame
+    try:
+        assert _strings(slicer.command("stylus-pivot start"))
+        plus.stream("StylusToReference", _stylus_poses(np.tile([10.0, 20.0, 30.0], (120, 1)),
+                                                       offset, rng))
+        assert link.wait_for(lambda s: s.transforms == 120)
+        ok = _strings(slicer.command("stylus-pivot stop"))
+        assert ok and "tip offset [2.00, -1.00, -160.00]" in ok[-1], ok
+        assert _strings(slicer.command("collect anterior"))
+        P = sim.digitize_regions(sim.simulated_patient(3), {"anterior": 30}, 0.3, rng)["anterior"]
+        plus.stream("StylusToReference", _stylus_poses(P[:15], offset, rng))
+        assert link.wait_for(lambda s: s.transforms == 135)
+        plus.stop()
+        assert link.wait_for(lambda s: s.drops == 1)
+        plus = _Plus(plus.port)
+        assert link.wait_for(lambda s: s.connections == 2 and s.state == "connected")
+        plus.stream("StylusToReference", _stylus_poses(P[15:], offset, rng))
+        assert link.wait_for(lambda s: s.transforms == 150)
+        assert "anterior 30" in _strings(slicer.command("status"))[-1]
+    finally:
+        slicer.close()
+        link.stop()
+        plus.stop()
+        server.stop()
+    np.testing.assert_allclose(session.regions["anterior"], P, atol=1e-3)  # float32 wire
+    session.close()
 
 
 def test_back_off_while_plus_is_not_up_yet():
