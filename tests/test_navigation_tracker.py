@@ -210,6 +210,9 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
         conn, _ = listener.accept()
         conn.sendall(good)
         assert link.wait_for(lambda s: s.transforms == 3 and s.connections == 2)
+        conn.sendall(b"HTTP/1.1 400 Bad Request\r\n" * 4)  # --tracker at the wrong port
+        assert link.wait_for(lambda s: s.drops == 2), link.status()
+        assert "not OpenIGTLink" in link.status().last_error
         conn.close()
     finally:
         link.stop()

@@ -106,7 +106,8 @@ def server_takes_stylus_marker() -> bool:
 @dataclass(frozen=True)
 class TrackerStatus:
     """What the tracker link is doing: ``state`` is ``connecting`` (first try), ``connected``
-    or ``waiting`` (lost or unreachable, retrying after ``retry_s``)."""
+    or ``waiting`` (lost or unreachable, retrying after ``retry_s``); ``last_error`` is why
+    the last connection failed or ended (kept after reconnecting); counts are totals."""
 
     address: str
     state: str
@@ -238,7 +239,7 @@ class TrackerClient:
             self._sock = sock
             with self._cond:
                 n = self._st["connections"] = self._st["connections"] + 1
-                self._st.update(state="connected", last_error=None)
+                self._st["state"] = "connected"  # last_error: the last one, kept
                 self._cond.notify_all()
             self._say(f"connected to {self.address} (connection {n}); taking "
                       + " and ".join(repr(k) if k == v else f"{k!r} as {v!r}"
@@ -305,6 +306,8 @@ class TrackerClient:
         if header is None:
             return False
         version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
+        if version not in (1, 2, 3) or not mtype.rstrip(b" \0").isalnum():
+            raise _Lost("what arrived is not OpenIGTLink (is --tracker PlusServer's port?)")
         mtype = mtype.decode("ascii", "replace").rstrip(" \0")
         dev = dev.decode("ascii", "replace").rstrip(" \0")
         target = self.names.get(dev) if mtype == "TRANSFORM" else None
