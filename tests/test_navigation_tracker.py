@@ -160,6 +160,13 @@ def test_simulated_surgery_through_plus_survives_a_plus_restart(surgery, tmp_pat
     assert server.session.n_points == len(allp)
 
 
+def _retyped(msg, mtype: bytes) -> bytes:
+    """A packed message under another type name (e.g. PLUS's RTS_ / STT_ messages)."""
+    b = bytearray(msg.pack())
+    b[2:14] = mtype.ljust(12, b"\0")
+    return bytes(b)
+
+
 class _Sink:
     def __init__(self):
         self.got = []
@@ -197,10 +204,12 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
                      + pyigtl.ImageMessage(np.zeros((2, 3, 4), np.uint8),
                                            device_name="Video").pack()
                      + pyigtl.TransformMessage(tip, device_name=STYLUS).pack()  # not renamed
+                     + _retyped(pyigtl.TransformMessage(tip, device_name="PointerTipToFemur"),
+                                b"RTS_POLYDATA")
                      + good + v2_ok.pack())
         assert link.wait_for(lambda s: s.transforms == 2), link.status()
         st = link.status()
-        assert (st.rejected, st.ignored) == (1, 6), st
+        assert (st.rejected, st.ignored) == (1, 7), st
         assert [d for d, _ in sink.got] == [STYLUS, FEMUR_MARKER]
         np.testing.assert_allclose(sink.got[0][1], tip)
         np.testing.assert_allclose(sink.got[1][1], np.diag([2, 2, 2, 1]))

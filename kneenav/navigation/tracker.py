@@ -20,6 +20,7 @@ Link state changes are logged, one line each.
 from __future__ import annotations
 
 import logging
+import re
 import socket
 import struct
 import threading
@@ -46,6 +47,7 @@ MAX_TRANSFORM_BODY = 2**16
 #: distinct ignored device names a link reports (once each) before it stops reporting
 MAX_REPORTED_NAMES = 64
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
+_TYPE_NAME = re.compile(rb"[A-Z0-9_]{1,12}")  # TRANSFORM, STT_TDATA, RTS_POLYDATA, ...
 _logger = logging.getLogger(__name__)
 
 
@@ -306,7 +308,7 @@ class TrackerClient:
         if header is None:
             return False
         version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
-        if version not in (1, 2, 3) or not mtype.rstrip(b" \0").isalnum():
+        if version not in (1, 2, 3) or not _TYPE_NAME.fullmatch(mtype.rstrip(b" \0")):
             raise _Lost("what arrived is not OpenIGTLink (is --tracker PlusServer's port?)")
         mtype = mtype.decode("ascii", "replace").rstrip(" \0")
         dev = dev.decode("ascii", "replace").rstrip(" \0")
@@ -335,10 +337,13 @@ class TrackerClient:
         meta = msg.metadata or {}
         status = str(meta.get("TransformStatus", "OK")).strip().upper()
         valid = str(meta.get("TransformValid", "true")).strip().lower() not in ("0", "false")
-        if status != "OK" or not valid or M.shape != (4, 4) or not np.isfinite(M).all():
+        why = (f"TransformStatus {status}" if status != "OK" else
+               "TransformValid false" if not valid else
+               None if M.shape == (4, 4) and np.isfinite(M).all() else "NaN/inf")
+        if why is not None:
             self._count("ignored")
-            self._report(("invalid", dev), f"ignoring {dev!r} while it is invalid "
-                         f"(TransformStatus {status}, or NaN/inf): is the tool in view?")
+            self._report(("invalid", dev), f"ignoring {dev!r} while it is invalid ({why}): is "
+                         "the tool in view? (reported once)")
             return False
         msg.device_name = target
         self.server.feed(msg)
