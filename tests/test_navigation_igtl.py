@@ -19,7 +19,7 @@ from pyigtl.messages import CRC64
 
 from kneenav.navigation import NavigationSession
 from kneenav.navigation import demo as sim
-from kneenav.navigation.igtl import NavigationServer
+from kneenav.navigation.igtl import SCENE_DEVICES, NavigationServer
 
 
 def _free_port() -> int:
@@ -305,9 +305,9 @@ def test_register_sends_transforms_only_when_accepted():
     # accepted: the registration first, then the resection plane, quality and status
     srv = NavigationServer(_session_with_points(sim.DEMO_REGIONS))
     r = srv.handle(_msg("STRING", string="register"))
-    assert [m.device_name for m in r] == ["AtlasToReference", "ResectionToReference",
+    assert [m.device_name for m in r] == ["AtlasToReference", *SCENE_DEVICES,
                                           "KneenavQuality", "KneenavStatus"]
-    assert json.loads(r[2].string)["accepted"]
+    assert json.loads(r[-2].string)["accepted"]
     assert np.allclose(r[0].matrix, srv.session.atlas_to_patient())
 
 

@@ -13,18 +13,25 @@ Received
   STRING    (any device)              commands: ``collect <region>``, ``collect stop``,
             ``landmark <name> [x y z]``, ``pivot start``, ``pivot stop``, ``register``,
             ``quality``, ``verify``, ``status``, ``reset``, ``save``.
-Sent
-  TRANSFORM ``AtlasToReference``            atlas -> reference (inverse of the registration)
+Sent (after an accepted registration, in this order; see the README's device table)
+  TRANSFORM ``AtlasToReference``      atlas -> reference (inverse of the registration)
   TRANSFORM ``ResectionToReference``  plane frame: origin on the plane, z = normal
+  POLYDATA  ``AtlasModel``            the atlas surface in the reference frame
+  POLYDATA  ``DigitizedPoints``       the points (vertex cells), point scalars
+                                      ``residual_mm``: signed distance from the atlas
+  POLYDATA  ``ResectionPlane``        an 80 mm square on the distal resection plane
+  POLYDATA  ``MechanicalAxis``        line knee centre -> hip centre
+  POLYDATA  ``APAxis``                line through the knee centre along the AP axis
   POINT     ``HipCenter``                   kinematic hip centre after ``pivot stop``
   STRING    ``KneenavStatus``               ``ok <command>: <details>``
   STRING    ``KneenavQuality``              quality report as JSON
   STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running,
                                             also after an internal error (traceback in its log)
 
-``register`` sends the two TRANSFORMs only when the registration is accepted (the
-registration first, at once); a rejected one sends ``KneenavQuality`` and a ``KneenavError``
-with the reasons, and no transforms.
+``register`` sends the TRANSFORMs and POLYDATA only when the registration is accepted (the
+registration first, at once: after the points are on disk, before its own journal record
+is); a rejected one sends ``KneenavQuality`` and a ``KneenavError`` with the reasons, and
+nothing else.
 
 Every STRING the server sends is plain ASCII (other characters as ``\\xe9``-style escapes,
 long echoes shortened): pyigtl cannot encode non-ASCII text, and a reply that cannot be packed
@@ -56,7 +63,8 @@ from pyigtl.comm import OpenIGTLinkBase
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
-from .plan import plane_matrix
+from .display import Scene, session_scene
+from .polydata import PolyDataMessage, cells, triangles
 from .session import REGIONS, NavigationSession
 
 __all__ = [
@@ -68,6 +76,13 @@ __all__ = [
     "REGISTRATION",
     "RESECTION",
     "HIP_CENTER",
+    "ATLAS_MODEL",
+    "POINTS_MODEL",
+    "PLANE_MODEL",
+    "MECHANICAL_AXIS",
+    "AP_AXIS",
+    "SCENE_DEVICES",
+    "scene_messages",
     "STATUS",
     "QUALITY",
     "ERROR",
@@ -80,6 +95,13 @@ FEMUR_MARKER = "ReferenceToTracker"
 REGISTRATION = "AtlasToReference"
 RESECTION = "ResectionToReference"
 HIP_CENTER = "HipCenter"
+ATLAS_MODEL = "AtlasModel"
+POINTS_MODEL = "DigitizedPoints"
+PLANE_MODEL = "ResectionPlane"
+MECHANICAL_AXIS = "MechanicalAxis"
+AP_AXIS = "APAxis"
+#: what an accepted registration sends after AtlasToReference, in this order
+SCENE_DEVICES = (RESECTION, ATLAS_MODEL, POINTS_MODEL, PLANE_MODEL, MECHANICAL_AXIS, AP_AXIS)
 STATUS = "KneenavStatus"
 #: (device names are at most 20 bytes on the wire)
 QUALITY = "KneenavQuality"
@@ -381,6 +403,26 @@ def _per_point(value, n: int, what: str) -> list:
     return v
 
 
+def scene_messages(scene: Scene) -> list:
+    """The messages that show an accepted registration in 3D Slicer (patient frame, mm):
+    the resection plane's frame, the atlas surface, the digitized points with their
+    residuals (point scalars ``residual_mm``), the resection plane and the two axes."""
+    n = len(scene.points)
+    line = cells([[0, 1]])
+    return [
+        pyigtl.TransformMessage(scene.resection_matrix, device_name=RESECTION),
+        PolyDataMessage(scene.atlas_vertices, polygons=triangles(scene.atlas_faces),
+                        device_name=ATLAS_MODEL),
+        PolyDataMessage(scene.points, vertices=np.column_stack(
+            [np.ones(n, np.uint32), np.arange(n, dtype=np.uint32)]).ravel(),
+            attributes={"residual_mm": scene.residual_mm}, device_name=POINTS_MODEL),
+        PolyDataMessage(scene.plane_corners, polygons=cells([[0, 1, 2, 3]]),
+                        device_name=PLANE_MODEL),
+        PolyDataMessage(scene.mechanical_axis, lines=line, device_name=MECHANICAL_AXIS),
+        PolyDataMessage(scene.ap_axis, lines=line, device_name=AP_AXIS),
+    ]
+
+
 def _fmt(p) -> str:
     return "[" + ", ".join(f"{x:.2f}" for x in np.asarray(p).ravel()) + "]"
 
@@ -678,21 +720,20 @@ class NavigationServer:
 
     def _cmd_register(self, args) -> list:
         self.region = None
+        self.session.commit()  # every point and landmark on disk before anything is shown
         res = self.session.register()
         q = self.session.quality()  # assessed inside register(): no extra work here
         how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
         quality = _string(json.dumps(q.to_dict()), QUALITY, 60_000)
-        if not q.accepted:  # never show a rejected registration as a live transform
+        if not q.accepted:  # never show a rejected registration, nor anything made from it
             return [quality, self._err("register", f"registration rejected, no transforms "
                                        f"sent: {q.summary()} {how}")]
-        T = self.session.atlas_to_patient()
-        out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
-        if self._send_now is not None:  # the registration goes out first, at once
-            self.session.commit()  # ... once it is on disk
+        out = [pyigtl.TransformMessage(self.session.atlas_to_patient(), device_name=REGISTRATION)]
+        if self._send_now is not None:
+            # At once, before its own journal record is synced (at the end of the batch): it is
+            # a deterministic function of points and landmarks that are already on disk.
             self._send_now(out.pop())
-        plan = self.session.transfer()
-        plane, ap = plan["distal_resection"], plan["ap_axis"].direction
-        out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))
+        out += scene_messages(session_scene(self.session))
         out.append(quality)
         out.append(self._ok("register", f"{q.summary()} {how}"))
         return out
