@@ -1,12 +1,20 @@
 """Latency from the last streamed stylus point to the received AtlasToReference TRANSFORM.
 
-A real pyigtl client streams N simulated stylus points (MC22 right femur in a random
-tracker pose) to the navigation server over loopback, then sends ``register``; the clock
-runs from the moment the last point has been handed to the socket until the registration
-TRANSFORM arrives. Two cases per N:
+Main measurement (the default; issue 12's OpenIGTLink target): ``kneenav
+serve --session FILE`` runs as its own process (as beside a tracker), once from this
+checkout and, with ``--baseline TREE`` (e.g. ``/work/main``), once from another source tree,
+the two measured in alternation in the same run. A raw-socket client plays the tracker and
+Slicer: per run ``reset``, the digitized landmarks, then N stylus tips (TRANSFORMs, the
+simulated MC22 right femur in a random pose) with the ``collect`` commands, written to the
+socket at once, then ``register``; the clock runs from the moment the last point has been
+handed to the socket until AtlasToReference arrives (cold: the first registration). Then 20
+more points and ``register`` again (warm start). The server times the method itself (stages,
+basin check, verdict: ``run_method``) and prints it; the rest is the overhead (receiving,
+journaling and fsync, replying). Printed: median, p90 and the ratio
+checkout / baseline of each.
 
-* cold: the first registration of a session (start from the landmark alignment);
-* warm: 20 more points streamed into a registered session (warm start from the last fit).
+Older in-process measurements (``--in-process``): a pyigtl client (whose own thread polls with
+10 ms timeouts) streams the points and sends ``register``, cold and warm.
 
 Burst: 1,500 single-point POINT messages, with the session in memory and with a session
 file (``--session``: every change journaled and fsync'd before its reply), two ways:
@@ -20,14 +28,18 @@ file (``--session``: every change journaled and fsync'd before its reply), two w
 
 Printed: medians and the ratio session file / memory.
 
-Run:  python benchmarks/bench_navigation.py [--runs 10] [--burst-runs 5]
+Run:  python benchmarks/bench_navigation.py [--runs 10] [--baseline /work/main]
+      python benchmarks/bench_navigation.py --in-process [--runs 10] [--burst-runs 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import struct
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -115,12 +127,22 @@ class _Replies(threading.Thread):
         except (ConnectionError, OSError):
             pass
 
-    def until(self, pred, timeout=300.0) -> float:
-        """Arrival time of the first reply for which pred(device, text) holds."""
+    def until(self, pred, timeout=300.0, start: int = 0) -> float:
+        """Arrival time of the first reply (from the ``start``-th) for which pred(device,
+        text) holds."""
         with self.cond:
-            if not self.cond.wait_for(lambda: any(pred(d, t) for _, d, t in self.got), timeout):
+            if not self.cond.wait_for(
+                    lambda: any(pred(d, t) for _, d, t in self.got[start:]), timeout):
                 raise TimeoutError("no reply")
-            return next(at for at, d, t in self.got if pred(d, t))
+            return next(at for at, d, t in self.got[start:] if pred(d, t))
+
+    def text_after(self, start: int, pred, timeout=300.0) -> str:
+        """The first STRING text (from the ``start``-th reply) for which pred(text) holds."""
+        ok = lambda: [t for _, _, t in self.got[start:] if t is not None and pred(t)]  # noqa: E731
+        with self.cond:
+            if not self.cond.wait_for(ok, timeout):
+                raise TimeoutError("no reply")
+            return ok()[0]
 
     def status(self, k: int, timeout=300.0) -> float:
         """Arrival time of the k-th 'ok status' reply."""
@@ -189,12 +211,161 @@ def burst(runs: int, n: int = 1500, acked: bool = False) -> None:
           f"{med[True][1] / med[False][1]:>37.2f}   (session file / memory)")
 
 
+
+# ---------------------------------------------------------------- out-of-process latency
+_ROOT = Path(__file__).resolve().parents[1]
+#: runs ``kneenav serve`` with run_method timed (the whole method: stages, basin check and
+#: verdict) and each time printed as a ``method_ms`` line
+_SERVE = """
+import sys, time
+import kneenav.navigation.session as s
+_run = s.run_method
+def timed(*a, **k):
+    t = time.perf_counter()
+    try:
+        return _run(*a, **k)
+    finally:
+        print("method_ms", 1000 * (time.perf_counter() - t), flush=True)
+s.run_method = timed
+from kneenav.cli import main
+sys.exit(main(["serve"] + sys.argv[1:]))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        return so.getsockname()[1]
+
+
+class _Served:
+    """``kneenav serve`` from source tree ``tree`` in its own process, and a raw client."""
+
+    def __init__(self, tree: Path, tmp: Path, label: str):
+        self.label, self.port = label, _free_port()
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _SERVE, "--port", str(self.port), "--session",
+             str(tmp / f"{label}.json")], env=env, cwd=str(tree),
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        self.method_ms: list[float] = []
+        threading.Thread(target=self._read_log, daemon=True).start()
+        t0 = time.time()
+        while True:
+            try:
+                self.sock = socket.create_connection(("127.0.0.1", self.port))
+                break
+            except OSError:
+                if self.proc.poll() is not None or time.time() - t0 > 120:
+                    raise RuntimeError(f"the {label} server did not start") from None
+                time.sleep(0.1)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.replies = _Replies(self.sock)
+        self.replies.start()
+
+    def _read_log(self) -> None:
+        for line in self.proc.stdout:
+            if line.startswith("method_ms "):
+                self.method_ms.append(float(line.split()[1]))
+
+    def command(self, text: str) -> bytes:
+        return pyigtl.StringMessage(text, device_name="KneenavCommand").pack()
+
+    def register(self, data: bytes) -> tuple[float, float]:
+        """Write ``data`` (points) then ``register``; (s from the last point to the
+        AtlasToReference, ms the server spent in the method)."""
+        k, m = len(self.replies.got), len(self.method_ms)
+        self.sock.sendall(data)
+        t_last = time.perf_counter()
+        self.sock.sendall(self.command("register"))
+        t = self.replies.until(lambda d, x: d in ("AtlasToReference", "KneenavError"), start=k)
+        text = self.replies.text_after(k, lambda x: x.startswith(("ok register", "error")))
+        if not text.startswith("ok register"):
+            raise RuntimeError(f"{self.label}: {text}")
+        t0 = time.time()
+        while len(self.method_ms) == m and time.time() - t0 < 10:  # the log pipe may lag
+            time.sleep(0.001)
+        return t - t_last, sum(self.method_ms[m:])
+
+    def close(self) -> None:
+        self.sock.close()
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def _tips(regions: dict) -> bytes:
+    out = []
+    for region, P in regions.items():
+        out.append(pyigtl.StringMessage(f"collect {region}", device_name="Cmd").pack())
+        for p in P:
+            M = np.eye(4)
+            M[:3, 3] = p
+            out.append(pyigtl.TransformMessage(M, device_name="StylusTipToReference").pack())
+    out.append(pyigtl.StringMessage("collect stop", device_name="Cmd").pack())
+    return b"".join(out)
+
+
+def latency_once(srv: _Served, n: int, seed: int) -> tuple[float, float, float, float]:
+    patient = sim.simulated_patient(seed)
+    rng = np.random.default_rng(seed)
+    hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+    lms = dict(sim.digitize_landmarks(patient, 1.0, rng), hip_center=hip + rng.normal(0, 1, 3))
+    setup = [srv.command("reset")] + [
+        srv.command(f"landmark {k} " + " ".join(f"{v:.6f}" for v in p)) for k, p in lms.items()]
+    k = len(srv.replies.got)
+    srv.sock.sendall(b"".join(setup) + srv.command("status"))
+    srv.replies.until(lambda d, x: x is not None and x.startswith("ok status"), start=k)
+    cold = srv.register(_tips(sim.digitize_regions(patient, _regions(n), 0.3, rng)))
+    warm = srv.register(_tips(sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng)))
+    return (*cold, *warm)
+
+
+def latency(runs: int, n: int, baseline: Path | None) -> None:
+    trees = [("checkout", _ROOT)] + ([("baseline", baseline)] if baseline else [])
+    with tempfile.TemporaryDirectory() as tmp:
+        servers = [_Served(t, Path(tmp), label) for label, t in trees]
+        try:
+            for srv in servers:
+                latency_once(srv, 300, 999)  # warm-up
+            res = {s.label: [] for s in servers}
+            for seed in range(runs):
+                for srv in servers if seed % 2 == 0 else servers[::-1]:
+                    res[srv.label].append(latency_once(srv, n, seed))
+        finally:
+            for srv in servers:
+                srv.close()
+    print(f"\nlast streamed point -> AtlasToReference received, {n} points, server in its own "
+          f"process (runs={runs}; ms)")
+    print(f"{'server':>9} {'case':>5} {'median':>7} {'p90':>7} {'method':>13} "
+          f"{'overhead median':>16} {'overhead p90':>13}")
+    med = {}
+    for label, rows in res.items():
+        a = np.array(rows)
+        for case, i in (("cold", 0), ("warm", 2)):
+            lat, reg = 1000 * a[:, i], a[:, i + 1]
+            over = lat - reg
+            med[label, case] = (np.median(lat), np.median(over))
+            print(f"{label:>9} {case:>5} {np.median(lat):>7.1f} {np.percentile(lat, 90):>7.1f} "
+                  f"{np.median(reg):>13.1f} {np.median(over):>16.1f} "
+                  f"{np.percentile(over, 90):>13.1f}")
+    if baseline:
+        for case in ("cold", "warm"):
+            (a, oa), (b, ob) = med["checkout", case], med["baseline", case]
+            print(f"{'ratio':>9} {case:>5} {a / b:>7.2f} {'':>7} {'':>13} {oa / ob:>16.2f}   "
+                  "(checkout / baseline)")
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--baseline", type=Path, help="another source tree to compare with")
+    ap.add_argument("--in-process", action="store_true", help="the older measurements")
     ap.add_argument("--burst-runs", type=int, default=5)
     ap.add_argument("--burst-only", action="store_true")
     args = ap.parse_args()
+    if not args.in_process and not args.burst_only:
+        latency(args.runs, args.points, args.baseline)
+        return
     if args.burst_only:
         burst_once(300, 999, True)  # warm-up
         burst(args.burst_runs)

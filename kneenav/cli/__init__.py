@@ -14,7 +14,8 @@ import sys
 from ..errors import KneenavError
 
 #: sub-command modules, in help order
-COMMANDS = ("demo", "register", "landmarks", "study", "serve", "fracture", "ct")
+COMMANDS = ("demo", "register", "landmarks", "study", "serve", "calibrate", "export",
+            "fracture", "ct")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,6 +13,7 @@ from .plan import (
     plane_matrix,
     transfer_plan,
 )
+from .stylus import StylusCalibration, calibrate_stylus
 from .session import (
     REGIONS,
     REQUIRED_REGIONS,
@@ -32,8 +33,10 @@ __all__ = [
     "REGIONS",
     "REQUIRED_REGIONS",
     "RegionQuality",
+    "StylusCalibration",
     "SurgicalPlan",
     "VerifyResult",
+    "calibrate_stylus",
     "default_plan",
     "distal_resection_plane",
     "pivot_calibration",

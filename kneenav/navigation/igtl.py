@@ -6,12 +6,15 @@ Wire protocol (device names; all coordinates in the femur reference frame, mm):
 Received
   TRANSFORM ``StylusTipToReference``  translation = stylus tip. Added to the current region
             while collecting; otherwise kept as the tip for ``landmark`` / ``verify``.
+  TRANSFORM ``StylusToReference``     stylus marker pose: recorded by ``stylus-pivot``; once
+            calibrated each pose gives the tip (pose @ tip offset), as StylusTipToReference.
   TRANSFORM ``ReferenceToTracker``    femur marker -> camera pose; recorded while pivoting.
   POINT     (any device)              each point goes to the region named by its group
             field, else to the current ``collect`` region; group ``landmark``: the point's
             name is a landmark name.
   STRING    (any device)              commands: ``collect <region>``, ``collect stop``,
-            ``landmark <name> [x y z]``, ``pivot start``, ``pivot stop``, ``register``,
+            ``landmark <name> [x y z]``, ``pivot start|stop``, ``stylus-pivot start|stop``,
+            ``register``,
             ``quality``, ``verify``, ``status``, ``reset``, ``save``.
 Sent (after an accepted registration, in this order; see the README's device table)
   TRANSFORM ``AtlasToReference``      atlas -> reference (inverse of the registration)
@@ -65,6 +68,7 @@ from pyigtl.messages import CRC64, MessageBase
 from ..errors import KneenavError
 from .display import Scene, session_scene
 from .polydata import PolyDataMessage, cells, triangles
+from .stylus import StylusCalibration, calibrate_stylus
 from .session import REGIONS, NavigationSession
 
 __all__ = [
@@ -72,6 +76,7 @@ __all__ = [
     "attach_inbox",
     "DEFAULT_PORT",
     "STYLUS",
+    "STYLUS_MARKER",
     "FEMUR_MARKER",
     "REGISTRATION",
     "RESECTION",
@@ -91,6 +96,9 @@ __all__ = [
 
 DEFAULT_PORT = 18944
 STYLUS = "StylusTipToReference"
+#: the stylus marker's own pose (PLUS's StylusToReference): recorded by ``stylus-pivot``,
+#: afterwards each pose gives a tip (pose @ [tip offset, 1]) exactly as a StylusTipToReference
+STYLUS_MARKER = "StylusToReference"
 FEMUR_MARKER = "ReferenceToTracker"
 REGISTRATION = "AtlasToReference"
 RESECTION = "ResectionToReference"
@@ -106,8 +114,8 @@ STATUS = "KneenavStatus"
 #: (device names are at most 20 bytes on the wire)
 QUALITY = "KneenavQuality"
 ERROR = "KneenavError"
-COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "status", "reset",
-            "save")
+COMMANDS = ("collect", "landmark", "pivot", "stylus-pivot", "register", "quality", "verify",
+            "status", "reset", "save")
 #: a message body larger than this is refused and the connection closed (cannot resync)
 MAX_BODY_BYTES = 16 * 2**20
 #: message types the server unpacks; any other type's body is skipped unread
@@ -122,7 +130,10 @@ MAX_DEVICES = 256
 MAX_PIVOT_POSES = 20_000
 #: longest text (characters) echoed back in a STRING reply
 MAX_ECHO_CHARS = 4000
+#: most bytes one recv() of a client connection takes
+READ_CHUNK = 2**18
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
+_TRANSFORM_BODY = struct.Struct("> 12f")
 _logger = logging.getLogger(__name__)
 
 
@@ -181,28 +192,58 @@ class _Stalled(_Closed):
     pass
 
 
-def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
-                timeout_s: float = 5.0) -> bytes:
-    buf = b""
-    last = time.monotonic()
-    while len(buf) < n:
-        if stop():
-            raise _Closed
-        try:
-            chunk = sock.recv(n - len(buf))
-        except TimeoutError:
-            if idle_ok and not buf:
-                raise
-            if time.monotonic() - last > timeout_s:
-                raise _Stalled from None
-            continue
-        except OSError:
-            raise _Closed from None
-        if not chunk:
-            raise _Closed
-        buf += chunk
+class _Reader:
+    """Buffered reads from one client socket: a recv() takes whatever has arrived (up to
+    :data:`READ_CHUNK` bytes), so a burst of small messages costs a few system calls
+    instead of two per message."""
+
+    def __init__(self, sock: socket.socket, stop, timeout_s: float = 5.0):
+        self.sock, self.stop, self.timeout_s = sock, stop, timeout_s
+        self.buf = bytearray()
+        self.pos = 0
+
+    def read(self, n: int, idle_ok: bool = False) -> bytes:
+        """Exactly ``n`` bytes. TimeoutError when ``idle_ok`` and nothing is pending;
+        _Stalled when a message stops part-way; _Closed when the connection ends."""
         last = time.monotonic()
-    return buf
+        while len(self.buf) - self.pos < n:
+            if self.stop():
+                raise _Closed
+            try:
+                chunk = self.sock.recv(max(READ_CHUNK, n - len(self.buf) + self.pos))
+            except TimeoutError:
+                if idle_ok and len(self.buf) == self.pos:
+                    raise
+                if time.monotonic() - last > self.timeout_s:
+                    raise _Stalled from None
+                continue
+            except OSError:
+                raise _Closed from None
+            if not chunk:
+                raise _Closed
+            if self.pos:
+                del self.buf[:self.pos]
+                self.pos = 0
+            self.buf += chunk
+            last = time.monotonic()
+        out = bytes(self.buf[self.pos:self.pos + n])
+        self.pos += n
+        return out
+
+
+class ReceivedTransform:
+    """A version-1 TRANSFORM decoded without pyigtl's per-message overhead (a tracker
+    streams hundreds a second); it has the fields the server reads from a pyigtl message."""
+
+    __slots__ = ("device_name", "timestamp", "matrix")
+    message_type = "TRANSFORM"
+    header_version = 1
+
+    def __init__(self, device_name: str, timestamp: float, body: bytes):
+        v = _TRANSFORM_BODY.unpack(body)  # R11 R21 R31 R12 R22 R32 R13 R23 R33 TX TY TZ
+        self.device_name, self.timestamp = device_name, timestamp
+        self.matrix = np.array([[v[0], v[3], v[6], v[9]], [v[1], v[4], v[7], v[10]],
+                                [v[2], v[5], v[8], v[11]], [0.0, 0.0, 0.0, 1.0]])
 
 
 class _Connection:
@@ -232,15 +273,14 @@ class _Handler(socketserver.BaseRequestHandler):
         self.request.settimeout(0.2)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
         timeout = srv.body_timeout_s
+        reader = _Reader(self.request, stop, timeout)
         try:
             while not stop():
                 try:
-                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True,
-                                         timeout)
+                    header = reader.read(MessageBase.IGTL_HEADER_SIZE, idle_ok=True)
                 except TimeoutError:
                     continue
-                srv._receive(conn, header,
-                             lambda n: _recv_exact(self.request, n, stop, False, timeout))
+                srv._receive(conn, header, reader.read)
         except _Stalled:
             srv._error(conn, f"a message stalled for {timeout:g} s part-way; closing the "
                        "connection (it cannot resync): reconnect and resend")
@@ -353,6 +393,9 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         if CRC64(body) != crc:
             self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
             return
+        if version == 1 and mtype == "TRANSFORM" and size == 48:  # the tracker's stream
+            self._queue(ReceivedTransform(dev, ts1 + ts2 / 2.0**32, body))
+            return
         msg = MessageBase.create_message(mtype)
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
@@ -447,6 +490,10 @@ class NavigationServer:
         self.pivoting = False
         self.poses: list[np.ndarray] = []
         self.tip: np.ndarray | None = None
+        self.stylus: StylusCalibration | None = None  #: from the last ``stylus-pivot stop``
+        self.stylus_pivoting = False
+        self.stylus_poses: list[np.ndarray] = []
+        self._told_uncalibrated = False
         self._pending: dict[str, list] = {}
         self._inbox: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self._srv: _IGTLServer | None = None
@@ -584,22 +631,38 @@ class NavigationServer:
                               f"{shape}; ignored")]
         if not np.isfinite(M).all():
             return [self._err("receive", f"TRANSFORM {_q(dev)} contains NaN or inf; ignored")]
+        if dev == STYLUS_MARKER:
+            if self.stylus_pivoting:
+                return self._record(self.stylus_poses, M, "stylus-pivot")
+            if self.stylus is None:
+                if self.region is None or self._told_uncalibrated:
+                    return []
+                self._told_uncalibrated = True
+                return [self._err("collect", f"{STYLUS_MARKER} received but the stylus is not "
+                                  "calibrated, nothing collected from it: run 'stylus-pivot "
+                                  f"start' / 'stylus-pivot stop', or stream {STYLUS!r}")]
+            M = M.copy()
+            M[:3, 3] = M[:3, :3] @ self.stylus.tip_offset + M[:3, 3]
+            dev = STYLUS
         if dev == STYLUS:
             self.tip = M[:3, 3].copy()
             if self.region is not None:
                 self._pending.setdefault(self.region, []).append(self.tip)
             return []
         if dev == FEMUR_MARKER:
-            if self.pivoting:
-                if len(self.poses) < MAX_PIVOT_POSES:
-                    self.poses.append(M)
-                elif len(self.poses) == MAX_PIVOT_POSES:
-                    self.poses.append(None)  # said once; 'pivot stop' uses the first ones
-                    return [self._err("pivot", f"recorded {MAX_PIVOT_POSES} poses, ignoring "
-                                      "more: send 'pivot stop'")]
-            return []
+            return self._record(self.poses, M, "pivot") if self.pivoting else []
         return [self._err("receive", f"unexpected TRANSFORM device {_q(dev)}; kneenav takes "
-                          f"{STYLUS!r} and {FEMUR_MARKER!r}")]
+                          f"{STYLUS!r}, {STYLUS_MARKER!r} and {FEMUR_MARKER!r}")]
+
+    def _record(self, poses: list, M: np.ndarray, what: str) -> list:
+        """Keep one pose of a pivoting (at most MAX_PIVOT_POSES, said once)."""
+        if len(poses) < MAX_PIVOT_POSES:
+            poses.append(M)
+        elif len(poses) == MAX_PIVOT_POSES:
+            poses.append(None)  # said once; 'stop' uses the first ones
+            return [self._err(what, f"recorded {MAX_PIVOT_POSES} poses, ignoring more: send "
+                              f"'{what} stop'")]
+        return []
 
     def _on_points(self, dev: str, msg) -> list:
         out = []
@@ -662,7 +725,7 @@ class NavigationServer:
             return [self._err("command", f"empty command; commands are {', '.join(COMMANDS)}")]
         cmd, args = words[0].lower(), words[1:]
         try:
-            fn = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
+            fn = getattr(self, f"_cmd_{cmd.replace('-', '_')}", None) if cmd in COMMANDS else None
             if fn is None:
                 return [self._err("command", f"unknown command {_q(words[0])}; commands are "
                                   f"{', '.join(COMMANDS)}")]
@@ -681,6 +744,7 @@ class NavigationServer:
         if args[0] not in REGIONS:
             raise KneenavError(f"unknown region {_q(args[0])}; regions are {', '.join(REGIONS)}")
         self.region = args[0]
+        self._told_uncalibrated = False
         n = len(self.session.regions.get(self.region, ()))
         return [self._ok("collect", f"{self.region} ({n} points so far)")]
 
@@ -717,6 +781,21 @@ class NavigationServer:
                          f"RMS {r.rms_mm:.2f} mm, range {r.angular_range_deg:.0f} deg"),
             ]
         raise KneenavError("usage: pivot start | pivot stop")
+
+    def _cmd_stylus_pivot(self, args) -> list:
+        if args == ["start"]:
+            self.stylus_pivoting, self.stylus_poses = True, []
+            return [self._ok("stylus-pivot", f"recording {STYLUS_MARKER}: keep the tip in the "
+                             "divot and tilt the stylus in a cone")]
+        if args == ["stop"]:
+            if not self.stylus_pivoting:
+                raise KneenavError("stylus-pivot stop without stylus-pivot start")
+            self.stylus_pivoting = False
+            poses, self.stylus_poses = [P for P in self.stylus_poses if P is not None], []
+            self.stylus = calibrate_stylus(np.array(poses).reshape(-1, 4, 4))
+            return [self._ok("stylus-pivot", f"{self.stylus.summary()}; {STYLUS_MARKER} poses "
+                             "now give the stylus tip")]
+        raise KneenavError("usage: stylus-pivot start | stylus-pivot stop")
 
     def _cmd_register(self, args) -> list:
         self.region = None
@@ -755,6 +834,7 @@ class NavigationServer:
     def _cmd_reset(self, args) -> list:
         self.session.reset()
         self.region, self.pivoting, self.poses = None, False, []
+        self.stylus_pivoting, self.stylus_poses = False, []  # the stylus calibration stays
         return [self._ok("reset", "session cleared")]
 
     def _cmd_save(self, args) -> list:

@@ -104,6 +104,29 @@ def as_poses(poses, *, name: str = "femur poses") -> np.ndarray:
     return P
 
 
+def angular_range_deg(P: np.ndarray) -> float:
+    """Largest rotation (deg) of any pose relative to the first."""
+    R = P[:, :3, :3]
+    return float(np.degrees(Rotation.from_matrix(np.einsum("nij,kj->nik", R, R[0]))
+                            .magnitude().max()))
+
+
+def pivot_lstsq(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """The least-squares pivot of validated poses ``P`` (n x 4 x 4): the point fixed in
+    the marker frame, the point fixed in the camera frame, the rank and the condition
+    number of the stacked 3n x 6 system."""
+    n = len(P)
+    R, t = P[:, :3, :3], P[:, :3, 3]
+    A = np.zeros((3 * n, 6))
+    A[:, :3] = R.reshape(3 * n, 3)
+    A[:, 3:] = np.tile(-np.eye(3), (n, 1))
+    # Centre the camera-side unknown for conditioning: p_camera = c + q with c = mean t.
+    c = t.mean(axis=0)
+    sol, _, rank, sv = lstsq(A, -t.reshape(3 * n) + np.tile(c, n))
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    return sol[:3], sol[3:] + c, int(rank), cond
+
+
 def pivot_calibration(
     poses,
     *,
@@ -126,30 +149,19 @@ def pivot_calibration(
         )
     R = P[:, :3, :3]
     t = P[:, :3, 3]
-    rel = Rotation.from_matrix(np.einsum("nij,kj->nik", R, R[0]))  # R_i R_0^T
-    angular_range = float(np.degrees(rel.magnitude().max()))
+    angular_range = angular_range_deg(P)
     if angular_range < min_range_deg:
         raise KneenavError(
             f"the femur turned only {angular_range:.1f} deg during pivoting (need at least "
             f"{min_range_deg:.0f} deg): circumduct the leg through a wider cone"
         )
-    A = np.zeros((3 * n, 6))
-    A[:, :3] = R.reshape(3 * n, 3)
-    A[:, 3:] = np.tile(-np.eye(3), (n, 1))
-    b = -t.reshape(3 * n)
-    # Centre the camera-side unknown for conditioning: p_camera = c + q with c = mean t.
-    c = t.mean(axis=0)
-    b_c = b + np.tile(c, n)
-    sol, _, rank, sv = lstsq(A, b_c)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    p_marker, p_camera, rank, cond = pivot_lstsq(P)
     if rank < 6 or cond > max_condition:
         raise KneenavError(
             f"the pivoting motion does not determine the hip centre (condition number "
             f"{cond:.3g} > {max_condition:.0f}): the femur turned about a single axis. "
             "Circumduct the leg (flex, abduct, extend, adduct) rather than only flexing it"
         )
-    p_marker = sol[:3]
-    p_camera = sol[3:] + c
     res = np.einsum("nij,j->ni", R, p_marker) + t - p_camera
     d = np.linalg.norm(res, axis=1)
     return PivotResult(
