@@ -24,14 +24,27 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--navigation", action="store_true",
                    help="run the whole simulated surgery against the OpenIGTLink server")
+    p.add_argument("--plot", metavar="P.png", help="draw the atlas with the points coloured by "
+                   "residual and a per-region bar chart")
+    p.add_argument("--export", metavar="DIR", help="with --navigation: write the 3D Slicer "
+                   "folder of the accepted registration (kneenav export)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        from ..anatomy.plot import plot_path
+
+        plot_path(args.plot)
     if args.navigation:
         from ..navigation.demo import run_navigation_demo
 
-        return run_navigation_demo(seed=args.seed)
+        return run_navigation_demo(seed=args.seed, plot=args.plot, export=args.export)
+    if args.export:
+        from ..errors import KneenavError
+
+        raise KneenavError("--export needs --navigation (use kneenav export for a "
+                           "kneenav register result)")
 
     from ..anatomy import detect_landmarks
     from ..anatomy.regions import digitization_points
@@ -79,4 +92,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {TRE_LABELS[f]:<44}" + "".join(f"{getattr(t, f):>9.2f}" for _, t in rows))
     if not m.accepted:
         print("the registration was REJECTED: no plan would be shown to the surgeon")
+    if args.plot:
+        from ..navigation.residual_plot import plot_residuals
+
+        plot_residuals(pts, m.patient_to_atlas, atlas, args.plot,
+                       title="kneenav demo" + ("" if m.accepted else " (REJECTED)"))
+        print(f"wrote {args.plot}")
     return 0

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from ..errors import KneenavError
-from ..io import output_file, read_json, read_points
+from ..io import output_file, read_json, read_points, read_text
 from ..registration import RegistrationResult
 from ..transforms import as_transform
 
@@ -35,17 +35,40 @@ def add_parser(sub) -> None:
                    "the method's initial alignment starts from them")
     p.add_argument("--side", choices=("left", "right"),
                    help="the patient's side (checked against --landmarks and their geometry)")
-    p.add_argument("--init", help="start pose instead: JSON 4 x 4 list or a kneenav result JSON")
+    p.add_argument("--init", help="start pose instead (patient -> atlas): a JSON 4 x 4 list, a "
+                   "kneenav result JSON, an ITK transform (.tfm/.h5/.mat, e.g. saved by 3D "
+                   "Slicer: the file's transform, Slicer's 'from parent' when the atlas model was "
+                   "moved onto the patient under it) or a text file of 16 numbers (4 x 4)")
     p.add_argument("--model", choices=("rigid", "affine"), default="affine")
     p.add_argument("--out", help="write the method result (verdict, stages, transform) as JSON")
     p.add_argument("--trim", type=float, default=None, metavar="FRACTION",
                    help="keep only this fraction of closest pairs (robust; off by default)")
     p.add_argument("--max-distance", type=float, default=None, metavar="MM",
                    help="reject pairs farther apart than this (off by default)")
+    p.add_argument("--plot", metavar="P.png", help="draw the atlas with the points coloured by "
+                   "residual (anterior, lateral, distal views) and a per-region bar chart")
     p.set_defaults(func=run)
 
 
 def read_init(path) -> np.ndarray:
+    """A start pose (patient -> atlas) from JSON, an ITK transform file or 4 x 4 text."""
+    name = str(path).lower()
+    if name.endswith((".tfm", ".h5", ".hdf5", ".mat")) or (
+            not name.endswith(".json") and read_text(path, "--init file").lstrip()
+            .startswith("#Insight Transform File")):
+        from ..navigation.slicer_files import read_itk_transform
+
+        return read_itk_transform(path)
+    if not name.endswith(".json"):
+        text = read_text(path, "--init file").replace(",", " ").replace(";", " ")
+        try:
+            v = [float(x) for ln in text.splitlines() for x in ln.split("#")[0].split()]
+        except ValueError:
+            raise KneenavError(f"{path}: a 4 x 4 text file holds 16 numbers (mm), row by "
+                               "row") from None
+        if len(v) != 16:
+            raise KneenavError(f"{path}: a 4 x 4 text file holds 16 numbers, got {len(v)}")
+        return as_transform(np.reshape(v, (4, 4)), name=f"initial transform in {path}")
     obj = read_json(path)
     if isinstance(obj, dict):
         if "transform" not in obj:
@@ -104,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.out, "--out")
         if not args.out.lower().endswith(".json"):
             raise KneenavError(f"--out {args.out} must be a .json file")
+    if args.plot:
+        from ..anatomy.plot import plot_path
+
+        plot_path(args.plot)
     if args.landmarks and args.init:
         raise KneenavError("give --landmarks or --init, not both")
     pts = read_points(args.points)
@@ -127,4 +154,11 @@ def run(args: argparse.Namespace) -> int:
         with open(args.out, "w") as f:
             json.dump(m.to_dict(), f, indent=2)
         print(f"wrote {args.out}")
+    if args.plot:
+        from ..navigation.residual_plot import plot_residuals
+
+        verdict = "accepted" if m.accepted else "REJECTED"
+        plot_residuals(pts, m.patient_to_atlas, atlas, args.plot,
+                       title=f"kneenav register ({verdict})")
+        print(f"wrote {args.plot}")
     return 0 if m.accepted else REJECTED_STATUS

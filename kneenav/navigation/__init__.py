@@ -13,7 +13,6 @@ from .plan import (
     plane_matrix,
     transfer_plan,
 )
-from .stylus import StylusCalibration, calibrate_stylus
 from .session import (
     REGIONS,
     REQUIRED_REGIONS,
@@ -22,6 +21,7 @@ from .session import (
     RegionQuality,
     VerifyResult,
 )
+from .stylus import StylusCalibration, calibrate_stylus
 
 __all__ = [
     "NavigationSession",

@@ -220,9 +220,12 @@ def _last_string(replies) -> str:
     return s[-1] if s else "(no reply)"
 
 
-def run_navigation_demo(port: int | None = None, seed: int = 0, out=print) -> int:
+def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, plot=None,
+                        export=None) -> int:
     """Run a whole simulated surgery against the server (started in a thread) and print each
-    step. Returns 0 when the registration quality is accepted, else 1."""
+    step; with ``plot`` draw the residual picture, with ``export`` write the 3D Slicer
+    folder (:func:`kneenav.navigation.slicer_files.write_slicer_folder`) of an accepted
+    registration. Returns 0 when the registration quality is accepted, else 1."""
     from .igtl import NavigationServer
     from .session import NavigationSession
 
@@ -285,6 +288,8 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print) -> in
                     "ResectionToReference)")
             else:
                 out("registration rejected: no AtlasToReference / ResectionToReference sent")
+            if ok:
+                _pictures_and_files(session, plot, export, out)
             out(_last_string(client.command("save")))
             out("demo " + ("succeeded" if ok else "FAILED"))
             return 0 if ok else 1
@@ -292,3 +297,20 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print) -> in
             if client is not None:
                 client.close()
             server.stop()
+
+
+def _pictures_and_files(session, plot, export, out) -> None:
+    """The residual picture and the Slicer folder of the session's accepted registration."""
+    if plot:
+        from .residual_plot import plot_residuals
+
+        plot_residuals(session.points(), session.registration.transform, session.atlas, plot,
+                       labels=session._labels(), title="kneenav navigation demo")
+        out(f"wrote {plot} (points coloured by residual, per-region residuals)")
+    if export:
+        from .display import session_scene
+        from .slicer_files import write_slicer_folder
+
+        files = write_slicer_folder(session_scene(session), export,
+                                    session.atlas.require_landmarks())
+        out(f"wrote the 3D Slicer folder {export}: " + ", ".join(f.name for f in files))

@@ -68,8 +68,8 @@ from pyigtl.messages import CRC64, MessageBase
 from ..errors import KneenavError
 from .display import Scene, session_scene
 from .polydata import PolyDataMessage, cells, triangles
-from .stylus import StylusCalibration, calibrate_stylus
 from .session import REGIONS, NavigationSession
+from .stylus import StylusCalibration, calibrate_stylus
 
 __all__ = [
     "NavigationServer",
