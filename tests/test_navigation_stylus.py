@@ -115,6 +115,10 @@ def test_server_stylus_pivot_then_raw_marker_poses_give_tips():
         srv.handle(_tf(P, "StylusToReference"))
     assert np.allclose(srv.session.regions["medial"], PIVOT, atol=0.5)
     assert np.allclose(srv.tip, PIVOT, atol=0.5)
+    scaled = pivot_poses(1, seed=3)[0]
+    scaled[:3, :3] *= 1.1
+    assert "not a rigid pose" in srv.handle(_tf(scaled, "StylusToReference"))[-1].string
+    assert len(srv.session.regions["medial"]) == 3
     r = srv.handle(_cmd("stylus-pivot stop"))
     assert "without stylus-pivot start" in r[-1].string
     srv.handle(_cmd("stylus-pivot start"))

@@ -131,7 +131,7 @@ MAX_PIVOT_POSES = 20_000
 #: longest text (characters) echoed back in a STRING reply
 MAX_ECHO_CHARS = 4000
 #: most bytes one recv() of a client connection takes
-READ_CHUNK = 2**18
+READ_CHUNK = 2**16
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 _TRANSFORM_BODY = struct.Struct("> 12f")
 _logger = logging.getLogger(__name__)
@@ -228,6 +228,8 @@ class _Reader:
             last = time.monotonic()
         out = bytes(self.buf[self.pos:self.pos + n])
         self.pos += n
+        if self.pos == len(self.buf):  # all consumed: hold no memory while idle
+            self.buf, self.pos = bytearray(), 0
         return out
 
 
@@ -641,6 +643,9 @@ class NavigationServer:
                 return [self._err("collect", f"{STYLUS_MARKER} received but the stylus is not "
                                   "calibrated, nothing collected from it: run 'stylus-pivot "
                                   f"start' / 'stylus-pivot stop', or stream {STYLUS!r}")]
+            if abs(np.linalg.det(M[:3, :3]) - 1.0) > 1e-3:
+                return [self._err("receive", f"{STYLUS_MARKER} is not a rigid pose (rotation "
+                                  "part not orthonormal); ignored: send the marker pose unscaled")]
             M = M.copy()
             M[:3, 3] = M[:3, :3] @ self.stylus.tip_offset + M[:3, 3]
             dev = STYLUS
@@ -799,8 +804,13 @@ class NavigationServer:
 
     def _cmd_register(self, args) -> list:
         self.region = None
-        self.session.commit()  # every point and landmark on disk before anything is shown
-        res = self.session.register()
+        # every point and landmark goes to disk while the method runs, and is on disk before
+        # anything is shown (an fsync error: nothing is sent, the error is answered)
+        durable = self.session.commit_started()
+        try:
+            res = self.session.register()
+        finally:
+            durable()
         q = self.session.quality()  # assessed inside register(): no extra work here
         how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
         quality = _string(json.dumps(q.to_dict()), QUALITY, 60_000)

@@ -77,7 +77,7 @@ class Journal:
         self.lock_path = self.path.with_name(self.path.name + ".lock")
         self._fds: dict = {}
         self._finalizer = weakref.finalize(self, _close_fds, self._fds)
-        self._dirty = False
+        self._appended = self._synced = 0  # changes appended / known durable (counts)
         self._previous: Journal | None = None
         self.journal_bytes = 0
         try:
@@ -194,7 +194,7 @@ class Journal:
         os.fsync(fd)
         _fsync_dir(self.path.parent)
         self.journal_bytes = 0
-        self._dirty = False
+        self._synced = self._appended
 
     def append(self, record: dict) -> None:
         """Append one change (durable after :meth:`sync`)."""
@@ -207,13 +207,44 @@ class Journal:
             n = os.write(self._fds["journal"], view)
             view = view[n:]
         self.journal_bytes += len(data)
-        self._dirty = True
+        self._appended += 1
 
     def sync(self) -> None:
         """Make every appended change durable (one fsync for all of them)."""
-        if self._dirty and "journal" in self._fds:
+        target = self._appended
+        if target > self._synced and "journal" in self._fds:
             os.fdatasync(self._fds["journal"])
-            self._dirty = False
+            self._synced = max(self._synced, target)
+
+    def sync_started(self):
+        """Start making every change appended so far durable in a background thread (on a
+        duplicate of the descriptor, so a compaction meanwhile is safe); returns ``wait()``,
+        which returns once they are on disk or raises what the fsync raised. Changes
+        appended after this call are left to a later sync."""
+        target = self._appended
+        if target <= self._synced or "journal" not in self._fds:
+            return lambda: None
+        fd = os.dup(self._fds["journal"])
+        box: dict = {}
+
+        def run() -> None:
+            try:
+                os.fdatasync(fd)
+            except BaseException as exc:  # handed to wait()
+                box["exc"] = exc
+            finally:
+                os.close(fd)
+
+        t = threading.Thread(target=run, name="kneenav-journal-sync", daemon=True)
+        t.start()
+
+        def wait() -> None:
+            t.join()
+            if "exc" in box:
+                raise box["exc"]
+            self._synced = max(self._synced, target)
+
+        return wait
 
 
 def _read(path: Path, journal_path: Path) -> tuple[dict, list[dict]]:

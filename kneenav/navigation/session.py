@@ -438,6 +438,23 @@ class NavigationSession:
                 self._saved = None  # the next change rewrites the whole file
                 raise
 
+    def commit_started(self):
+        """Start making every change so far durable while the caller goes on (e.g. computes a
+        registration); returns ``wait()``: call it before acknowledging anything, it returns
+        once those changes are on disk or raises what the fsync raised."""
+        if self._journal is None:
+            return lambda: None
+        pending = self._journal.sync_started()
+
+        def wait() -> None:
+            try:
+                pending()
+            except BaseException:
+                self._saved = None  # the next change rewrites the whole file
+                raise
+
+        return wait
+
     def close(self) -> None:
         """Release the session file (every change is already on disk); changes after this
         raise until the session is reopened."""
