@@ -8,7 +8,9 @@ Slicer: per run ``reset``, the digitized landmarks, then N stylus tips (TRANSFOR
 simulated MC22 right femur in a random pose) with the ``collect`` commands, written to the
 socket at once, then ``register``; the clock runs from the moment the last point has been
 handed to the socket until AtlasToReference arrives (cold: the first registration). Then 20
-more points and ``register`` again (warm start). The server times the method itself (stages,
+more points and ``register`` again (warm start). Then (``acked``) the first registration again
+with the clock started only once the server has taken every point (a ``status`` reply): the
+case of a tracker streaming at its own rate, which the server keeps up with. The server times the method itself (stages,
 basin check, verdict: ``run_method``) and prints it; the rest is the overhead (receiving,
 journaling and fsync, replying). Printed: median, p90 and the ratio
 checkout / baseline of each.
@@ -271,11 +273,17 @@ class _Served:
     def command(self, text: str) -> bytes:
         return pyigtl.StringMessage(text, device_name="KneenavCommand").pack()
 
-    def register(self, data: bytes) -> tuple[float, float]:
+    def register(self, data: bytes, acked: bool = False) -> tuple[float, float]:
         """Write ``data`` (points) then ``register``; (s from the last point to the
-        AtlasToReference, ms the server spent in the method)."""
+        AtlasToReference, ms the server spent in the method). ``acked``: wait until the
+        server has taken every point (a ``status`` reply) before the clock starts, as when
+        the tracker streams at its own rate and the server keeps up."""
         k, m = len(self.replies.got), len(self.method_ms)
         self.sock.sendall(data)
+        if acked:
+            self.sock.sendall(self.command("status"))
+            self.replies.until(lambda d, x: x is not None and x.startswith("ok status"),
+                               start=k)
         t_last = time.perf_counter()
         self.sock.sendall(self.command("register"))
         t = self.replies.until(lambda d, x: d in ("AtlasToReference", "KneenavError"), start=k)
@@ -305,9 +313,7 @@ def _tips(regions: dict) -> bytes:
     return b"".join(out)
 
 
-def latency_once(srv: _Served, n: int, seed: int) -> tuple[float, float, float, float]:
-    patient = sim.simulated_patient(seed)
-    rng = np.random.default_rng(seed)
+def _setup(srv: _Served, patient, rng) -> None:
     hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
     lms = dict(sim.digitize_landmarks(patient, 1.0, rng), hip_center=hip + rng.normal(0, 1, 3))
     setup = [srv.command("reset")] + [
@@ -315,9 +321,24 @@ def latency_once(srv: _Served, n: int, seed: int) -> tuple[float, float, float, 
     k = len(srv.replies.got)
     srv.sock.sendall(b"".join(setup) + srv.command("status"))
     srv.replies.until(lambda d, x: x is not None and x.startswith("ok status"), start=k)
-    cold = srv.register(_tips(sim.digitize_regions(patient, _regions(n), 0.3, rng)))
-    warm = srv.register(_tips(sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng)))
-    return (*cold, *warm)
+
+
+#: the cases of one run, in order: (name, description)
+CASES = (("cold", "first registration, the points written at once just before 'register'"),
+         ("warm", "20 more points written at once, then 'register' (warm start)"),
+         ("acked", "first registration, every point taken before 'register' (streamed)"))
+
+
+def latency_once(srv: _Served, n: int, seed: int) -> list[tuple[float, float]]:
+    patient = sim.simulated_patient(seed)
+    rng = np.random.default_rng(seed)
+    _setup(srv, patient, rng)
+    pts = _tips(sim.digitize_regions(patient, _regions(n), 0.3, rng))
+    out = [srv.register(pts),
+           srv.register(_tips(sim.digitize_regions(patient, {"anterior": 20}, 0.3, rng)))]
+    _setup(srv, patient, rng)
+    out.append(srv.register(pts, acked=True))
+    return out
 
 
 def latency(runs: int, n: int, baseline: Path | None) -> None:
@@ -340,19 +361,22 @@ def latency(runs: int, n: int, baseline: Path | None) -> None:
           f"{'overhead median':>16} {'overhead p90':>13}")
     med = {}
     for label, rows in res.items():
-        a = np.array(rows)
-        for case, i in (("cold", 0), ("warm", 2)):
-            lat, reg = 1000 * a[:, i], a[:, i + 1]
+        a = np.array(rows)  # runs x cases x (s, method ms)
+        for i, (case, _) in enumerate(CASES):
+            lat, reg = 1000 * a[:, i, 0], a[:, i, 1]
             over = lat - reg
             med[label, case] = (np.median(lat), np.median(over))
             print(f"{label:>9} {case:>5} {np.median(lat):>7.1f} {np.percentile(lat, 90):>7.1f} "
                   f"{np.median(reg):>13.1f} {np.median(over):>16.1f} "
                   f"{np.percentile(over, 90):>13.1f}")
     if baseline:
-        for case in ("cold", "warm"):
+        for case, _ in CASES:
             (a, oa), (b, ob) = med["checkout", case], med["baseline", case]
             print(f"{'ratio':>9} {case:>5} {a / b:>7.2f} {'':>7} {'':>13} {oa / ob:>16.2f}   "
                   "(checkout / baseline)")
+    for case, what in CASES:
+        print(f"  {case}: {what}")
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

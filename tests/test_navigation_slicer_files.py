@@ -92,7 +92,12 @@ def test_cli_export_from_a_session_and_from_a_register_result(registered, tmp_pa
     assert main(["export", "--result", str(tmp_path / "m.json"), "--points", str(pts),
                  "--out", str(tmp_path / "b")]) == 2
     assert "rejected (RMS 3 mm)" in capsys.readouterr().err
-    res["verdict"] = {"accepted": True}
+    res["verdict"] = {"accepted": True, "rms_mm": 0.3}  # not what these points give
+    (tmp_path / "m.json").write_text(json.dumps(res))
+    assert main(["export", "--result", str(tmp_path / "m.json"), "--points", str(pts),
+                 "--out", str(tmp_path / "b")]) == 2
+    assert "give the points that were registered" in capsys.readouterr().err
+    res["verdict"] = {"accepted": True, "rms_mm": float(np.sqrt(np.mean(scene.residual_mm**2)))}
     (tmp_path / "m.json").write_text(json.dumps(res))
     assert main(["export", "--result", str(tmp_path / "m.json"), "--points", str(pts),
                  "--out", str(tmp_path / "b"), "--mesh-format", "vtk"]) == 0

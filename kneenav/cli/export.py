@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from ..errors import KneenavError
 
 
@@ -61,6 +63,11 @@ def run(args: argparse.Namespace) -> int:
                                f"{atlas.name!r}: give that atlas with --atlas")
         T = as_transform(d["transform"], name=f"transform in {args.result}")
         scene = registration_scene(read_points(args.points), T, atlas)
+        rms, said = float(np.sqrt(np.mean(scene.residual_mm**2))), v.get("rms_mm")
+        if isinstance(said, (int, float)) and abs(rms - said) > 0.05 + 0.1 * said:
+            raise KneenavError(f"the points in {args.points} lie {rms:.2f} mm RMS from the atlas "
+                               f"under this transform, the result says {said:.2f} mm: give the "
+                               "points that were registered")
     else:
         if args.points:
             raise KneenavError("--points goes with --result; a session holds its points")
