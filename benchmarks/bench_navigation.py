@@ -10,10 +10,10 @@ socket at once, then ``register``; the clock runs from the moment the last point
 handed to the socket until AtlasToReference arrives (cold: the first registration). Then 20
 more points and ``register`` again (warm start). Then (``acked``) the first registration again
 with the clock started only once the server has taken every point (a ``status`` reply): the
-case of a tracker streaming at its own rate, which the server keeps up with. The server times the method itself (stages,
-basin check, verdict: ``run_method``) and prints it; the rest is the overhead (receiving,
-journaling and fsync, replying). Printed: median, p90 and the ratio
-checkout / baseline of each.
+case of a tracker streaming at its own rate, which the server keeps up with. The server
+times the method itself (stages, basin check, verdict: ``run_method``) and prints it; the
+rest is the overhead (receiving, journaling and fsync, replying). Printed: median, p90 and
+the ratio checkout / baseline of each.
 
 Older in-process measurements (``--in-process``): a pyigtl client (whose own thread polls with
 10 ms timeouts) streams the points and sends ``register``, cold and warm.

@@ -134,6 +134,9 @@ MAX_ECHO_CHARS = 4000
 READ_CHUNK = 2**16
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
 _TRANSFORM_BODY = struct.Struct("> 12f")
+_BODY_SIZE = struct.Struct("> Q")
+#: most TRANSFORMs handed to the worker as one queue item
+TRANSFORM_BATCH = 64
 _logger = logging.getLogger(__name__)
 
 
@@ -202,6 +205,14 @@ class _Reader:
         self.buf = bytearray()
         self.pos = 0
 
+    def has_message(self) -> bool:
+        """Whether a whole message (header and body) is already buffered."""
+        avail = len(self.buf) - self.pos
+        if avail < MessageBase.IGTL_HEADER_SIZE:
+            return False
+        return avail >= MessageBase.IGTL_HEADER_SIZE + _BODY_SIZE.unpack_from(
+            self.buf, self.pos + 42)[0]
+
     def read(self, n: int, idle_ok: bool = False) -> bytes:
         """Exactly ``n`` bytes. TimeoutError when ``idle_ok`` and nothing is pending;
         _Stalled when a message stops part-way; _Closed when the connection ends."""
@@ -233,6 +244,11 @@ class _Reader:
         return out
 
 
+class TransformBatch(list):
+    """Consecutive version-1 TRANSFORMs of one connection, ``(device, timestamp, body)``
+    each, handed to the worker as one queue item (one lock and one wake-up, not one each)."""
+
+
 class ReceivedTransform:
     """A version-1 TRANSFORM decoded without pyigtl's per-message overhead (a tracker
     streams hundreds a second); it has the fields the server reads from a pyigtl message."""
@@ -253,6 +269,7 @@ class _Connection:
         self.sock = sock
         self.lock = threading.Lock()
         self.open = True
+        self.batch: list = []  # received TRANSFORM bodies not yet handed to the worker
 
     def send(self, data: bytes) -> None:
         with self.lock:
@@ -283,6 +300,8 @@ class _Handler(socketserver.BaseRequestHandler):
                 except TimeoutError:
                     continue
                 srv._receive(conn, header, reader.read)
+                if len(conn.batch) >= TRANSFORM_BATCH or not reader.has_message():
+                    srv._queue_batch(conn)  # nothing more has arrived whole: hand it over
         except _Stalled:
             srv._error(conn, f"a message stalled for {timeout:g} s part-way; closing the "
                        "connection (it cannot resync): reconnect and resend")
@@ -291,6 +310,7 @@ class _Handler(socketserver.BaseRequestHandler):
         except Exception:  # never let one connection's failure pass silently
             _logger.exception("kneenav navigation server: connection handler failed")
         finally:
+            srv._queue_batch(conn)  # what arrived whole before the end is kept
             srv._remove(conn)
 
 
@@ -368,6 +388,17 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
     def _error(self, conn, text: str) -> None:
         conn.send(_string(f"error receive: {text}", ERROR).pack())
 
+    def _queue_batch(self, conn) -> None:
+        """Hand the connection's received TRANSFORMs to the worker as one item; while more
+        than MAX_QUEUED messages' worth of batches wait, reading this socket waits."""
+        if not conn.batch:
+            return
+        batch, conn.batch = TransformBatch(conn.batch), []
+        while (self.inbox.qsize() >= MAX_QUEUED // TRANSFORM_BATCH
+               and not self.communication_thread_stop_requested):
+            time.sleep(0.001)
+        self._queue(batch)
+
     def _queue(self, msg) -> None:
         while not self.communication_thread_stop_requested:
             try:
@@ -396,8 +427,9 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
             self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
             return
         if version == 1 and mtype == "TRANSFORM" and size == 48:  # the tracker's stream
-            self._queue(ReceivedTransform(dev, ts1 + ts2 / 2.0**32, body))
+            conn.batch.append((dev, ts1 + ts2 / 2.0**32, body))
             return
+        self._queue_batch(conn)  # in order: the TRANSFORMs before this message first
         msg = MessageBase.create_message(mtype)
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
@@ -569,7 +601,10 @@ class NavigationServer:
         replies = []
         with self.session.batch():  # one durable commit for the batch, before any reply
             for m in batch:
-                replies += self.handle(m, flush=False)
+                if isinstance(m, TransformBatch):
+                    replies += self._transforms(m)
+                else:
+                    replies += self.handle(m, flush=False)
             replies += self._flush()
         for r in replies:
             self._srv.send_message(r)
@@ -597,6 +632,38 @@ class NavigationServer:
             out.append(self._err("receive", str(exc)))
         except Exception as exc:
             out.append(self._internal("receive", exc))
+        return out
+
+    def _transforms(self, items: TransformBatch) -> list:
+        """The TRANSFORMs of one TransformBatch, as :meth:`handle` would take them one by
+        one; a run of stylus tips while collecting is decoded at once."""
+        out: list = []
+        i, n = 0, len(items)
+        while i < n:
+            if items[i][0] == STYLUS and self.region is not None:
+                j = i
+                while j < n and items[j][0] == STYLUS:
+                    j += 1
+                try:
+                    out += self._stylus_run(items[i:j])
+                except Exception as exc:
+                    out.append(self._internal("receive", exc))
+                i = j
+            else:
+                out += self.handle(ReceivedTransform(*items[i]), flush=False)
+                i += 1
+        return out
+
+    def _stylus_run(self, items) -> list:
+        v = np.frombuffer(b"".join(b for _, _, b in items), dtype=">f4").reshape(-1, 12)
+        v = v.astype(float)
+        ok = np.isfinite(v).all(axis=1)
+        out = [self._err("receive", f"TRANSFORM {STYLUS!r} contains NaN or inf; ignored")
+               for _ in range(int(len(v) - ok.sum()))]
+        tips = v[ok, 9:12]
+        if len(tips):
+            self.tip = tips[-1].copy()
+            self._pending.setdefault(self.region, []).append(tips)
         return out
 
     def _internal(self, what: str, exc: BaseException):
@@ -713,7 +780,7 @@ class NavigationServer:
         pending, self._pending = self._pending, {}
         for region, pts in pending.items():
             try:
-                n = self.session.add_points(region, np.array(pts))
+                n = self.session.add_points(region, np.vstack(pts))
             except KneenavError as exc:
                 out.append(self._err("collect", str(exc)))
                 continue
