@@ -21,6 +21,7 @@ from .session import (
     RegionQuality,
     VerifyResult,
 )
+from .stylus import StylusCalibration, calibrate_stylus
 
 __all__ = [
     "NavigationSession",
@@ -32,8 +33,10 @@ __all__ = [
     "REGIONS",
     "REQUIRED_REGIONS",
     "RegionQuality",
+    "StylusCalibration",
     "SurgicalPlan",
     "VerifyResult",
+    "calibrate_stylus",
     "default_plan",
     "distal_resection_plane",
     "pivot_calibration",

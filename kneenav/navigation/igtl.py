@@ -6,25 +6,35 @@ Wire protocol (device names; all coordinates in the femur reference frame, mm):
 Received
   TRANSFORM ``StylusTipToReference``  translation = stylus tip. Added to the current region
             while collecting; otherwise kept as the tip for ``landmark`` / ``verify``.
+  TRANSFORM ``StylusToReference``     stylus marker pose: recorded by ``stylus-pivot``; once
+            calibrated each pose gives the tip (pose @ tip offset), as StylusTipToReference.
   TRANSFORM ``ReferenceToTracker``    femur marker -> camera pose; recorded while pivoting.
   POINT     (any device)              each point goes to the region named by its group
             field, else to the current ``collect`` region; group ``landmark``: the point's
             name is a landmark name.
   STRING    (any device)              commands: ``collect <region>``, ``collect stop``,
-            ``landmark <name> [x y z]``, ``pivot start``, ``pivot stop``, ``register``,
+            ``landmark <name> [x y z]``, ``pivot start|stop``, ``stylus-pivot start|stop``,
+            ``register``,
             ``quality``, ``verify``, ``status``, ``reset``, ``save``.
-Sent
-  TRANSFORM ``AtlasToReference``            atlas -> reference (inverse of the registration)
+Sent (after an accepted registration, in this order; see the README's device table)
+  TRANSFORM ``AtlasToReference``      atlas -> reference (inverse of the registration)
   TRANSFORM ``ResectionToReference``  plane frame: origin on the plane, z = normal
+  POLYDATA  ``AtlasModel``            the atlas surface in the reference frame
+  POLYDATA  ``DigitizedPoints``       the points (vertex cells), point scalars
+                                      ``residual_mm``: signed distance from the atlas
+  POLYDATA  ``ResectionPlane``        an 80 mm square on the distal resection plane
+  POLYDATA  ``MechanicalAxis``        line knee centre -> hip centre
+  POLYDATA  ``APAxis``                line through the knee centre along the AP axis
   POINT     ``HipCenter``                   kinematic hip centre after ``pivot stop``
   STRING    ``KneenavStatus``               ``ok <command>: <details>``
   STRING    ``KneenavQuality``              quality report as JSON
   STRING    ``KneenavError``                ``error <what>: <message>``; the server keeps running,
                                             also after an internal error (traceback in its log)
 
-``register`` sends the two TRANSFORMs only when the registration is accepted (the
-registration first, at once); a rejected one sends ``KneenavQuality`` and a ``KneenavError``
-with the reasons, and no transforms.
+``register`` sends the TRANSFORMs and POLYDATA only when the registration is accepted (the
+registration first, at once: after the points are on disk, before its own journal record
+is); a rejected one sends ``KneenavQuality`` and a ``KneenavError`` with the reasons, and
+nothing else.
 
 Every STRING the server sends is plain ASCII (other characters as ``\\xe9``-style escapes,
 long echoes shortened): pyigtl cannot encode non-ASCII text, and a reply that cannot be packed
@@ -56,18 +66,28 @@ from pyigtl.comm import OpenIGTLinkBase
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
-from .plan import plane_matrix
+from .display import Scene, session_scene
+from .polydata import PolyDataMessage, cells, triangles
 from .session import REGIONS, NavigationSession
+from .stylus import StylusCalibration, calibrate_stylus
 
 __all__ = [
     "NavigationServer",
     "attach_inbox",
     "DEFAULT_PORT",
     "STYLUS",
+    "STYLUS_MARKER",
     "FEMUR_MARKER",
     "REGISTRATION",
     "RESECTION",
     "HIP_CENTER",
+    "ATLAS_MODEL",
+    "POINTS_MODEL",
+    "PLANE_MODEL",
+    "MECHANICAL_AXIS",
+    "AP_AXIS",
+    "SCENE_DEVICES",
+    "scene_messages",
     "STATUS",
     "QUALITY",
     "ERROR",
@@ -76,16 +96,26 @@ __all__ = [
 
 DEFAULT_PORT = 18944
 STYLUS = "StylusTipToReference"
+#: the stylus marker's own pose (PLUS's StylusToReference): recorded by ``stylus-pivot``,
+#: afterwards each pose gives a tip (pose @ [tip offset, 1]) exactly as a StylusTipToReference
+STYLUS_MARKER = "StylusToReference"
 FEMUR_MARKER = "ReferenceToTracker"
 REGISTRATION = "AtlasToReference"
 RESECTION = "ResectionToReference"
 HIP_CENTER = "HipCenter"
+ATLAS_MODEL = "AtlasModel"
+POINTS_MODEL = "DigitizedPoints"
+PLANE_MODEL = "ResectionPlane"
+MECHANICAL_AXIS = "MechanicalAxis"
+AP_AXIS = "APAxis"
+#: what an accepted registration sends after AtlasToReference, in this order
+SCENE_DEVICES = (RESECTION, ATLAS_MODEL, POINTS_MODEL, PLANE_MODEL, MECHANICAL_AXIS, AP_AXIS)
 STATUS = "KneenavStatus"
 #: (device names are at most 20 bytes on the wire)
 QUALITY = "KneenavQuality"
 ERROR = "KneenavError"
-COMMANDS = ("collect", "landmark", "pivot", "register", "quality", "verify", "status", "reset",
-            "save")
+COMMANDS = ("collect", "landmark", "pivot", "stylus-pivot", "register", "quality", "verify",
+            "status", "reset", "save")
 #: a message body larger than this is refused and the connection closed (cannot resync)
 MAX_BODY_BYTES = 16 * 2**20
 #: message types the server unpacks; any other type's body is skipped unread
@@ -100,7 +130,13 @@ MAX_DEVICES = 256
 MAX_PIVOT_POSES = 20_000
 #: longest text (characters) echoed back in a STRING reply
 MAX_ECHO_CHARS = 4000
+#: most bytes one recv() of a client connection takes
+READ_CHUNK = 2**16
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
+_TRANSFORM_BODY = struct.Struct("> 12f")
+_BODY_SIZE = struct.Struct("> Q")
+#: most TRANSFORMs handed to the worker as one queue item
+TRANSFORM_BATCH = 64
 _logger = logging.getLogger(__name__)
 
 
@@ -159,28 +195,73 @@ class _Stalled(_Closed):
     pass
 
 
-def _recv_exact(sock: socket.socket, n: int, stop, idle_ok: bool,
-                timeout_s: float = 5.0) -> bytes:
-    buf = b""
-    last = time.monotonic()
-    while len(buf) < n:
-        if stop():
-            raise _Closed
-        try:
-            chunk = sock.recv(n - len(buf))
-        except TimeoutError:
-            if idle_ok and not buf:
-                raise
-            if time.monotonic() - last > timeout_s:
-                raise _Stalled from None
-            continue
-        except OSError:
-            raise _Closed from None
-        if not chunk:
-            raise _Closed
-        buf += chunk
+class _Reader:
+    """Buffered reads from one client socket: a recv() takes whatever has arrived (up to
+    :data:`READ_CHUNK` bytes), so a burst of small messages costs a few system calls
+    instead of two per message."""
+
+    def __init__(self, sock: socket.socket, stop, timeout_s: float = 5.0):
+        self.sock, self.stop, self.timeout_s = sock, stop, timeout_s
+        self.buf = bytearray()
+        self.pos = 0
+
+    def has_message(self) -> bool:
+        """Whether a whole message (header and body) is already buffered."""
+        avail = len(self.buf) - self.pos
+        if avail < MessageBase.IGTL_HEADER_SIZE:
+            return False
+        return avail >= MessageBase.IGTL_HEADER_SIZE + _BODY_SIZE.unpack_from(
+            self.buf, self.pos + 42)[0]
+
+    def read(self, n: int, idle_ok: bool = False) -> bytes:
+        """Exactly ``n`` bytes. TimeoutError when ``idle_ok`` and nothing is pending;
+        _Stalled when a message stops part-way; _Closed when the connection ends."""
         last = time.monotonic()
-    return buf
+        while len(self.buf) - self.pos < n:
+            if self.stop():
+                raise _Closed
+            try:
+                chunk = self.sock.recv(max(READ_CHUNK, n - len(self.buf) + self.pos))
+            except TimeoutError:
+                if idle_ok and len(self.buf) == self.pos:
+                    raise
+                if time.monotonic() - last > self.timeout_s:
+                    raise _Stalled from None
+                continue
+            except OSError:
+                raise _Closed from None
+            if not chunk:
+                raise _Closed
+            if self.pos:
+                del self.buf[:self.pos]
+                self.pos = 0
+            self.buf += chunk
+            last = time.monotonic()
+        out = bytes(self.buf[self.pos:self.pos + n])
+        self.pos += n
+        if self.pos == len(self.buf):  # all consumed: hold no memory while idle
+            self.buf, self.pos = bytearray(), 0
+        return out
+
+
+class TransformBatch(list):
+    """Consecutive version-1 TRANSFORMs of one connection, ``(device, timestamp, body)``
+    each, handed to the worker as one queue item (one lock and one wake-up, not one each)."""
+
+
+class ReceivedTransform:
+    """A version-1 TRANSFORM decoded without pyigtl's per-message overhead (a tracker
+    streams hundreds a second); it has the fields the server reads from a pyigtl message."""
+
+    __slots__ = ("device_name", "timestamp", "matrix")
+    message_type = "TRANSFORM"
+    header_version = 1
+
+    def __init__(self, device_name: str, timestamp: float, body: bytes):
+        v = _TRANSFORM_BODY.unpack(body)  # R11 R21 R31 R12 R22 R32 R13 R23 R33 TX TY TZ
+        self.device_name, self.timestamp = device_name, timestamp
+        self.matrix = np.array([[v[0], v[3], v[6], v[9]], [v[1], v[4], v[7], v[10]],
+                                [v[2], v[5], v[8], v[11]], [0.0, 0.0, 0.0, 1.0]])
 
 
 class _Connection:
@@ -188,6 +269,7 @@ class _Connection:
         self.sock = sock
         self.lock = threading.Lock()
         self.open = True
+        self.batch: list = []  # received TRANSFORM bodies not yet handed to the worker
 
     def send(self, data: bytes) -> None:
         with self.lock:
@@ -210,15 +292,16 @@ class _Handler(socketserver.BaseRequestHandler):
         self.request.settimeout(0.2)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
         timeout = srv.body_timeout_s
+        reader = _Reader(self.request, stop, timeout)
         try:
             while not stop():
                 try:
-                    header = _recv_exact(self.request, MessageBase.IGTL_HEADER_SIZE, stop, True,
-                                         timeout)
+                    header = reader.read(MessageBase.IGTL_HEADER_SIZE, idle_ok=True)
                 except TimeoutError:
                     continue
-                srv._receive(conn, header,
-                             lambda n: _recv_exact(self.request, n, stop, False, timeout))
+                srv._receive(conn, header, reader.read)
+                if len(conn.batch) >= TRANSFORM_BATCH or not reader.has_message():
+                    srv._queue_batch(conn)  # nothing more has arrived whole: hand it over
         except _Stalled:
             srv._error(conn, f"a message stalled for {timeout:g} s part-way; closing the "
                        "connection (it cannot resync): reconnect and resend")
@@ -227,6 +310,7 @@ class _Handler(socketserver.BaseRequestHandler):
         except Exception:  # never let one connection's failure pass silently
             _logger.exception("kneenav navigation server: connection handler failed")
         finally:
+            srv._queue_batch(conn)  # what arrived whole before the end is kept
             srv._remove(conn)
 
 
@@ -304,6 +388,17 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
     def _error(self, conn, text: str) -> None:
         conn.send(_string(f"error receive: {text}", ERROR).pack())
 
+    def _queue_batch(self, conn) -> None:
+        """Hand the connection's received TRANSFORMs to the worker as one item; while more
+        than MAX_QUEUED messages' worth of batches wait, reading this socket waits."""
+        if not conn.batch:
+            return
+        batch, conn.batch = TransformBatch(conn.batch), []
+        while (self.inbox.qsize() >= MAX_QUEUED // TRANSFORM_BATCH
+               and not self.communication_thread_stop_requested):
+            time.sleep(0.001)
+        self._queue(batch)
+
     def _queue(self, msg) -> None:
         while not self.communication_thread_stop_requested:
             try:
@@ -331,6 +426,10 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
         if CRC64(body) != crc:
             self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
             return
+        if version == 1 and mtype == "TRANSFORM" and size == 48:  # the tracker's stream
+            conn.batch.append((dev, ts1 + ts2 / 2.0**32, body))
+            return
+        self._queue_batch(conn)  # in order: the TRANSFORMs before this message first
         msg = MessageBase.create_message(mtype)
         fields = {"header_version": version, "message_type": mtype, "device_name": dev,
                   "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
@@ -381,6 +480,26 @@ def _per_point(value, n: int, what: str) -> list:
     return v
 
 
+def scene_messages(scene: Scene) -> list:
+    """The messages that show an accepted registration in 3D Slicer (patient frame, mm):
+    the resection plane's frame, the atlas surface, the digitized points with their
+    residuals (point scalars ``residual_mm``), the resection plane and the two axes."""
+    n = len(scene.points)
+    line = cells([[0, 1]])
+    return [
+        pyigtl.TransformMessage(scene.resection_matrix, device_name=RESECTION),
+        PolyDataMessage(scene.atlas_vertices, polygons=triangles(scene.atlas_faces),
+                        device_name=ATLAS_MODEL),
+        PolyDataMessage(scene.points, vertices=np.column_stack(
+            [np.ones(n, np.uint32), np.arange(n, dtype=np.uint32)]).ravel(),
+            attributes={"residual_mm": scene.residual_mm}, device_name=POINTS_MODEL),
+        PolyDataMessage(scene.plane_corners, polygons=cells([[0, 1, 2, 3]]),
+                        device_name=PLANE_MODEL),
+        PolyDataMessage(scene.mechanical_axis, lines=line, device_name=MECHANICAL_AXIS),
+        PolyDataMessage(scene.ap_axis, lines=line, device_name=AP_AXIS),
+    ]
+
+
 def _fmt(p) -> str:
     return "[" + ", ".join(f"{x:.2f}" for x in np.asarray(p).ravel()) + "]"
 
@@ -405,6 +524,10 @@ class NavigationServer:
         self.pivoting = False
         self.poses: list[np.ndarray] = []
         self.tip: np.ndarray | None = None
+        self.stylus: StylusCalibration | None = None  #: from the last ``stylus-pivot stop``
+        self.stylus_pivoting = False
+        self.stylus_poses: list[np.ndarray] = []
+        self._told_uncalibrated = False
         self._pending: dict[str, list] = {}
         self._inbox: queue.Queue = queue.Queue(maxsize=MAX_QUEUED)
         self._srv: _IGTLServer | None = None
@@ -488,7 +611,10 @@ class NavigationServer:
         replies = []
         with self.session.batch():  # one durable commit for the batch, before any reply
             for m in batch:
-                replies += self.handle(m, flush=False)
+                if isinstance(m, TransformBatch):
+                    replies += self._transforms(m)
+                else:
+                    replies += self.handle(m, flush=False)
             replies += self._flush()
         for r in replies:
             self._srv.send_message(r)
@@ -516,6 +642,38 @@ class NavigationServer:
             out.append(self._err("receive", str(exc)))
         except Exception as exc:
             out.append(self._internal("receive", exc))
+        return out
+
+    def _transforms(self, items: TransformBatch) -> list:
+        """The TRANSFORMs of one TransformBatch, as :meth:`handle` would take them one by
+        one; a run of stylus tips while collecting is decoded at once."""
+        out: list = []
+        i, n = 0, len(items)
+        while i < n:
+            if items[i][0] == STYLUS and self.region is not None:
+                j = i
+                while j < n and items[j][0] == STYLUS:
+                    j += 1
+                try:
+                    out += self._stylus_run(items[i:j])
+                except Exception as exc:
+                    out.append(self._internal("receive", exc))
+                i = j
+            else:
+                out += self.handle(ReceivedTransform(*items[i]), flush=False)
+                i += 1
+        return out
+
+    def _stylus_run(self, items) -> list:
+        v = np.frombuffer(b"".join(b for _, _, b in items), dtype=">f4").reshape(-1, 12)
+        v = v.astype(float)
+        ok = np.isfinite(v).all(axis=1)
+        out = [self._err("receive", f"TRANSFORM {STYLUS!r} contains NaN or inf; ignored")
+               for _ in range(int(len(v) - ok.sum()))]
+        tips = v[ok, 9:12]
+        if len(tips):
+            self.tip = tips[-1].copy()
+            self._pending.setdefault(self.region, []).append(tips)
         return out
 
     def _internal(self, what: str, exc: BaseException):
@@ -552,22 +710,41 @@ class NavigationServer:
                               f"{shape}; ignored")]
         if not np.isfinite(M).all():
             return [self._err("receive", f"TRANSFORM {_q(dev)} contains NaN or inf; ignored")]
+        if dev == STYLUS_MARKER:
+            if self.stylus_pivoting:
+                return self._record(self.stylus_poses, M, "stylus-pivot")
+            if self.stylus is None:
+                if self.region is None or self._told_uncalibrated:
+                    return []
+                self._told_uncalibrated = True
+                return [self._err("collect", f"{STYLUS_MARKER} received but the stylus is not "
+                                  "calibrated, nothing collected from it: run 'stylus-pivot "
+                                  f"start' / 'stylus-pivot stop', or stream {STYLUS!r}")]
+            if abs(np.linalg.det(M[:3, :3]) - 1.0) > 1e-3:
+                return [self._err("receive", f"{STYLUS_MARKER} is not a rigid pose (rotation "
+                                  "part not orthonormal); ignored: send the marker pose unscaled")]
+            M = M.copy()
+            M[:3, 3] = M[:3, :3] @ self.stylus.tip_offset + M[:3, 3]
+            dev = STYLUS
         if dev == STYLUS:
             self.tip = M[:3, 3].copy()
             if self.region is not None:
                 self._pending.setdefault(self.region, []).append(self.tip)
             return []
         if dev == FEMUR_MARKER:
-            if self.pivoting:
-                if len(self.poses) < MAX_PIVOT_POSES:
-                    self.poses.append(M)
-                elif len(self.poses) == MAX_PIVOT_POSES:
-                    self.poses.append(None)  # said once; 'pivot stop' uses the first ones
-                    return [self._err("pivot", f"recorded {MAX_PIVOT_POSES} poses, ignoring "
-                                      "more: send 'pivot stop'")]
-            return []
+            return self._record(self.poses, M, "pivot") if self.pivoting else []
         return [self._err("receive", f"unexpected TRANSFORM device {_q(dev)}; kneenav takes "
-                          f"{STYLUS!r} and {FEMUR_MARKER!r}")]
+                          f"{STYLUS!r}, {STYLUS_MARKER!r} and {FEMUR_MARKER!r}")]
+
+    def _record(self, poses: list, M: np.ndarray, what: str) -> list:
+        """Keep one pose of a pivoting (at most MAX_PIVOT_POSES, said once)."""
+        if len(poses) < MAX_PIVOT_POSES:
+            poses.append(M)
+        elif len(poses) == MAX_PIVOT_POSES:
+            poses.append(None)  # said once; 'stop' uses the first ones
+            return [self._err(what, f"recorded {MAX_PIVOT_POSES} poses, ignoring more: send "
+                              f"'{what} stop'")]
+        return []
 
     def _on_points(self, dev: str, msg) -> list:
         out = []
@@ -613,7 +790,7 @@ class NavigationServer:
         pending, self._pending = self._pending, {}
         for region, pts in pending.items():
             try:
-                n = self.session.add_points(region, np.array(pts))
+                n = self.session.add_points(region, np.vstack(pts))
             except KneenavError as exc:
                 out.append(self._err("collect", str(exc)))
                 continue
@@ -630,7 +807,7 @@ class NavigationServer:
             return [self._err("command", f"empty command; commands are {', '.join(COMMANDS)}")]
         cmd, args = words[0].lower(), words[1:]
         try:
-            fn = getattr(self, f"_cmd_{cmd}", None) if cmd in COMMANDS else None
+            fn = getattr(self, f"_cmd_{cmd.replace('-', '_')}", None) if cmd in COMMANDS else None
             if fn is None:
                 return [self._err("command", f"unknown command {_q(words[0])}; commands are "
                                   f"{', '.join(COMMANDS)}")]
@@ -649,6 +826,7 @@ class NavigationServer:
         if args[0] not in REGIONS:
             raise KneenavError(f"unknown region {_q(args[0])}; regions are {', '.join(REGIONS)}")
         self.region = args[0]
+        self._told_uncalibrated = False
         n = len(self.session.regions.get(self.region, ()))
         return [self._ok("collect", f"{self.region} ({n} points so far)")]
 
@@ -686,23 +864,42 @@ class NavigationServer:
             ]
         raise KneenavError("usage: pivot start | pivot stop")
 
+    def _cmd_stylus_pivot(self, args) -> list:
+        if args == ["start"]:
+            self.stylus_pivoting, self.stylus_poses = True, []
+            return [self._ok("stylus-pivot", f"recording {STYLUS_MARKER}: keep the tip in the "
+                             "divot and tilt the stylus in a cone")]
+        if args == ["stop"]:
+            if not self.stylus_pivoting:
+                raise KneenavError("stylus-pivot stop without stylus-pivot start")
+            self.stylus_pivoting = False
+            poses, self.stylus_poses = [P for P in self.stylus_poses if P is not None], []
+            self.stylus = calibrate_stylus(np.array(poses).reshape(-1, 4, 4))
+            return [self._ok("stylus-pivot", f"{self.stylus.summary()}; {STYLUS_MARKER} poses "
+                             "now give the stylus tip")]
+        raise KneenavError("usage: stylus-pivot start | stylus-pivot stop")
+
     def _cmd_register(self, args) -> list:
         self.region = None
-        res = self.session.register()
+        # every point and landmark goes to disk while the method runs, and is on disk before
+        # anything is shown (an fsync error: nothing is sent, the error is answered)
+        durable = self.session.commit_started()
+        try:
+            res = self.session.register()
+        finally:
+            durable()
         q = self.session.quality()  # assessed inside register(): no extra work here
         how = f"({res.total_iterations} iterations, {1000 * res.total_time_s:.0f} ms)"
         quality = _string(json.dumps(q.to_dict()), QUALITY, 60_000)
-        if not q.accepted:  # never show a rejected registration as a live transform
+        if not q.accepted:  # never show a rejected registration, nor anything made from it
             return [quality, self._err("register", f"registration rejected, no transforms "
                                        f"sent: {q.summary()} {how}")]
-        T = self.session.atlas_to_patient()
-        out = [pyigtl.TransformMessage(T, device_name=REGISTRATION)]
-        if self._send_now is not None:  # the registration goes out first, at once
-            self.session.commit()  # ... once it is on disk
+        out = [pyigtl.TransformMessage(self.session.atlas_to_patient(), device_name=REGISTRATION)]
+        if self._send_now is not None:
+            # At once, before its own journal record is synced (at the end of the batch): it is
+            # a deterministic function of points and landmarks that are already on disk.
             self._send_now(out.pop())
-        plan = self.session.transfer()
-        plane, ap = plan["distal_resection"], plan["ap_axis"].direction
-        out.append(pyigtl.TransformMessage(plane_matrix(plane, ap), device_name=RESECTION))
+        out += scene_messages(session_scene(self.session))
         out.append(quality)
         out.append(self._ok("register", f"{q.summary()} {how}"))
         return out
@@ -724,6 +921,7 @@ class NavigationServer:
     def _cmd_reset(self, args) -> list:
         self.session.reset()
         self.region, self.pivoting, self.poses = None, False, []
+        self.stylus_pivoting, self.stylus_poses = False, []  # the stylus calibration stays
         return [self._ok("reset", "session cleared")]
 
     def _cmd_save(self, args) -> list:
