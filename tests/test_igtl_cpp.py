@@ -29,8 +29,6 @@ INCLUDE_DIRS = (Path("/usr/include/openigtlink"), Path("/usr/local/include/igtl"
 REGIONS = {"anterior": 60, "patellar_groove": 25, "medial": 40, "lateral": 40,
            "posterior_medial_condyle": 30, "posterior_lateral_condyle": 30,
            "distal_medial_condyle": 25, "distal_lateral_condyle": 25}
-#: the server sends the atlas model once its docstring says so (issue 13, item 2)
-SENDS_ATLAS_MODEL = "POLYDATA" in (igtl.__doc__ or "") and "AtlasModel" in (igtl.__doc__ or "")
 
 
 @pytest.fixture(scope="module")
@@ -235,18 +233,17 @@ def test_cpp_plus_and_cpp_slicer_run_the_surgery_with_kneenav_serve(programs, tm
         d = sim.demo_atlas().surface.closest(sim.apply(np.linalg.inv(M), allp)).distances
         assert np.sqrt(np.mean(d**2)) < 1.25
         poly = [x for x in received if x[0] == "POLYDATA"]
-        if SENDS_ATLAS_MODEL:
-            model = [x for x in poly if x[1] == "AtlasModel"]
-            assert model, "the server advertises POLYDATA AtlasModel but sent none"
-            n_points, n_polygons, n_strips, _, _, _, bad = (
-                int(v) for v in model[-1][2].split()[:7])
-            assert n_points > 1000 and n_polygons + n_strips > 1000 and bad == 0, model[-1]
-            for dev in getattr(igtl, "SCENE_DEVICES", ()):  # all of what Slicer shows
-                got = [x for x in received if x[1] == dev and x[0] in ("TRANSFORM", "POLYDATA")]
-                assert got, f"{dev} was not received"
-                if got[-1][0] == "POLYDATA":
-                    n, *_, bad = (int(v) for v in got[-1][2].split()[:7])
-                    assert n > 0 and bad == 0, got[-1]
+        model = [x for x in poly if x[1] == "AtlasModel"]
+        assert model, "the server advertises POLYDATA AtlasModel but sent none"
+        n_points, n_polygons, n_strips, _, _, _, bad = (
+            int(v) for v in model[-1][2].split()[:7])
+        assert n_points > 1000 and n_polygons + n_strips > 1000 and bad == 0, model[-1]
+        for dev in igtl.SCENE_DEVICES:  # all of what Slicer shows
+            got = [x for x in received if x[1] == dev and x[0] in ("TRANSFORM", "POLYDATA")]
+            assert got, f"{dev} was not received"
+            if got[-1][0] == "POLYDATA":
+                n, *_, bad = (int(v) for v in got[-1][2].split()[:7])
+                assert n > 0 and bad == 0, got[-1]
         # a TRANSFORM from the "Slicer" side too: the stylus on the lateral epicondyle
         tip = patient.to_reference(patient.landmarks.lateral_epicondyle[None])[0]
         slicer.say("tip " + " ".join(f"{x:.4f}" for x in tip))
@@ -274,6 +271,8 @@ def test_the_cpp_checks_can_fail(programs):
     """The C++ "Slicer" flags a bad CRC and decodes a POLYDATA (points, cells, indices)."""
     import pyigtl
 
+    from kneenav.navigation.polydata import PolyDataMessage
+
     listener = socket.create_server(("127.0.0.1", 0))
     slicer = _Slicer([programs["slicer_client"], "127.0.0.1", listener.getsockname()[1]])
     try:
@@ -282,7 +281,7 @@ def test_the_cpp_checks_can_fail(programs):
         slicer.say("cmd status")
         pts = np.array([[0, 0, 0], [10, 0, 0], [0, 20, 0], [0, 0, 30]], dtype=float)
         tris = np.array([3, 0, 1, 2, 3, 0, 1, 3, 3, 0, 2, 3, 3, 1, 2, 9])  # 9: a bad index
-        poly = pyigtl.PolyDataMessage(points=pts, polygons=tris, device_name="AtlasModel").pack()
+        poly = PolyDataMessage(points=pts, polygons=tris, device_name="AtlasModel").pack()
         bad = bytearray(pyigtl.StringMessage("ok status: x", device_name="KneenavStatus").pack())
         bad[-1] ^= 1
         conn.sendall(poly + bytes(bad))

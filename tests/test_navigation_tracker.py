@@ -17,7 +17,7 @@ import pytest
 from kneenav.navigation import NavigationSession
 from kneenav.navigation import demo as sim
 from kneenav.navigation.igtl import FEMUR_MARKER, STYLUS, NavigationServer
-from kneenav.navigation.tracker import TrackerClient, server_takes_stylus_marker
+from kneenav.navigation.tracker import TrackerClient
 
 #: a smaller protocol than the demo's (350 points): every check of the verdict still applies
 REGIONS = {"anterior": 80, "patellar_groove": 30, "medial": 50, "lateral": 50,
@@ -120,13 +120,14 @@ def test_simulated_surgery_through_plus_survives_a_plus_restart(surgery, tmp_pat
             stream(STYLUS, _tips(P))
             continue
         # PLUS restarts mid-collection: what arrived stays, collection resumes
-        half = len(P) // 2
+        half, plus_port = len(P) // 2, state["plus"].port
         stream(STYLUS, _tips(P[:half]))
         state["plus"].stop()
         assert link.wait_for(lambda s: s.state == "waiting" and s.drops == 1), link.status()
         status = _strings(slicer.command("status"))[-1]
         assert f"{region} {half}" in status and f"collecting {region}" in status, status
-        state["plus"] = _Plus(state["plus"].port)
+        assert f"tracker 127.0.0.1:{plus_port} waiting" in status, status  # Slicer sees it
+        state["plus"] = _Plus(plus_port)
         assert link.wait_for(lambda s: s.connections == 2 and s.state == "connected")
         stream(STYLUS, _tips(P[half:]))
     status = _strings(slicer.command("status"))[-1]
@@ -164,8 +165,6 @@ def _stylus_poses(tips, offset, rng, cone_deg=25.0) -> list[np.ndarray]:
     return out
 
 
-@pytest.mark.skipif(not server_takes_stylus_marker(),
-                    reason="this kneenav's server has no stylus pivot calibration (stylus-pivot)")
 def test_kneenav_calibrates_the_plus_stylus_and_collects_with_it(tmp_path):
     """--stylus-marker-device: PLUS streams only the stylus marker; 'stylus-pivot' calibrates
     the tip and the marker poses then collect tips, through a PLUS restart."""

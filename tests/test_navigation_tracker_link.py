@@ -12,7 +12,6 @@ from test_navigation_tracker import _free_port, _Plus
 
 from kneenav.cli import main
 from kneenav.errors import KneenavError
-from kneenav.navigation import igtl, tracker
 from kneenav.navigation.igtl import FEMUR_MARKER, STYLUS
 from kneenav.navigation.tracker import (
     STYLUS_MARKER,
@@ -91,13 +90,9 @@ def test_renamed_devices_crc_invalid_status_and_other_types():
         listener.close()
 
 
-def test_stylus_marker_for_kneenav_calibration_replaces_the_tip(monkeypatch):
+def test_stylus_marker_for_kneenav_calibration_replaces_the_tip():
     """With --stylus-marker-device the stylus marker's pose is fed (for 'stylus-pivot') and a
     PLUS tip transform is not: one stylus source, or each touch would count twice."""
-    if not hasattr(igtl, "STYLUS_MARKER"):
-        with pytest.raises(KneenavError, match="needs a kneenav with stylus pivot"):
-            device_map(stylus_marker_device="StylusToReference")
-        monkeypatch.setattr(tracker, "server_takes_stylus_marker", lambda: True)
     assert device_map() == {STYLUS: STYLUS, FEMUR_MARKER: FEMUR_MARKER}
     with pytest.raises(KneenavError, match="not both"):
         device_map("PointerTip", stylus_marker_device="Pointer")

@@ -534,6 +534,8 @@ class NavigationServer:
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._send_now = None  # set while serving: replies that must not wait for the batch
+        #: callables whose text the ``status`` reply appends (the tracker link's state)
+        self.status_sources: list = []
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -916,6 +918,7 @@ class NavigationServer:
 
     def _cmd_status(self, args) -> list:
         extra = f"; collecting {self.region}" if self.region else ""
+        extra += "".join(f"; {source()}" for source in list(self.status_sources))
         return [self._ok("status", self.session.status() + extra)]
 
     def _cmd_reset(self, args) -> list:

@@ -32,15 +32,10 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
-from . import igtl
-from .igtl import FEMUR_MARKER, STYLUS
-
-#: the stylus marker's own pose, for the server's stylus pivot calibration (``stylus-pivot``);
-#: :data:`igtl.STYLUS_MARKER` where the server takes it (:func:`server_takes_stylus_marker`)
-STYLUS_MARKER = getattr(igtl, "STYLUS_MARKER", "StylusToReference")
+from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER
 
 __all__ = ["TrackerClient", "TrackerStatus", "parse_address", "check_device_name",
-           "device_map", "server_takes_stylus_marker", "STYLUS_MARKER"]
+           "device_map", "STYLUS_MARKER"]
 
 #: a TRANSFORM body (header v2 metadata included) larger than this is skipped unread
 MAX_TRANSFORM_BODY = 2**16
@@ -87,10 +82,6 @@ def device_map(stylus_device: str | None = None, reference_device: str = FEMUR_M
     if stylus_marker_device is None:
         stylus = check_device_name(stylus_device or STYLUS, "--stylus-device"), STYLUS
     else:
-        if not server_takes_stylus_marker():
-            raise KneenavError("--stylus-marker-device needs a kneenav with stylus pivot "
-                               "calibration (stylus-pivot); calibrate the tip in PLUS and use "
-                               "--stylus-device")
         stylus = (check_device_name(stylus_marker_device, "--stylus-marker-device"),
                   STYLUS_MARKER)
     reference_device = check_device_name(reference_device, "--reference-device")
@@ -98,11 +89,6 @@ def device_map(stylus_device: str | None = None, reference_device: str = FEMUR_M
         raise KneenavError(f"the stylus and --reference-device are both {reference_device!r}: "
                            "name the two PLUS transforms")
     return {stylus[0]: stylus[1], reference_device: FEMUR_MARKER}
-
-
-def server_takes_stylus_marker() -> bool:
-    """Whether this kneenav's server calibrates the stylus itself (``stylus-pivot``)."""
-    return hasattr(igtl, "STYLUS_MARKER")
 
 
 @dataclass(frozen=True)
@@ -186,10 +172,19 @@ class TrackerClient:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="kneenav-tracker", daemon=True)
         self._thread.start()
+        sources = getattr(self.server, "status_sources", None)
+        if isinstance(sources, list) and self._summary not in sources:
+            sources.append(self._summary)  # Slicer's ``status`` reply names the link's state
         return self
+
+    def _summary(self) -> str:
+        return self.status().summary()
 
     def stop(self) -> None:
         self._stop.set()
+        sources = getattr(self.server, "status_sources", None)
+        if isinstance(sources, list) and self._summary in sources:
+            sources.remove(self._summary)
         sock = self._sock
         if sock is not None:
             try:
