@@ -11,14 +11,16 @@ def add_parser(subparsers) -> None:
         "serve",
         help="run the OpenIGTLink navigation server (trackers, 3D Slicer)",
         description=(
-            "Serve a navigation session over OpenIGTLink. Receives StylusTipToReference and "
-            "ReferenceToTracker TRANSFORMs, POINTs and STRING commands (collect <region>, "
-            "landmark <name>, pivot start|stop, register, quality, verify, status, reset, "
-            "save); sends AtlasToReference and ResectionToReference TRANSFORMs (only for an "
-            "accepted registration) and "
-            "KneenavStatus / KneenavQuality / KneenavError STRINGs. Coordinates: femur "
-            "reference frame, mm. With --tracker it also connects to a PlusServer and takes "
-            "the two TRANSFORMs from it."
+            "Serve a navigation session over OpenIGTLink. Receives StylusTipToReference (or "
+            "StylusToReference with a stylus-pivot calibration) and ReferenceToTracker "
+            "TRANSFORMs, POINTs and STRING commands (collect <region>, landmark <name>, pivot "
+            "start|stop, stylus-pivot start|stop, register, quality, verify, status, reset, "
+            "save); sends, only for an accepted registration, AtlasToReference and "
+            "ResectionToReference TRANSFORMs and the AtlasModel, DigitizedPoints, "
+            "ResectionPlane, MechanicalAxis and APAxis POLYDATA, and always KneenavStatus / "
+            "KneenavQuality / KneenavError STRINGs. Coordinates: femur reference frame, mm "
+            "(the README's device table). With --tracker it also connects to a PlusServer as "
+            "a client and takes the stylus and reference TRANSFORMs from it."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
