@@ -15,6 +15,9 @@ import time
 
 import numpy as np
 
+#: where ``kneenav demo --navigation`` writes its 3D Slicer folder by default
+DEMO_EXPORT = "kneenav-demo-slicer"
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="simulated navigation on the embedded default atlas",
@@ -23,11 +26,13 @@ def add_parser(sub) -> None:
     p.add_argument("--noise", type=float, default=0.3, help="stylus noise SD, mm (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--navigation", action="store_true",
-                   help="run the whole simulated surgery against the OpenIGTLink server")
+                   help="run the whole simulated surgery as in the OR: a simulated PlusServer "
+                   "streams the tools to kneenav serve's tracker link, a client plays 3D Slicer")
     p.add_argument("--plot", metavar="P.png", help="draw the atlas with the points coloured by "
                    "residual and a per-region bar chart")
-    p.add_argument("--export", metavar="DIR", help="with --navigation: write the 3D Slicer "
-                   "folder of the accepted registration (kneenav export)")
+    p.add_argument("--export", metavar="DIR", help="with --navigation: the 3D Slicer folder of "
+                   "the accepted registration, as kneenav export writes it (default "
+                   f"{DEMO_EXPORT}; 'none': no folder)")
     p.set_defaults(func=run)
 
 
@@ -39,7 +44,9 @@ def run(args: argparse.Namespace) -> int:
     if args.navigation:
         from ..navigation.demo import run_navigation_demo
 
-        return run_navigation_demo(seed=args.seed, plot=args.plot, export=args.export)
+        export = DEMO_EXPORT if args.export is None else args.export
+        return run_navigation_demo(seed=args.seed, plot=args.plot,
+                                   export=None if export.lower() == "none" else export)
     if args.export:
         from ..errors import KneenavError
 

@@ -6,6 +6,7 @@ server over loopback. The simulation helpers are reused by the tests and the ben
 from __future__ import annotations
 
 import json
+import socket
 import tempfile
 import time
 from dataclasses import dataclass
@@ -220,14 +221,62 @@ def _last_string(replies) -> str:
     return s[-1] if s else "(no reply)"
 
 
+class _SimulatedPlus:
+    """pyigtl's server playing PlusServer: streams the tools' TRANSFORMs to kneenav's tracker
+    link, and returns once the link has fed each burst to the navigation server."""
+
+    def __init__(self):
+        import signal
+
+        import pyigtl
+
+        self.pyigtl = pyigtl
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        saved = {g: signal.getsignal(g) for g in (signal.SIGINT, signal.SIGTERM)}
+        self.srv = pyigtl.OpenIGTLinkServer(port=self.port, local_server=True)
+        for g, h in saved.items():  # pyigtl installs its own handlers; keep the caller's
+            signal.signal(g, h)
+        self.link = None
+        self.sent = 0
+
+    def stream(self, device: str, matrices, batch: int = 50) -> None:
+        t0 = time.monotonic()
+        while not self.srv.is_connected():
+            if time.monotonic() - t0 > 10:
+                raise KneenavError("kneenav's tracker link never connected to the simulated PLUS")
+            time.sleep(0.005)
+        matrices = list(matrices)
+        for i, M in enumerate(matrices):
+            self.srv.send_message(self.pyigtl.TransformMessage(M, device_name=device),
+                                  wait=i % batch == batch - 1 or i == len(matrices) - 1)
+        self.sent += len(matrices)
+        if not self.link.wait_for(lambda st: st.transforms == self.sent, timeout=30):
+            raise KneenavError(f"the tracker link took {self.link.status().transforms} of "
+                               f"{self.sent} streamed transforms")
+
+    def tips(self, points) -> None:
+        from .igtl import STYLUS
+
+        self.stream(STYLUS, [from_rotation_translation(np.eye(3), p)
+                                 for p in np.asarray(points, dtype=float)])
+
+    def stop(self) -> None:
+        self.srv.stop()
+
+
 def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, plot=None,
-                        export=None) -> int:
-    """Run a whole simulated surgery against the server (started in a thread) and print each
-    step; with ``plot`` draw the residual picture, with ``export`` write the 3D Slicer
-    folder (:func:`kneenav.navigation.slicer_files.write_slicer_folder`) of an accepted
-    registration. Returns 0 when the registration quality is accepted, else 1."""
-    from .igtl import NavigationServer
+                        export="kneenav-demo-slicer") -> int:
+    """Run a whole simulated surgery as in the OR: a simulated PlusServer streams the stylus
+    and femur-marker poses to kneenav's tracker link (:class:`~kneenav.navigation.tracker.
+    TrackerClient`), a pyigtl client plays 3D Slicer (commands, and receives the scene).
+    Prints each step; with ``plot`` draws the residual picture; writes the 3D Slicer folder
+    (:func:`kneenav.navigation.slicer_files.write_slicer_folder`) of an accepted
+    registration to ``export`` (None: no folder). Returns 0 when accepted, else 1."""
+    from .igtl import FEMUR_MARKER, NavigationServer
     from .session import NavigationSession
+    from .tracker import TrackerClient
 
     rng = np.random.default_rng(seed)
     out("kneenav navigation demo: simulated patient MC22_femur_r, atlas "
@@ -237,29 +286,32 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, pl
     with tempfile.TemporaryDirectory() as tmp:
         session = NavigationSession(atlas, patient.landmarks.side, Path(tmp) / "session.json")
         server = NavigationServer(session, port=0 if port is None else port).start()
-        client = None
+        plus = _SimulatedPlus()
+        link = client = None
         try:
-            out(f"server listening on 127.0.0.1:{server.port}; session file {session.path}")
+            link = TrackerClient(server, "127.0.0.1", plus.port, min_backoff_s=0.02,
+                                 max_backoff_s=0.5).start()
+            plus.link = link
+            out(f"server listening on 127.0.0.1:{server.port}; tracker link to the simulated "
+                f"PlusServer on 127.0.0.1:{plus.port}; session file {session.path}")
             client = _Client(server.port)
-            # 1. kinematic hip centre
+            # 1. kinematic hip centre: PLUS streams the femur marker while the leg circles
             hip_ref = patient.to_reference(patient.landmarks.hip_center[None])[0]
             out(_last_string(client.command("pivot start")))
-            poses = circumduction_poses(hip_ref, 300, 25.0, 0.3, rng)
-            client.send([client.pyigtl.TransformMessage(P, device_name="ReferenceToTracker")
-                         for P in poses])
+            plus.stream(FEMUR_MARKER, circumduction_poses(hip_ref, 300, 25.0, 0.3, rng))
             out(_last_string(client.command("pivot stop")))
             err = np.linalg.norm(session.landmarks["hip_center"] - hip_ref)
             out(f"  hip centre error {err:.2f} mm (simulation truth)")
-            # 2. landmarks
+            # 2. landmarks: the stylus rests on each (PLUS), Slicer names it
             for name, p in digitize_landmarks(patient, 1.0, rng).items():
-                client.stylus([p])
+                plus.tips([p])
                 out(_last_string(client.command(f"landmark {name}")))
-            # 3. surface points
+            # 3. surface points streamed by PLUS while Slicer says which region
             pts = digitize_regions(patient, DEMO_REGIONS, 0.3, rng)
             for region, P in pts.items():
                 client.command(f"collect {region}")
-                client.stylus(P)
-                out(f"collect {region}: streamed {len(P)} stylus points")
+                plus.tips(P)
+                out(f"collect {region}: PLUS streamed {len(P)} stylus tips")
             client.command("collect stop")
             # 4. registration
             t0 = time.perf_counter()
@@ -278,24 +330,26 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, pl
                 q = [json.loads(m.string) for m in replies if m.device_name == "KneenavQuality"]
                 ok = bool(q and q[-1]["accepted"])
             # 5. verification and the plan
-            tip = patient.to_reference(patient.landmarks.lateral_epicondyle[None])[0]
-            client.stylus([tip])
+            plus.tips(patient.to_reference(patient.landmarks.lateral_epicondyle[None]))
             out(_last_string(client.command("verify")) + " (touching the lateral epicondyle)")
             if ok:
                 plane = session.transfer()["distal_resection"]
                 out(f"distal resection plane in the reference frame: point "
                     f"{np.round(plane.point, 1)}, normal {np.round(plane.normal, 3)} (sent as "
                     "ResectionToReference)")
+                out(_last_string(client.command("status")))
+                _pictures_and_files(session, plot, export, out)
             else:
                 out("registration rejected: no AtlasToReference / ResectionToReference sent")
-            if ok:
-                _pictures_and_files(session, plot, export, out)
             out(_last_string(client.command("save")))
             out("demo " + ("succeeded" if ok else "FAILED"))
             return 0 if ok else 1
         finally:
             if client is not None:
                 client.close()
+            if link is not None:
+                link.stop()
+            plus.stop()
             server.stop()
 
 
