@@ -36,7 +36,7 @@ from ..registration import RIGID, icp
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
-from .align import coarse, crop, multistart, reaches_end, sample, starts
+from .align import SCREEN_TRIM, coarse, crop, multistart, reaches_end, sample, starts
 from .collision import Contact, contact
 from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
 from .frame import (
@@ -296,11 +296,11 @@ def malalignment(
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
-    best, failure = None, None
+    best, failure, hint = None, None, {}
     for rigid, _ in proximal_candidates:
         try:
-            out = _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
-                           rng, atlas_side, timings)
+            out = _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
+                       rng, timings, hint)
         except KneenavError as exc:
             failure = exc
             continue
@@ -308,7 +308,10 @@ def malalignment(
             best = out
     if best is None:
         raise failure
-    b = best
+    t = time.perf_counter()
+    b = _measure(best, atlas_side)
+    timings["measure_s"] = time.perf_counter() - t
+    timings["axial_correction_mm"] = b["axial"]
     ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
     Tc = b["Tc"]
     return MalalignmentResult(
@@ -372,9 +375,11 @@ def _ambiguous(candidates) -> bool:
     return False
 
 
-def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
-             atlas_side, timings) -> dict:
-    """Steps 1 (9 DOF) to 4 from one rigid proximal alignment."""
+def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
+         timings, hint) -> dict:
+    """Steps 1 (9 DOF) to 3 from one rigid proximal alignment; its cost decides between
+    proximal candidates. ``hint`` carries the first candidate's distal fit (in input
+    coordinates) to start the next candidates' distal fits from."""
     t = time.perf_counter()
     Xp = apply(rigid.transform, Pp)
     A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
@@ -439,21 +444,41 @@ def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
     if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
         levels.append(h_p - gap_guess - d_len / 2)
-    cand = starts(Pd, prox_w.vertices.mean(axis=0), A_dist.sample(4000, np.random.default_rng(2)),
-                  levels, n_angles, proximal_up=False)
-    A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf, h_p + DISTAL_MARGIN_MM)
-    rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                            keep=5)[0]
+    if "distal_in_input" in hint:
+        # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
+        # start from the first candidate's, moved into this candidate's frame
+        init = hint["distal_in_input"] @ invert(to_w)
+        rigid_d = icp(Pd, A_dist, init=init, model=RIGID, max_iterations=60,
+                      trim_fraction=SCREEN_TRIM, tolerance=1e-6)
+    else:
+        cand = starts(Pd, prox_w.vertices.mean(axis=0),
+                      A_dist.sample(4000, np.random.default_rng(2)), levels, n_angles,
+                      proximal_up=False)
+        A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
+                             h_p + DISTAL_MARGIN_MM)
+        rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                                keep=5)[0]
+        timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
                 tolerance=1e-9)
     Td = res_d.transform
+    hint.setdefault("distal_in_input", Td @ to_w)
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
+    return {"cost": res9.rms**2 + res_d.rms**2, "res9": res9, "res_d": res_d, "s": s,
+            "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
+            "dist_w": dist_w, "mask_p": mask_p, "level_p": level_p, "origin": origin,
+            "area_p": area_p, "volume": volume}
 
-    # 4. decomposition about the case origin, leg length, contact after reduction
+
+def _measure(b: dict, atlas_side: str) -> dict:
+    """Step 4 for the chosen fit: decomposition about the case origin, leg length, the
+    axial position from it, contact after reduction."""
+    A_w, prox_w, mask_p, origin = b["A_w"], b["prox_w"], b["mask_p"], b["origin"]
+    level_p, area_p, volume, Td = b["level_p"], b["area_p"], b["volume"], b["Td"]
     Tc = _translation(-origin)
-    dist_red = _moved(dist_w, Td)
+    dist_red = _moved(b["dist_w"], Td)
     mask_d = fracture_faces(dist_red, A_w, None)
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
@@ -472,9 +497,7 @@ def _attempt(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
     dist_red = _moved(dist_red, _translation([0.0, 0.0, axial]))
     D_case = recentre(invert(Td), origin)
     m = decompose(D_case, atlas_side)
-    timings["axial_correction_mm"] = float(axial)
     after = contact(prox_w, dist_red)
-    return {"cost": res9.rms**2 + res_d.rms**2, "m": m, "leg": leg,
-            "leg_sections": leg_sections, "z_registration": z_registration, "res9": res9,
-            "res_d": res_d, "s": s, "to_w": to_w, "Tc": Tc, "Td": Td, "D_case": D_case,
-            "T9": T9, "area_p": area_p, "area_d": area_d, "volume": volume, "after": after}
+    return {**b, "m": m, "leg": leg, "leg_sections": leg_sections,
+            "z_registration": z_registration, "Tc": Tc, "Td": Td, "D_case": D_case,
+            "area_d": area_d, "after": after, "axial": float(axial)}
