@@ -11,10 +11,13 @@ fracture configurations = 27 virtual cases with exact ground truth, each measure
 
 Per arm and DOF: mean +- SD of the absolute error, paired t-test LHDL vs MC22_r (alpha
 0.05), Pearson correlation of each error with the gap and the shortest visible fragment,
-repeatability (9 cases re-run with different surface samples: mean and max absolute
-difference), femoral version (proxy) of patient and atlas beside the rotation error, time
-per case, and a figure (error vs gap per DOF, one colour per atlas). Resumable: records go
-to OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
+repeatability (9 LHDL cases re-run: ``rep 1`` with other surface samples, ``rep 2`` with
+the pipeline's own deterministic samples but every piece moved by a random rigid motion, a
+different scan pose and so a different automatic start; mean and max absolute difference,
+also split by the ``rotation_ambiguous`` flag), femoral version (proxy) of patient and
+atlas beside the rotation error, time per case, and a figure (error vs gap per DOF, one
+colour per atlas). Resumable: records go to OUT/results.jsonl as they finish
+(kneenav.evaluation.runner.run_jobs / ResultStore).
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
@@ -114,10 +117,19 @@ class CaseJob:
                "truth": {k: case.truth[k] for k in DOFS},
                "patient_version_deg": version_deg(lm),
                "atlas_version_deg": version_deg(atlas.landmarks)}
+        pieces = [case.proximal, case.distal, list(case.comminution)]
+        if self.rep == 2:  # the same scan in another pose: every piece moved rigidly
+            from scipy.spatial.transform import Rotation
+
+            T = np.eye(4)
+            T[:3, :3] = Rotation.random(random_state=self.rep).as_matrix()
+            T[:3, 3] = [120.0, -80.0, 250.0]
+            pieces = [_moved(pieces[0], T), _moved(pieces[1], T),
+                      [_moved(c, T) for c in pieces[2]]]
         t = time.perf_counter()
         try:
-            r = malalignment(case.proximal, case.distal, list(case.comminution), lm.side, atlas,
-                             rng=np.random.default_rng(self.rep))
+            r = malalignment(*pieces, lm.side, atlas,
+                             rng=np.random.default_rng(1 if self.rep == 1 else 0))
         except KneenavError as exc:
             rec.update(ok=False, reason=str(exc), time_s=time.perf_counter() - t)
             return [rec]
@@ -128,6 +140,12 @@ class CaseJob:
                    overlap_after=r.after_reduction.overlap,
                    rotation_ambiguous=r.rotation_ambiguous)
         return [rec]
+
+
+def _moved(mesh, T):
+    m = mesh.copy()
+    m.apply_transform(T)
+    return m
 
 
 def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
@@ -145,9 +163,11 @@ def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
             if pid.startswith("MC22"):
                 other = "MC22_l" if pid.endswith("_r") else "MC22_r"
                 out.append(CaseJob(pid, c, "contralateral", other, n_synthetic, seed))
-    # repeatability: the first 9 LHDL cases again with other surface samples
+    # repeatability: the first 9 LHDL cases again with other surface samples (rep 1) and
+    # in another scan pose (rep 2)
     rep = [j for j in out if j.arm == "LHDL"][:9]
-    out += [CaseJob(j.pid, j.config, "LHDL", "LHDL", n_synthetic, seed, rep=1) for j in rep]
+    out += [CaseJob(j.pid, j.config, "LHDL", "LHDL", n_synthetic, seed, rep=k)
+            for k in (1, 2) for j in rep]
     return out
 
 
@@ -183,8 +203,8 @@ def analyse(records: list[dict], out: Path) -> dict:
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
     for k in DOFS:
-        sub = p[k].dropna().abs()
-        if len(sub) > 2:
+        sub = p[k].dropna().abs() if k in p else None
+        if sub is not None and {"LHDL", "MC22_r"} <= set(sub.columns) and len(sub) > 2:
             t, pv = stats.ttest_rel(sub["LHDL"], sub["MC22_r"])
             summary["ttest_LHDL_vs_MC22_r"][k] = {"t": float(t), "p": float(pv),
                                                   "significant": bool(pv < 0.05)}
@@ -196,18 +216,32 @@ def analyse(records: list[dict], out: Path) -> dict:
                     "shortest_visible": float(stats.pearsonr(g.shortest_visible_mm,
                                                              g[k].abs())[0])}
                 for k in DOFS if g[k].abs().std() > 0}
-    r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
-    r1 = df[(df.arm == "LHDL") & (df.rep == 1)].set_index(["patient", "config"])
-    common = r0.index.intersection(r1.index)
-    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
-    summary["repeatability"] = {k: {"mean": float(diff[k].mean()), "max": float(diff[k].max())}
-                                for k in DOFS} if len(common) else {}
+    summary["repeatability"] = {name: repeatability(df, k)
+                                for name, k in (("samples", 1), ("pose", 2))}
     summary["rotation_vs_version"] = base[base.arm != "own"][
         ["patient", "config", "arm", "version_diff_deg", "rotation_deg"]].round(2).to_dict(
         "records")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _figure(base, out / "error_vs_gap.png")
     return summary
+
+
+def repeatability(df, rep: int) -> dict:
+    """Mean and max |difference| per DOF between the LHDL runs rep 0 and ``rep``: all
+    cases, and split by whether rep 0 flagged the rotation ambiguous."""
+    r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
+    r1 = df[(df.arm == "LHDL") & (df.rep == rep)].set_index(["patient", "config"])
+    common = r0.index.intersection(r1.index)
+    if not len(common):
+        return {}
+    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
+    flagged = r0.loc[common, "rotation_ambiguous"].astype(bool)
+    out = {"n": int(len(common)), "n_flagged": int(flagged.sum())}
+    for name, sel in (("all", slice(None)), ("flagged", flagged), ("unflagged", ~flagged)):
+        d = diff[sel]
+        out[name] = {k: {"mean": float(d[k].mean()), "max": float(d[k].max())}
+                     for k in DOFS} if len(d) else {}
+    return out
 
 
 def _figure(df, path: Path) -> None:
@@ -245,9 +279,15 @@ def print_summary(s: dict) -> None:
     print("(mean +- SD (max) of |error| per DOF)")
     print("rotation flagged ambiguous (no femoral head in view): " + ", ".join(
         f"{arm} {a['rotation_ambiguous']}/{a['n']}" for arm, a in s["arms"].items()))
-    if s["repeatability"]:
-        print("repeatability (LHDL, mean / max |difference|): " + ", ".join(
-            f"{k} {v['mean']:.3f}/{v['max']:.3f}" for k, v in s["repeatability"].items()))
+    for name, rep in s["repeatability"].items():
+        if not rep:
+            continue
+        print(f"repeatability, {name} (LHDL, {rep['n']} cases, {rep['n_flagged']} flagged; "
+              "mean / max |difference|):")
+        for part in ("all", "flagged", "unflagged"):
+            if rep[part]:
+                print(f"  {part:9s} " + ", ".join(f"{k} {v['mean']:.3f}/{v['max']:.3f}"
+                                                for k, v in rep[part].items()))
     for k, v in s["ttest_LHDL_vs_MC22_r"].items():
         print(f"paired t-test LHDL vs MC22_r {k}: t={v['t']:.2f} p={v['p']:.3f}"
               f"{' (significant)' if v['significant'] else ''}")
@@ -261,11 +301,16 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
     ap.add_argument("--quick", action="store_true", help="3 cases, for a smoke test")
+    ap.add_argument("--repeatability", action="store_true",
+                    help="only the 27 LHDL runs of the repeatability arms")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out / "results.jsonl")
     todo = [j for j in jobs(args.synthetic, args.seed, args.quick) if j.key not in store]
+    if args.repeatability:
+        reps = {(j.pid, j.config) for j in todo if j.rep}
+        todo = [j for j in todo if j.arm == "LHDL" and (j.pid, j.config) in reps]
     run_jobs(todo, store, workers=args.workers, scheduler=args.scheduler, desc="fracture cases")
     summary = analyse(store.records(), out)
     print_summary(summary)
