@@ -126,10 +126,12 @@ def coarse(surface: Surface, faces: int = 3000) -> Surface:
 
 def multistart(points_screen: np.ndarray, points: np.ndarray, surface: Surface,
                candidates: list[Start], keep: int = 3,
-               screen_surface: Surface | None = None) -> list[tuple[RegistrationResult, Start]]:
+               screen_surface: Surface | None = None,
+               final: int | None = None) -> list[tuple[RegistrationResult, Start]]:
     """Screen every start with a short rigid ICP (on ``screen_surface``, a coarse copy,
-    when given), refine the best ``keep`` with trimmed rigid ICP on ``surface``. Returns
-    the refined (rigid result on ``points``, start) pairs, lowest trimmed RMS first."""
+    when given), refine the best ``keep`` with trimmed rigid ICP on ``surface`` on half of
+    ``points``, and the best ``final`` of those (default all) on all of them. Returns the
+    ``final`` refined (rigid result on ``points``, start) pairs, lowest trimmed RMS first."""
     screened = []
     S = surface if screen_surface is None else screen_surface
     for st in candidates:
@@ -142,13 +144,19 @@ def multistart(points_screen: np.ndarray, points: np.ndarray, surface: Surface,
     if not screened:
         raise KneenavError("every automatic start failed to register the fragment")
     screened.sort(key=lambda x: x[0])
+    half = points[: max(len(points) // 2, 50)]
     refined = []
     for _, r, st in screened[:keep]:
-        ref = icp(points, surface, init=r.transform, model=RIGID, max_iterations=60,
-                  trim_fraction=SCREEN_TRIM, tolerance=1e-6)
+        ref = icp(half, surface, init=r.transform, model=RIGID, max_iterations=60,
+                  trim_fraction=SCREEN_TRIM, tolerance=1e-5)
         refined.append((ref, st))
     refined.sort(key=lambda x: x[0].rms)
-    return refined
+    out = []
+    for r, st in refined[: keep if final is None else final]:
+        out.append((icp(points, surface, init=r.transform, model=RIGID, max_iterations=60,
+                        trim_fraction=SCREEN_TRIM, tolerance=1e-6), st))
+    out.sort(key=lambda x: x[0].rms)
+    return out
 
 
 def rms_on(surface: Surface, T, points) -> float:

@@ -292,7 +292,7 @@ def malalignment(
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
     # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
     proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
-                                     keep=5)[: 1 if head else 3]
+                                     keep=5, final=1 if head else 3)
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
@@ -457,7 +457,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
         rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                                keep=5)[0]
+                                keep=5, final=1)[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
