@@ -115,7 +115,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
     if getattr(r, "rotation_ambiguous", False):
         print("warning: the periaxial rotation is AMBIGUOUS (proximal fits turned apart fit "
-              "about equally well): do not use rotation_deg")
+              "about equally well): do not use rotation_deg, x_mm or y_mm (measured: other "
+              "surface samples moved them by up to 47 deg and 11 mm)")
     print("caution: research use only. With another person's atlas the measured mean errors "
           "are 3-25 mm/deg per DOF on 27 simulated cases (README, 'Femoral shaft fractures'); "
           "the pass/fail column compares the estimate, not the truth, with the tolerances")
