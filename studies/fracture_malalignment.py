@@ -33,17 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from kneenav.evaluation.runner import ResultStore, run_jobs
+from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
-DOFS = ("x_mm", "y_mm", "z_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg",
-        "leg_length_mm")
 PAPER = {"x_mm": 1.71, "y_mm": 2.24, "varus_valgus_deg": 3.45, "flexion_extension_deg": 1.86,
          "rotation_deg": 3.4, "leg_length_mm": 1.41}
-#: (gap range mm, oblique range deg, comminution pieces, field of view mm)
-CONFIGURATIONS = (
-    ((7.5, 25.0), (0.0, 0.0), 1, None),
-    ((25.0, 50.0), (10.0, 30.0), 2, 305.0),
-    ((50.0, 76.0), (0.0, 20.0), 3, 305.0),
-)
 
 _CACHE: dict = {}
 

@@ -1,4 +1,4 @@
-"""``kneenav study sensitivity|cohort|patient-atlas|synthetic ... --out DIR``.
+"""``kneenav study sensitivity|cohort|patient-atlas|fracture ... --out DIR``.
 
 Every registration is appended to ``DIR/results.jsonl`` as it finishes; re-running the
 same command continues an interrupted study. ``--scheduler tcp://host:8786`` sends the work
@@ -12,17 +12,20 @@ import argparse
 from pathlib import Path
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, registration: bool = True) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--atlas", type=Path, help="atlas mesh (default: the embedded LHDL atlas)")
     p.add_argument("--atlas-landmarks", type=Path, help="atlas landmark file")
-    p.add_argument("--points", type=int, default=1000, help="digitized points (default 1000)")
-    p.add_argument("--all-vertices", action="store_true",
-                   help="use every region vertex instead of --points samples (published)")
+    if registration:
+        p.add_argument("--points", type=int, default=1000,
+                       help="digitized points (default 1000)")
+        p.add_argument("--all-vertices", action="store_true",
+                       help="use every region vertex instead of --points samples (published)")
+        p.add_argument("--tolerance", type=float, default=None,
+                       help="ICP relative RMS tolerance")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None, help="local processes (default: cores)")
     p.add_argument("--scheduler", default=None, help="dask.distributed scheduler ADDRESS")
-    p.add_argument("--tolerance", type=float, default=None, help="ICP relative RMS tolerance")
     p.add_argument("--no-progress", action="store_true")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--manifest", type=Path, help="cohort CSV: id, mesh[, landmarks][, side]")
@@ -51,6 +54,12 @@ def add_parser(subparsers) -> None:
     _common(a)
     a.add_argument("--patient", required=True, help="id of the patient used as atlas")
     a.set_defaults(func=run)
+    f = sub.add_parser("fracture", help="virtual femoral shaft fractures: 6-DOF malalignment "
+                       "error per DOF (Crookshank et al. 2014, automatic)")
+    _common(f, registration=False)
+    f.add_argument("--configurations", type=int, default=3,
+                   help="fracture configurations per femur, 1-3 (default 3)")
+    f.set_defaults(func=run)
 
 
 def _atlas(args):
@@ -117,7 +126,8 @@ def _run(args, store, scheduler) -> int:
 
     from ..evaluation.plots import tre_figure
 
-    opts = {} if args.tolerance is None else {"tolerance": args.tolerance}
+    tol = getattr(args, "tolerance", None)
+    opts = {} if tol is None else {"tolerance": tol}
     kw = dict(seed=args.seed, workers=args.workers, scheduler=scheduler,
               progress=not args.no_progress, store=store, **opts)
     atlas = _atlas(args)
@@ -141,6 +151,8 @@ def _run(args, store, scheduler) -> int:
             tre_figure(r.results, args.out / "figure2.png")
             print("Cohort study: TRE per measurement (estimate - truth)")
             print(r.format_summary())
+        elif args.study == "fracture":
+            return _fracture(args, atlas, entries, kw)
         else:
             from ..cohort import patient_as_atlas_study
 
@@ -151,4 +163,31 @@ def _run(args, store, scheduler) -> int:
             print(r.format_table())
     for k, v in paths.items():
         print(f"wrote {k}: {v}")
+    return 0
+
+
+def _fracture(args, atlas, entries, kw) -> int:
+    import json
+
+    from ..cohort import exclusion_note
+    from ..fracture.study import fracture_study, summary
+
+    kw = {k: v for k, v in kw.items() if k in ("seed", "workers", "scheduler", "progress",
+                                               "store")}
+    records, excluded = fracture_study(entries, atlas, configurations=args.configurations,
+                                       **kw)
+    print(exclusion_note(atlas.name, excluded))
+    t = summary(records)
+    failed = [r for r in records if not r.get("ok")]
+    print(f"Fracture study, atlas {atlas.name}: {len(records) - len(failed)} of "
+          f"{len(records)} cases measured; |error| per DOF (mm / deg)")
+    for r in failed:
+        print(f"  FAILED {r['reason']}")
+    if not t.empty:
+        print(t.to_string())
+        print(f"rotation_ambiguous: {t.attrs['ambiguous']}; median time per case "
+              f"{t.attrs['time_s_median']:.1f} s")
+        t.to_csv(args.out / "fracture_summary.csv")
+    (args.out / "fracture_records.json").write_text(json.dumps(records, indent=1))
+    print(f"wrote {args.out / 'fracture_records.json'}")
     return 0
