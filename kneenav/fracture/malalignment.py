@@ -208,11 +208,26 @@ def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
     if volume <= 0:
         return 0.0
     c, n = _cap_plane(prox_w, mask_p, "distal")
-    depths = np.arange(0.0, MAX_GAP_MM + 2.0, 2.0)
-    A_gap = crop(A_w, c[2] - MAX_GAP_MM - 30.0, c[2] + 30.0).mesh
+    # first only as deep as twice the two-section estimate (+ 20 mm), the whole range if
+    # the comminution holds more bone than that
+    guess = volume / max(np.mean([a for _, a in sections]), 1e-9)
+    reach = min(MAX_GAP_MM, 2.0 * np.ceil((2.0 * guess + 20.0) / 2.0))
+    while True:
+        try:
+            return _leg_length_to(volume, c, n, A_w, sections, reach)
+        except KneenavError:
+            if reach >= MAX_GAP_MM:
+                raise
+            reach = MAX_GAP_MM
+
+
+def _leg_length_to(volume, c, n, A_w, sections, reach) -> float:
+    depths = np.arange(0.0, reach + 2.0, 2.0)
+    zs = np.array([z for z, _ in sections])
+    A_gap = crop(A_w, min(c[2] - reach - 30.0, zs.min() - 10.0),
+                 max(c[2] + 30.0, zs.max() + 10.0)).mesh
     areas = area_profile(A_gap, c, n, -depths)
     # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
-    zs = np.array([z for z, _ in sections])
     ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
                       for z, a in sections])
     z_at = c[2] - depths / max(n[2], 1e-3)
