@@ -14,10 +14,10 @@ Per arm and DOF: mean +- SD of the absolute error, paired t-test LHDL vs MC22_r 
 repeatability (9 LHDL cases re-run: ``rep 1`` with other surface samples, ``rep 2`` with
 the pipeline's own deterministic samples but every piece moved by a random rigid motion, a
 different scan pose and so a different automatic start; mean and max absolute difference,
-also split by the ``rotation_ambiguous`` flag), femoral version (proxy) of patient and
-atlas beside the rotation error, time per case, and a figure (error vs gap per DOF, one
-colour per atlas). Resumable: records go to OUT/results.jsonl as they finish
-(kneenav.evaluation.runner.run_jobs / ResultStore).
+also split by the flags: ``rotation_ambiguous`` or not ``fits_converged``), femoral
+version (proxy) of patient and atlas beside the rotation error, time per case, and a
+figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
+OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
@@ -131,7 +131,8 @@ class CaseJob:
                    error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
                    overlap_after=r.after_reduction.overlap,
-                   rotation_ambiguous=r.rotation_ambiguous)
+                   rotation_ambiguous=r.rotation_ambiguous,
+                   fits_converged=r.fits_converged)
         return [rec]
 
 
@@ -173,6 +174,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "gap_mm": r["gap_mm"], "shortest_visible_mm": r["shortest_visible_mm"],
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
              "rotation_ambiguous": r["rotation_ambiguous"],
+             "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              **{k: r["error"][k] for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
@@ -191,7 +193,8 @@ def analyse(records: list[dict], out: Path) -> dict:
                                                 for k in DOFS},
                                 "max": {k: float(a[k].max()) for k in DOFS},
                                 "time_s_median": float(g.time_s.median()),
-                                "rotation_ambiguous": int(g.rotation_ambiguous.sum())}
+                                "rotation_ambiguous": int(g.rotation_ambiguous.sum()),
+                                "flagged": int(g.flagged.sum())}
     # paired t-test LHDL vs MC22_r on |error|
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
@@ -221,14 +224,15 @@ def analyse(records: list[dict], out: Path) -> dict:
 
 def repeatability(df, rep: int) -> dict:
     """Mean and max |difference| per DOF between the LHDL runs rep 0 and ``rep``: all
-    cases, and split by whether rep 0 flagged the rotation ambiguous."""
+    cases, and split by whether rep 0 was flagged (rotation ambiguous or a fit that did
+    not converge)."""
     r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
     r1 = df[(df.arm == "LHDL") & (df.rep == rep)].set_index(["patient", "config"])
     common = r0.index.intersection(r1.index)
     if not len(common):
         return {}
     diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
-    flagged = r0.loc[common, "rotation_ambiguous"].astype(bool)
+    flagged = r0.loc[common, "flagged"].astype(bool)
     out = {"n": int(len(common)), "n_flagged": int(flagged.sum())}
     for name, sel in (("all", slice(None)), ("flagged", flagged), ("unflagged", ~flagged)):
         d = diff[sel]
@@ -270,8 +274,9 @@ def print_summary(s: dict) -> None:
         print(f"{arm:14s}" + "".join(f"{a[k][0]:>10.2f} +- {a[k][1]:5.2f} ({a['max'][k]:5.1f})"
                                      for k in DOFS) + f"{a['time_s_median']:8.2f}")
     print("(mean +- SD (max) of |error| per DOF)")
-    print("rotation flagged ambiguous (no femoral head in view): " + ", ".join(
-        f"{arm} {a['rotation_ambiguous']}/{a['n']}" for arm, a in s["arms"].items()))
+    print("flagged (rotation ambiguous / any flag incl. a fit at its iteration cap): "
+          + ", ".join(f"{arm} {a['rotation_ambiguous']}/{a['flagged']} of {a['n']}"
+                      for arm, a in s["arms"].items()))
     for name, rep in s["repeatability"].items():
         if not rep:
             continue

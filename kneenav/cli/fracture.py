@@ -117,6 +117,10 @@ def run_malalignment(args: argparse.Namespace) -> int:
         print("warning: the periaxial rotation is AMBIGUOUS (proximal fits turned apart fit "
               "about equally well): do not use rotation_deg, x_mm or y_mm (measured: other "
               "surface samples moved them by up to 47 deg and 11 mm)")
+    if not r.fits_converged:
+        print("warning: a registration stopped at its iteration cap, still creeping along the "
+              "shaft: the result depends on the start and the surface samples (measured: up "
+              "to 4 mm / 5 deg); treat every DOF as unreliable")
     print("caution: research use only. With another person's atlas the measured mean errors "
           "are 3-25 mm/deg per DOF on 27 simulated cases (README, 'Femoral shaft fractures'); "
           "the pass/fail column compares the estimate, not the truth, with the tolerances")

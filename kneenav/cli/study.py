@@ -185,7 +185,8 @@ def _fracture(args, atlas, entries, kw) -> int:
         print(f"  FAILED {r['reason']}")
     if not t.empty:
         print(t.to_string())
-        print(f"rotation_ambiguous: {t.attrs['ambiguous']}; median time per case "
+        print(f"rotation_ambiguous: {t.attrs['ambiguous']}; fits not converged: "
+              f"{t.attrs['not_converged']}; median time per case "
               f"{t.attrs['time_s_median']:.1f} s")
         t.to_csv(args.out / "fracture_summary.csv")
     (args.out / "fracture_records.json").write_text(json.dumps(records, indent=1))

@@ -94,6 +94,10 @@ class MalalignmentResult:
     #: True when proximal fits turned apart about the shaft fit the proximal fragment about
     #: equally well (a piece of shaft without the femoral head): rotation is then unreliable
     rotation_ambiguous: bool
+    #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
+    #: creeping along a flat valley (a shaft): the result then depends on the sample set
+    #: and the start (measured: up to 4 mm / 5 deg), so treat it as unreliable
+    fits_converged: bool
     time_s: float
     timings: dict = field(default_factory=dict)
 
@@ -122,6 +126,7 @@ class MalalignmentResult:
             "displacement": self.displacement.tolist(),
             "proximal_to_atlas": self.proximal_to_atlas.tolist(),
             "rotation_ambiguous": self.rotation_ambiguous,
+            "fits_converged": self.fits_converged,
             "time_s": self.time_s,
             "timings": dict(self.timings),
         }
@@ -350,6 +355,7 @@ def malalignment(
         comminution_volume_mm3=b["volume"],
         after_reduction=b["after"],
         rotation_ambiguous=ambiguous,
+        fits_converged=bool(b["res9"].converged and b["res_d"].converged),
         time_s=time.perf_counter() - t_start,
         timings=timings,
     )

@@ -88,6 +88,7 @@ class FractureJob:
         rec.update(ok=True, estimate={k: d[k] for k in DOFS},
                    error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, rotation_ambiguous=r.rotation_ambiguous,
+                   fits_converged=r.fits_converged,
                    overlap_after=r.after_reduction.overlap, time_s=r.time_s)
         return [rec]
 
@@ -122,7 +123,8 @@ def fracture_study(entries: list[ManifestEntry], atlas: Atlas, *, configurations
 
 def summary(records: list[dict]) -> pd.DataFrame:
     """Per DOF: mean, SD and max of |error| over the completed cases, and how many cases
-    were completed, within tolerance and flagged ``rotation_ambiguous``."""
+    were completed and within tolerance (``attrs``: how many were flagged
+    ``rotation_ambiguous`` or not ``fits_converged``, the median time per case)."""
     from .decompose import TOLERANCES
 
     ok = [r for r in records if r.get("ok")]
@@ -134,5 +136,6 @@ def summary(records: list[dict]) -> pd.DataFrame:
                         "within_tolerance": [int((err[k] <= TOLERANCES[k]).sum()) for k in DOFS],
                         "n": len(err)})
     out.attrs["ambiguous"] = sum(bool(r["rotation_ambiguous"]) for r in ok)
+    out.attrs["not_converged"] = sum(not r["fits_converged"] for r in ok)
     out.attrs["time_s_median"] = float(np.median([r["time_s"] for r in ok]))
     return out
