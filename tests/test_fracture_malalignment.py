@@ -32,6 +32,7 @@ def _check_oracle(case, result):
     assert not result.after_reduction.overlap
     np.testing.assert_allclose(result.scales, 1.0, atol=2e-3)
     assert result.proximal_rms_mm < 0.1 and result.distal_rms_mm < 0.1
+    assert result.fits_converged and not result.rotation_ambiguous
 
 
 @pytest.mark.parametrize("seed, pieces, fov", [(1, 2, 305.0), (4, 3, None)])
@@ -78,3 +79,29 @@ def test_errors(right):
         malalignment(case.proximal, np.zeros((3, 3)), comm, "right", atlas)
     with pytest.raises(KneenavError, match="missing"):
         score({"x_mm": 1.0}, case.truth)
+
+
+def test_same_answer_in_another_scan_pose(right):
+    """Another person's atlas (the default LHDL): the pipeline is deterministic, and with
+    converged, unflagged fits the scan's pose (so the automatic start) changes the answer
+    by less than the 0.1 mm / 0.1 deg repeatability target (measured here: 0.02 mm)."""
+    from scipy.spatial.transform import Rotation
+
+    s, lm, _ = right
+    case = simulate_fracture(s, lm, np.random.default_rng(3), comminution_pieces=1)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [30, -50, 100], degrees=True).as_matrix()
+    T[:3, 3] = [120.0, -80.0, 250.0]
+
+    def moved(m):
+        m = m.copy()
+        m.apply_transform(T)
+        return m
+
+    a = malalignment(case.proximal, case.distal, list(case.comminution), "right")
+    b = malalignment(moved(case.proximal), moved(case.distal),
+                     [moved(c) for c in case.comminution], "right")
+    assert a.fits_converged and not a.rotation_ambiguous
+    for k in [*DOF, "leg_length_mm"]:
+        assert abs(a.as_dict()[k] - b.as_dict()[k]) < 0.1, k
+    np.testing.assert_allclose(a.input_to_frame, b.input_to_frame @ T, atol=0.1)
