@@ -11,10 +11,13 @@ fracture configurations = 27 virtual cases with exact ground truth, each measure
 
 Per arm and DOF: mean +- SD of the absolute error, paired t-test LHDL vs MC22_r (alpha
 0.05), Pearson correlation of each error with the gap and the shortest visible fragment,
-repeatability (9 cases re-run with different surface samples: mean and max absolute
-difference), femoral version (proxy) of patient and atlas beside the rotation error, time
-per case, and a figure (error vs gap per DOF, one colour per atlas). Resumable: records go
-to OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
+repeatability (9 LHDL cases re-run: ``rep 1`` with other surface samples, ``rep 2`` with
+the pipeline's own deterministic samples but every piece moved by a random rigid motion, a
+different scan pose and so a different automatic start; mean and max absolute difference,
+also split by the flags: ``rotation_ambiguous`` or not ``fits_converged``), femoral
+version (proxy) of patient and atlas beside the rotation error, time per case, and a
+figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
+OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
@@ -30,17 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from kneenav.evaluation.runner import ResultStore, run_jobs
+from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
-DOFS = ("x_mm", "y_mm", "z_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg",
-        "leg_length_mm")
 PAPER = {"x_mm": 1.71, "y_mm": 2.24, "varus_valgus_deg": 3.45, "flexion_extension_deg": 1.86,
          "rotation_deg": 3.4, "leg_length_mm": 1.41}
-#: (gap range mm, oblique range deg, comminution pieces, field of view mm)
-CONFIGURATIONS = (
-    ((7.5, 25.0), (0.0, 0.0), 1, None),
-    ((25.0, 50.0), (10.0, 30.0), 2, 305.0),
-    ((50.0, 76.0), (0.0, 20.0), 3, 305.0),
-)
 
 _CACHE: dict = {}
 
@@ -114,10 +110,19 @@ class CaseJob:
                "truth": {k: case.truth[k] for k in DOFS},
                "patient_version_deg": version_deg(lm),
                "atlas_version_deg": version_deg(atlas.landmarks)}
+        pieces = [case.proximal, case.distal, list(case.comminution)]
+        if self.rep == 2:  # the same scan in another pose: every piece moved rigidly
+            from scipy.spatial.transform import Rotation
+
+            T = np.eye(4)
+            T[:3, :3] = Rotation.random(random_state=self.rep).as_matrix()
+            T[:3, 3] = [120.0, -80.0, 250.0]
+            pieces = [_moved(pieces[0], T), _moved(pieces[1], T),
+                      [_moved(c, T) for c in pieces[2]]]
         t = time.perf_counter()
         try:
-            r = malalignment(case.proximal, case.distal, list(case.comminution), lm.side, atlas,
-                             rng=np.random.default_rng(self.rep))
+            r = malalignment(*pieces, lm.side, atlas,
+                             rng=np.random.default_rng(1 if self.rep == 1 else 0))
         except KneenavError as exc:
             rec.update(ok=False, reason=str(exc), time_s=time.perf_counter() - t)
             return [rec]
@@ -126,8 +131,15 @@ class CaseJob:
                    error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
                    overlap_after=r.after_reduction.overlap,
-                   rotation_ambiguous=r.rotation_ambiguous)
+                   rotation_ambiguous=r.rotation_ambiguous,
+                   fits_converged=r.fits_converged)
         return [rec]
+
+
+def _moved(mesh, T):
+    m = mesh.copy()
+    m.apply_transform(T)
+    return m
 
 
 def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
@@ -145,9 +157,11 @@ def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
             if pid.startswith("MC22"):
                 other = "MC22_l" if pid.endswith("_r") else "MC22_r"
                 out.append(CaseJob(pid, c, "contralateral", other, n_synthetic, seed))
-    # repeatability: the first 9 LHDL cases again with other surface samples
+    # repeatability: the first 9 LHDL cases again with other surface samples (rep 1) and
+    # in another scan pose (rep 2)
     rep = [j for j in out if j.arm == "LHDL"][:9]
-    out += [CaseJob(j.pid, j.config, "LHDL", "LHDL", n_synthetic, seed, rep=1) for j in rep]
+    out += [CaseJob(j.pid, j.config, "LHDL", "LHDL", n_synthetic, seed, rep=k)
+            for k in (1, 2) for j in rep]
     return out
 
 
@@ -160,6 +174,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "gap_mm": r["gap_mm"], "shortest_visible_mm": r["shortest_visible_mm"],
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
              "rotation_ambiguous": r["rotation_ambiguous"],
+             "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              **{k: r["error"][k] for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
@@ -178,13 +193,14 @@ def analyse(records: list[dict], out: Path) -> dict:
                                                 for k in DOFS},
                                 "max": {k: float(a[k].max()) for k in DOFS},
                                 "time_s_median": float(g.time_s.median()),
-                                "rotation_ambiguous": int(g.rotation_ambiguous.sum())}
+                                "rotation_ambiguous": int(g.rotation_ambiguous.sum()),
+                                "flagged": int(g.flagged.sum())}
     # paired t-test LHDL vs MC22_r on |error|
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
     for k in DOFS:
-        sub = p[k].dropna().abs()
-        if len(sub) > 2:
+        sub = p[k].dropna().abs() if k in p else None
+        if sub is not None and {"LHDL", "MC22_r"} <= set(sub.columns) and len(sub) > 2:
             t, pv = stats.ttest_rel(sub["LHDL"], sub["MC22_r"])
             summary["ttest_LHDL_vs_MC22_r"][k] = {"t": float(t), "p": float(pv),
                                                   "significant": bool(pv < 0.05)}
@@ -196,18 +212,33 @@ def analyse(records: list[dict], out: Path) -> dict:
                     "shortest_visible": float(stats.pearsonr(g.shortest_visible_mm,
                                                              g[k].abs())[0])}
                 for k in DOFS if g[k].abs().std() > 0}
-    r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
-    r1 = df[(df.arm == "LHDL") & (df.rep == 1)].set_index(["patient", "config"])
-    common = r0.index.intersection(r1.index)
-    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
-    summary["repeatability"] = {k: {"mean": float(diff[k].mean()), "max": float(diff[k].max())}
-                                for k in DOFS} if len(common) else {}
+    summary["repeatability"] = {name: repeatability(df, k)
+                                for name, k in (("samples", 1), ("pose", 2))}
     summary["rotation_vs_version"] = base[base.arm != "own"][
         ["patient", "config", "arm", "version_diff_deg", "rotation_deg"]].round(2).to_dict(
         "records")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _figure(base, out / "error_vs_gap.png")
     return summary
+
+
+def repeatability(df, rep: int) -> dict:
+    """Mean and max |difference| per DOF between the LHDL runs rep 0 and ``rep``: all
+    cases, and split by whether rep 0 was flagged (rotation ambiguous or a fit that did
+    not converge)."""
+    r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
+    r1 = df[(df.arm == "LHDL") & (df.rep == rep)].set_index(["patient", "config"])
+    common = r0.index.intersection(r1.index)
+    if not len(common):
+        return {}
+    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
+    flagged = r0.loc[common, "flagged"].astype(bool)
+    out = {"n": int(len(common)), "n_flagged": int(flagged.sum())}
+    for name, sel in (("all", slice(None)), ("flagged", flagged), ("unflagged", ~flagged)):
+        d = diff[sel]
+        out[name] = {k: {"mean": float(d[k].mean()), "max": float(d[k].max())}
+                     for k in DOFS} if len(d) else {}
+    return out
 
 
 def _figure(df, path: Path) -> None:
@@ -243,11 +274,18 @@ def print_summary(s: dict) -> None:
         print(f"{arm:14s}" + "".join(f"{a[k][0]:>10.2f} +- {a[k][1]:5.2f} ({a['max'][k]:5.1f})"
                                      for k in DOFS) + f"{a['time_s_median']:8.2f}")
     print("(mean +- SD (max) of |error| per DOF)")
-    print("rotation flagged ambiguous (no femoral head in view): " + ", ".join(
-        f"{arm} {a['rotation_ambiguous']}/{a['n']}" for arm, a in s["arms"].items()))
-    if s["repeatability"]:
-        print("repeatability (LHDL, mean / max |difference|): " + ", ".join(
-            f"{k} {v['mean']:.3f}/{v['max']:.3f}" for k, v in s["repeatability"].items()))
+    print("flagged (rotation ambiguous / any flag incl. a fit at its iteration cap): "
+          + ", ".join(f"{arm} {a['rotation_ambiguous']}/{a['flagged']} of {a['n']}"
+                      for arm, a in s["arms"].items()))
+    for name, rep in s["repeatability"].items():
+        if not rep:
+            continue
+        print(f"repeatability, {name} (LHDL, {rep['n']} cases, {rep['n_flagged']} flagged; "
+              "mean / max |difference|):")
+        for part in ("all", "flagged", "unflagged"):
+            if rep[part]:
+                print(f"  {part:9s} " + ", ".join(f"{k} {v['mean']:.3f}/{v['max']:.3f}"
+                                                for k, v in rep[part].items()))
     for k, v in s["ttest_LHDL_vs_MC22_r"].items():
         print(f"paired t-test LHDL vs MC22_r {k}: t={v['t']:.2f} p={v['p']:.3f}"
               f"{' (significant)' if v['significant'] else ''}")
@@ -261,11 +299,16 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--scheduler", default=None, help="dask.distributed scheduler address")
     ap.add_argument("--quick", action="store_true", help="3 cases, for a smoke test")
+    ap.add_argument("--repeatability", action="store_true",
+                    help="only the 27 LHDL runs of the repeatability arms")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out / "results.jsonl")
     todo = [j for j in jobs(args.synthetic, args.seed, args.quick) if j.key not in store]
+    if args.repeatability:
+        reps = {(j.pid, j.config) for j in todo if j.rep}
+        todo = [j for j in todo if j.arm == "LHDL" and (j.pid, j.config) in reps]
     run_jobs(todo, store, workers=args.workers, scheduler=args.scheduler, desc="fracture cases")
     summary = analyse(store.records(), out)
     print_summary(summary)
