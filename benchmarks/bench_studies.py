@@ -5,6 +5,12 @@ affine) and Table 1. Not a test.
 
     python benchmarks/bench_studies.py [--patients 15] [--trials 100] [--points 1000]
                                        [--workers N] [--tolerance 1e-6]
+                                       [--save-trials CSV] [--compare CSV]
+
+The identity check of a speed change (issue 12): save the 300-trial study before it and
+compare after, e.g. ``--patients 3 --trials 100 --save-trials before.csv`` then
+``--patients 3 --trials 100 --compare before.csv``; the largest TRE difference per trial
+(deg and mm) and the RMS difference are printed.
 """
 
 from __future__ import annotations
@@ -12,9 +18,12 @@ from __future__ import annotations
 import argparse
 import time
 
+import pandas as pd
+
 from kneenav.atlas import Atlas, load_default_atlas
 from kneenav.cohort import synthetic_cohort
 from kneenav.evaluation import sensitivity_study
+from kneenav.evaluation.tre import TRE_FIELDS
 
 
 def main(argv=None) -> int:
@@ -25,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--tolerance", type=float, default=None)
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--save-trials", default=None, help="write the per-trial table (CSV)")
+    ap.add_argument("--compare", default=None, help="compare per-trial TRE to a saved CSV")
     args = ap.parse_args(argv)
     atlas = load_default_atlas()
     t = time.perf_counter()
@@ -42,7 +53,26 @@ def main(argv=None) -> int:
           f"{r.trials.time_s.median() * 1e3:.1f} ms (rigid + affine), "
           f"{r.n_local_minima} trials in a worse local minimum")
     print(r.format_table())
+    if args.save_trials:
+        r.trials.to_csv(args.save_trials, index=False)
+    if args.compare:
+        compare(r.trials, pd.read_csv(args.compare))
     return 0
+
+
+def compare(now: pd.DataFrame, before: pd.DataFrame) -> None:
+    """Largest per-trial difference of every TRE field (deg/mm), RMS and verdicts."""
+    keys = ["patient", "trial"]
+    m = now.merge(before, on=keys, suffixes=("", "_before"))
+    print(f"\ncompared {len(m)} trials with {len(before)} saved")
+    for c in [*TRE_FIELDS, "rms_mm", "rigid_rms_mm"]:
+        if c in now.columns and f"{c}_before" in m.columns:
+            d = (m[c].astype(float) - m[f"{c}_before"].astype(float)).abs()
+            print(f"  {c:<34} max |diff| {d.max():.2e}  (trials > 1e-3: {int((d > 1e-3).sum())})")
+    for c in ("verdict", "local_minimum", "failure"):
+        if c in now.columns and f"{c}_before" in m.columns:
+            a, b = m[c].astype(str), m[f"{c}_before"].astype(str)
+            print(f"  {c:<34} trials changed: {int((a != b).sum())}")
 
 
 if __name__ == "__main__":

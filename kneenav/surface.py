@@ -1,9 +1,11 @@
 """The atlas surface: a triangle mesh with an exact closest-point index built once.
 
 Closest-point queries are ICP's inner loop. kneenav answers them *exactly* (the true
-closest point on the triangle, not the nearest vertex) with libigl's AABB tree, built
-once per Surface and reused by every query; see ``benchmarks/bench_registration.py``
-for the measured comparison with trimesh's proximity query and a nearest-vertex KD-tree.
+closest point on the triangle, not the nearest vertex) with a compiled bounding-box tree
+(:mod:`kneenav.closest`), built on the first query and reused by every later one; ICP
+follows its points with a warm-started :class:`~kneenav.closest.Tracker`. See
+``benchmarks/bench_registration.py`` for the measured comparison with libigl's AABB tree,
+trimesh's proximity query and a nearest-vertex KD-tree.
 """
 
 from __future__ import annotations
@@ -139,8 +141,7 @@ class Surface:
         self.faces = np.ascontiguousarray(F)
         self.mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
         self.face_normals = np.asarray(self.mesh.face_normals, dtype=float)
-        self._tree = igl.AABB()
-        self._tree.init(self.vertices, self.faces)
+        self._tree = None  # the compiled closest-point tree, built on the first query
         self._extent = float(np.ptp(self.vertices, axis=0).max())  # every ICP checks units
 
     # ------------------------------------------------------------------ construction
@@ -184,22 +185,34 @@ class Surface:
         return f"Surface({self.name!r}, {len(self.vertices)} vertices, {len(self.faces)} faces)"
 
     # ------------------------------------------------------------------ queries
+    @property
+    def tree(self):
+        """The exact closest-point tree (:class:`kneenav.closest.TriangleTree`), built once."""
+        if self._tree is None:
+            from .closest import TriangleTree  # numba compiles/loads on first use only
+
+            self._tree = TriangleTree(self.vertices, self.faces)
+        return self._tree
+
     def closest(self, points) -> ClosestPoints:
         """Exact closest points on the surface for N x 3 query points (mm)."""
-        P = np.ascontiguousarray(as_points(points, name="query points"))
-        sq, tri, C = self._tree.squared_distance(self.vertices, self.faces, P)
-        tri = np.asarray(tri, dtype=np.int64)
+        P = np.ascontiguousarray(as_points(points, name="query points"), dtype=float)
+        sq, tri, C = self.tree.query(P)
         return ClosestPoints(
-            points=np.asarray(C, dtype=float),
-            distances=np.sqrt(np.maximum(np.asarray(sq, dtype=float), 0.0)),
+            points=C,
+            distances=np.sqrt(np.maximum(sq, 0.0)),
             triangles=tri,
             normals=self.face_normals[tri],
         )
 
     def closest_raw(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unchecked fast path for ICP: (squared distances, triangle ids, closest points)."""
-        sq, tri, C = self._tree.squared_distance(self.vertices, self.faces, P)
-        return sq, tri, C
+        """Unchecked fast path: (squared distances, triangle ids, closest points)."""
+        return self.tree.query(P)
+
+    def tracker(self, n: int):
+        """A warm-started exact query for n points that move between queries (ICP):
+        ``tracker(n).query(P)`` answers as :meth:`closest_raw` does."""
+        return self.tree.tracker(n)
 
     def signed_distance(self, points) -> np.ndarray:
         """Signed distance (mm): negative inside the bone, positive outside.

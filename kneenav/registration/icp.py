@@ -264,8 +264,9 @@ def _icp(
     acc = _Accelerator(P, fitter) if mode == "besl-mckay" else None
     acc_ref = _reference_points(P)
     T = T0
+    track = S.tracker(n)  # exact closest points, warm-started from the last iteration's
     if start_query is None:
-        start_query = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+        start_query = track.query(apply(T, P))
     sq, tri, C = start_query
     history: list[float] = []
     converged = False
@@ -309,7 +310,7 @@ def _icp(
             d = np.einsum("ij,ij->i", r, r)
             T_try = acc.propose(T_new, float(np.sqrt(np.mean(d if sel is None else d[sel]))))
         if T_try is not None:
-            sq_e, tri_e, C_e = S.closest_raw(np.ascontiguousarray(apply(T_try, P)))
+            sq_e, tri_e, C_e = track.query(apply(T_try, P))
             sel_e = _select(sq_e, trim_fraction, max_distance_mm)
             m = sq_e if sel_e is None else sq_e[sel_e]
             if len(m) >= M.min_points and float(np.sqrt(np.mean(m))) < rms:
@@ -320,7 +321,7 @@ def _icp(
             if acc is not None:
                 acc.reset()  # a failed guess: wait for three fresh steps before the next
         T = T_new
-        sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T, P)))
+        sq, tri, C = track.query(apply(T, P))
 
     M.check_result(T, T0)
     d_all = np.sqrt(np.maximum(sq, 0.0))
