@@ -18,12 +18,14 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import pandas as pd
 
 from kneenav.atlas import Atlas, load_default_atlas
 from kneenav.cohort import synthetic_cohort
 from kneenav.evaluation import sensitivity_study
 from kneenav.evaluation.tre import TRE_FIELDS
+from kneenav.surface import Surface
 
 
 def main(argv=None) -> int:
@@ -36,8 +38,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--save-trials", default=None, help="write the per-trial table (CSV)")
     ap.add_argument("--compare", default=None, help="compare per-trial TRE to a saved CSV")
+    ap.add_argument("--permute-atlas-faces", type=int, default=None, metavar="SEED",
+                    help="shuffle the atlas's triangle order (same surface): shows how far "
+                         "the results move when an exact engine breaks distance ties "
+                         "(closest point on a shared edge or vertex) differently")
     args = ap.parse_args(argv)
     atlas = load_default_atlas()
+    if args.permute_atlas_faces is not None:
+        S = atlas.surface
+        perm = np.random.default_rng(args.permute_atlas_faces).permutation(len(S.faces))
+        atlas = Atlas(Surface(S.vertices, S.faces[perm], name=S.name), atlas.landmarks,
+                      atlas.name)
     t = time.perf_counter()
     cohort = synthetic_cohort(args.patients, args.seed)
     patients = {f.id: Atlas(f.surface, f.landmarks, f.id) for f in cohort}
@@ -71,7 +82,8 @@ def compare(now: pd.DataFrame, before: pd.DataFrame) -> None:
             print(f"  {c:<34} max |diff| {d.max():.2e}  (trials > 1e-3: {int((d > 1e-3).sum())})")
     for c in ("verdict", "local_minimum", "failure"):
         if c in now.columns and f"{c}_before" in m.columns:
-            a, b = m[c].astype(str), m[f"{c}_before"].astype(str)
+            a = m[c].fillna("").astype(str)
+            b = m[f"{c}_before"].fillna("").astype(str)
             print(f"  {c:<34} trials changed: {int((a != b).sum())}")
 
 

@@ -241,8 +241,8 @@ def _query(P, warm, A, AB, AC, tb, nb, left, start, count, order, rank,
 
 
 @njit(cache=True, nogil=True)
-def _track(P, p0, reach, lists, lists_d, n_in, prev, margin_min, factor, margin_max, A, AB, AC, tb, nb, left, start, count,
-           order, rank, sq_out, tri_out, C_out):  # pragma: no cover - compiled
+def _track(P, p0, reach, lists, lists_d, n_in, prev, margin_min, factor, margin_max,
+           A, AB, AC, tb, nb, left, start, count, order, rank, sq_out, tri_out, C_out):  # pragma: no cover - compiled
     """Warm-started exact query. Per point i the state is a position p0[i], a list of every
     triangle within reach[i] of it (n_in[i] entries; -1: no list) and its last triangle.
 
@@ -382,8 +382,8 @@ class Tracker:
         if P.shape != (self.n, 3):
             raise ValueError(f"the tracker follows {self.n} points, got an array {P.shape}")
         sq, tri, C = np.empty(self.n), np.empty(self.n, np.int64), np.empty((self.n, 3))
-        self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in, self.prev,
-                                 self.margin, self.factor, self.margin_max,
+        self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in,
+                                 self.prev, self.margin, self.factor, self.margin_max,
                                  *self.tree._arrays(), sq, tri, C)
         self.queries += self.n
         return sq, tri, C

@@ -10,6 +10,7 @@ trimesh's proximity query and a nearest-vertex KD-tree.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import igl
@@ -142,6 +143,7 @@ class Surface:
         self.mesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
         self.face_normals = np.asarray(self.mesh.face_normals, dtype=float)
         self._tree = None  # the compiled closest-point tree, built on the first query
+        self._trackers = threading.local()  # per thread: the last Tracker of each size
         self._extent = float(np.ptp(self.vertices, axis=0).max())  # every ICP checks units
 
     # ------------------------------------------------------------------ construction
@@ -211,8 +213,22 @@ class Surface:
 
     def tracker(self, n: int):
         """A warm-started exact query for n points that move between queries (ICP):
-        ``tracker(n).query(P)`` answers as :meth:`closest_raw` does."""
-        return self.tree.tracker(n)
+        ``tracker(n).query(P)`` answers as :meth:`closest_raw` does.
+
+        The last tracker of each size is kept per thread and handed out again, so the next
+        stage (or the next registration of the same points) starts warm. Its state only
+        bounds the search: answers are exact whatever points it followed before, and near
+        ties go to the lowest triangle id, so they do not depend on that history either.
+        """
+        pool = getattr(self._trackers, "pool", None)
+        if pool is None:
+            pool = self._trackers.pool = {}
+        t = pool.get(int(n))
+        if t is None:
+            if len(pool) >= 4:
+                pool.clear()
+            t = pool[int(n)] = self.tree.tracker(int(n))
+        return t
 
     def signed_distance(self, points) -> np.ndarray:
         """Signed distance (mm): negative inside the bone, positive outside.

@@ -80,3 +80,32 @@ def test_damaged_line_is_an_error_in_the_cli(tmp_path, capsys):
     assert code == 2 and err.startswith("error:")
     # the store is opened before the manifest: the damaged file is what is reported
     assert "results.jsonl: line 1" in err
+
+
+def test_parquet_is_optional(tmp_path, monkeypatch):
+    """Without pyarrow (the ``parquet`` extra) studies write CSV only, or refuse with the
+    install hint when Parquet is required."""
+    import builtins
+
+    import pandas as pd
+
+    from kneenav.evaluation import store as st
+
+    df = pd.DataFrame({"a": [1.0, 2.0]})
+    if st.parquet_available():
+        assert st.write_parquet(df, tmp_path / "x.parquet") == tmp_path / "x.parquet"
+        assert pd.read_parquet(tmp_path / "x.parquet").equals(df)
+    real_import = builtins.__import__
+
+    def no_pyarrow(name, *a, **k):
+        if name == "pyarrow" or name.startswith("pyarrow."):
+            raise ImportError("No module named 'pyarrow'")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_pyarrow)
+    assert not st.parquet_available()
+    assert st.write_parquet(df, tmp_path / "y.parquet") is None
+    assert not (tmp_path / "y.parquet").exists()
+    with pytest.raises(KneenavError, match=r"pip install kneenav\[parquet\]"):
+        st.write_parquet(df, tmp_path / "y.parquet", required=True)
+    assert st.write_parquet(df, tmp_path / "z.parquet", required=False) is None

@@ -45,6 +45,7 @@ from ..evaluation import (
 )
 from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, registration_record
 from ..evaluation.sensitivity import POINTS_STREAM
+from ..evaluation.store import write_parquet
 from ..method import AtlasView, run_method
 from ..surface import Surface
 from .bases import atlas_bone_patients, exclusion_note
@@ -179,7 +180,8 @@ class CohortStudy:
                  "summary": out / f"{stem}_summary.csv",
                  "summary_txt": out / f"{stem}_summary.txt"}
         self.results.to_csv(paths["csv"], index=False)
-        self.results.to_parquet(paths["parquet"], index=False)
+        if write_parquet(self.results, paths["parquet"]) is None:  # no pyarrow: CSV only
+            del paths["parquet"]
         self.summary.to_csv(paths["summary"])
         paths["summary_txt"].write_text(self.format_summary() + "\n")
         return paths
@@ -284,7 +286,8 @@ class PatientAtlasStudy:
                  "comparison": out / "patient_atlas_comparison.csv",
                  "table": out / "patient_atlas_comparison.txt"}
         self.results.to_csv(paths["csv"], index=False)
-        self.results.to_parquet(paths["parquet"], index=False)
+        if write_parquet(self.results, paths["parquet"]) is None:  # no pyarrow: CSV only
+            del paths["parquet"]
         self.comparison.to_csv(paths["comparison"])
         paths["table"].write_text(self.format_table() + "\n")
         return paths

@@ -41,7 +41,7 @@ from .runner import (
 )
 from .sampling import digitize
 from .stats import sensitivity_table
-from .store import ResultStore
+from .store import ResultStore, write_parquet
 from .tre import TRE_FIELDS
 
 __all__ = ["SensitivityStudy", "SensitivityJob", "sensitivity_study", "POINTS_STREAM",
@@ -199,8 +199,9 @@ class SensitivityStudy:
             lines.append(body.to_string(float_format=float_format.format))
         return "\n".join(lines)
 
-    def save(self, out_dir) -> dict[str, Path]:
-        """Write trials (CSV + Parquet), per-patient SD and Table 1 (CSV + text)."""
+    def save(self, out_dir, parquet: bool | None = None) -> dict[str, Path]:
+        """Write trials (CSV, and Parquet when pyarrow is installed: ``parquet=None``; see
+        :func:`~kneenav.evaluation.store.write_parquet`), per-patient SD and Table 1."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         paths = {
@@ -211,7 +212,8 @@ class SensitivityStudy:
             "table_txt": out / "sensitivity_table1.txt",
         }
         self.trials.to_csv(paths["trials_csv"], index=False)
-        self.trials.to_parquet(paths["trials_parquet"], index=False)
+        if write_parquet(self.trials, paths["trials_parquet"], parquet) is None:
+            del paths["trials_parquet"]
         self.sd.to_csv(paths["sd_csv"])
         t = self.table1()
         t.columns = [ALL_TRIALS, f"{WITHOUT_LOCAL_MINIMA} ({LOCAL_MINIMUM_RULE})"]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from ..errors import KneenavError
 
-__all__ = ["ResultStore"]
+__all__ = ["ResultStore", "write_parquet", "parquet_available", "PARQUET_HINT"]
 
 
 def _clean(v):
@@ -135,3 +135,33 @@ class ResultStore:
 
     def extend(self, records) -> int:
         return sum(self.append(r) for r in records)
+
+
+PARQUET_HINT = "pip install kneenav[parquet]"
+
+
+def parquet_available() -> bool:
+    """True when pandas can write Parquet here (pyarrow, the ``parquet`` extra)."""
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def write_parquet(frame, path, required: bool | None = None) -> Path | None:
+    """Write ``frame`` as Parquet next to its CSV when pyarrow is installed.
+
+    ``required=None``: skip quietly without pyarrow (the CSV holds the same table) and
+    return None; ``True``: a missing pyarrow is a :class:`KneenavError` saying how to
+    install it; ``False``: never write Parquet.
+    """
+    if required is False:
+        return None
+    if not parquet_available():
+        if required:
+            raise KneenavError(f"writing {Path(path).name} needs pyarrow: {PARQUET_HINT} "
+                               "(the CSV next to it holds the same table)")
+        return None
+    frame.to_parquet(path, index=False)
+    return Path(path)

@@ -18,9 +18,9 @@ class AffineSolver:
     """QR factorisation of the affine design matrix [P 1], built once for fixed data points.
 
     In affine ICP the data points never change, only their correspondences do, so the
-    factorisation is reused by every iteration: each solve costs one Q^T C product and
-    a 4 x 4 triangular solve. (With trimming or a distance limit the kept points change,
-    and ICP refactors that subset each iteration: a 4-column QR, tens of microseconds.)
+    factorisation is reused by every iteration: each solve is one (R^-1 Q^T) C product.
+    (With trimming or a distance limit the kept points change, and ICP refactors that
+    subset each iteration: a 4-column QR, tens of microseconds.)
     """
 
     def __init__(self, points: np.ndarray, weights: np.ndarray | None = None) -> None:
@@ -49,17 +49,16 @@ class AffineSolver:
                 "determined: the design matrix is rank deficient. Add points off that plane, "
                 "e.g. on the anterior and both condylar faces"
             )
-        self._Q = Q
-        self._R = R
-        self._piv = piv
+        # X[piv] = R^-1 Q^T C: the 4 x n solve matrix, applied by one product per iteration
+        self._M = np.empty((4, n))
+        self._M[piv] = solve_triangular(R, Q.T)
 
     def solve(self, targets: np.ndarray) -> np.ndarray:
         """The 4 x 4 affine T minimising sum w |T p - target|^2 for these fixed points."""
         C = np.asarray(targets, dtype=float)
         if self.sqrt_w is not None:
             C = C * self.sqrt_w[:, None]
-        X = np.empty((4, 3))
-        X[self._piv] = solve_triangular(self._R, self._Q.T @ C)
+        X = self._M @ C
         T = np.eye(4)
         T[:3, :3] = X[:3].T
         T[:3, 3] = X[3] - X[:3].T @ self.center
