@@ -48,6 +48,15 @@ def distal_sampler(atlas):
         return sample, "distal 60 mm of the femur"
 
 
+def with_engine(S, engine, fn):
+    """Run fn with S's closest-point queries answered by ``engine`` (same process)."""
+    S.tracker = engine.tracker  # instance attribute shadows the method
+    try:
+        return fn()
+    finally:
+        del S.tracker
+
+
 def timed(fn):
     t0 = time.perf_counter()
     out = fn()
@@ -113,24 +122,84 @@ def peers(atlas):
     return out
 
 
+class LibiglEngine:
+    """Today's engine before issue 12: libigl's AABB tree, the same for every query."""
+
+    def __init__(self, S):
+        import igl
+
+        self.V, self.F = S.vertices, S.faces
+        self.tree = igl.AABB()
+        self.tree.init(self.V, self.F)
+
+    def query(self, P):
+        sq, tri, C = self.tree.squared_distance(self.V, self.F, np.ascontiguousarray(P))
+        return np.asarray(sq), np.asarray(tri, dtype=np.int64), np.asarray(C)
+
+    def tracker(self, n):
+        return self
+
+
+def first_use_s() -> float:
+    """Seconds from a fresh interpreter to its first exact query (numba loads its cache)."""
+    import subprocess
+    import sys
+
+    code = ("import time; t=time.perf_counter(); import numpy as np, kneenav; "
+            "S=kneenav.Surface(np.eye(3)*50, [[0,1,2]], check_units=False); "
+            "S.closest_raw(np.zeros((1,3))); print(time.perf_counter()-t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout.split()[-1])
+
+
 def bench_engines(atlas, rng, runs):
-    """Closest-point engines, 1,000 queries within a few mm of the surface."""
+    """Closest-point engines, 1,000 queries within a few mm of the surface, in one process.
+
+    The ICP rows are what an ICP iteration asks: the same points moved rigidly by a step
+    (mm, at the points) after the previous query, as kneenav's Tracker answers them."""
+    from kneenav.transforms import apply, rotation_about_axis
+
     S = atlas.surface
     q = S.vertices[rng.choice(len(S.vertices), 1000)] + rng.normal(scale=1.0, size=(1000, 3))
     q = np.ascontiguousarray(q)
-    exact = S.closest(q).distances
+    igl_engine = LibiglEngine(S)
+    exact = np.sqrt(igl_engine.query(q)[0])
     rows = []
-    ts = [timed(lambda: S.closest_raw(q))[1] for _ in range(runs * 4)]
-    rows.append(("libigl AABB (kneenav.Surface)", statistics.median(ts), 0.0))
+
+    def row(name, fn, reps, dist=None):
+        ts = [timed(fn)[1] for _ in range(reps)]
+        err = float("nan") if dist is None else float(np.max(np.abs(dist - exact)))
+        rows.append((name, statistics.median(ts), err))
+
+    row("libigl AABB (kneenav before #12)", lambda: igl_engine.query(q), runs * 4, exact)
+    S.closest_raw(q)  # build the tree
+    row("kneenav tree, cold (numba)", lambda: S.tree.query(q), runs * 4,
+        np.sqrt(S.tree.query(q)[0]))
+    c = q.mean(axis=0)
+    for step in (0.05, 0.5):
+        ang = np.degrees(step / 40.0)  # a rotation moving points 40 mm out by `step` mm
+        R = rotation_about_axis(np.array([0.0, 0.6, 0.8]), ang, c)
+        track = S.tree.tracker(len(q))
+        states = [q]
+        for _ in range(runs * 4 + 3):
+            states.append(apply(R, states[-1]))
+        for P in states[:3]:
+            track.query(P)
+        ts = [timed(lambda P=P, track=track: track.query(P))[1]
+              for P in states[3:3 + runs * 4]]
+        sq = track.query(states[-1])[0]
+        ref = np.sqrt(igl_engine.query(states[-1])[0])
+        rows.append((f"kneenav Tracker, ICP step {step} mm", statistics.median(ts),
+                     float(np.max(np.abs(np.sqrt(sq) - ref)))))
+        ts = [timed(lambda P=P: igl_engine.query(P))[1] for P in states[3:3 + runs * 4]]
+        rows.append((f"libigl AABB, same step {step} mm", statistics.median(ts), 0.0))
     kd = cKDTree(S.vertices)
-    ts = [timed(lambda: kd.query(q))[1] for _ in range(runs * 4)]
-    d_v = kd.query(q)[0]
-    rows.append(("nearest vertex (scipy cKDTree)", statistics.median(ts),
-                 float(np.mean(d_v - exact))))
+    row("nearest vertex (scipy cKDTree)", lambda: kd.query(q), runs * 4, kd.query(q)[0])
     import trimesh
 
-    ts = [timed(lambda: trimesh.proximity.closest_point(S.mesh, q))[1] for _ in range(2)]
-    rows.append(("trimesh proximity.closest_point", statistics.median(ts), 0.0))
+    row("trimesh proximity.closest_point",
+        lambda: trimesh.proximity.closest_point(S.mesh, q), 2)
     try:
         import open3d as o3d
 
@@ -138,16 +207,19 @@ def bench_engines(atlas, rng, runs):
         scene.add_triangles(o3d.core.Tensor(S.vertices.astype(np.float32)),
                             o3d.core.Tensor(S.faces.astype(np.uint32)))
         qt = o3d.core.Tensor(q.astype(np.float32))
-        ts = [timed(lambda: scene.compute_closest_points(qt))[1] for _ in range(runs * 4)]
         d_o = np.linalg.norm(scene.compute_closest_points(qt)["points"].numpy() - q, axis=1)
-        rows.append(("open3d RaycastingScene (float32)", statistics.median(ts),
-                     float(np.mean(np.abs(d_o - exact)))))
+        row("open3d RaycastingScene (float32)", lambda: scene.compute_closest_points(qt),
+            runs * 4, d_o)
     except Exception as exc:  # noqa: BLE001
         print(f"(open3d scene unavailable: {exc})")
-    print("\nClosest-point engines, 1,000 queries (median):")
-    print(f"  {'engine':<36}{'ms':>8}{'mean error mm':>15}")
+    base = rows[0][1]
+    print("\nClosest-point engines, 1,000 queries (median; error: largest |distance - "
+          "libigl's| in mm, nan where not computed):")
+    print(f"  {'engine':<40}{'ms':>8}{'x libigl':>10}{'max error mm':>14}")
     for name, t, err in rows:
-        print(f"  {name:<36}{t * 1e3:>8.2f}{err:>15.3f}")
+        print(f"  {name:<40}{t * 1e3:>8.3f}{t / base:>10.2f}{err:>14.2e}")
+    print(f"  first exact query in a fresh process (import kneenav + numba cache load): "
+          f"{first_use_s():.2f} s")
 
 
 def main(argv=None) -> None:
@@ -173,6 +245,7 @@ def main(argv=None) -> None:
     rng = np.random.default_rng(2026)
     bench_engines(atlas, rng, args.runs)
     peer_fns = {} if args.no_peers else peers(atlas)
+    igl_engine = LibiglEngine(S)
 
     for n in args.sizes:
         problems = []
@@ -190,6 +263,10 @@ def main(argv=None) -> None:
             "kneenav rigid": lambda d, i: kneenav.register(d, S, i, model="rigid").transform,
             "kneenav rigid, plain ICP": lambda d, i: kneenav.rigid_icp(
                 d, S, i, accelerate=None).transform,
+            "kneenav rigid, libigl engine": lambda d, i: with_engine(
+                S, igl_engine, lambda: kneenav.register(d, S, i, model="rigid").transform),
+            "kneenav rigid+affine, libigl": lambda d, i: with_engine(
+                S, igl_engine, lambda: kneenav.register(d, S, i).transform),
         }
         methods.update({k: v for k, v in peer_fns.items()
                         if not (k == "trimesh icp" and n > 1000)})

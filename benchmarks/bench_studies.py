@@ -38,12 +38,25 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--save-trials", default=None, help="write the per-trial table (CSV)")
     ap.add_argument("--compare", default=None, help="compare per-trial TRE to a saved CSV")
+    ap.add_argument("--scheduler-ratio", type=int, default=None, metavar="N_PATIENTS",
+                    help="instead: the cohort study of N synthetic patients through a local "
+                         "dask scheduler with 1 and then 2 workers; prints the throughput ratio")
+    ap.add_argument("--jitter-atlas-mm", type=float, default=None, metavar="MM",
+                    help="move every atlas vertex by up to MM (e.g. 1e-9): shows how far "
+                         "the results move for rounding-level changes of exact distances")
     ap.add_argument("--permute-atlas-faces", type=int, default=None, metavar="SEED",
                     help="shuffle the atlas's triangle order (same surface): shows how far "
                          "the results move when an exact engine breaks distance ties "
                          "(closest point on a shared edge or vertex) differently")
     args = ap.parse_args(argv)
     atlas = load_default_atlas()
+    if args.scheduler_ratio:
+        return scheduler_ratio(atlas, args.scheduler_ratio, args.points, args.seed)
+    if args.jitter_atlas_mm is not None:
+        S = atlas.surface
+        jit = np.random.default_rng(0).uniform(-1, 1, S.vertices.shape) * args.jitter_atlas_mm
+        atlas = Atlas(Surface(S.vertices + jit, S.faces, name=S.name), atlas.landmarks,
+                      atlas.name)
     if args.permute_atlas_faces is not None:
         S = atlas.surface
         perm = np.random.default_rng(args.permute_atlas_faces).permutation(len(S.faces))
@@ -71,6 +84,40 @@ def main(argv=None) -> int:
     return 0
 
 
+def _warm() -> None:
+    """Load kneenav, numba's compiled kernels and the atlas tree in a dask worker."""
+    import numpy as np
+
+    load_default_atlas().surface.closest_raw(np.zeros((1, 3)))
+
+
+def scheduler_ratio(atlas, n_patients: int, n_points: int, seed: int) -> int:
+    """Cohort registrations per second through a local dask scheduler, 1 vs 2 workers (one
+    thread each, separate processes; workers warmed up before the clock starts)."""
+    import tempfile
+
+    from dask.distributed import Client, LocalCluster
+
+    from kneenav.cohort import cohort_study, read_manifest, synthetic_manifest
+
+    with tempfile.TemporaryDirectory() as tmp:
+        entries = read_manifest(synthetic_manifest(f"{tmp}/cohort", n_patients, seed))
+        rates = {}
+        for n in (1, 2):
+            with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                              dashboard_address=None) as cluster, Client(cluster) as client:
+                client.run(_warm)
+                t = time.perf_counter()
+                c = cohort_study(entries, atlas, scheduler=client, progress=False,
+                                 n_points=n_points, seed=seed)
+                wall = time.perf_counter() - t
+            rates[n] = len(c.results) / wall
+            print(f"{n} worker(s): {len(c.results)} cohort registrations in {wall:.1f} s "
+                  f"({rates[n]:.2f} /s)")
+    print(f"throughput 2 workers / 1 worker: {rates[2] / rates[1]:.2f}x (2 = linear)")
+    return 0
+
+
 def compare(now: pd.DataFrame, before: pd.DataFrame) -> None:
     """Largest per-trial difference of every TRE field (deg/mm), RMS and verdicts."""
     keys = ["patient", "trial"]
@@ -82,8 +129,8 @@ def compare(now: pd.DataFrame, before: pd.DataFrame) -> None:
             print(f"  {c:<34} max |diff| {d.max():.2e}  (trials > 1e-3: {int((d > 1e-3).sum())})")
     for c in ("verdict", "local_minimum", "failure"):
         if c in now.columns and f"{c}_before" in m.columns:
-            a = m[c].fillna("").astype(str)
-            b = m[f"{c}_before"].fillna("").astype(str)
+            a = m[c].astype(object).fillna("").astype(str)
+            b = m[f"{c}_before"].astype(object).fillna("").astype(str)
             print(f"  {c:<34} trials changed: {int((a != b).sum())}")
 
 

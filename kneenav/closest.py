@@ -7,7 +7,14 @@ a *warm start*: the triangle a point was closest to in the previous iteration gi
 point's new position, an exact upper bound on its new distance (the distance to that same
 triangle), so the tree search prunes every box farther than that from the first node on.
 The bound is a true distance whatever the point moved by, so the answer stays exact for
-any motion; a good previous triangle only makes it faster.
+any motion; a good previous triangle only makes it faster. A :class:`Tracker` goes further
+for points that move little: it keeps, per point, every triangle within a reach of it and
+answers from that list while the move provably cannot bring another triangle nearer.
+
+Where a closest point lies on an edge or corner shared by several triangles, all are at the
+same distance and the choice only decides which face normal ICP's point-to-plane step sees;
+those points (about 1-10%) are settled by libigl's AABB tree, the engine kneenav used
+before, so registrations are identical to its results (``TriangleTree.break_ties``).
 
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
@@ -242,7 +249,8 @@ def _query(P, warm, A, AB, AC, tb, nb, left, start, count, order, rank,
 
 @njit(cache=True, nogil=True)
 def _track(P, p0, reach, lists, lists_d, n_in, prev, margin_min, factor, margin_max,
-           A, AB, AC, tb, nb, left, start, count, order, rank, sq_out, tri_out, C_out):  # pragma: no cover - compiled
+           A, AB, AC, tb, nb, left, start, count, order, rank,
+           sq_out, tri_out, C_out):  # pragma: no cover - compiled
     """Warm-started exact query. Per point i the state is a position p0[i], a list of every
     triangle within reach[i] of it (n_in[i] entries; -1: no list) and its last triangle.
 
@@ -301,6 +309,33 @@ def _track(P, p0, reach, lists, lists_d, n_in, prev, margin_min, factor, margin_
     return n_fallback
 
 
+@njit(cache=True, nogil=True)
+def _on_boundary(C, tri, rank, A, AB, AC, tol):  # pragma: no cover - compiled
+    """True where the closest point lies on (within ``tol`` barycentric of) an edge or a
+    corner of its triangle: there the neighbouring triangles are as near (a tie)."""
+    out = np.zeros(C.shape[0], np.bool_)
+    for i in range(C.shape[0]):
+        k = rank[tri[i]]
+        qx, qy, qz = C[i, 0] - A[k, 0], C[i, 1] - A[k, 1], C[i, 2] - A[k, 2]
+        d00 = AB[k, 0] ** 2 + AB[k, 1] ** 2 + AB[k, 2] ** 2
+        d11 = AC[k, 0] ** 2 + AC[k, 1] ** 2 + AC[k, 2] ** 2
+        d01 = AB[k, 0] * AC[k, 0] + AB[k, 1] * AC[k, 1] + AB[k, 2] * AC[k, 2]
+        d20 = qx * AB[k, 0] + qy * AB[k, 1] + qz * AB[k, 2]
+        d21 = qx * AC[k, 0] + qy * AC[k, 1] + qz * AC[k, 2]
+        den = d00 * d11 - d01 * d01
+        if den <= 0.0:
+            out[i] = True
+            continue
+        v = (d11 * d20 - d01 * d21) / den
+        w = (d00 * d21 - d01 * d20) / den
+        out[i] = min(v, w, 1.0 - v - w) <= tol
+    return out
+
+
+#: barycentric margin within which a closest point counts as on an edge or corner
+BOUNDARY_TOL = 1e-9
+
+
 class TriangleTree:
     """The compiled tree of one triangle mesh (float64, C-contiguous arrays).
 
@@ -325,6 +360,28 @@ class TriangleTree:
         self.AC = np.ascontiguousarray(t[:, 2] - t[:, 0])
         self.tb = np.ascontiguousarray(np.hstack([t.min(axis=1), t.max(axis=1)]))
         self.n_triangles = len(F)
+        self.V, self.F = V, F
+        self._igl = None
+
+    def break_ties(self, P, sq, tri, C) -> int:
+        """Where the closest point lies on a shared edge or corner, several triangles are
+        equally near; take libigl's AABB answer there (the engine kneenav used before), so
+        the triangle, hence the normal ICP's point-to-plane step uses, is the one it chose.
+        Modifies the arrays in place; returns how many points were tied."""
+        idx = np.flatnonzero(_on_boundary(C, tri, self.rank, self.A, self.AB, self.AC,
+                                          BOUNDARY_TOL))
+        if len(idx):
+            if self._igl is None:
+                import igl
+
+                self._igl = igl.AABB()
+                self._igl.init(self.V, self.F)
+            s2, t2, c2 = self._igl.squared_distance(self.V, self.F,
+                                                    np.ascontiguousarray(P[idx]))
+            sq[idx] = np.asarray(s2).reshape(-1)
+            tri[idx] = np.asarray(t2).reshape(-1)
+            C[idx] = np.asarray(c2).reshape(-1, 3)
+        return len(idx)
 
     def _arrays(self):
         return (self.A, self.AB, self.AC, self.tb, self.nb, self.left, self.start, self.count,
@@ -349,6 +406,7 @@ class TriangleTree:
                 raise ValueError("warm triangle ids out of range")
         sq, tri, C = np.empty(n), np.empty(n, np.int64), np.empty((n, 3))
         _query(P, warm, *self._arrays(), sq, tri, C)
+        self.break_ties(P, sq, tri, C)
         return sq, tri, C
 
     def tracker(self, n: int, margin_mm: float = MARGIN_MM, capacity: int = CAPACITY
@@ -375,6 +433,8 @@ class Tracker:
         #: how many point queries fell back to the tree (the rest: certified from the list)
         self.fallbacks = 0
         self.queries = 0
+        #: how many point queries were ties settled by libigl (see TriangleTree.break_ties)
+        self.ties = 0
 
     def query(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(squared distances, triangle ids, closest points) of the n points at P."""
@@ -385,5 +445,6 @@ class Tracker:
         self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in,
                                  self.prev, self.margin, self.factor, self.margin_max,
                                  *self.tree._arrays(), sq, tri, C)
+        self.ties += self.tree.break_ties(P, sq, tri, C)
         self.queries += self.n
         return sq, tri, C
