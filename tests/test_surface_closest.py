@@ -113,3 +113,23 @@ def test_surface_closest_refuses_bad_points(atlas_surface):
 
     with pytest.raises(KneenavError):
         atlas_surface.closest(np.array([[np.nan, 0.0, 0.0]]))
+
+
+def test_registration_independent_of_tracker_history(atlas_surface, distal_points):
+    """The Surface hands the last tracker of a size out again (warm start); a registration
+    must not depend on what it followed before: same result as on a fresh Surface."""
+    from kneenav.registration import register
+    from kneenav.transforms import apply, rotation_about_axis
+
+    P = distal_points
+    c = P.mean(axis=0)
+    T_true = rotation_about_axis(np.array([0.3, 0.2, 0.93]), 6.0, c)
+    data = apply(np.linalg.inv(T_true), P)
+    other = apply(rotation_about_axis(np.array([1.0, 0.0, 0.0]), 40.0, c), P)
+    atlas_surface.tracker(len(P)).query(other)  # leave the pooled tracker elsewhere
+    a = register(data, atlas_surface, np.eye(4), model="rigid")
+    fresh = Surface(atlas_surface.vertices, atlas_surface.faces)
+    b = register(data, fresh, np.eye(4), model="rigid")
+    np.testing.assert_array_equal(a.transform, b.transform)
+    assert a.rms_history == b.rms_history
+    assert np.all(np.diff(a.rms_history) <= 0)
