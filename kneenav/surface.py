@@ -1,15 +1,26 @@
 """The atlas surface: a triangle mesh with an exact closest-point index built once.
 
 Closest-point queries are ICP's inner loop. kneenav answers them *exactly* (the true
-closest point on the triangle, not the nearest vertex) with a compiled bounding-box tree
-(:mod:`kneenav.closest`), built on the first query and reused by every later one; ICP
-follows its points with a warm-started :class:`~kneenav.closest.Tracker`. See
-``benchmarks/bench_registration.py`` for the measured comparison with libigl's AABB tree,
+closest point on the triangle, not the nearest vertex), built on the first query and reused
+by every later one, with one of two engines (:func:`closest_engine`):
+
+- ``"numba"`` (``pip install kneenav[fast]``): a compiled bounding-box tree
+  (:mod:`kneenav.closest`); ICP follows its points with a warm-started
+  :class:`~kneenav.closest.Tracker`. About 1.4x faster per registration once loaded, but
+  loading numba's compiled cache costs ~1-2 s per process (a one-shot command is slower);
+- ``"libigl"`` (always there): libigl's AABB tree, no warm start.
+
+Both are exact to rounding (1e-9 mm, tested); at convergence a rounding-level difference can
+flip ICP's last accept/stop decision, so TREs may differ by up to ~0.03 deg between engines,
+as they do for the same engine when the atlas moves by 1e-9 mm. ``KNEENAV_CLOSEST=libigl``
+forces the always-available engine. ``benchmarks/bench_registration.py`` compares them with
 trimesh's proximity query and a nearest-vertex KD-tree.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
 import threading
 from dataclasses import dataclass
 
@@ -20,7 +31,42 @@ import trimesh
 from .errors import KneenavError
 from .transforms import as_points
 
-__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "MAX_COORDINATE_MM", "robust_extent_mm"]
+__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "MAX_COORDINATE_MM", "robust_extent_mm",
+           "closest_engine", "CLOSEST_ENGINES"]
+
+#: exact closest-point engines, fastest first (see the module docstring)
+CLOSEST_ENGINES = ("numba", "libigl")
+
+
+def closest_engine() -> str:
+    """The engine new Surfaces use: ``$KNEENAV_CLOSEST`` if set, else ``"numba"`` where
+    numba is installed (``kneenav[fast]``), else ``"libigl"``."""
+    name = os.environ.get("KNEENAV_CLOSEST", "").strip().lower()
+    if name:
+        if name not in CLOSEST_ENGINES:
+            raise KneenavError(f"KNEENAV_CLOSEST={name!r}: use one of {', '.join(CLOSEST_ENGINES)}")
+        if name == "numba" and importlib.util.find_spec("numba") is None:
+            raise KneenavError("KNEENAV_CLOSEST=numba but numba is not installed: "
+                               "pip install kneenav[fast]")
+        return name
+    return "numba" if importlib.util.find_spec("numba") is not None else "libigl"
+
+
+class _LibiglTree:
+    """libigl's AABB tree behind the compiled tree's interface (no warm start)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self.V, self.F = vertices, faces
+        self._aabb = igl.AABB()
+        self._aabb.init(vertices, faces)
+
+    def query(self, P: np.ndarray, warm=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sq, tri, C = self._aabb.squared_distance(self.V, self.F, np.ascontiguousarray(P))
+        return (np.asarray(sq, dtype=float).reshape(-1),
+                np.asarray(tri, dtype=np.int64).reshape(-1), np.asarray(C, dtype=float))
+
+    def tracker(self, n: int) -> _LibiglTree:
+        return self
 
 #: A whole or distal femur in millimetres is tens to hundreds of mm across; anything
 #: smaller than this is taken to be in metres (or another unit) and refused.
@@ -188,12 +234,23 @@ class Surface:
 
     # ------------------------------------------------------------------ queries
     @property
-    def tree(self):
-        """The exact closest-point tree (:class:`kneenav.closest.TriangleTree`), built once."""
-        if self._tree is None:
-            from .closest import TriangleTree  # numba compiles/loads on first use only
+    def engine(self) -> str:
+        """The closest-point engine of this Surface (fixed by its first query)."""
+        return self.tree.engine
 
-            self._tree = TriangleTree(self.vertices, self.faces)
+    @property
+    def tree(self):
+        """The exact closest-point tree of :func:`closest_engine`, built once."""
+        if self._tree is None:
+            engine = closest_engine()
+            if engine == "numba":
+                from .closest import TriangleTree  # numba compiles/loads on first use only
+
+                tree = TriangleTree(self.vertices, self.faces)
+            else:
+                tree = _LibiglTree(self.vertices, self.faces)
+            tree.engine = engine
+            self._tree = tree
         return self._tree
 
     def closest(self, points) -> ClosestPoints:

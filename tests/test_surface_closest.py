@@ -8,7 +8,22 @@ import pytest
 from conftest import femur_path
 
 from kneenav import Surface
-from kneenav.closest import TriangleTree
+
+pytest.importorskip("numba", reason="the compiled engine needs numba (pip install kneenav[fast])")
+from kneenav.closest import TriangleTree  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _numba_engine(monkeypatch):
+    monkeypatch.setenv("KNEENAV_CLOSEST", "numba")  # these tests are about that engine
+
+
+@pytest.fixture()
+def numba_atlas(atlas_surface):
+    """The shared atlas, on the compiled engine (a fresh Surface if the shared one is not)."""
+    if atlas_surface.engine == "numba":
+        return atlas_surface
+    return Surface(atlas_surface.vertices, atlas_surface.faces, name=atlas_surface.name)
 
 
 def igl_closest(V, F, P):
@@ -47,8 +62,8 @@ def test_exact_on_real_femurs(name):
     np.testing.assert_allclose(cp.normals, S.face_normals[cp.triangles])
 
 
-def test_random_points_and_any_warm_triangle(atlas_surface):
-    S = atlas_surface
+def test_random_points_and_any_warm_triangle(numba_atlas):
+    S = numba_atlas
     rng = np.random.default_rng(3)
     P = np.vstack([near_and_far(S, rng, 1000), rng.uniform(-400, 400, size=(500, 3))])
     # a warm triangle only bounds the search: a wrong one (random, far away) changes nothing
@@ -58,10 +73,10 @@ def test_random_points_and_any_warm_triangle(atlas_surface):
         S.tree.query(P, np.full(len(P), len(S.faces)))
 
 
-def test_tracker_exact_when_points_move_beyond_their_lists(atlas_surface):
+def test_tracker_exact_when_points_move_beyond_their_lists(numba_atlas):
     """Small steps (lists certify answers), then jumps larger than any list's reach,
     back-and-forth moves (an ICP trial pose that is rejected) and a far excursion."""
-    S = atlas_surface
+    S = numba_atlas
     rng = np.random.default_rng(11)
     P0 = S.sample(800, rng) + rng.normal(scale=0.3, size=(800, 3))
     track = S.tracker(len(P0))
@@ -108,14 +123,14 @@ def test_degenerate_triangles_answer_as_their_edges():
     np.testing.assert_allclose(np.sum((C - P) ** 2, axis=1), sq, rtol=1e-9, atol=1e-12)
 
 
-def test_surface_closest_refuses_bad_points(atlas_surface):
+def test_surface_closest_refuses_bad_points(numba_atlas):
     from kneenav.errors import KneenavError
 
     with pytest.raises(KneenavError):
-        atlas_surface.closest(np.array([[np.nan, 0.0, 0.0]]))
+        numba_atlas.closest(np.array([[np.nan, 0.0, 0.0]]))
 
 
-def test_registration_independent_of_tracker_history(atlas_surface, distal_points):
+def test_registration_independent_of_tracker_history(numba_atlas, distal_points):
     """The Surface hands the last tracker of a size out again (warm start); a registration
     must not depend on what it followed before: same result as on a fresh Surface."""
     from kneenav.registration import register
@@ -126,9 +141,9 @@ def test_registration_independent_of_tracker_history(atlas_surface, distal_point
     T_true = rotation_about_axis(np.array([0.3, 0.2, 0.93]), 6.0, c)
     data = apply(np.linalg.inv(T_true), P)
     other = apply(rotation_about_axis(np.array([1.0, 0.0, 0.0]), 40.0, c), P)
-    atlas_surface.tracker(len(P)).query(other)  # leave the pooled tracker elsewhere
-    a = register(data, atlas_surface, np.eye(4), model="rigid")
-    fresh = Surface(atlas_surface.vertices, atlas_surface.faces)
+    numba_atlas.tracker(len(P)).query(other)  # leave the pooled tracker elsewhere
+    a = register(data, numba_atlas, np.eye(4), model="rigid")
+    fresh = Surface(numba_atlas.vertices, numba_atlas.faces)
     b = register(data, fresh, np.eye(4), model="rigid")
     np.testing.assert_array_equal(a.transform, b.transform)
     assert a.rms_history == b.rms_history
