@@ -78,7 +78,8 @@ def test_resume_after_interruption_is_identical(atlas, patients, tmp_path):
     # an interrupted run: 5 complete records and half of the 6th on disk
     lines = (tmp_path / "full.jsonl").read_bytes().splitlines(keepends=True)
     (tmp_path / "cut.jsonl").write_bytes(b"".join(lines[:5]) + lines[5][: len(lines[5]) // 2])
-    store = ResultStore(tmp_path / "cut.jsonl")
+    with pytest.warns(RuntimeWarning, match="incomplete last line"):  # said, not silent
+        store = ResultStore(tmp_path / "cut.jsonl")
     assert len(store) == 5  # the torn line is dropped ...
     assert (tmp_path / "cut.jsonl").read_bytes().endswith(b"\n")  # ... and truncated away
     resumed = sensitivity_study(patients, atlas, store=store, **kw)
