@@ -10,7 +10,10 @@ succeeds when both are within 1 mm and 1 deg.
     python studies/ct_reduction.py --out DIR [--quick]
     python studies/ct_reduction.py --surface
 
-prints a table per case and the summary; writes DIR/ct_reduction.csv. ``--surface`` instead
+prints a table per case and the summary; writes DIR/ct_reduction.csv. Each reduction's
+verdict is recorded (``accepted``, ``reasons``); ``silently_wrong`` counts accepted plans
+that miss the success bounds. ``--crop 0`` scans the whole femur; ``--only 0,3`` runs those
+case numbers. ``--surface`` instead
 scans each unbroken femur (0.8 mm) and prints the marching-cubes area and volume against the
 source mesh's at 300 HU and at 770 HU (half way from soft tissue to cortex).
 """
@@ -35,7 +38,7 @@ NAMES = ("LHDL_CT_femur_r.ply", "MC22_femur_r.ply", "MC22_femur_l.ply")
 SUCCESS_MM, SUCCESS_DEG = 1.0, 1.0
 
 
-def cases(quick: bool):
+def cases(quick: bool = False):
     out = [(f, fr, d, 20.0) for f in NAMES for fr in ("oblique", "transverse", "wedge")
            for d in ("small", "large")]
     out += [(f, fr, d, 60.0) for f in NAMES for fr in ("oblique", "transverse")
@@ -61,7 +64,9 @@ def main() -> None:
     ap.add_argument("--surface", action="store_true", help="surface accuracy only")
     ap.add_argument("--out")
     ap.add_argument("--quick", action="store_true", help="every fifth case only")
-    ap.add_argument("--crop", type=float, default=40.0, help="shaft kept around the fracture")
+    ap.add_argument("--crop", type=float, default=40.0,
+                    help="shaft kept around the fracture (mm); 0: the whole femur")
+    ap.add_argument("--only", help="comma-separated case numbers (0-29) to run")
     args = ap.parse_args()
     if args.surface:
         surface_accuracy()
@@ -72,13 +77,18 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     surfaces, landmarks = {}, {}
     rows = []
-    todo = cases(args.quick)
-    for i, (name, fracture, disp, noise) in enumerate(tqdm(todo, desc="cases", unit="case")):
+    todo = list(enumerate(cases(False)))
+    if args.quick:
+        todo = todo[::5]
+    if args.only:
+        keep = {int(x) for x in args.only.split(",")}
+        todo = [t for t in todo if t[0] in keep]
+    for i, (name, fracture, disp, noise) in tqdm(todo, desc="cases", unit="case"):
         if name not in surfaces:
             surfaces[name] = Surface.load(FEMURS / name)
             landmarks[name] = detect_landmarks(surfaces[name])
         case = simulate_fracture(surfaces[name], fracture, disp, rng=np.random.default_rng(i),
-                                 voxel_mm=0.8, crop_mm=args.crop, noise_hu=noise,
+                                 voxel_mm=0.8, crop_mm=args.crop or None, noise_hu=noise,
                                  landmarks=landmarks[name])
         for method, coarse in (("ndt+icp", True), ("icp", False)):
             t0 = time.perf_counter()
@@ -87,29 +97,36 @@ def main() -> None:
                 e_mm, e_deg = reduction_errors(red.transform, case.reduction, red.distal_points)
                 flag, depth, err = red.flagged, red.interpenetration_mm, ""
                 reg_s = red.times_s["registration"]
+                accepted, reasons = red.accepted, "; ".join(red.verdict.reasons)
             except Exception as exc:  # a refused case is an outcome of the trial
                 e_mm = e_deg = depth = reg_s = float("nan")
                 flag, err = True, f"{type(exc).__name__}: {exc}"
-            rows.append(dict(femur=name.split(".")[0], fracture=fracture, displacement=disp,
+                accepted, reasons = False, "refused"
+            rows.append(dict(case=i, femur=name.split(".")[0], fracture=fracture, displacement=disp,
                              noise_hu=noise, method=method,
                              translation_mm=case.info["translation_mm"],
                              rotation_deg=case.info["rotation_deg"], error_mm=e_mm,
                              error_deg=e_deg, success=bool(e_mm <= SUCCESS_MM
                                                            and e_deg <= SUCCESS_DEG),
-                             flagged=flag, interpenetration_mm=depth,
+                             flagged=flag, accepted=accepted,
+                             silently_wrong=bool(accepted and not (e_mm <= SUCCESS_MM
+                                                                   and e_deg <= SUCCESS_DEG)),
+                             interpenetration_mm=depth,
                              registration_s=reg_s, total_s=time.perf_counter() - t0,
-                             error=err))
+                             reasons=reasons, error=err))
     df = pd.DataFrame(rows)
     df.to_csv(out / "ct_reduction.csv", index=False)
     pd.set_option("display.width", 200)
-    print(df.drop(columns=["error"]).round(3).to_string(index=False))
+    print(df.drop(columns=["error", "reasons"]).round(3).to_string(index=False))
     print(f"\nsuccess: error <= {SUCCESS_MM} mm and <= {SUCCESS_DEG} deg")
     g = df.groupby(["method", "displacement"])
     summary = g.agg(cases=("success", "size"), success_rate=("success", "mean"),
                     mean_error_mm=("error_mm", "mean"), median_error_mm=("error_mm", "median"),
                     mean_error_deg=("error_deg", "mean"),
                     median_error_deg=("error_deg", "median"),
-                    flagged=("flagged", "mean"), registration_s=("registration_s", "median"),
+                    flagged=("flagged", "mean"), accepted=("accepted", "mean"),
+                    silently_wrong=("silently_wrong", "sum"),
+                    registration_s=("registration_s", "median"),
                     total_s=("total_s", "median"))
     print(summary.round(3).to_string())
     print("\nby fracture (ndt+icp):")

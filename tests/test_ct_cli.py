@@ -39,7 +39,9 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "error vs truth" in out and "robot parameters (anatomical frame" in out
+    assert "verdict: ACCEPT" in out
     d = json.loads((tmp_path / "reduction.json").read_text())
+    assert d["verdict"]["status"] == "accepted"
     T = np.asarray(d["transform"])
     tj = json.loads((simulated / "truth.json").read_text())
     truth, c = np.asarray(tj["transform"]), np.asarray(tj["fracture_center"])
@@ -55,6 +57,17 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     np.testing.assert_allclose(tf.TransformPoint(tuple(T[:3, :3] @ p + T[:3, 3])), p, atol=1e-6)
 
 
+def test_a_rejected_plan_exits_1_and_says_why(simulated, tmp_path, capsys):
+    # a stricter policy than the CT's noise allows: the plan is made, written and rejected
+    rc = main(["ct", "reduce", str(simulated / "ct.nii.gz"), "--max-rms", "0.05",
+               "--out", str(tmp_path)])
+    assert rc == 1
+    out = capsys.readouterr().out
+    assert "verdict: REJECT" in out and "> 0.05 mm" in out
+    d = json.loads((tmp_path / "reduction.json").read_text())
+    assert d["verdict"]["status"] == "rejected" and d["policy"]["max_rms_mm"] == 0.05
+
+
 def test_mesh(simulated, tmp_path, capsys):
     assert main(["ct", "mesh", str(simulated / "ct.nii.gz"), "--threshold", "700", "300",
                  "--format", "ply", "--out", str(tmp_path)]) == 0
@@ -67,6 +80,8 @@ def test_mesh(simulated, tmp_path, capsys):
     (["ct", "reduce", "/nonexistent/ct.nii.gz", "--out", "{tmp}"], "CT not found"),
     (["ct", "mesh", "{file}", "--out", "{file}"], "is a file"),
     (["ct", "reduce", "{ct}", "--truth", "{file}", "--out", "{tmp}"], "not valid JSON"),
+    (["ct", "reduce", "{ct}", "--max-rms", "-1", "--out", "{tmp}"], "--max-rms"),
+    (["ct", "reduce", "{ct}", "--min-overlap", "2", "--out", "{tmp}"], "--min-overlap"),
 ])
 def test_errors(simulated, tmp_path, capsys, argv, match):
     f = tmp_path / "x.txt"

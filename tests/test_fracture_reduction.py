@@ -88,11 +88,15 @@ def case():
 def test_reduction_recovers_the_truth(case):
     r = reduce_fracture(case.ct)
     err_mm, err_deg = reduction_errors(r.transform, case.reduction, r.distal_points)
-    # measured on this case: 0.21 mm, 0.53 deg (studies/ct_reduction.py has the 30 cases)
+    # measured on this case: 0.13 mm, 0.56 deg (0.21 mm, 0.53 deg before the symmetric
+    # refinement); studies/ct_reduction.py has the 30 cases
     assert err_mm < 0.5 and err_deg < 1.0
     assert not r.flagged and r.interpenetration_mm <= 0.5
+    assert r.accepted, r.verdict.summary()
     assert set(r.times_s) == {"fragments", "surfaces", "registration", "contact"}
     d = r.to_dict()
+    assert d["verdict"]["status"] == "accepted" and d["policy"]["max_rms_mm"] == 0.65
+    assert d["fit"]["distal_overlap"] > 0.5 and not d["fit"]["ambiguous"]
     np.testing.assert_allclose(d["transform"], r.transform)
     np.testing.assert_allclose(r.robot.transform(patient_frame(r.distal_points.mean(axis=0))),
                                r.transform, atol=1e-9)

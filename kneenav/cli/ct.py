@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import KneenavError
+
+#: exit status of ``kneenav ct reduce`` when the plan was made but its verdict rejects it
+REJECTED_STATUS = 1
 
 
 def add_parser(subparsers) -> None:
@@ -41,7 +45,11 @@ def add_parser(subparsers) -> None:
     s.add_argument("--out", required=True, help="output folder")
     s.set_defaults(func=run_simulate)
 
-    r = sub.add_parser("reduce", help="plan the reduction of a shaft fracture")
+    r = sub.add_parser(
+        "reduce", help="plan the reduction of a shaft fracture, with a verdict",
+        description="Plan the reduction of the distal fragment onto the proximal one. Exit "
+        f"status 0: plan accepted; {REJECTED_STATUS}: planned but rejected by the verdict "
+        "(reasons printed; the files are written for inspection); 2: a user mistake.")
     r.add_argument("ct", help="CT file or DICOM series folder")
     r.add_argument("--threshold", type=float, default=None, metavar="HU",
                    help="fragment surface iso-level (default 700: between soft tissue and "
@@ -49,6 +57,12 @@ def add_parser(subparsers) -> None:
     r.add_argument("--frame", choices=("patient", "anatomical"), default="patient",
                    help="axes of the robot parameters")
     r.add_argument("--no-ndt", action="store_true", help="point-to-plane ICP alone")
+    r.add_argument("--max-rms", type=float, metavar="MM",
+                   help="reject a plan whose fracture surfaces fit with a larger RMS "
+                   "(default 0.65)")
+    r.add_argument("--min-overlap", type=float, metavar="FRACTION",
+                   help="reject a plan where less of either fracture surface meets the other "
+                   "(default 0.40)")
     r.add_argument("--truth", help="truth.json of a simulated case: print the error")
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=run_reduce)
@@ -129,9 +143,19 @@ def run_reduce(args: argparse.Namespace) -> int:
     from ..ct import write_mesh
     from ..fracture.reduction import REDUCTION_THRESHOLD_HU, reduce_fracture, reduction_errors
     from ..fracture.reduction_plot import plot_reduction
+    from ..fracture.reduction_verdict import DEFAULT_REDUCTION_POLICY
     from ..io import read_json, write_json_atomic
     from ..volume import read_volume
 
+    policy = DEFAULT_REDUCTION_POLICY
+    if args.max_rms is not None:
+        if not args.max_rms > 0:
+            raise KneenavError("--max-rms must be a positive distance in mm")
+        policy = replace(policy, max_rms_mm=args.max_rms)
+    if args.min_overlap is not None:
+        if not 0 <= args.min_overlap <= 1:
+            raise KneenavError("--min-overlap must be a fraction between 0 and 1")
+        policy = replace(policy, min_overlap=args.min_overlap)
     out = _out(args.out)
     truth = None
     if args.truth:
@@ -148,7 +172,8 @@ def run_reduce(args: argparse.Namespace) -> int:
         bar.set_description(stage)
 
     red = reduce_fracture(vol, threshold_hu=args.threshold or REDUCTION_THRESHOLD_HU,
-                          coarse=not args.no_ndt, frame=args.frame, progress=progress)
+                          coarse=not args.no_ndt, frame=args.frame, policy=policy,
+                          progress=progress)
     bar.update(1)
     bar.set_description("written")
     d = {**red.to_dict(), "ct": str(args.ct), "frame": args.frame,
@@ -169,6 +194,10 @@ def run_reduce(args: argparse.Namespace) -> int:
     print(f"interpenetration {red.interpenetration_mm:.2f} mm (deepest vertex "
           f"{red.deepest_mm:.2f}), gap {red.gap_mm:.2f} mm"
           + ("  FLAG: fragments overlap > 0.5 mm" if red.flagged else ""))
+    print(f"fit: symmetric RMS {red.verdict.rms_mm:.2f} mm, fracture surfaces meeting "
+          f"{100 * red.fit.best.refinement.distal_fraction:.0f}% (distal) / "
+          f"{100 * red.fit.best.refinement.proximal_fraction:.0f}% (proximal), start "
+          f"{red.fit.best.start} of {len(red.fit.candidates)}")
     print("times: " + ", ".join(f"{k} {v:.2f} s" for k, v in d["times_s"].items())
           + f"; total {sum(d['times_s'].values()):.2f} s")
     if truth is not None:
@@ -177,4 +206,5 @@ def run_reduce(args: argparse.Namespace) -> int:
         print(f"error vs truth: {e_mm:.3f} mm (fracture-surface points, mean), {e_deg:.3f} deg")
     print(f"written {out / 'reduction.json'}, reduction.tfm, proximal.stl, distal_scanned.stl, "
           "distal_reduced.stl, before_after.png")
-    return 0
+    print(f"verdict: {red.verdict.summary()}")
+    return 0 if red.accepted else REJECTED_STATUS

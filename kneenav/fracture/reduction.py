@@ -6,10 +6,14 @@ its *fracture surface* is cut out: the points at its broken end whose normals li
 :data:`FRACTURE_NORMAL_DEG` of the shaft axis (the cortex outside and the canal wall inside,
 perpendicular to the axis, are dropped). The distal fragment's fracture surface is registered
 to the proximal one: NDT first (coarse, no correspondences, from several starts about the
-shaft) and point-to-plane ICP to finish, with exact closest points on the proximal surface.
-The result is the 4 x 4 that carries the distal fragment from its scanned pose to its reduced
-pose (CT patient coordinates, LPS, mm), the robot's six parameters, the interpenetration and
-gap of the reduced fragments (python-fcl and signed distances) and per-stage times.
+shaft) and point-to-plane ICP to finish, with exact closest points on the proximal surface,
+then a symmetric point-to-plane refinement on all fracture points of both fragments
+(:mod:`kneenav.fracture.fracture_fit`). The plan carries a verdict (accepted, or rejected
+with reasons: fit RMS, overlap of the fracture surfaces, interpenetration, ambiguity; see
+:mod:`kneenav.fracture.reduction_verdict`). The result is the 4 x 4 that carries the
+distal fragment from its scanned pose to its reduced pose (CT patient coordinates, LPS,
+mm), the robot's six parameters, the interpenetration and gap of the reduced fragments
+(python-fcl and signed distances) and per-stage times.
 
 Which fragment is proximal: the one whose centre lies further superior (+z in LPS).
 """
@@ -25,80 +29,42 @@ import trimesh
 from ..ct.fragments import Fragments, fragment_surface, identify_fragments
 from ..ct.surface import crop_to_bone
 from ..errors import KneenavError
-from ..registration.ndt import ndt
-from ..registration.point_to_plane import point_to_plane_icp
+from ..method.verdict import Verdict
 from ..registration.result import RegistrationResult
 from ..surface import Surface
-from ..transforms import apply, invert, rotation_about_axis
+from ..transforms import apply, invert
 from ..volume import Volume
+from .fracture_fit import (
+    FRACTURE_DEPTH_MM,
+    FRACTURE_NORMAL_DEG,
+    FractureSurface,
+    FragmentFit,
+    fracture_surface,
+    register_fragments,
+)
+from .reduction_verdict import DEFAULT_REDUCTION_POLICY, ReductionPolicy, judge_reduction
 from .robot import RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
 __all__ = ["REDUCTION_THRESHOLD_HU", "FRACTURE_NORMAL_DEG", "FRACTURE_DEPTH_MM",
            "MAX_INTERPENETRATION_MM", "FractureSurface", "Reduction", "fracture_surface",
-           "register_fragments", "reduce_fracture", "contact"]
+           "register_fragments", "reduce_fracture", "contact", "reduction_errors"]
 
 #: iso-level for fragment surfaces: half way between soft tissue (~40 HU) and cortex
 #: (~1,500 HU), where a blurred edge lies at its true position (300 HU would sit ~0.5 mm
 #: outside every face and make the two faces overlap by twice that when reduced)
 REDUCTION_THRESHOLD_HU = 700.0
-#: fracture-surface normals lie within this angle of the shaft axis
-FRACTURE_NORMAL_DEG = 60.0
-#: ... on the last this many mm of the fragment towards the other one
-FRACTURE_DEPTH_MM = 30.0
 #: reduced fragments overlapping more than this (mm) are flagged
-MAX_INTERPENETRATION_MM = 0.5
-#: start rotations (deg) about the shaft axis tried by the coarse stage
-START_ANGLES_DEG = (0.0, -25.0, 25.0)
-#: points used by the fine (ICP) and the coarse (NDT) stage
-MAX_POINTS = 3000
-MAX_NDT_POINTS = 800
-
-
-@dataclass(frozen=True, eq=False)
-class FractureSurface:
-    """One fragment's broken end: points and outward normals (LPS mm) and the shaft axis."""
-
-    points: np.ndarray
-    normals: np.ndarray
-    axis: np.ndarray  #: unit shaft axis, pointing out of the broken end
-    surface: Surface  #: the fracture-surface triangles (exact closest points)
-
-
-def _principal_axis(V: np.ndarray) -> np.ndarray:
-    c = V.mean(axis=0)
-    return np.linalg.svd(V - c, full_matrices=False)[2][0]
-
-
-def fracture_surface(mesh: trimesh.Trimesh, towards, *, max_angle_deg=FRACTURE_NORMAL_DEG,
-                     depth_mm=FRACTURE_DEPTH_MM) -> FractureSurface:
-    """The broken end of a fragment's surface that faces the point ``towards`` (mm)."""
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    a = _principal_axis(V)
-    c = V.mean(axis=0)
-    if (np.asarray(towards) - c) @ a < 0:
-        a = -a
-    s = (V - c) @ a
-    Fn = np.asarray(mesh.face_normals)
-    fc = V[F].mean(axis=1)
-    keep = ((fc - c) @ a > s.max() - depth_mm) & (Fn @ a > np.cos(np.radians(max_angle_deg)))
-    if keep.sum() < 20:
-        raise KneenavError(
-            "no fracture surface found at the fragment's broken end (fewer than 20 faces "
-            f"with normals within {max_angle_deg:g} deg of the shaft axis)"
-        )
-    sub = Surface(V, F[keep], name="fracture surface", check_units=False)
-    used = np.unique(F[keep])
-    return FractureSurface(V[used], np.asarray(mesh.vertex_normals)[used], a, sub)
+MAX_INTERPENETRATION_MM = DEFAULT_REDUCTION_POLICY.max_interpenetration_mm
 
 
 @dataclass(frozen=True, eq=False)
 class Reduction:
-    """A planned reduction of the distal fragment onto the proximal one."""
+    """A planned reduction of the distal fragment onto the proximal one, and its verdict."""
 
     transform: np.ndarray  #: distal fragment: scanned pose -> reduced pose (LPS mm)
     robot: RobotParameters
-    coarse: RegistrationResult | None
-    fine: RegistrationResult
+    fit: FragmentFit
+    verdict: Verdict
     distal_points: np.ndarray  #: distal fracture-surface points, scanned pose
     interpenetration_mm: float  #: median depth of the overlapping vertices (see contact)
     deepest_mm: float  #: deepest vertex of either fragment inside the other
@@ -108,17 +74,35 @@ class Reduction:
     meshes: dict = field(default_factory=dict, repr=False)  #: label -> scanned mesh
     proximal: int = 1
     distal: int = 2
+    policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY
+
+    @property
+    def accepted(self) -> bool:
+        return self.verdict.accepted
+
+    @property
+    def coarse(self) -> RegistrationResult | None:
+        """The chosen start's NDT result (None with ``coarse=False``)."""
+        return self.fit.best.coarse
+
+    @property
+    def fine(self) -> RegistrationResult:
+        """The chosen start's point-to-plane ICP result (before the symmetric refinement)."""
+        return self.fit.best.fine
 
     @property
     def flagged(self) -> bool:
         """The reduced fragments interpenetrate by more than MAX_INTERPENETRATION_MM."""
-        return self.interpenetration_mm > MAX_INTERPENETRATION_MM
+        return self.interpenetration_mm > self.policy.max_interpenetration_mm
 
     def to_dict(self) -> dict:
+        ref = self.fit.best.refinement
         return {
             "transform": self.transform.tolist(),
             "convention": "carries the distal fragment from its scanned pose to its reduced "
                           "pose; CT patient coordinates (LPS, mm)",
+            "verdict": self.verdict.to_dict(),
+            "policy": self.policy.to_dict(),
             "robot": self.robot.to_dict(),
             "proximal_fragment": self.proximal,
             "distal_fragment": self.distal,
@@ -126,59 +110,24 @@ class Reduction:
             "deepest_vertex_mm": self.deepest_mm,
             "gap_mm": self.gap_mm,
             "interpenetration_flag": self.flagged,
+            "fit": {
+                "symmetric_rms_mm": ref.rms_mm,
+                "distal_overlap": ref.distal_fraction,
+                "proximal_overlap": ref.proximal_fraction,
+                "refinement_iterations": ref.iterations,
+                "refinement_converged": ref.converged,
+                "chosen_start": self.fit.best.start,
+                "scores": [c.score for c in self.fit.candidates],
+                "ambiguous": self.fit.ambiguous,
+                "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
+                           for s, sc, mm, deg in self.fit.rivals],
+            },
             "fine_rms_mm": self.fine.rms,
             "coarse": None if self.coarse is None else self.coarse.model,
             "times_s": dict(self.times_s),
             "fragments_mm3": None if self.fragments is None else list(
                 self.fragments.volumes_mm3),
         }
-
-
-def _subsample(P: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    return P if len(P) <= n else P[rng.choice(len(P), n, replace=False)]
-
-
-def _starts(dist: FractureSurface, prox: FractureSurface) -> list[np.ndarray]:
-    """Scanned pose, and the shaft axes aligned with the ends together, turned about it."""
-    out = [np.eye(4)]
-    cd, cp = dist.points.mean(axis=0), prox.points.mean(axis=0)
-    a, b = dist.axis, -prox.axis  # reduced: the distal end faces the proximal end
-    v = np.cross(a, b)
-    ang = np.degrees(np.arctan2(np.linalg.norm(v), a @ b))
-    R = rotation_about_axis(v if np.linalg.norm(v) > 1e-9 else [1.0, 0, 0], ang, cd)
-    R[:3, 3] += cp - cd
-    for deg in START_ANGLES_DEG:
-        out.append(rotation_about_axis(b, deg, cp) @ R)
-    return out
-
-
-def _pose_score(T, P, target: Surface) -> float:
-    """Share of points on the target surface minus the share deep inside it."""
-    d = target.signed_distance(apply(T, P))
-    return float(np.mean(np.abs(d) < 1.0) - np.mean(d < -1.0))
-
-
-def register_fragments(dist: FractureSurface, prox: FractureSurface, *, coarse: bool = True,
-                       rng: np.random.Generator) -> tuple[np.ndarray, RegistrationResult | None,
-                                                          RegistrationResult]:
-    """Distal fracture surface onto the proximal one: (transform, coarse result, fine result)."""
-    P = _subsample(dist.points, MAX_POINTS, rng)
-    Y = _subsample(prox.points, 4 * MAX_POINTS, rng)
-    P_coarse = _subsample(P, MAX_NDT_POINTS, rng)
-    best = None
-    for T0 in _starts(dist, prox):
-        c_res = ndt(P_coarse, Y, init=T0) if coarse else None
-        T1 = T0 if c_res is None else c_res.transform
-        try:
-            f_res = point_to_plane_icp(P, prox.surface, init=T1, max_distance_mm=1.5)
-        except KneenavError:
-            continue
-        score = _pose_score(f_res.transform, P, prox.surface)
-        if best is None or score > best[0]:
-            best = (score, f_res.transform, c_res, f_res)
-    if best is None:
-        raise KneenavError("no start pose gave a fit of the fracture surfaces")
-    return best[1], best[2], best[3]
 
 
 def _around(mesh: trimesh.Trimesh, point, radius_mm: float) -> trimesh.Trimesh:
@@ -227,19 +176,20 @@ def reduce_fracture(
     threshold_hu: float = REDUCTION_THRESHOLD_HU,
     coarse: bool = True,
     frame: str = "patient",
-    rng: np.random.Generator | None = None,
     fragments: Fragments | None = None,
+    policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY,
     progress=None,
 ) -> Reduction:
     """Plan the reduction of the two main fragments of a shaft fracture in ``ct``.
 
     ``coarse=False`` skips NDT (point-to-plane ICP alone, from the same starts);
     ``frame`` is ``"patient"`` or ``"anatomical"`` (see :mod:`kneenav.fracture.robot`).
-    ``progress(stage)`` is called as each stage starts.
+    ``progress(stage)`` is called as each stage starts. The result carries a
+    :class:`~kneenav.method.verdict.Verdict` (see :mod:`kneenav.fracture.reduction_verdict`):
+    a rejected plan is returned, never raised, so that it can be inspected.
     """
     if frame not in ("patient", "anatomical"):
         raise KneenavError(f"frame must be 'patient' or 'anatomical', got {frame!r}")
-    rng = np.random.default_rng(0) if rng is None else rng
     times: dict[str, float] = {}
 
     def stage(name):
@@ -282,7 +232,8 @@ def reduce_fracture(
     dist = fracture_surface(meshes[dist_lab], cp)
     done("surfaces")
     stage("registration")
-    T, c_res, f_res = register_fragments(dist, prox, coarse=coarse, rng=rng)
+    fit = register_fragments(dist, prox, coarse=coarse)
+    T = fit.best.transform
     done("registration")
     stage("contact")
     reduced = meshes[dist_lab].copy()
@@ -292,8 +243,9 @@ def reduce_fracture(
     pivot = dist.points.mean(axis=0)
     rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, prox.axis * -1)
     robot = robot_parameters(T, rf)
-    return Reduction(T, robot, c_res, f_res, dist.points, depth, deepest, gap, times, fr,
-                     meshes, prox_lab, dist_lab)
+    verdict = judge_reduction(fit, depth, policy=policy)
+    return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
+                     meshes, prox_lab, dist_lab, policy)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:

@@ -1,0 +1,81 @@
+"""Whether a planned reduction can be trusted: a frozen policy and its :class:`Verdict`.
+
+A reduction is accepted only when every check passes (the reasons of a rejection are kept):
+
+* **fit**: the symmetric inlier RMS of the two fracture surfaces at the planned pose is at
+  most ``max_rms_mm``. On the simulated two-fragment cases it lay at 0.38-0.55 mm (the
+  CT's noise on rough faces); a fracture whose third fragment went unnoticed fitted at 0.66;
+* **overlap**: at least ``min_overlap`` of one fragment's fracture surface lies within the
+  pairing distance of the other's (the better of the two faces: an extracted face may hold
+  flaring cortex near a metaphysis that meets nothing; 0.62-1.0 on the two-fragment
+  cases): a wedge between the fragments, or a pose that only touches the faces at their
+  rims, leaves less;
+* **interpenetration**: the reduced fragments overlap by at most ``max_interpenetration_mm``
+  (median depth of the overlapping vertices, see :func:`kneenav.fracture.reduction.contact`);
+* **ambiguity**: no other start reached a pose more than 1 mm / 1 deg away that scores
+  nearly as well (see :mod:`kneenav.fracture.fracture_fit`); the surgeon must then choose.
+
+The thresholds were set from the simulated study's measured distributions (documented
+above); they are a policy, recorded with every reduction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..method.verdict import Verdict
+from .fracture_fit import FragmentFit
+
+__all__ = ["ReductionPolicy", "DEFAULT_REDUCTION_POLICY", "judge_reduction"]
+
+
+@dataclass(frozen=True)
+class ReductionPolicy:
+    """Acceptance thresholds of a planned reduction (mm)."""
+
+    max_rms_mm: float = 0.65
+    min_overlap: float = 0.40
+    max_interpenetration_mm: float = 0.5
+    reject_ambiguous: bool = True
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+DEFAULT_REDUCTION_POLICY = ReductionPolicy()
+
+
+def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
+                    policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY) -> Verdict:
+    """The verdict on the chosen candidate of ``fit`` and the reduced fragments' overlap."""
+    ref = fit.best.refinement
+    reasons, warnings = [], []
+    if not ref.rms_mm <= policy.max_rms_mm:
+        reasons.append(
+            f"the fracture surfaces fit with RMS {ref.rms_mm:.2f} mm > {policy.max_rms_mm} mm: "
+            "the faces do not match (a wrong pose, or a third fragment between them)")
+    best_overlap = max(ref.distal_fraction, ref.proximal_fraction)
+    if best_overlap < policy.min_overlap:
+        reasons.append(
+            f"only {100 * ref.distal_fraction:.0f}% of the distal and "
+            f"{100 * ref.proximal_fraction:.0f}% of the proximal fracture surface meet the "
+            f"other fragment (need {100 * policy.min_overlap:.0f}% of one): a wedge between "
+            "them or a wrong pose")
+    if interpenetration_mm > policy.max_interpenetration_mm:
+        reasons.append(
+            f"the reduced fragments interpenetrate by {interpenetration_mm:.2f} mm > "
+            f"{policy.max_interpenetration_mm} mm")
+    if fit.rivals and policy.reject_ambiguous:
+        s, score, mm, deg = max(fit.rivals, key=lambda r: r[1])
+        reasons.append(
+            f"ambiguous: start {s} reached a pose {mm:.1f} mm / {deg:.1f} deg away that "
+            f"scores {score:.3f} against {fit.best.score:.3f}; check both by eye")
+    if not ref.converged:
+        warnings.append(f"the symmetric refinement stopped at {ref.iterations} iterations")
+    return Verdict(
+        accepted=not reasons, reasons=tuple(reasons), warnings=tuple(warnings),
+        rms_mm=float(ref.rms_mm),
+        inlier_fraction=float(best_overlap),
+        n_points=int(fit.best.fine.n_points),
+        converged=bool(ref.converged), scales=(1.0, 1.0, 1.0),
+    )
