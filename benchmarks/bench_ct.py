@@ -78,6 +78,7 @@ def main() -> None:
     e_mm, e_deg = np.median(np.array(errs), axis=0)
     print(f"error vs truth: {e_mm:.3f} mm (fracture-surface points, mean), {e_deg:.3f} deg; "
           f"paper: 48 s on a laptop, target <= 20 s")
+    print(f"verdict: {red.verdict.summary()}")
 
     # peers in the same process
     vol = read_volume(nii)

@@ -114,8 +114,8 @@ def test_unbroken_bone_is_refused(case):
 
 
 def test_a_wedge_fracture_is_refused_not_planned_wrong():
-    """Wedge (butterfly) fractures were planned wrong in 6 of 6 simulated cases, 4 of them
-    unflagged: a third main fragment is now refused with a message saying what to do."""
+    """Wedge (butterfly) fractures: the two largest fragments fitted alone were wrong in 5 of
+    5 simulated three-fragment cases: a third main fragment is refused, saying what to do."""
     from kneenav.anatomy import detect_landmarks
     from kneenav.ct.fragments import identify_fragments
     from kneenav.ct.simulate import simulate_fracture

@@ -213,9 +213,10 @@ def reduce_fracture(
             "bone broken and the threshold right?)"
         )
     if len(fr.main) > 2:
-        # measured: with a third (wedge / butterfly) fragment between them only about a
-        # third of the distal fracture surface faces the proximal one, and the pose chosen
-        # was wrong in 6 of 6 simulated cases: refuse rather than plan a wrong reduction
+        # measured on the 5 simulated wedge cases with a third main fragment (symmetric fit
+        # of the two largest): 0/5 within 1 mm / 1 deg (0.7-30 mm, 3-130 deg off); with
+        # the faces within 4 mm of the wedge left out, 1/5 (the others 1.2-2.3 deg, and one
+        # 27 mm / 80 deg). Refuse rather than plan a wrong reduction.
         raise KneenavError(
             f"found {len(fr.main)} main fragments (a wedge or comminuted fracture); reduction "
             "to the fracture surfaces plans two-fragment fractures only. Reduce to an atlas "
