@@ -38,7 +38,9 @@ def plot_reduction(reduction, path, *, title: str = "", max_points: int = 6000) 
         ax.set_aspect("equal")
     axes[0].set_ylabel("z (S, mm)")
     axes[0].legend(markerscale=10, loc="lower left")
-    fig.suptitle(title or f"planned reduction: interpenetration "
+    verdict = getattr(reduction, "verdict", None)
+    status = "" if verdict is None else f" ({verdict.status.upper()})"
+    fig.suptitle(title or f"planned reduction{status}: interpenetration "
                  f"{reduction.interpenetration_mm:.2f} mm, gap {reduction.gap_mm:.2f} mm")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
