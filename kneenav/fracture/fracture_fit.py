@@ -29,8 +29,8 @@ from ..transforms import apply, invert, rotation_about_axis, rotation_angle_deg
 
 __all__ = ["FRACTURE_NORMAL_DEG", "FRACTURE_DEPTH_MM", "START_ANGLES_DEG", "MAX_POINTS",
            "MAX_NDT_POINTS", "REFINE_DISTANCE_MM", "AMBIGUITY_SCORE", "FractureSurface",
-           "Candidate", "FragmentFit", "fracture_surface", "uniform_subsample", "pose_score",
-           "refine_symmetric", "register_fragments"]
+           "Candidate", "FragmentFit", "Refinement", "fracture_surface", "uniform_subsample",
+           "pose_score", "refine_symmetric", "register_fragments"]
 
 #: fracture-surface normals lie within this angle of the shaft axis
 FRACTURE_NORMAL_DEG = 60.0
