@@ -104,3 +104,5 @@ def test_the_verdict_rejects_each_bad_sign(fit):
     lax = ReductionPolicy(reject_ambiguous=False)
     assert judge_reduction(rival, 0.0, policy=lax).accepted
     assert judge_reduction(with_ref(converged=False), 0.0).warnings
+    v = judge_reduction(fit, 0.0, touching=0.5)
+    assert v.accepted and "50% of the distal fracture surface touched" in v.warnings[0]

@@ -75,6 +75,7 @@ class Reduction:
     proximal: int = 1
     distal: int = 2
     policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY
+    touching: float = 0.0  #: distal fracture surface within 1 mm of the proximal, as scanned
 
     @property
     def accepted(self) -> bool:
@@ -116,6 +117,7 @@ class Reduction:
                 "proximal_overlap": ref.proximal_fraction,
                 "refinement_iterations": ref.iterations,
                 "refinement_converged": ref.converged,
+                "touching_in_scan": self.touching,
                 "chosen_start": self.fit.best.start,
                 "scores": [c.score for c in self.fit.candidates],
                 "ambiguous": self.fit.ambiguous,
@@ -244,9 +246,11 @@ def reduce_fracture(
     pivot = dist.points.mean(axis=0)
     rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, prox.axis * -1)
     robot = robot_parameters(T, rf)
-    verdict = judge_reduction(fit, depth, policy=policy)
+    touching = float(np.mean(Surface.from_mesh(meshes[prox_lab], check_units=False).closest(
+        dist.points).distances < 1.0))
+    verdict = judge_reduction(fit, depth, touching=touching, policy=policy)
     return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
-                     meshes, prox_lab, dist_lab, policy)
+                     meshes, prox_lab, dist_lab, policy, touching)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:

@@ -15,6 +15,11 @@ A reduction is accepted only when every check passes (the reasons of a rejection
 * **ambiguity**: no other start reached a pose more than 1 mm / 1 deg away that scores
   nearly as well (see :mod:`kneenav.fracture.fracture_fit`); the surgeon must then choose.
 
+A warning (not a rejection): when more than ``warn_touching`` of the distal fracture surface
+lay within 1 mm of the proximal fragment *as scanned*, the CT does not resolve the two faces
+there and their surfaces are distorted; on the study's small displacements those cases erred
+0.48-0.89 deg (mean 0.73) against 0.14-0.73 deg (mean 0.34) for the others.
+
 The thresholds were set from the simulated study's measured distributions (documented
 above); they are a policy, recorded with every reduction.
 """
@@ -37,6 +42,9 @@ class ReductionPolicy:
     min_overlap: float = 0.40
     max_interpenetration_mm: float = 0.5
     reject_ambiguous: bool = True
+    #: warn when more than this share of the distal fracture surface touched (< 1 mm) the
+    #: proximal fragment in the scan
+    warn_touching: float = 0.30
 
     def to_dict(self) -> dict:
         return dict(vars(self))
@@ -46,8 +54,11 @@ DEFAULT_REDUCTION_POLICY = ReductionPolicy()
 
 
 def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
+                    touching: float = 0.0,
                     policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY) -> Verdict:
-    """The verdict on the chosen candidate of ``fit`` and the reduced fragments' overlap."""
+    """The verdict on the chosen candidate of ``fit`` and the reduced fragments' overlap;
+    ``touching``: share of the distal fracture surface within 1 mm of the proximal
+    fragment as scanned."""
     ref = fit.best.refinement
     reasons, warnings = [], []
     if not ref.rms_mm <= policy.max_rms_mm:
@@ -70,6 +81,11 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
         reasons.append(
             f"ambiguous: start {s} reached a pose {mm:.1f} mm / {deg:.1f} deg away that "
             f"scores {score:.3f} against {fit.best.score:.3f}; check both by eye")
+    if touching > policy.warn_touching:
+        warnings.append(
+            f"{100 * touching:.0f}% of the distal fracture surface touched the proximal "
+            "fragment in the scan (< 1 mm): the CT does not resolve the faces there; expect "
+            "up to ~1 deg error")
     if not ref.converged:
         warnings.append(f"the symmetric refinement stopped at {ref.iterations} iterations")
     return Verdict(
