@@ -103,3 +103,26 @@ def test_demo_runs_end_to_end(capsys):
            if line.split()[:1] in (["rigid"], ["affine"]) and "RMS" not in line
            and line.split()[1][0].isdigit()]
     assert len(rms) == 2 and rms[1] <= rms[0] and rms[1] < 1.5  # MRI staircase vs CT atlas
+
+
+def test_register_rejects_a_partial_digitization_without_labels(tmp_path, capsys):
+    """Review finding: a points file has no regions, so the layout check never ran and a
+    digitization of the anterior and lateral regions only was ACCEPTED with a 10 mm AP error.
+    The regions are now inferred from where the registration puts each point."""
+    import kneenav
+    from kneenav.anatomy.files import write_landmarks
+    from kneenav.anatomy.regions import digitization_points
+
+    atlas = kneenav.load_default_atlas()
+    G = tf.perturbation(np.random.default_rng(4), np.zeros(3), 30.0, 50.0)  # atlas -> tracker
+    write_landmarks(atlas.landmarks.transformed(G), tmp_path / "lm.json")
+    rng = np.random.default_rng(6)
+    for regions, want in ((("anterior", "lateral"), 1), (None, 0)):
+        kw = {} if regions is None else {"regions": regions}
+        P = digitization_points(atlas.surface, atlas.landmarks, n=400, noise_mm=0.3, rng=rng,
+                                **kw)
+        write_points(tmp_path / "p.csv", tf.apply(G, P))
+        rc = main(["register", str(tmp_path / "p.csv"), "--landmarks", str(tmp_path / "lm.json")])
+        text = capsys.readouterr().out
+        assert rc == want, text
+        assert ("missing regions" in text) == (want == 1), text

@@ -43,6 +43,8 @@ from .detection import _smoothed_normals
 from .landmarks import FemurLandmarks
 
 __all__ = [
+    "nearest_regions",
+    "NEAREST_REGION_MAX_MM",
     "ALL_REGIONS",
     "EXTRA_REGIONS",
     "REGIONS",
@@ -181,3 +183,27 @@ def digitization_points(
     if noise_mm > 0:
         P = P + rng.normal(scale=noise_mm, size=P.shape)
     return (P, np.array(labels)) if return_labels else P
+
+
+#: a registered point farther than this (mm) from every region's faces is labelled "other"
+NEAREST_REGION_MAX_MM = 15.0
+
+
+def nearest_regions(points, surface: Surface, landmarks: FemurLandmarks,
+                    max_distance_mm: float = NEAREST_REGION_MAX_MM) -> np.ndarray:
+    """Digitization region of each point already registered into the atlas frame: the region
+    whose faces lie nearest ("other" beyond ``max_distance_mm``). For points that came
+    without labels, so the verdict's layout checks (a missing region) still apply."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    centres, names = [], []
+    for r in REGIONS:
+        m = region_face_mask(surface, landmarks, r)
+        centres.append(surface.mesh.triangles_center[m])
+        names += [r] * int(m.sum())
+    d, i = cKDTree(np.vstack(centres)).query(P)
+    out = np.asarray(names, dtype=object)[i]
+    out[d > max_distance_mm] = "other"
+    return out.astype(str)
+

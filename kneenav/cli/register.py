@@ -146,9 +146,12 @@ def run(args: argparse.Namespace) -> int:
         raise KneenavError("--side needs --landmarks (the side of the digitized landmarks)")
     init = read_init(args.init) if args.init else None
     t0 = time.perf_counter()
-    m = run_method(pts, atlas, landmarks=lm, init=init, model=args.model,
+    # a points file carries no regions: each point takes the atlas region where the
+    # registration puts it, so a partial digitization is rejected for its missing regions
+    m = run_method(pts, atlas, landmarks=lm, init=init, model=args.model, labels="infer",
                    trim_fraction=args.trim, max_distance_mm=args.max_distance)
-    print(f"{len(pts)} points -> {atlas.name}  ({time.perf_counter() - t0:.3f} s)")
+    print(f"{len(pts)} points -> {atlas.name}  ({time.perf_counter() - t0:.3f} s); regions "
+          "inferred from where the registration puts each point")
     print_method(m)
     if args.out:
         with open(args.out, "w") as f:

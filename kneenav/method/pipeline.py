@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..anatomy.landmarks import FemurLandmarks
+from ..anatomy.regions import nearest_regions
 from ..errors import KneenavError
 from ..registration import RegistrationResult, get_model, next_stage, rigid_icp
 from ..transforms import as_points, as_transform, invert
@@ -156,7 +157,10 @@ def run_method(
     Start: the initial alignment from the patient's ``landmarks`` (same frame as the
     points; a patient of the other side is mirrored), or ``init`` (4 x 4, patient ->
     atlas; ``start_source`` "given" or "warm"), or neither (identity: the verdict rejects
-    it). ``labels``: the region of each point (enables the layout checks). ``model``: the
+    it). ``labels``: the region of each point (enables the layout checks), or ``"infer"``:
+    each point takes the atlas region nearest to where the registration puts it
+    (:func:`kneenav.anatomy.regions.nearest_regions`), so a partial digitization without
+    labels is still rejected for its missing regions. ``model``: the
     stage after rigid ("affine", the method; "rigid" to stop after the first; or any
     :class:`~kneenav.registration.RegistrationModel`). ``basin``: the restart search
     (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``options`` go to
@@ -168,8 +172,13 @@ def run_method(
     surface, atlas_lm, atlas_name = _atlas_parts(atlas)
     M = get_model(model)
     P = as_points(points, name="digitized points", min_count=3)
-    if labels is not None and len(labels) != len(P):
+    infer = isinstance(labels, str)
+    if infer and labels != "infer":
+        raise KneenavError(f"labels must be one label per point or 'infer', got {labels!r}")
+    if not infer and labels is not None and len(labels) != len(P):
         raise KneenavError(f"{len(labels)} region labels for {len(P)} points")
+    if infer and atlas_lm is None:
+        raise KneenavError("labels='infer' needs an atlas with landmarks (its regions)")
     mirrored = False
     if landmarks is not None:
         if init is not None:
@@ -201,6 +210,8 @@ def run_method(
             refusal = str(exc)
             stages.append(Stage(M.name, "refused", None, refusal))
     final = [s.result for s in stages if s.status == "done"][-1]
+    if infer:
+        labels = nearest_regions(final.apply(P), surface, atlas_lm)
     verdict = assess(final, P, surface, labels=labels, policy=policy,
                      has_start=source != "none")
     if refusal is not None:
