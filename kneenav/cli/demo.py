@@ -22,7 +22,8 @@ DEMO_EXPORT = "kneenav-demo-slicer"
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="simulated navigation on the embedded default atlas",
                        description=__doc__.splitlines()[0])
-    p.add_argument("--points", type=int, default=500, help="digitized points (default 500)")
+    p.add_argument("--points", type=int, default=None,
+                   help="digitized surface points (default 500; 1000 with --navigation)")
     p.add_argument("--noise", type=float, default=0.3, help="stylus noise SD, mm (default 0.3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--navigation", action="store_true",
@@ -45,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
         from ..navigation.demo import run_navigation_demo
 
         export = DEMO_EXPORT if args.export is None else args.export
-        return run_navigation_demo(seed=args.seed, plot=args.plot,
+        return run_navigation_demo(seed=args.seed, plot=args.plot, points=args.points,
+                                   noise_mm=args.noise,
                                    export=None if export.lower() == "none" else export)
     if args.export:
         from ..errors import KneenavError
@@ -73,7 +75,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"patient {patient}  [{patient_lm.side}; landmarks detected automatically]")
     print(f"set-up {time.perf_counter() - t0:.2f} s")
 
-    pts = digitization_points(patient, patient_lm, n=args.points, noise_mm=args.noise, rng=rng)
+    n = 500 if args.points is None else args.points
+    if n < 1:
+        from ..errors import KneenavError
+
+        raise KneenavError(f"--points must be a positive number of points, got {n}")
+    pts, labels = digitization_points(patient, patient_lm, n=n, noise_mm=args.noise, rng=rng,
+                                      return_labels=True)
     print(f"\ndigitized {len(pts)} stylus points on the distal femur "
           f"(anterior, medial, lateral, patellar groove, posterior condyles; "
           f"{args.noise} mm noise)")
@@ -84,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
           "AP/ML scaling), perturbed 15 deg about a random axis through the knee centre "
           "and 10 mm along it\n")
 
-    m = run_method(pts, atlas, init=start, start_source="given", model="affine")
+    m = run_method(pts, atlas, init=start, start_source="given", model="affine", labels=labels)
     result = m.registration
     print_method(m)
     print(f"total registration time {m.total_time_s * 1e3:.1f} ms (with the basin check)")
@@ -105,4 +113,4 @@ def run(args: argparse.Namespace) -> int:
         plot_residuals(pts, m.patient_to_atlas, atlas, args.plot,
                        title="kneenav demo" + ("" if m.accepted else " (REJECTED)"))
         print(f"wrote {args.plot}")
-    return 0
+    return 0 if m.accepted else 1

@@ -267,17 +267,30 @@ class _SimulatedPlus:
 
 
 def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, plot=None,
-                        export="kneenav-demo-slicer") -> int:
+                        export="kneenav-demo-slicer", points: int | None = None,
+                        noise_mm: float = 0.3) -> int:
     """Run a whole simulated surgery as in the OR: a simulated PlusServer streams the stylus
     and femur-marker poses to kneenav's tracker link (:class:`~kneenav.navigation.tracker.
     TrackerClient`), a pyigtl client plays 3D Slicer (commands, and receives the scene).
     Prints each step; with ``plot`` draws the residual picture; writes the 3D Slicer folder
     (:func:`kneenav.navigation.slicer_files.write_slicer_folder`) of an accepted
-    registration to ``export`` (None: no folder). Returns 0 when accepted, else 1."""
+    registration to ``export`` (None: no folder). ``points``: surface points in all
+    (default 1000, split over the regions as :data:`DEMO_REGIONS`); ``noise_mm``: stylus
+    noise SD. Returns 0 when accepted, else 1."""
     from .igtl import FEMUR_MARKER, NavigationServer
     from .session import NavigationSession
     from .tracker import TrackerClient
 
+    total = sum(DEMO_REGIONS.values())
+    points = total if points is None else int(points)
+    if points < len(DEMO_REGIONS):
+        raise KneenavError(f"the navigation demo needs at least {len(DEMO_REGIONS)} points "
+                           f"(one per region), got {points}")
+    if not np.isfinite(noise_mm) or noise_mm < 0:
+        raise KneenavError(f"stylus noise must be a finite SD >= 0 mm, got {noise_mm}")
+    if export is not None and Path(export).exists() and not Path(export).is_dir():
+        raise KneenavError(f"--export {export} is a file; name a folder for the Slicer files")
+    regions = {r: max(1, round(k * points / total)) for r, k in DEMO_REGIONS.items()}
     rng = np.random.default_rng(seed)
     out("kneenav navigation demo: simulated patient MC22_femur_r, atlas "
         f"{DEFAULT_ATLAS_MESH.split('.')[0]}")
@@ -307,7 +320,7 @@ def run_navigation_demo(port: int | None = None, seed: int = 0, out=print, *, pl
                 plus.tips([p])
                 out(_last_string(client.command(f"landmark {name}")))
             # 3. surface points streamed by PLUS while Slicer says which region
-            pts = digitize_regions(patient, DEMO_REGIONS, 0.3, rng)
+            pts = digitize_regions(patient, regions, noise_mm, rng)
             for region, P in pts.items():
                 client.command(f"collect {region}")
                 plus.tips(P)
