@@ -141,6 +141,14 @@ def test_points_in_metres_are_refused(atlas_surface, distal_points):
         register(distal_points * 1000.0, atlas_surface)
 
 
+def test_one_repeated_point_is_not_called_metres(atlas_surface, distal_points):
+    """Review finding: a file of one point repeated was told to multiply by 1000."""
+    same = np.repeat(distal_points[:1], 50, axis=0)
+    with pytest.raises(KneenavError, match="all the same point") as e:
+        register(same, atlas_surface)
+    assert "metres" not in str(e.value)
+
+
 def test_degenerate_affine_is_refused():
     """A cloud above a flat plate: the affine could flatten it onto the plate, RMS ~0."""
     import trimesh

@@ -51,6 +51,12 @@ MAX_INIT_SCALE = 2.0
 def _check_units(P: np.ndarray, S: Surface) -> None:
     """Refuse points whose size says they are not in millimetres (or cover too small a patch)."""
     extent = float(np.ptp(P, axis=0).max())
+    if extent < 0.01:  # not even a femur in metres (30-90 mm = 0.03-0.09 m)
+        raise KneenavError(
+            f"the {len(P)} digitized points span only {extent:.3g} units: they are (nearly) all "
+            "the same point; was the stylus held still, or the file written with one point "
+            "repeated?"
+        )
     if extent < MIN_EXTENT_MM:
         raise KneenavError(
             f"the digitized points span only {extent:.4g} units; kneenav works in millimetres "
