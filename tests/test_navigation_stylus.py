@@ -141,3 +141,64 @@ def test_stylus_pivot_over_the_wire(tmp_path):
     finally:
         c.close()
         srv.stop()
+
+
+def test_cli_refuses_column_major_poses(tmp_path, capsys):
+    """Transposed 4 x 4s (JSON) and column-major lines (text) once gave a zero tip, exit 0."""
+    P = pivot_poses(seed=6).transpose(0, 2, 1)
+    j = tmp_path / "poses.json"
+    j.write_text(json.dumps(P.tolist()))
+    f = tmp_path / "poses.txt"
+    np.savetxt(f, P.reshape(len(P), 16))
+    for path in (j, f):
+        assert main(["calibrate", "stylus", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+        assert "pose 0" in err and "column-major / transposed" in err
+    ok = pivot_poses(20)
+    ok[7, 3] = [0.0, 0.0, 1e-3, 1.0]  # one bad bottom row is named by its index
+    with pytest.raises(KneenavError, match="pose 7 has bottom row"):
+        calibrate_stylus(ok)
+    mirrored = pivot_poses(20)
+    mirrored[4, :3, 0] *= -1  # orthonormal but det -1: not a rotation
+    with pytest.raises(KneenavError, match="not rigid.*first pose 4"):
+        calibrate_stylus(mirrored)
+
+
+@pytest.mark.parametrize("method", ["pivot", "sphere"])
+def test_metres_or_inverted_poses_give_an_implausible_tip_length(method):
+    P = pivot_poses(seed=7)
+    metres = P.copy()
+    metres[:, :3, 3] /= 1000.0  # a 0.155 mm "tip" with RMS 0.00 once passed
+    with pytest.raises(KneenavError, match="outside the plausible 20-500 mm.*metres"):
+        calibrate_stylus(metres, method)
+    with pytest.raises(KneenavError, match="outside the plausible.*inverted"):
+        calibrate_stylus(np.linalg.inv(P), method)  # tracker -> marker: tip and pivot swap
+    assert abs(calibrate_stylus(P, method).tip_length_mm - np.linalg.norm(TIP)) < 0.5
+
+
+def _tilt_with_spin(spin_deg, n=300, seed=0):
+    """+-30 deg about x only plus +-``spin_deg`` about the stylus axis, 0.25 mm noise."""
+    rng = np.random.default_rng(seed)
+    base = Rotation.random(random_state=rng)
+    out = np.empty((n, 4, 4))
+    for k in range(n):
+        rv = np.radians([30 * np.sin(2 * np.pi * k / n), 0, 0])
+        spin = Rotation.from_rotvec(np.radians([0, 0, spin_deg * np.sin(2 * np.pi * k / 37)]))
+        R = (Rotation.from_rotvec(rv) * spin * base).as_matrix()
+        out[k] = np.eye(4)
+        out[k, :3, :3] = R
+        out[k, :3, 3] = PIVOT - R @ TIP + rng.normal(0, 0.25, 3)
+    return out
+
+
+@pytest.mark.parametrize("method", ["pivot", "sphere"])
+def test_near_single_axis_tilt_is_refused_but_a_small_cone_is_not(method):
+    # condition number ~55-65 (< 100) yet the tip's x came out 0.6 mm off: refused by spread
+    with pytest.raises(KneenavError, match=r"single axis \(21\.\d deg RMS.*only 2\.\d deg"):
+        calibrate_stylus(_tilt_with_spin(3.0), method)
+    # accepted: about the least accepted range (~16 deg) and a generous cone; the sphere
+    # fit of a 10 deg cone is accepted but ~6 mm short (a short arc), so only pivot's is held
+    for cone, tol in ((10.0, 1.5 if method == "pivot" else 10.0), (30.0, 1.0)):
+        c = calibrate_stylus(pivot_poses(cone_deg=cone, seed=8), method)
+        assert np.linalg.norm(c.tip_offset - TIP) < tol, (cone, c.summary())

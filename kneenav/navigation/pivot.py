@@ -36,6 +36,12 @@ MIN_PIVOT_RANGE_DEG = 15.0
 #: (a 20-30 deg circumduction gives 8-12; rotation about a single axis leaves the pivot free
 #: along that axis: infinite condition)
 MAX_PIVOT_CONDITION = 100.0
+#: a rigid pose's bottom row is [0, 0, 0, 1] to within this (a transposed, column-major pose
+#: carries its translation there)
+BOTTOM_ROW_TOL = 1e-6
+#: largest |R^T R - I| entry and |det R - 1| of a pose's rotation block (tracker rotations
+#: are orthonormal to float precision; a scaled or mirrored block is not a marker pose)
+ROTATION_TOL = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,13 +99,24 @@ def as_poses(poses, *, name: str = "femur poses") -> np.ndarray:
             f"{name}: {int(bad.sum())} pose(s) contain NaN or inf (first {np.flatnonzero(bad)[:5]}"
             "); the marker was probably not visible: drop those frames"
         )
+    bottom = np.abs(P[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
+    bad = bottom > BOTTOM_ROW_TOL
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise KneenavError(
+            f"{name}: pose {i} has bottom row {np.round(P[i, 3], 4).tolist()}, not [0, 0, 0, 1] "
+            f"({int(bad.sum())} such pose(s)); is the file column-major / transposed? "
+            "write each 4 x 4 row by row, translation in the last column"
+        )
     R = P[:, :3, :3]
     err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
-    bad = (err > 1e-3) | (np.linalg.det(R) < 0)
+    bad = (err > ROTATION_TOL) | (np.abs(np.linalg.det(R) - 1.0) > ROTATION_TOL)
     if bad.any():
+        i = int(np.flatnonzero(bad)[0])
         raise KneenavError(
-            f"{name}: {int(bad.sum())} pose(s) are not rigid (rotation part not orthonormal, "
-            f"first {np.flatnonzero(bad)[:5].tolist()}); send tracker marker poses unscaled"
+            f"{name}: {int(bad.sum())} pose(s) are not rigid (rotation part not orthonormal "
+            f"with det +1, first pose {i}, indices {np.flatnonzero(bad)[:5].tolist()}); send "
+            "tracker marker poses unscaled, row by row (is the file column-major / transposed?)"
         )
     return P
 
@@ -173,3 +190,14 @@ def pivot_calibration(
         angular_range_deg=angular_range,
         condition_number=cond,
     )
+
+
+def tilt_spread_deg(P: np.ndarray) -> np.ndarray:
+    """RMS spread (deg) of the poses' rotations about their three principal axes, largest
+    first: the singular values / sqrt(n) of the rotation vectors relative to the mean
+    rotation, centred. A cone of tilts spreads about two axes; a tilt about one axis leaves
+    the second value near zero (and the pivot undetermined along that axis)."""
+    rot = Rotation.from_matrix(P[:, :3, :3])
+    rv = (rot * rot.mean().inv()).as_rotvec()
+    sv = np.linalg.svd(rv - rv.mean(axis=0), compute_uv=False)
+    return np.degrees(sv / np.sqrt(len(P)))

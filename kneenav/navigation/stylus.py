@@ -26,11 +26,21 @@ from .pivot import (
     angular_range_deg,
     as_poses,
     pivot_lstsq,
+    tilt_spread_deg,
 )
 
-__all__ = ["StylusCalibration", "calibrate_stylus", "read_poses", "METHODS"]
+__all__ = ["StylusCalibration", "calibrate_stylus", "read_poses", "METHODS",
+           "MIN_TIP_LENGTH_MM", "MAX_TIP_LENGTH_MM", "MIN_TILT_SPREAD_DEG"]
 
 METHODS = ("pivot", "sphere")
+#: plausible marker-origin-to-tip distance of a tracked surgical stylus (mm): NDI / Atracsys
+#: pointers are ~100-250 mm; below 20 mm the poses are usually in metres, above 500 mm
+#: usually inverted (tracker -> marker, which swaps tip and pivot: ~ the camera distance)
+MIN_TIP_LENGTH_MM, MAX_TIP_LENGTH_MM = 20.0, 500.0
+#: least RMS tilt (deg) about the weaker principal axis (:func:`tilt_spread_deg`): a ring of
+#: 7.5 deg tilts (the least accepted 15 deg range) spreads 5.3 deg about both axes; +-30 deg
+#: about one axis with +-3 deg of spin spreads only 2.1 deg and biased the tip by 0.6 mm
+MIN_TILT_SPREAD_DEG = 4.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,6 +95,23 @@ def _sphere(t: np.ndarray) -> tuple[np.ndarray, float]:
     return fit.x, cond
 
 
+def _check_tip_length(length: float, t: np.ndarray) -> None:
+    """KneenavError for a tip length no tracked stylus has, naming the likely cause."""
+    if MIN_TIP_LENGTH_MM <= length <= MAX_TIP_LENGTH_MM:
+        return
+    span = float(np.ptp(t, axis=0).max())
+    if length < MIN_TIP_LENGTH_MM:
+        cause = ("the poses look like metres (the marker moved only "
+                 f"{span:.3g} units): send millimetres" if span < 1.0 else
+                 "are the poses in metres, or was the tip not held in the divot?")
+    else:
+        cause = ("are the poses inverted (tracker -> marker instead of marker -> tracker)? "
+                 "invert them, or check the tip stayed in the divot")
+    raise KneenavError(
+        f"calibrated stylus tip length {length:.3g} mm is outside the plausible "
+        f"{MIN_TIP_LENGTH_MM:.0f}-{MAX_TIP_LENGTH_MM:.0f} mm: {cause}")
+
+
 def calibrate_stylus(
     poses,
     method: str = "pivot",
@@ -95,7 +122,9 @@ def calibrate_stylus(
 ) -> StylusCalibration:
     """Tip offset and pivot point from stylus marker poses (n x 4 x 4, mm) recorded while
     the tip pivots in a divot. KneenavError when there are too few poses, the stylus
-    turned through less than ``min_range_deg`` or about one axis only (undetermined)."""
+    turned through less than ``min_range_deg`` or about one axis only (undetermined), and
+    when the tip length is outside ``MIN_TIP_LENGTH_MM``-``MAX_TIP_LENGTH_MM`` (metres or
+    inverted poses)."""
     if method not in METHODS:
         raise KneenavError(f"stylus calibration method must be one of {METHODS}, got {method!r}")
     P = as_poses(poses, name="stylus poses")
@@ -109,6 +138,13 @@ def calibrate_stylus(
             f"the stylus turned only {rng:.1f} deg while pivoting (need at least "
             f"{min_range_deg:.0f} deg): keep the tip in the divot and tilt the stylus "
             "through a wider cone")
+    spread = tilt_spread_deg(P)
+    if spread[1] < MIN_TILT_SPREAD_DEG:
+        raise KneenavError(
+            f"the stylus turned about a single axis ({spread[0]:.1f} deg RMS about one axis, "
+            f"only {spread[1]:.1f} deg about any other; need {MIN_TILT_SPREAD_DEG:.0f}): the "
+            "tip is undetermined along that axis; tilt it in every direction (a cone) with the "
+            "tip in the divot")
     R, t = P[:, :3, :3], P[:, :3, 3]
     if method == "pivot":
         offset, pivot, rank, cond = pivot_lstsq(P)
@@ -121,6 +157,7 @@ def calibrate_stylus(
             f"the stylus motion does not determine the tip (condition number {cond:.3g} > "
             f"{max_condition:.0f}): it turned about a single axis; tilt it in every "
             "direction (a cone) with the tip in the divot")
+    _check_tip_length(float(np.linalg.norm(offset)), t)
     d = np.linalg.norm(np.einsum("nij,j->ni", R, offset) + t - pivot, axis=1)
     return StylusCalibration(offset, pivot, float(np.sqrt(np.mean(d**2))), float(d.max()), n,
                              rng, cond, method)
