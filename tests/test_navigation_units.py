@@ -64,6 +64,18 @@ def test_pivot_degenerate_motion_errors():
         pivot_calibration(np.zeros((10, 3, 3)))
 
 
+def test_pivot_refuses_transposed_or_mirrored_femur_poses():
+    P = sim.circumduction_poses(HIP, 60, 25.0, 0.0, np.random.default_rng(4))
+    # column-major: the rotation block (R^T) is still orthonormal, the translation sits in
+    # the bottom row; once this gave a hip centre at the marker origin
+    with pytest.raises(KneenavError, match="pose 0 has bottom row.*column-major / transposed"):
+        pivot_calibration(P.transpose(0, 2, 1))
+    mirrored = P.copy()
+    mirrored[9, :3, 2] *= -1  # orthonormal, det -1
+    with pytest.raises(KneenavError, match="not rigid.*det \\+1, first pose 9"):
+        pivot_calibration(mirrored)
+
+
 # ------------------------------------------------------------------ plan transfer
 def test_plane_transfer_through_affine_uses_inverse_transpose():
     rng = np.random.default_rng(3)
