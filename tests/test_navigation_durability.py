@@ -53,3 +53,43 @@ def test_register_sends_nothing_when_the_points_cannot_be_made_durable(tmp_path,
     again = NavigationSession.open(tmp_path / "s.json", sim.demo_atlas())
     assert again.n_points == s.n_points and again.registration is not None
     again.close()
+
+
+class _Wire:
+    """Stands in for the socket server: records what is sent, and whether the session's
+    journal had changes not yet on disk at that moment."""
+
+    def __init__(self, session):
+        self.session, self.sent = session, []
+
+    def send_message(self, m):
+        j = self.session._journal
+        self.sent.append((m.device_name, getattr(m, "string", ""), j._appended > j._synced))
+        return True
+
+
+def test_replies_keep_the_order_of_their_commands_with_a_session_file(tmp_path):
+    s = NavigationSession(sim.demo_atlas(), "right", tmp_path / "s.json")
+    sim.simulate_digitization(s, sim.simulated_patient(5), np.random.default_rng(5))
+    srv = NavigationServer(s)
+    wire = _Wire(s)
+    srv._srv, srv._send_now = wire, wire.send_message  # serving, without sockets
+
+    def cmd(text):
+        return SimpleNamespace(message_type="STRING", device_name="Cmd", string=text)
+
+    for text in ("status", "register", "status"):
+        srv._inbox.put(cmd(text))
+    srv._pass()  # one batch: the three commands are handled together
+    assert srv._inbox.empty()
+    names = [d for d, _, _ in wire.sent]
+    assert names[:2] == ["KneenavStatus", "AtlasToReference"], names
+    assert "ok status" in wire.sent[0][1] and "registration: none" in wire.sent[0][1]
+    assert names[2:] == ["ResectionToReference", "AtlasModel", "DigitizedPoints",
+                         "ResectionPlane", "MechanicalAxis", "APAxis", "KneenavQuality",
+                         "KneenavStatus", "KneenavStatus"], names
+    assert wire.sent[-2][1].startswith("ok register") and wire.sent[-1][1].startswith("ok status")
+    assert "registration: none" not in wire.sent[-1][1]
+    # the registration went out before its own journal record was synced; the rest after
+    assert wire.sent[1][2] and not any(pending for _, _, pending in wire.sent[2:])
+    s.close()

@@ -33,8 +33,8 @@ Sent (after an accepted registration, in this order; see the README's device tab
 
 ``register`` sends the TRANSFORMs and POLYDATA only when the registration is accepted (the
 registration first, at once: after the points are on disk, before its own journal record
-is); a rejected one sends ``KneenavQuality`` and a ``KneenavError`` with the reasons, and
-nothing else.
+is, and after the replies to the commands before it); a rejected one sends
+``KneenavQuality`` and a ``KneenavError`` with the reasons, and nothing else.
 
 Every STRING the server sends is plain ASCII (other characters as ``\\xe9``-style escapes,
 long echoes shortened): pyigtl cannot encode non-ASCII text, and a reply that cannot be packed
@@ -534,6 +534,8 @@ class NavigationServer:
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._send_now = None  # set while serving: replies that must not wait for the batch
+        self._replies: list | None = None  # a worker pass's replies so far (see _send_first)
+        self._current: list | None = None  # handle()'s replies before the current command
         #: callables whose text the ``status`` reply appends (the tracker link's state)
         self.status_sources: list = []
 
@@ -610,16 +612,36 @@ class NavigationServer:
                 batch.append(self._inbox.get_nowait())
             except queue.Empty:
                 break
-        replies = []
-        with self.session.batch():  # one durable commit for the batch, before any reply
-            for m in batch:
-                if isinstance(m, TransformBatch):
-                    replies += self._transforms(m)
-                else:
-                    replies += self.handle(m, flush=False)
-            replies += self._flush()
+        replies: list = []
+        self._replies = replies  # what _send_first sends ahead of an early reply
+        try:
+            with self.session.batch():  # one durable commit for the batch, before any reply
+                for m in batch:
+                    if isinstance(m, TransformBatch):
+                        replies += self._transforms(m)
+                    else:
+                        replies += self.handle(m, flush=False)
+                replies += self._flush()
+        finally:
+            self._replies = None
         for r in replies:
             self._srv.send_message(r)
+
+    def _send_first(self, message) -> bool:
+        """Inside a worker pass, send ``message`` at once, after the replies to the messages
+        before it (this batch's earlier ones and the current message's so far): replies go
+        out in the order of their commands. Only for a caller that has made every earlier
+        change of the batch durable (register: ``commit_started`` before it). False outside
+        a pass (nothing sent: the caller returns ``message`` with its other replies)."""
+        if self._send_now is None or self._replies is None:
+            return False
+        for earlier in (self._replies, self._current):
+            if earlier:
+                for r in earlier:
+                    self._send_now(r)
+                earlier.clear()  # in place: the lists the pass and handle() go on with
+        self._send_now(message)
+        return True
 
     # ------------------------------------------------------------------ protocol
     def handle(self, message, flush: bool = True) -> list:
@@ -635,7 +657,11 @@ class NavigationServer:
                 out += self._on_points(dev, message)
             elif mtype == "STRING":
                 out += self._flush()
-                out += self._on_command(str(message.string))
+                self._current = out  # the replies that precede the command's own
+                try:
+                    out += self._on_command(str(message.string))
+                finally:
+                    self._current = None
             else:
                 out.append(self._err("receive", f"unsupported message type {_q(mtype)}"))
             if flush:
@@ -897,10 +923,11 @@ class NavigationServer:
             return [quality, self._err("register", f"registration rejected, no transforms "
                                        f"sent: {q.summary()} {how}")]
         out = [pyigtl.TransformMessage(self.session.atlas_to_patient(), device_name=REGISTRATION)]
-        if self._send_now is not None:
-            # At once, before its own journal record is synced (at the end of the batch): it is
-            # a deterministic function of points and landmarks that are already on disk.
-            self._send_now(out.pop())
+        # At once, before its own journal record is synced (at the end of the batch): it is a
+        # deterministic function of points and landmarks already on disk, and every earlier
+        # change of the batch is on disk too (durable() above), so the earlier replies go first.
+        if self._send_first(out[0]):
+            out.pop()
         out += scene_messages(session_scene(self.session))
         out.append(quality)
         out.append(self._ok("register", f"{q.summary()} {how}"))
