@@ -3,6 +3,7 @@ metadata, other message types, back-off, the PLUS config the README shows, CLI m
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 
 import numpy as np
@@ -185,3 +186,26 @@ def test_cli_refuses_tracker_mistakes(capsys):
     assert main(["serve", "--tracker", "h:1", "--stylus-device", "A",
                  "--reference-device", "A"]) == 2
     assert "name the two PLUS transforms" in capsys.readouterr().err
+
+
+def test_cli_refuses_its_own_port_by_address_not_by_name(capsys):
+    from argparse import Namespace
+
+    from kneenav.cli.serve import _tracker_options
+    from kneenav.navigation.tracker import _bindable, is_this_machine
+
+    me = socket.gethostname()  # resolves to this machine, spelled neither localhost nor 127.*
+    assert is_this_machine(me) and is_this_machine("::1") and is_this_machine("0.0.0.0")
+    assert main(["serve", "--port", "18950", "--tracker", f"{me}:18950"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "this server's own port" in err
+    foreign = "203.0.113.77"  # TEST-NET-3 (documentation range): not an address of this host
+    if not _bindable(ipaddress.ip_address(foreign)):
+        assert is_this_machine(foreign) is False
+    # a host that does not resolve at startup is accepted (PLUS's machine may come up later)
+    assert is_this_machine("no-such-host.invalid") is None
+    args = Namespace(port=18950, host="127.0.0.1", tracker="no-such-host.invalid:18950")
+    assert _tracker_options(args) == ("no-such-host.invalid", 18950, {})
+    # another port of this machine is PlusServer's: accepted
+    args = Namespace(port=18950, host="127.0.0.1", tracker=f"{me}:18945")
+    assert _tracker_options(args) == (me, 18945, {})

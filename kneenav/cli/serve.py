@@ -42,7 +42,9 @@ def add_parser(subparsers) -> None:
         "still connects to --port")
     t.add_argument("--tracker", metavar="HOST:PORT", default=argparse.SUPPRESS,
                    help="the tracker's OpenIGTLink server, e.g. localhost:18945 (without it, "
-                        "tracker data come from clients of --port)")
+                        "tracker data come from clients of --port); refused when it is this "
+                        "machine and --port; a HOST that does not resolve yet is accepted "
+                        "(the link retries)")
     t.add_argument("--stylus-device", metavar="NAME", default=argparse.SUPPRESS,
                    help="PLUS transform giving the stylus tip in the femur reference frame "
                         "(default StylusTipToReference)")
@@ -107,7 +109,7 @@ def _log(text: str) -> None:
 def _tracker_options(args):
     """(host, port, device names) for --tracker, or None; device names need --tracker."""
     from ..errors import KneenavError
-    from ..navigation.tracker import device_map, parse_address
+    from ..navigation.tracker import device_map, is_this_machine, parse_address
 
     names = {k: getattr(args, k) for k in ("stylus_device", "stylus_marker_device",
                                             "reference_device") if hasattr(args, k)}
@@ -118,7 +120,9 @@ def _tracker_options(args):
         return None
     device_map(**names)  # checked before the atlas loads
     host, port = parse_address(args.tracker)
-    if port == args.port and host in ("127.0.0.1", "localhost", args.host):
-        raise KneenavError(f"--tracker {host}:{port} is this server's own port: give "
-                           "PlusServer's port (e.g. 18945) or move --port")
+    # by address, not by name (the hostname resolves to this machine too); a host that does
+    # not resolve now is accepted: the link retries it with back-off until PLUS is up
+    if port == args.port and (host == args.host or is_this_machine(host, args.host)):
+        raise KneenavError(f"--tracker {host}:{port} is this server's own port ({host} is this "
+                           "machine): give PlusServer's port (e.g. 18945) or move --port")
     return host, port, names

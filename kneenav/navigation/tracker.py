@@ -19,6 +19,7 @@ Link state changes are logged, one line each.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import re
 import socket
@@ -34,8 +35,8 @@ from pyigtl.messages import CRC64, MessageBase
 from ..errors import KneenavError
 from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER
 
-__all__ = ["TrackerClient", "TrackerStatus", "parse_address", "check_device_name",
-           "device_map", "STYLUS_MARKER"]
+__all__ = ["TrackerClient", "TrackerStatus", "parse_address", "is_this_machine",
+           "check_device_name", "device_map", "STYLUS_MARKER"]
 
 #: a TRANSFORM body (header v2 metadata included) larger than this is skipped unread
 MAX_TRANSFORM_BODY = 2**16
@@ -59,6 +60,43 @@ def parse_address(text: str, what: str = "--tracker") -> tuple[str, int]:
         raise KneenavError(f"{what} must be HOST:PORT with a port 1-65535 (e.g. localhost:18945, "
                            f"where PlusServer listens), got {text!r}")
     return host, p
+
+
+def is_this_machine(host: str, served_host: str = "127.0.0.1") -> bool | None:
+    """Whether ``host`` resolves to this machine: a loopback or unspecified address, an
+    address of one of its interfaces (one a socket can bind), or an address of
+    ``served_host`` (the interface the server listens on). None when ``host`` does not
+    resolve now (a DNS name PlusServer's machine may get later: not refused)."""
+    addrs = _addresses(host)
+    if addrs is None:
+        return None
+    served = _addresses(served_host) or set()
+    return any(a.is_loopback or a.is_unspecified or a in served or _bindable(a) for a in addrs)
+
+
+def _addresses(host: str) -> set | None:
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError):  # socket.gaierror is an OSError
+        return None
+    out = set()
+    for info in infos:
+        try:
+            out.add(ipaddress.ip_address(str(info[4][0]).split("%")[0]))
+        except ValueError:
+            continue
+    return out
+
+
+def _bindable(addr) -> bool:
+    """Whether a socket can bind ``addr``: it is one of this machine's addresses."""
+    family = socket.AF_INET6 if addr.version == 6 else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as s:
+            s.bind((str(addr), 0))
+    except OSError:
+        return False
+    return True
 
 
 def check_device_name(name: str, what: str) -> str:
