@@ -209,3 +209,11 @@ def test_cli_refuses_its_own_port_by_address_not_by_name(capsys):
     # another port of this machine is PlusServer's: accepted
     args = Namespace(port=18950, host="127.0.0.1", tracker=f"{me}:18945")
     assert _tracker_options(args) == (me, 18945, {})
+
+
+def test_cli_serve_refuses_a_session_file_in_a_missing_folder(tmp_path, capsys):
+    missing = tmp_path / "nonexist"
+    assert main(["serve", "--port", "0", "--session", str(missing / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "does not exist" in err and err.count("\n") == 1
+    assert not missing.exists()  # nothing created

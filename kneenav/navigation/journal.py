@@ -80,11 +80,9 @@ class Journal:
         self._appended = self._synced = 0  # changes appended / known durable (counts)
         self._previous: Journal | None = None
         self.journal_bytes = 0
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise KneenavError(f"cannot create the folder of session file {self.path}: "
-                               f"{exc.strerror}") from None
+        if not self.path.parent.is_dir():  # as register/export: a typo'd folder is refused
+            raise KneenavError(f"the folder of session file {self.path} does not exist: create "
+                               f"{self.path.parent} first or fix the path")
         self._lock()
         self.removed_tmp = self._remove_stale_tmp()
 
