@@ -122,6 +122,7 @@ def test_sigkill_at_random_points_loses_nothing_acknowledged(tmp_path):
     ops = _plan(3)
     atlas = sim.demo_atlas()
     # the uninterrupted run, for the change that was durable but not yet acknowledged
+    (tmp_path / "reference").mkdir()  # a session file's folder must exist
     ref = NavigationSession(atlas, "right", tmp_path / "reference" / "session.json")
     expected = {1: _digests(ref)[1]}
     for rev in range(2, len(ops)):
