@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_navigation_tracker import _tips
 
 from kneenav.navigation import NavigationSession, igtl
 from kneenav.navigation import demo as sim
@@ -122,15 +123,6 @@ class _Slicer(_Program):
             kind, dev, *rest = line.split(" ", 2)
             out.append((kind, dev, rest[0] if rest else ""))
         return out
-
-
-def _tips(points):
-    out = []
-    for p in np.asarray(points, dtype=float):
-        M = np.eye(4)
-        M[:3, 3] = p
-        out.append(M)
-    return out
 
 
 def _text(replies, device="KneenavStatus"):
