@@ -1,6 +1,6 @@
 """OpenIGTLink POLYDATA with the reference library's byte layout, for 3D Slicer.
 
-pyigtl 0.3.2 cannot be used as it is: it packs the vertex cells in the machine's byte order
+pyigtl 0.3.4 (its module says 0.3.2) cannot be used as it is: it packs the vertex cells in the machine's byte order
 (little-endian here; OpenIGTLink is big-endian), packs no attributes and cannot unpack a
 POLYDATA at all (its client thread fails on one). :class:`PolyDataMessage` follows
 ``igtl_polydata.c`` of the OpenIGTLink library that Slicer's OpenIGTLinkIF is built on:
