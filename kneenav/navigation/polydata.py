@@ -1,9 +1,10 @@
 """OpenIGTLink POLYDATA with the reference library's byte layout, for 3D Slicer.
 
-pyigtl 0.3.4 (its module says 0.3.2) cannot be used as it is: it packs the vertex cells in the machine's byte order
-(little-endian here; OpenIGTLink is big-endian), packs no attributes and cannot unpack a
-POLYDATA at all (its client thread fails on one). :class:`PolyDataMessage` follows
-``igtl_polydata.c`` of the OpenIGTLink library that Slicer's OpenIGTLinkIF is built on:
+pyigtl 0.3.4 (its module says 0.3.2) cannot be used as it is: it packs the vertex cells
+in the machine's byte order (little-endian here; OpenIGTLink is big-endian), packs no
+attributes and cannot unpack a POLYDATA at all (its client thread fails on one).
+:class:`PolyDataMessage` follows ``igtl_polydata.c`` of the OpenIGTLink library that
+Slicer's OpenIGTLinkIF is built on:
 
     header      10 x uint32: npoints, nvertices, size_vertices, nlines, size_lines,
                 npolygons, size_polygons, ntriangle_strips, size_triangle_strips, nattributes
