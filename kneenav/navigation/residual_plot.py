@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..anatomy.plot import plot_path  # noqa: E402
-from ..anatomy.regions import REGIONS, region_face_mask  # noqa: E402
+from ..anatomy.regions import nearest_regions  # noqa: E402
 from ..transforms import apply, as_points, as_transform  # noqa: E402
 from .display import point_residuals  # noqa: E402
 
@@ -21,14 +21,10 @@ __all__ = ["plot_residuals", "atlas_regions"]
 
 
 def atlas_regions(registered, atlas) -> np.ndarray:
-    """Region name of the atlas triangle closest to each registered point ("other" off
-    every digitization region): labels for points that came without any."""
-    lm = atlas.require_landmarks()
-    tri = atlas.surface.closest(registered).triangles
-    label = np.full(len(atlas.surface.faces), "other", dtype=object)
-    for r in REGIONS:
-        label[region_face_mask(atlas.surface, lm, r)] = r
-    return label[tri].astype(str)
+    """Labels for registered points that came without any: the same nearest-region rule the
+    verdict uses (:func:`kneenav.anatomy.regions.nearest_regions`), so the bars show the
+    regions that were judged."""
+    return nearest_regions(registered, atlas.surface, atlas.require_landmarks())
 
 
 def plot_residuals(points, patient_to_atlas, atlas, path, *, labels=None,
