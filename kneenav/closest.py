@@ -334,6 +334,10 @@ def _on_boundary(C, tri, rank, A, AB, AC, tol):  # pragma: no cover - compiled
 
 #: barycentric margin within which a closest point counts as on an edge or corner
 BOUNDARY_TOL = 1e-9
+#: ties farther than this from the surface keep the compiled engine's triangle (their distance
+#: and closest point are exact either way): a stray point hundreds of mm away almost always
+#: ties at a vertex, and libigl's tree answers such points ~6x slower than near ones
+TIE_PARITY_MM = 20.0
 
 
 class TriangleTree:
@@ -366,10 +370,12 @@ class TriangleTree:
     def break_ties(self, P, sq, tri, C) -> int:
         """Where the closest point lies on a shared edge or corner, several triangles are
         equally near; take libigl's AABB answer there (the engine kneenav used before), so
-        the triangle, hence the normal ICP's point-to-plane step uses, is the one it chose.
-        Modifies the arrays in place; returns how many points were tied."""
+        the triangle, hence the normal ICP's point-to-plane step uses, is the one it chose
+        (for points within ``TIE_PARITY_MM``). Modifies the arrays in place; returns how many
+        points libigl settled."""
         idx = np.flatnonzero(_on_boundary(C, tri, self.rank, self.A, self.AB, self.AC,
                                           BOUNDARY_TOL))
+        idx = idx[sq[idx] <= TIE_PARITY_MM ** 2]
         if len(idx):
             if self._igl is None:
                 import igl

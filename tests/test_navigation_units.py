@@ -271,14 +271,14 @@ def test_quality_rejects_nonconverged_and_bad_fit(atlas, patient):
     # trims them away (ICP keeps 30%) must not pass either
     s3 = NavigationSession(atlas, "right", registration_options={"trim_fraction": 0.3})
     _fill(s3, patient, rng)
-    s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
+    s3.add_points("anterior", rng.uniform(-120, 120, (3000, 3)))
     s3.register()
     assert s3.method_result.stage("affine").status == "refused"
     assert not s3.quality().accepted
     s3 = NavigationSession(atlas, "right", model="rigid",
                            registration_options={"trim_fraction": 0.3})
     _fill(s3, patient, rng)
-    s3.add_points("anterior", rng.uniform(-300, 300, (3000, 3)))
+    s3.add_points("anterior", rng.uniform(-120, 120, (3000, 3)))
     s3.register()
     q3 = s3.quality()
     assert not q3.accepted
