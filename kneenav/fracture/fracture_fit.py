@@ -59,11 +59,13 @@ class FractureSurface:
 
 
 def fracture_surface(mesh: trimesh.Trimesh, towards, *, max_angle_deg=FRACTURE_NORMAL_DEG,
-                     depth_mm=FRACTURE_DEPTH_MM) -> FractureSurface:
-    """The broken end of a fragment's surface that faces the point ``towards`` (mm)."""
+                     depth_mm=FRACTURE_DEPTH_MM, axis=None) -> FractureSurface:
+    """The broken end of a fragment's surface that faces the point ``towards`` (mm);
+    ``axis``: the fragment's shaft axis (default: its vertices' principal axis)."""
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     c = V.mean(axis=0)
-    a = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    a = (np.linalg.svd(V - c, full_matrices=False)[2][0] if axis is None
+         else np.asarray(axis, float) / np.linalg.norm(axis))
     if (np.asarray(towards) - c) @ a < 0:
         a = -a
     s = (V - c) @ a
@@ -211,13 +213,15 @@ def _apart(Ta: np.ndarray, Tb: np.ndarray, P: np.ndarray) -> tuple[float, float]
 
 
 def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
-                       coarse: bool = True) -> FragmentFit:
-    """Distal fracture surface onto the proximal one, from every start (see module doc)."""
+                       coarse: bool = True, starts=None) -> FragmentFit:
+    """Distal fracture surface onto the proximal one, from every start (see module doc);
+    ``starts``: 4 x 4 start poses instead of the default ones (a wedge's, see
+    :mod:`kneenav.fracture.assembly`)."""
     P = dist.points[uniform_subsample(dist.points, MAX_POINTS)]
     P_coarse = P[uniform_subsample(P, MAX_NDT_POINTS)]
     Y = prox.points[uniform_subsample(prox.points, 4 * MAX_POINTS)]
     cands = []
-    for k, T0 in enumerate(_starts(dist, prox)):
+    for k, T0 in enumerate(_starts(dist, prox) if starts is None else starts):
         c_res = ndt(P_coarse, Y, init=T0) if coarse else None
         T1 = T0 if c_res is None else c_res.transform
         try:
