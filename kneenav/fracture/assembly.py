@@ -23,7 +23,7 @@ distal fragment is a check the first fit never saw (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -37,12 +37,15 @@ from .fracture_fit import (
     FractureSurface,
     FragmentFit,
     Refinement,
+    fracture_surface,
+    pose_score,
     refine_symmetric,
     register_fragments,
 )
 
-__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "wedge_faces", "merge_faces",
-           "wedge_starts", "fit_wedge", "joint_refine", "face_meeting"]
+__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "main_faces",
+           "wedge_faces", "merge_faces", "wedge_starts", "fit_wedge", "joint_refine",
+           "face_meeting", "assemble"]
 
 #: wedge starts: the scanned pose and moved this far (mm) towards the shaft axis
 WEDGE_SHIFTS_MM = (0.0, 3.0, 6.0)
@@ -59,10 +62,34 @@ class WedgeFit:
     fit: FragmentFit  #: the wedge's proximal-facing face onto the proximal fracture surface
     to_proximal: FractureSurface  #: the wedge's faces, scanned pose
     to_distal: FractureSurface
-    #: the wedge's distal-facing face against the reduced distal fracture surface
+    #: share of the wedge's proximal-facing face within 1.5 mm of the proximal fracture
+    #: surface at the planned pose, and their RMS (mm)
+    proximal_meeting: float = 0.0
+    proximal_rms_mm: float = float("inf")
+    #: the same for its distal-facing face against the reduced distal fracture surface
     distal_meeting: float = 0.0
     distal_rms_mm: float = float("inf")
     joint: Refinement | None = None  #: the wedge's last joint refinement (both faces)
+
+    def to_dict(self) -> dict:
+        j = self.joint
+        return {
+            "fragment": self.label,
+            "transform": self.transform.tolist(),
+            "convention": "carries the wedge fragment from its scanned pose to its reduced "
+                          "pose; CT patient coordinates (LPS, mm)",
+            "proximal_face_meeting": self.proximal_meeting,
+            "proximal_face_rms_mm": self.proximal_rms_mm,
+            "distal_face_meeting": self.distal_meeting,
+            "distal_face_rms_mm": self.distal_rms_mm,
+            "joint_rms_mm": None if j is None else j.rms_mm,
+            "joint_overlap": None if j is None else j.distal_fraction,
+            "chosen_start": self.fit.best.start,
+            "scores": [c.score for c in self.fit.candidates],
+            "ambiguous": self.fit.ambiguous,
+            "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
+                       for s, sc, mm, deg in self.fit.rivals],
+        }
 
     @property
     def points(self) -> np.ndarray:
@@ -185,7 +212,37 @@ def joint_refine(wedge: WedgeFit, T_dist: np.ndarray, dist: FractureSurface,
         Tw, Td = Tw2, Td2
         if moved < tolerance_mm:
             break
-    meet, rms = face_meeting(invert(Td) @ Tw, wedge.to_distal, dist)
-    out = WedgeFit(wedge.label, Tw, wedge.fit, wedge.to_proximal, wedge.to_distal, meet, rms,
-                   ref_w)
+    pm, prms = face_meeting(Tw, wedge.to_proximal, prox)
+    dm, drms = face_meeting(invert(Td) @ Tw, wedge.to_distal, dist)
+    out = WedgeFit(wedge.label, Tw, wedge.fit, wedge.to_proximal, wedge.to_distal, pm, prms,
+                   dm, drms, ref_w)
     return out, Td, ref_d
+
+
+def _principal(mesh: trimesh.Trimesh) -> np.ndarray:
+    V = np.asarray(mesh.vertices)
+    return np.linalg.svd(V - V.mean(axis=0), full_matrices=False)[2][0]
+
+
+def main_faces(proximal: trimesh.Trimesh, distal: trimesh.Trimesh
+               ) -> tuple[FractureSurface, FractureSurface]:
+    """Fracture surfaces of the two main fragments of a wedge fracture, each about its
+    :func:`shaft_axis` (the notch a wedge leaves makes the principal axis unreliable)."""
+    a_p = shaft_axis(proximal, [_principal(proximal), _principal(distal)])
+    a_d = shaft_axis(distal, [_principal(distal), a_p])
+    cp, cd = proximal.vertices.mean(axis=0), distal.vertices.mean(axis=0)
+    return (fracture_surface(proximal, cd, axis=a_p), fracture_surface(distal, cp, axis=a_d))
+
+
+def assemble(wedge_mesh: trimesh.Trimesh, label: int, dist: FractureSurface,
+             prox: FractureSurface, *, coarse: bool = True) -> tuple[WedgeFit, FragmentFit]:
+    """The wedge and the distal fragment reduced onto the proximal one (see module doc).
+    The distal fit's chosen candidate carries the joint refinement's transform."""
+    wedge = fit_wedge(wedge_mesh, label, prox, coarse=coarse)
+    target = merge_faces(prox, wedge.to_distal, wedge.transform)
+    fit = register_fragments(dist, target, coarse=coarse)
+    wedge, Td, ref_d = joint_refine(wedge, fit.best.transform, dist, prox)
+    target = merge_faces(prox, wedge.to_distal, wedge.transform)
+    best = replace(fit.best, transform=Td, refinement=ref_d, score=pose_score(Td, dist, target))
+    cands = tuple(best if c is fit.best else c for c in fit.candidates)
+    return wedge, FragmentFit(best, cands, fit.rivals)

@@ -15,7 +15,14 @@ distal fragment from its scanned pose to its reduced pose (CT patient coordinate
 mm), the robot's six parameters, the interpenetration and gap of the reduced fragments
 (python-fcl and signed distances) and per-stage times.
 
-Which fragment is proximal: the one whose centre lies further superior (+z in LPS).
+A wedge (butterfly) fracture, a third main fragment, is assembled by
+:mod:`kneenav.fracture.assembly`: the wedge onto the proximal fragment, the distal fragment
+onto both, a joint refinement of the two; the wedge's own 4 x 4 and robot parameters come
+with the plan and the verdict judges both fits and every pair of reduced pieces. More than
+three main fragments are refused.
+
+Which fragment is proximal: of the two largest, the one whose centre lies further superior
+(+z in LPS); a wedge is the third largest.
 """
 
 from __future__ import annotations
@@ -24,7 +31,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import trimesh
 
 from ..ct.fragments import Fragments, fragment_surface, identify_fragments
 from ..ct.surface import crop_to_bone
@@ -34,6 +40,8 @@ from ..registration.result import RegistrationResult
 from ..surface import Surface
 from ..transforms import apply, invert
 from ..volume import Volume
+from .assembly import WedgeFit, assemble, main_faces
+from .contact import contact
 from .fracture_fit import (
     FRACTURE_DEPTH_MM,
     FRACTURE_NORMAL_DEG,
@@ -59,14 +67,16 @@ MAX_INTERPENETRATION_MM = DEFAULT_REDUCTION_POLICY.max_interpenetration_mm
 
 @dataclass(frozen=True, eq=False)
 class Reduction:
-    """A planned reduction of the distal fragment onto the proximal one, and its verdict."""
+    """A planned reduction of the distal fragment (and of a wedge) onto the proximal one,
+    and its verdict."""
 
     transform: np.ndarray  #: distal fragment: scanned pose -> reduced pose (LPS mm)
     robot: RobotParameters
     fit: FragmentFit
     verdict: Verdict
     distal_points: np.ndarray  #: distal fracture-surface points, scanned pose
-    interpenetration_mm: float  #: median depth of the overlapping vertices (see contact)
+    interpenetration_mm: float  #: median depth of the overlapping vertices (see contact),
+    #: the largest over the pairs of reduced pieces
     deepest_mm: float  #: deepest vertex of either fragment inside the other
     gap_mm: float
     times_s: dict
@@ -76,6 +86,10 @@ class Reduction:
     distal: int = 2
     policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY
     touching: float = 0.0  #: distal fracture surface within 1 mm of the proximal, as scanned
+    wedge: WedgeFit | None = None  #: a wedge fracture's third fragment, reduced too
+    wedge_robot: RobotParameters | None = None  #: the wedge's, about its fracture centre
+    #: per pair of reduced pieces ("proximal-distal", ...): depth, deepest vertex, gap (mm)
+    contacts: dict = field(default_factory=dict)
 
     @property
     def accepted(self) -> bool:
@@ -129,47 +143,11 @@ class Reduction:
             "times_s": dict(self.times_s),
             "fragments_mm3": None if self.fragments is None else list(
                 self.fragments.volumes_mm3),
+            "contacts": {k: dict(interpenetration_mm=v[0], deepest_vertex_mm=v[1], gap_mm=v[2])
+                         for k, v in self.contacts.items()},
+            "wedge": None if self.wedge is None else {
+                **self.wedge.to_dict(), "robot": self.wedge_robot.to_dict()},
         }
-
-
-def _around(mesh: trimesh.Trimesh, point, radius_mm: float) -> trimesh.Trimesh:
-    keep = np.linalg.norm(mesh.triangles_center - np.asarray(point), axis=1) <= radius_mm
-    if not keep.any():
-        return mesh
-    return mesh.submesh([np.flatnonzero(keep)], append=True)
-
-
-def contact(proximal: trimesh.Trimesh, distal: trimesh.Trimesh, near=None,
-            radius_mm: float = 60.0) -> tuple[float, float, float]:
-    """(interpenetration depth, deepest vertex, gap) in mm of two fragment meshes as placed.
-
-    ``near`` (a point, mm) limits both meshes to ``radius_mm`` around it (the fracture).
-
-    python-fcl decides whether they collide and measures the gap when they do not. The
-    depth is how far the vertices of one mesh that lie inside the other reach (signed
-    distances): the median over those vertices of either mesh, the larger of the two. CT
-    surfaces of rough faces interpenetrate at their noise level even when exactly reduced
-    (on the synthetic truth: median 0.16-0.18 mm, deepest vertex 0.9-1.0 mm), so the median
-    measures a systematic overlap and the deepest vertex is reported beside it.
-    """
-    import fcl
-
-    from ..ct.simulate import fcl_object
-
-    if near is not None:  # only the surroundings of the fracture can touch
-        proximal, distal = _around(proximal, near, radius_mm), _around(distal, near, radius_mm)
-    a, b = fcl_object(proximal), fcl_object(distal)
-    if not fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()):
-        gap = float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
-        return 0.0, 0.0, gap
-    depth = deepest = 0.0
-    for mesh, other in ((proximal, distal), (distal, proximal)):
-        d = -Surface.from_mesh(mesh, check_units=False).signed_distance(other.vertices)
-        d = d[d > 0]
-        if len(d):
-            depth = max(depth, float(np.median(d)))
-            deepest = max(deepest, float(d.max()))
-    return depth, deepest, 0.0
 
 
 def reduce_fracture(
@@ -214,43 +192,63 @@ def reduce_fracture(
             f"found {len(fr.main)} main fragment(s) in the CT; a reduction needs two (is the "
             "bone broken and the threshold right?)"
         )
-    if len(fr.main) > 2:
-        # measured on the 5 simulated wedge cases with a third main fragment (symmetric fit
-        # of the two largest): 0/5 within 1 mm / 1 deg (0.7-30 mm, 3-130 deg off); with
-        # the faces within 4 mm of the wedge left out, 1/5 (the others 1.2-2.3 deg, and one
-        # 27 mm / 80 deg). Refuse rather than plan a wrong reduction.
+    if len(fr.main) > 3:
         raise KneenavError(
-            f"found {len(fr.main)} main fragments (a wedge or comminuted fracture); reduction "
-            "to the fracture surfaces plans two-fragment fractures only. Reduce to an atlas "
-            "or the mirrored contralateral femur instead (not built yet), or pass fragments= "
-            "with the two pieces to align"
+            f"found {len(fr.main)} main fragments (a comminuted fracture); reduction to the "
+            "fracture surfaces plans two-fragment and wedge (three-fragment) fractures only. "
+            "Reduce to an atlas or the mirrored contralateral femur instead (not built yet), "
+            "or pass fragments= with the two or three pieces to align"
         )
     stage("surfaces")
-    a, b = fr.main[:2]
-    meshes = {lab: fragment_surface(ct, fr, lab, threshold_hu) for lab in (a, b)}
+    a, b = fr.main[:2]  # the wedge, when there is one, is the smallest main fragment
+    meshes = {lab: fragment_surface(ct, fr, lab, threshold_hu) for lab in fr.main}
     prox_lab, dist_lab = (a, b) if meshes[a].vertices[:, 2].mean() > \
         meshes[b].vertices[:, 2].mean() else (b, a)
-    cp, cd = meshes[prox_lab].vertices.mean(axis=0), meshes[dist_lab].vertices.mean(axis=0)
-    prox = fracture_surface(meshes[prox_lab], cd)
-    dist = fracture_surface(meshes[dist_lab], cp)
+    wedge_lab = fr.main[2] if len(fr.main) == 3 else None
+    if wedge_lab is None:
+        cp, cd = meshes[prox_lab].vertices.mean(axis=0), meshes[dist_lab].vertices.mean(axis=0)
+        prox = fracture_surface(meshes[prox_lab], cd)
+        dist = fracture_surface(meshes[dist_lab], cp)
+    else:
+        prox, dist = main_faces(meshes[prox_lab], meshes[dist_lab])
     done("surfaces")
     stage("registration")
-    fit = register_fragments(dist, prox, coarse=coarse)
+    wedge = None
+    if wedge_lab is None:
+        fit = register_fragments(dist, prox, coarse=coarse)
+    else:
+        wedge, fit = assemble(meshes[wedge_lab], wedge_lab, dist, prox, coarse=coarse)
     T = fit.best.transform
     done("registration")
     stage("contact")
-    reduced = meshes[dist_lab].copy()
-    reduced.apply_transform(T)
-    depth, deepest, gap = contact(meshes[prox_lab], reduced, near=prox.points.mean(axis=0))
+    placed = {"proximal": meshes[prox_lab], "distal": meshes[dist_lab].copy()}
+    placed["distal"].apply_transform(T)
+    if wedge is not None:
+        placed["wedge"] = meshes[wedge_lab].copy()
+        placed["wedge"].apply_transform(wedge.transform)
+    near = prox.points.mean(axis=0)
+    names = list(placed)
+    contacts = {f"{p}-{q}": contact(placed[p], placed[q], near=near)
+                for i, p in enumerate(names) for q in names[i + 1:]}
+    depth = max(v[0] for v in contacts.values())
+    deepest = max(v[1] for v in contacts.values())
+    gap = contacts["proximal-distal"][2]
     done("contact")
-    pivot = dist.points.mean(axis=0)
-    rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, prox.axis * -1)
-    robot = robot_parameters(T, rf)
+    up = prox.axis * -1
+
+    def frame_at(pivot):
+        return patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
+
+    robot = robot_parameters(T, frame_at(dist.points.mean(axis=0)))
+    wedge_robot = None if wedge is None else robot_parameters(
+        wedge.transform, frame_at(wedge.points.mean(axis=0)))
     touching = float(np.mean(Surface.from_mesh(meshes[prox_lab], check_units=False).closest(
         dist.points).distances < 1.0))
-    verdict = judge_reduction(fit, depth, touching=touching, policy=policy)
+    verdict = judge_reduction(fit, depth, touching=touching, policy=policy, wedge=wedge,
+                              contacts={k: v[0] for k, v in contacts.items()})
     return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
-                     meshes, prox_lab, dist_lab, policy, touching)
+                     meshes, prox_lab, dist_lab, policy, touching, wedge, wedge_robot,
+                     contacts)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:

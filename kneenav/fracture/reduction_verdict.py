@@ -15,6 +15,17 @@ A reduction is accepted only when every check passes (the reasons of a rejection
 * **ambiguity**: no other start reached a pose more than 1 mm / 1 deg away that scores
   nearly as well (see :mod:`kneenav.fracture.fracture_fit`); the surgeon must then choose.
 
+A wedge fracture's plan (:mod:`kneenav.fracture.assembly`) passes these checks for the
+distal fragment's fit (against the proximal fracture surface and the reduced wedge) and
+besides:
+
+* **wedge fit**: the wedge's joint fit RMS is at most ``max_rms_mm``; at least
+  ``min_overlap`` of its proximal-facing face meets the proximal fracture surface *and* of
+  its distal-facing face the reduced distal one (the second is a check its own fit onto
+  the proximal fragment never saw: a wrong wedge, or one placed wrong, fails it);
+* **wedge ambiguity**: as for the distal fragment, among the wedge's starts;
+* **interpenetration** of every pair of reduced pieces (proximal, distal, wedge).
+
 A warning (not a rejection): when more than ``warn_touching`` of the distal fracture surface
 lay within 1 mm of the proximal fragment *as scanned*, the CT does not resolve the two faces
 there and their surfaces are distorted; on the study's small displacements those cases erred
@@ -53,12 +64,33 @@ class ReductionPolicy:
 DEFAULT_REDUCTION_POLICY = ReductionPolicy()
 
 
+def _wedge_reasons(wedge, policy: ReductionPolicy) -> list[str]:
+    out = []
+    rms = wedge.joint.rms_mm if wedge.joint is not None else wedge.fit.best.refinement.rms_mm
+    if not rms <= policy.max_rms_mm:
+        out.append(f"the wedge fits its neighbours with RMS {rms:.2f} mm > "
+                   f"{policy.max_rms_mm} mm: a wrong pose or a wrong wedge")
+    for side, share in (("proximal", wedge.proximal_meeting),
+                        ("distal", wedge.distal_meeting)):
+        if not share >= policy.min_overlap:
+            out.append(f"only {100 * share:.0f}% of the wedge's {side}-facing fracture surface "
+                       f"meets the {side} fragment (need {100 * policy.min_overlap:.0f}%): the "
+                       "wedge does not fit between the fragments as planned")
+    if wedge.fit.rivals and policy.reject_ambiguous:
+        s, score, mm, deg = max(wedge.fit.rivals, key=lambda r: r[1])
+        out.append(f"ambiguous wedge: start {s} reached a pose {mm:.1f} mm / {deg:.1f} deg "
+                   f"away that scores {score:.3f} against {wedge.fit.best.score:.3f}")
+    return out
+
+
 def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
                     touching: float = 0.0,
-                    policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY) -> Verdict:
+                    policy: ReductionPolicy = DEFAULT_REDUCTION_POLICY,
+                    wedge=None, contacts: dict | None = None) -> Verdict:
     """The verdict on the chosen candidate of ``fit`` and the reduced fragments' overlap;
     ``touching``: share of the distal fracture surface within 1 mm of the proximal
-    fragment as scanned."""
+    fragment as scanned; ``wedge``: a :class:`~kneenav.fracture.assembly.WedgeFit`;
+    ``contacts``: interpenetration depth (mm) per pair of reduced pieces."""
     ref = fit.best.refinement
     reasons, warnings = [], []
     if not ref.rms_mm <= policy.max_rms_mm:
@@ -72,10 +104,15 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
             f"{100 * ref.proximal_fraction:.0f}% of the proximal fracture surface meet the "
             f"other fragment (need {100 * policy.min_overlap:.0f}% of one): a wedge between "
             "them or a wrong pose")
-    if interpenetration_mm > policy.max_interpenetration_mm:
-        reasons.append(
-            f"the reduced fragments interpenetrate by {interpenetration_mm:.2f} mm > "
-            f"{policy.max_interpenetration_mm} mm")
+    pairs = contacts if contacts else {"": interpenetration_mm}
+    for pair, depth in pairs.items():
+        if depth > policy.max_interpenetration_mm:
+            which = f" ({pair})" if pair else ""
+            reasons.append(
+                f"the reduced fragments{which} interpenetrate by {depth:.2f} mm > "
+                f"{policy.max_interpenetration_mm} mm")
+    if wedge is not None:
+        reasons += _wedge_reasons(wedge, policy)
     if fit.rivals and policy.reject_ambiguous:
         s, score, mm, deg = max(fit.rivals, key=lambda r: r[1])
         reasons.append(
