@@ -12,7 +12,10 @@ succeeds when both are within 1 mm and 1 deg.
 
 prints a table per case and the summary; writes DIR/ct_reduction.csv. Each reduction's
 verdict is recorded (``accepted``, ``reasons``); ``silently_wrong`` counts accepted plans
-that miss the success bounds. ``--crop 0`` scans the whole femur; ``--only 0,3`` runs those
+that miss the success bounds. Wedge cases (4, 5, 10, 11, 16, 17; with ``--noisy-wedges``
+also 30-35 at 60 HU) record the wedge's own error too (``wedge_error_mm``/``_deg``, on its
+fracture points, against ``wedge_reduction`` of the truth); success is the distal's.
+``--crop 0`` scans the whole femur; ``--only 0,3`` runs those
 case numbers. ``--surface`` instead
 scans each unbroken femur (0.8 mm) and prints the marching-cubes area and volume against the
 source mesh's at 300 HU and at 770 HU (half way from soft tissue to cortex).
@@ -38,11 +41,13 @@ NAMES = ("LHDL_CT_femur_r.ply", "MC22_femur_r.ply", "MC22_femur_l.ply")
 SUCCESS_MM, SUCCESS_DEG = 1.0, 1.0
 
 
-def cases(quick: bool = False):
+def cases(quick: bool = False, noisy_wedges: bool = False):
     out = [(f, fr, d, 20.0) for f in NAMES for fr in ("oblique", "transverse", "wedge")
            for d in ("small", "large")]
     out += [(f, fr, d, 60.0) for f in NAMES for fr in ("oblique", "transverse")
             for d in ("small", "large")]
+    if noisy_wedges:  # cases 30-35
+        out += [(f, "wedge", d, 60.0) for f in NAMES for d in ("small", "large")]
     return out[::5] if quick else out
 
 
@@ -67,6 +72,8 @@ def main() -> None:
     ap.add_argument("--crop", type=float, default=40.0,
                     help="shaft kept around the fracture (mm); 0: the whole femur")
     ap.add_argument("--only", help="comma-separated case numbers (0-29) to run")
+    ap.add_argument("--noisy-wedges", action="store_true",
+                    help="add the 6 wedge cases at 60 HU noise (cases 30-35)")
     args = ap.parse_args()
     if args.surface:
         surface_accuracy()
@@ -77,7 +84,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     surfaces, landmarks = {}, {}
     rows = []
-    todo = list(enumerate(cases(False)))
+    todo = list(enumerate(cases(False, args.noisy_wedges)))
     if args.quick:
         todo = todo[::5]
     if args.only:
@@ -98,15 +105,21 @@ def main() -> None:
                 flag, depth, err = red.flagged, red.interpenetration_mm, ""
                 reg_s = red.times_s["registration"]
                 accepted, reasons = red.accepted, "; ".join(red.verdict.reasons)
+                w_mm = w_deg = float("nan")
+                if red.wedge is not None:
+                    w_mm, w_deg = reduction_errors(
+                        red.wedge.transform, np.asarray(case.info["wedge_reduction"]),
+                        red.wedge.points)
             except Exception as exc:  # a refused case is an outcome of the trial
-                e_mm = e_deg = depth = reg_s = float("nan")
+                e_mm = e_deg = depth = reg_s = w_mm = w_deg = float("nan")
                 flag, err = True, f"{type(exc).__name__}: {exc}"
                 accepted, reasons = False, "refused"
             rows.append(dict(case=i, femur=name.split(".")[0], fracture=fracture, displacement=disp,
                              noise_hu=noise, method=method,
                              translation_mm=case.info["translation_mm"],
                              rotation_deg=case.info["rotation_deg"], error_mm=e_mm,
-                             error_deg=e_deg, success=bool(e_mm <= SUCCESS_MM
+                             error_deg=e_deg, wedge_error_mm=w_mm, wedge_error_deg=w_deg,
+                             success=bool(e_mm <= SUCCESS_MM
                                                            and e_deg <= SUCCESS_DEG),
                              flagged=flag, accepted=accepted,
                              silently_wrong=bool(accepted and not (e_mm <= SUCCESS_MM

@@ -111,19 +111,3 @@ def test_unbroken_bone_is_refused(case):
         reduce_fracture(Volume(a, case.ct.spacing, case.ct.origin))
     with pytest.raises(KneenavError, match="frame"):
         reduce_fracture(case.ct, frame="robot")
-
-
-def test_a_wedge_fracture_is_refused_not_planned_wrong():
-    """Wedge (butterfly) fractures: the two largest fragments fitted alone were wrong in 5 of
-    5 simulated three-fragment cases: a third main fragment is refused, saying what to do."""
-    from kneenav.anatomy import detect_landmarks
-    from kneenav.ct.fragments import identify_fragments
-    from kneenav.ct.simulate import simulate_fracture
-
-    s = Surface.load(femur_path("LHDL_CT_femur_r.ply"))
-    case = simulate_fracture(s, "wedge", "large", rng=np.random.default_rng(5), voxel_mm=1.0,
-                             crop_mm=30, landmarks=detect_landmarks(s))
-    fr = identify_fragments(case.ct)
-    assert len(fr.main) == 3
-    with pytest.raises(KneenavError, match="3 main fragments .*wedge"):
-        reduce_fracture(case.ct, fragments=fr)

@@ -185,6 +185,13 @@ def run_reduce(args: argparse.Namespace) -> int:
     reduced = red.meshes[red.distal].copy()
     reduced.apply_transform(red.transform)
     write_mesh(reduced, out / "distal_reduced.stl")
+    written = "proximal.stl, distal_scanned.stl, distal_reduced.stl"
+    if red.wedge is not None:
+        write_mesh(red.meshes[red.wedge.label], out / "wedge_scanned.stl")
+        w = red.meshes[red.wedge.label].copy()
+        w.apply_transform(red.wedge.transform)
+        write_mesh(w, out / "wedge_reduced.stl")
+        written += ", wedge_scanned.stl, wedge_reduced.stl"
     plot_reduction(red, out / "before_after.png")
     bar.close()
     p = red.robot
@@ -200,11 +207,21 @@ def run_reduce(args: argparse.Namespace) -> int:
           f"{red.fit.best.start} of {len(red.fit.candidates)}")
     print("times: " + ", ".join(f"{k} {v:.2f} s" for k, v in d["times_s"].items())
           + f"; total {sum(d['times_s'].values()):.2f} s")
+    if red.wedge is not None:
+        w, q = red.wedge, red.wedge_robot
+        print(f"wedge (fragment {w.label}): alpha {q.alpha:.2f}, beta {q.beta:.2f}, gamma "
+              f"{q.gamma:.2f} deg; tx {q.tx:.2f}, ty {q.ty:.2f}, tz {q.tz:.2f} mm (about its "
+              f"fracture centre); faces meeting {100 * w.proximal_meeting:.0f}% (proximal) / "
+              f"{100 * w.distal_meeting:.0f}% (distal)")
     if truth is not None:
         e_mm, e_deg = reduction_errors(red.transform, np.asarray(truth["transform"], float),
                                        red.distal_points)
         print(f"error vs truth: {e_mm:.3f} mm (fracture-surface points, mean), {e_deg:.3f} deg")
-    print(f"written {out / 'reduction.json'}, reduction.tfm, proximal.stl, distal_scanned.stl, "
-          "distal_reduced.stl, before_after.png")
+        if red.wedge is not None and "wedge_reduction" in truth:
+            e_mm, e_deg = reduction_errors(red.wedge.transform,
+                                           np.asarray(truth["wedge_reduction"], float),
+                                           red.wedge.points)
+            print(f"wedge error vs truth: {e_mm:.3f} mm, {e_deg:.3f} deg")
+    print(f"written {out / 'reduction.json'}, reduction.tfm, {written}, before_after.png")
     print(f"verdict: {red.verdict.summary()}")
     return 0 if red.accepted else REJECTED_STATUS

@@ -8,7 +8,8 @@ import numpy as np
 
 
 def plot_reduction(reduction, path, *, title: str = "", max_points: int = 6000) -> Path:
-    """Coronal (x-z) and sagittal (y-z) views of the fragments, scanned and reduced (LPS)."""
+    """Coronal (x-z) and sagittal (y-z) views of the fragments (and a wedge), scanned and
+    reduced (LPS)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,6 +26,8 @@ def plot_reduction(reduction, path, *, title: str = "", max_points: int = 6000) 
 
     prox = pts(reduction.meshes[reduction.proximal])
     dist = reduction.meshes[reduction.distal]
+    wedge = getattr(reduction, "wedge", None)
+    wmesh = None if wedge is None else reduction.meshes[wedge.label]
     fig, axes = plt.subplots(1, 4, figsize=(14, 6), sharey=True)
     T = reduction.transform
     views = [("before, coronal", 0, None), ("before, sagittal", 1, None),
@@ -33,6 +36,9 @@ def plot_reduction(reduction, path, *, title: str = "", max_points: int = 6000) 
         d = pts(dist, M)
         ax.scatter(prox[:, k], prox[:, 2], s=0.3, c="tab:blue", label="proximal")
         ax.scatter(d[:, k], d[:, 2], s=0.3, c="tab:orange", label="distal")
+        if wmesh is not None:
+            w = pts(wmesh, None if M is None else wedge.transform)
+            ax.scatter(w[:, k], w[:, 2], s=0.3, c="tab:green", label="wedge")
         ax.set_title(name)
         ax.set_xlabel("x (L, mm)" if k == 0 else "y (P, mm)")
         ax.set_aspect("equal")
