@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 
 from ..errors import KneenavError
+from ..registration.icp import MIN_POINTS_EXTENT_MM
 from ..registration.models import rigid_plane_update
 from ..registration.ndt import ndt
 from ..registration.point_to_plane import point_to_plane_icp
@@ -190,7 +191,7 @@ class Candidate:
     transform: np.ndarray
     score: float
     coarse: RegistrationResult | None
-    fine: RegistrationResult
+    fine: RegistrationResult | None  #: None for a face under 20 mm (a wedge's): refined only
     refinement: Refinement
 
 
@@ -220,14 +221,17 @@ def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
     P = dist.points[uniform_subsample(dist.points, MAX_POINTS)]
     P_coarse = P[uniform_subsample(P, MAX_NDT_POINTS)]
     Y = prox.points[uniform_subsample(prox.points, 4 * MAX_POINTS)]
+    # ICP refuses a patch under 20 mm (a units check); the symmetric refinement, itself a
+    # point-to-plane ICP, carries a small face (a wedge's) alone
+    small = float(np.ptp(P, axis=0).max()) < MIN_POINTS_EXTENT_MM
     cands = []
     for k, T0 in enumerate(_starts(dist, prox) if starts is None else starts):
         c_res = ndt(P_coarse, Y, init=T0) if coarse else None
         T1 = T0 if c_res is None else c_res.transform
         try:
-            f_res = point_to_plane_icp(P, prox.surface, init=T1,
-                                       max_distance_mm=REFINE_DISTANCE_MM)
-            T2, ref = refine_symmetric(f_res.transform, dist, prox)
+            f_res = None if small else point_to_plane_icp(
+                P, prox.surface, init=T1, max_distance_mm=REFINE_DISTANCE_MM)
+            T2, ref = refine_symmetric(T1 if f_res is None else f_res.transform, dist, prox)
         except KneenavError:
             continue
         cands.append(Candidate(k, T2, pose_score(T2, dist, prox), c_res, f_res, ref))

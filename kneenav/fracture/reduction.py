@@ -101,7 +101,7 @@ class Reduction:
         return self.fit.best.coarse
 
     @property
-    def fine(self) -> RegistrationResult:
+    def fine(self) -> RegistrationResult | None:
         """The chosen start's point-to-plane ICP result (before the symmetric refinement)."""
         return self.fit.best.fine
 
@@ -138,7 +138,7 @@ class Reduction:
                 "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
                            for s, sc, mm, deg in self.fit.rivals],
             },
-            "fine_rms_mm": self.fine.rms,
+            "fine_rms_mm": None if self.fine is None else self.fine.rms,
             "coarse": None if self.coarse is None else self.coarse.model,
             "times_s": dict(self.times_s),
             "fragments_mm3": None if self.fragments is None else list(

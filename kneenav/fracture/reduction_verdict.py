@@ -129,6 +129,6 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
         accepted=not reasons, reasons=tuple(reasons), warnings=tuple(warnings),
         rms_mm=float(ref.rms_mm),
         inlier_fraction=float(best_overlap),
-        n_points=int(fit.best.fine.n_points),
+        n_points=0 if fit.best.fine is None else int(fit.best.fine.n_points),
         converged=bool(ref.converged), scales=(1.0, 1.0, 1.0),
     )
