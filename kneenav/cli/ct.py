@@ -47,7 +47,9 @@ def add_parser(subparsers) -> None:
 
     r = sub.add_parser(
         "reduce", help="plan the reduction of a shaft fracture, with a verdict",
-        description="Plan the reduction of the distal fragment onto the proximal one. Exit "
+        description="Plan the reduction of the distal fragment onto the proximal one (and of "
+        "a wedge, a third main fragment, between them: wedge_*.stl, 'wedge' in "
+        "reduction.json). Exit "
         f"status 0: plan accepted; {REJECTED_STATUS}: planned but rejected by the verdict "
         "(reasons printed; the files are written for inspection); 2: a user mistake.")
     r.add_argument("ct", help="CT file or DICOM series folder")
