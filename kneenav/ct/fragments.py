@@ -122,7 +122,8 @@ class SplitComponents:
     name = "split-components"
 
     def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1500.0,
-                 step_hu: float = 150.0, seed_fraction: float = 0.05) -> None:
+                 step_hu: float = 150.0, seed_fraction: float = 0.05,
+                 separation_fraction: float = 0.6) -> None:
         if not opening_mm >= 0:
             raise KneenavError("opening_mm must be a non-negative radius in mm")
         self.opening_mm = float(opening_mm)
@@ -130,6 +131,12 @@ class SplitComponents:
         self.step_hu = float(step_hu)
         #: seeds smaller than this fraction of the second-largest piece are not fragments
         self.seed_fraction = float(seed_fraction)
+        #: thresholds whose second-largest piece keeps this fraction of its largest size
+        #: compete on their number of sizeable pieces (a wedge). 0.8 merged the wedge into a
+        #: main fragment in 2 of the 6 simulated wedge cases at 60 HU noise (it separates at
+        #: 1300 HU, where the second piece keeps 67-73%); 0.5-0.8 pick the same threshold
+        #: in all 24 two-fragment study cases
+        self.separation_fraction = float(separation_fraction)
 
     def _ball(self, volume: Volume) -> np.ndarray:
         r = [max(int(np.floor(self.opening_mm / s)), 0) for s in volume.spacing[::-1]]
@@ -146,7 +153,8 @@ class SplitComponents:
         ball = self._ball(volume)
         # the threshold at which the second-largest piece is largest: where the broken ends
         # come apart, before thin cortex elsewhere falls apart too; among thresholds within
-        # 80% of that, the one with the most sizeable pieces (a wedge), the lowest first
+        # separation_fraction of that, the one with the most sizeable pieces (a wedge), the
+        # lowest first
         trials = []
         # the threshold is chosen on a 2x coarser copy of a big bone box (a whole femur; 8x
         # fewer voxels); a scan of the shaft alone is searched at full resolution
@@ -169,7 +177,7 @@ class SplitComponents:
         seeds = None
         if trials:
             top = max(tr[0] for tr in trials)
-            _, _, t = max((tr for tr in trials if tr[0] >= 0.8 * top),
+            _, _, t = max((tr for tr in trials if tr[0] >= self.separation_fraction * top),
                           key=lambda tr: (tr[1], -tr[2]))
             m = v >= t
             if ball.size > 1:
