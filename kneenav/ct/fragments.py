@@ -135,7 +135,7 @@ class SplitComponents:
         #: compete on their number of sizeable pieces (a wedge). 0.8 merged the wedge into a
         #: main fragment in 2 of the 6 simulated wedge cases at 60 HU noise (it separates at
         #: 1300 HU, where the second piece keeps 67-73%); 0.5-0.8 pick the same threshold
-        #: in all 24 two-fragment study cases
+        #: in all 24 two-fragment study cases, 0.6 and 0.8 in 5 whole-femur scans
         self.separation_fraction = float(separation_fraction)
 
     def _ball(self, volume: Volume) -> np.ndarray:
