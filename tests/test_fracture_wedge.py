@@ -142,10 +142,14 @@ def test_four_main_fragments_are_refused(case):
         reduce_fracture(c.ct, fragments=four)
 
 
-def test_cli_writes_the_wedge(case, tmp_path, capsys):
+def test_cli_writes_the_wedge(case, reduction, tmp_path, capsys, monkeypatch):
+    """What ``kneenav ct reduce`` writes for a wedge; the plan is the fixture's (the same CT;
+    reduce_fracture itself is tested above), so the CLI's files are checked in ~1 s."""
+    import kneenav.fracture.reduction as reduction_module
     from kneenav.cli import main
     from kneenav.volume import write_volume
 
+    monkeypatch.setattr(reduction_module, "reduce_fracture", lambda *a, **k: reduction)
     c, _ = case
     write_volume(c.ct, tmp_path / "ct.nii.gz")
     (tmp_path / "truth.json").write_text(json.dumps(c.truth_dict()))
