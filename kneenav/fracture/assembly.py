@@ -187,8 +187,13 @@ def fit_wedge(mesh: trimesh.Trimesh, label: int, prox: FractureSurface, *,
               coarse: bool = True) -> WedgeFit:
     """The wedge fragment's mesh (scanned) onto the proximal fracture surface ``prox``."""
     up_face, down_face = wedge_faces(mesh, -prox.axis)
-    fit = register_fragments(up_face, prox, coarse=coarse,
-                             starts=wedge_starts(up_face, prox))
+    try:
+        fit = register_fragments(up_face, prox, coarse=coarse,
+                                 starts=wedge_starts(up_face, prox))
+    except KneenavError as exc:
+        raise KneenavError(
+            f"the wedge fragment ({label}) could not be fitted to the proximal fragment: "
+            f"{exc}; check it by eye, or pass fragments= with the two main pieces") from exc
     return WedgeFit(label, fit.best.transform, fit, up_face, down_face)
 
 
