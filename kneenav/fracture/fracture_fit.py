@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 
 from ..errors import KneenavError
+from ..registration.icp import MIN_POINTS_EXTENT_MM
 from ..registration.models import rigid_plane_update
 from ..registration.ndt import ndt
 from ..registration.point_to_plane import point_to_plane_icp
@@ -59,11 +60,13 @@ class FractureSurface:
 
 
 def fracture_surface(mesh: trimesh.Trimesh, towards, *, max_angle_deg=FRACTURE_NORMAL_DEG,
-                     depth_mm=FRACTURE_DEPTH_MM) -> FractureSurface:
-    """The broken end of a fragment's surface that faces the point ``towards`` (mm)."""
+                     depth_mm=FRACTURE_DEPTH_MM, axis=None) -> FractureSurface:
+    """The broken end of a fragment's surface that faces the point ``towards`` (mm);
+    ``axis``: the fragment's shaft axis (default: its vertices' principal axis)."""
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     c = V.mean(axis=0)
-    a = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    a = (np.linalg.svd(V - c, full_matrices=False)[2][0] if axis is None
+         else np.asarray(axis, float) / np.linalg.norm(axis))
     if (np.asarray(towards) - c) @ a < 0:
         a = -a
     s = (V - c) @ a
@@ -188,7 +191,7 @@ class Candidate:
     transform: np.ndarray
     score: float
     coarse: RegistrationResult | None
-    fine: RegistrationResult
+    fine: RegistrationResult | None  #: None for a face under 20 mm (a wedge's): refined only
     refinement: Refinement
 
 
@@ -211,19 +214,24 @@ def _apart(Ta: np.ndarray, Tb: np.ndarray, P: np.ndarray) -> tuple[float, float]
 
 
 def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
-                       coarse: bool = True) -> FragmentFit:
-    """Distal fracture surface onto the proximal one, from every start (see module doc)."""
+                       coarse: bool = True, starts=None) -> FragmentFit:
+    """Distal fracture surface onto the proximal one, from every start (see module doc);
+    ``starts``: 4 x 4 start poses instead of the default ones (a wedge's, see
+    :mod:`kneenav.fracture.assembly`)."""
     P = dist.points[uniform_subsample(dist.points, MAX_POINTS)]
     P_coarse = P[uniform_subsample(P, MAX_NDT_POINTS)]
     Y = prox.points[uniform_subsample(prox.points, 4 * MAX_POINTS)]
+    # ICP refuses a patch under 20 mm (a units check); the symmetric refinement, itself a
+    # point-to-plane ICP, carries a small face (a wedge's) alone
+    small = float(np.ptp(P, axis=0).max()) < MIN_POINTS_EXTENT_MM
     cands = []
-    for k, T0 in enumerate(_starts(dist, prox)):
+    for k, T0 in enumerate(_starts(dist, prox) if starts is None else starts):
         c_res = ndt(P_coarse, Y, init=T0) if coarse else None
         T1 = T0 if c_res is None else c_res.transform
         try:
-            f_res = point_to_plane_icp(P, prox.surface, init=T1,
-                                       max_distance_mm=REFINE_DISTANCE_MM)
-            T2, ref = refine_symmetric(f_res.transform, dist, prox)
+            f_res = None if small else point_to_plane_icp(
+                P, prox.surface, init=T1, max_distance_mm=REFINE_DISTANCE_MM)
+            T2, ref = refine_symmetric(T1 if f_res is None else f_res.transform, dist, prox)
         except KneenavError:
             continue
         cands.append(Candidate(k, T2, pose_score(T2, dist, prox), c_res, f_res, ref))
