@@ -13,11 +13,14 @@ answers from that list while the move provably cannot bring another triangle nea
 
 Where a closest point lies on an edge or corner shared by several triangles, all are at
 (nearly) the same distance and the choice only decides which face normal ICP's
-point-to-plane step sees; the kernels give such a tie to the lowest triangle id (``_better``),
-so the answer does not depend on the search order or the warm start. (Until issue 12's second
-pass, ties went to libigl's AABB tree, the engine kneenav used before; that cost ~1 ms per
-query, a fifth of a registration, and moves results only within the rounding floor that
-``benchmarks/bench_studies.py --jitter-atlas-mm 1e-9`` shows.)
+point-to-plane step sees. The kernels give a tie to the smaller rounded distance, then the
+lower triangle id (a total order: the answer does not depend on the search order or the warm
+start); by default those points (about 1-10%) are then settled by libigl's AABB tree, the
+engine kneenav used before, so registrations are identical to its results
+(``TriangleTree.break_ties``). That costs ~1 ms per query, so where only distances are
+needed, or in the basin check's restarts, the kernel's choice is kept (``ties=False``,
+:meth:`kneenav.surface.Surface.kernel_ties`): libigl's choice moves the converged pose along
+the flat bottom of the RMS valley by up to 0.05 deg against the kernel's (issue 12).
 
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
@@ -312,6 +315,33 @@ def _track(P, p0, reach, lists, lists_d, n_in, prev, margin_min, factor, margin_
     return n_fallback
 
 
+@njit(cache=True, nogil=True)
+def _on_boundary(C, tri, rank, A, AB, AC, tol):  # pragma: no cover - compiled
+    """True where the closest point lies on (within ``tol`` barycentric of) an edge or a
+    corner of its triangle: there the neighbouring triangles are as near (a tie)."""
+    out = np.zeros(C.shape[0], np.bool_)
+    for i in range(C.shape[0]):
+        k = rank[tri[i]]
+        qx, qy, qz = C[i, 0] - A[k, 0], C[i, 1] - A[k, 1], C[i, 2] - A[k, 2]
+        d00 = AB[k, 0] ** 2 + AB[k, 1] ** 2 + AB[k, 2] ** 2
+        d11 = AC[k, 0] ** 2 + AC[k, 1] ** 2 + AC[k, 2] ** 2
+        d01 = AB[k, 0] * AC[k, 0] + AB[k, 1] * AC[k, 1] + AB[k, 2] * AC[k, 2]
+        d20 = qx * AB[k, 0] + qy * AB[k, 1] + qz * AB[k, 2]
+        d21 = qx * AC[k, 0] + qy * AC[k, 1] + qz * AC[k, 2]
+        den = d00 * d11 - d01 * d01
+        if den <= 0.0:
+            out[i] = True
+            continue
+        v = (d11 * d20 - d01 * d21) / den
+        w = (d00 * d21 - d01 * d20) / den
+        out[i] = min(v, w, 1.0 - v - w) <= tol
+    return out
+
+
+#: barycentric margin within which a closest point counts as on an edge or corner
+BOUNDARY_TOL = 1e-9
+
+
 class TriangleTree:
     """The compiled tree of one triangle mesh (float64, C-contiguous arrays).
 
@@ -337,17 +367,40 @@ class TriangleTree:
         self.tb = np.ascontiguousarray(np.hstack([t.min(axis=1), t.max(axis=1)]))
         self.n_triangles = len(F)
         self.V, self.F = V, F
+        self._igl = None
+
+    def break_ties(self, P, sq, tri, C) -> int:
+        """Where the closest point lies on a shared edge or corner, several triangles are
+        equally near; take libigl's AABB answer there (the engine kneenav used before), so
+        the triangle, hence the normal ICP's point-to-plane step uses, is the one it chose.
+        Modifies the arrays in place; returns how many points were tied."""
+        idx = np.flatnonzero(_on_boundary(C, tri, self.rank, self.A, self.AB, self.AC,
+                                          BOUNDARY_TOL))
+        if len(idx):
+            if self._igl is None:
+                import igl
+
+                self._igl = igl.AABB()
+                self._igl.init(self.V, self.F)
+            s2, t2, c2 = self._igl.squared_distance(self.V, self.F,
+                                                    np.ascontiguousarray(P[idx]))
+            sq[idx] = np.asarray(s2).reshape(-1)
+            tri[idx] = np.asarray(t2).reshape(-1)
+            C[idx] = np.asarray(c2).reshape(-1, 3)
+        return len(idx)
 
     def _arrays(self):
         return (self.A, self.AB, self.AC, self.tb, self.nb, self.left, self.start, self.count,
                 self.order, self.rank)
 
-    def query(self, P: np.ndarray, warm: np.ndarray | None = None
+    def query(self, P: np.ndarray, warm: np.ndarray | None = None, ties: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(squared distances, triangle ids, closest points) for N x 3 float64 points.
 
         ``warm``: per point a triangle id whose distance starts the search as its bound
-        (e.g. last iteration's), -1 for none; the answer is exact either way.
+        (e.g. last iteration's), -1 for none; the answer is exact either way. ``ties``:
+        settle ties as libigl does (:meth:`break_ties`); False keeps the kernel's choice
+        (same distances and points, only the triangle of a tie may differ).
         """
         P = np.ascontiguousarray(P, dtype=np.float64)
         n = len(P)
@@ -361,6 +414,8 @@ class TriangleTree:
                 raise ValueError("warm triangle ids out of range")
         sq, tri, C = np.empty(n), np.empty(n, np.int64), np.empty((n, 3))
         _query(P, warm, *self._arrays(), sq, tri, C)
+        if ties:
+            self.break_ties(P, sq, tri, C)
         return sq, tri, C
 
     def tracker(self, n: int, margin_mm: float = MARGIN_MM, capacity: int = CAPACITY
@@ -387,9 +442,15 @@ class Tracker:
         #: how many point queries fell back to the tree (the rest: certified from the list)
         self.fallbacks = 0
         self.queries = 0
+        #: how many point queries were ties settled by libigl (see TriangleTree.break_ties)
+        self.ties = 0
+        #: settle ties as libigl does (set per ICP run by Surface.tracker)
+        self.libigl_ties = True
 
-    def query(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(squared distances, triangle ids, closest points) of the n points at P."""
+    def query(self, P: np.ndarray, ties: bool | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(squared distances, triangle ids, closest points) of the n points at P; ``ties``
+        as for :meth:`TriangleTree.query` (None: ``libigl_ties``)."""
         P = np.ascontiguousarray(P, dtype=np.float64)
         if P.shape != (self.n, 3):
             raise ValueError(f"the tracker follows {self.n} points, got an array {P.shape}")
@@ -397,5 +458,7 @@ class Tracker:
         self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in,
                                  self.prev, self.margin, self.factor, self.margin_max,
                                  *self.tree._arrays(), sq, tri, C)
+        if self.libigl_ties if ties is None else ties:
+            self.ties += self.tree.break_ties(P, sq, tri, C)
         self.queries += self.n
         return sq, tri, C

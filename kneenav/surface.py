@@ -19,6 +19,7 @@ trimesh's proximity query and a nearest-vertex KD-tree.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import threading
@@ -60,7 +61,8 @@ class _LibiglTree:
         self._aabb = igl.AABB()
         self._aabb.init(vertices, faces)
 
-    def query(self, P: np.ndarray, warm=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def query(self, P: np.ndarray, warm=None, ties=None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sq, tri, C = self._aabb.squared_distance(self.V, self.F, np.ascontiguousarray(P))
         return (np.asarray(sq, dtype=float).reshape(-1),
                 np.asarray(tri, dtype=np.int64).reshape(-1), np.asarray(C, dtype=float))
@@ -274,8 +276,9 @@ class Surface:
 
         The last tracker of each size is kept per thread and handed out again, so the next
         stage (or the next registration of the same points) starts warm. Its state only
-        bounds the search: answers are exact whatever points it followed before, and near
-        ties go to the lowest triangle id, so they do not depend on that history either.
+        bounds the search: answers are exact whatever points it followed before, and ties
+        are settled by a fixed rule, so they do not depend on that history either (libigl's
+        choice, or inside :meth:`kernel_ties` the kernel's).
         """
         pool = getattr(self._trackers, "pool", None)
         if pool is None:
@@ -285,7 +288,30 @@ class Surface:
             if len(pool) >= 4:
                 pool.clear()
             t = pool[int(n)] = self.tree.tracker(int(n))
+        if hasattr(t, "libigl_ties"):
+            t.libigl_ties = not getattr(self._trackers, "kernel_ties", False)
         return t
+
+    @contextlib.contextmanager
+    def kernel_ties(self):
+        """Inside this block (this thread), ICP runs started on this surface keep the
+        compiled kernel's choice of triangle where a closest point lies on a shared edge or
+        corner (see :mod:`kneenav.closest`): the same distances and closest points, ~1 ms per
+        query cheaper, a tie's face normal possibly the neighbour's. For work whose outcome
+        is only compared, not returned (the method's basin-check restarts)."""
+        old = getattr(self._trackers, "kernel_ties", False)
+        self._trackers.kernel_ties = True
+        try:
+            yield self
+        finally:
+            self._trackers.kernel_ties = old
+
+    def distances(self, points) -> np.ndarray:
+        """Exact unsigned distances (mm) of N x 3 points (ties need no settling here); warm
+        from the last query of as many points, e.g. the registration that just ended."""
+        P = np.ascontiguousarray(as_points(points, name="query points"), dtype=float)
+        sq = self.tracker(len(P)).query(P, ties=False)[0]
+        return np.sqrt(np.maximum(sq, 0.0))
 
     def signed_distance(self, points) -> np.ndarray:
         """Signed distance (mm): negative inside the bone, positive outside.

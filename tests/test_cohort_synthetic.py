@@ -265,3 +265,37 @@ def test_one_refused_fit_is_that_patients_outcome_not_the_studys_end(manifest, t
     assert np.isfinite(df.loc[victim, "rigid_knee_ml_mm"])
     other = entries[1].id
     assert df.loc[other, "verdict"] == "accepted" and np.isfinite(df.loc[other, "knee_ml_mm"])
+
+
+def test_dask_cohort_sends_the_atlas_once_per_worker(manifest):
+    """Issue 12: on a dask cluster the atlas mesh is scattered to every worker once and each
+    job carries only its key; the records are those of a local run."""
+    distributed = pytest.importorskip("dask.distributed")
+    import pickle
+
+    from kneenav.cohort.runner import CohortJob
+    from kneenav.evaluation import MeshData
+
+    entries, atlas = _entries_atlas(manifest)
+    entries = entries[:2]
+    kw = dict(n_points=150, seed=3, progress=False)
+    local = cohort_study(entries, atlas, workers=1, **kw)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        dask = cohort_study(entries, atlas, scheduler=client, **kw)
+    cols = ["patient", "atlas", *TRE_FIELDS, "rms_mm", "verdict"]
+    pd.testing.assert_frame_equal(dask.results[cols].sort_values("patient").reset_index(drop=True),
+                                  local.results[cols].sort_values("patient").reset_index(drop=True))
+    # what a task carries: the atlas as its key only
+    from kneenav.cohort.runner import AtlasData
+
+    mesh = MeshData.from_surface(atlas.surface)
+    patient = MeshData(np.zeros((3, 3)), np.array([[0, 1, 2]]), "p", "patient-key")
+    job = CohortJob(entries[0], patient, None, (AtlasData("a", mesh, atlas.landmarks, "fp"),), 3)
+    light = job.without_shared()
+    assert len(pickle.dumps(light)) < len(pickle.dumps(job)) / 2
+    assert light.atlases[0].mesh.is_ref and light.shared_meshes()[0].key == mesh.key
+    fresh = MeshData(np.zeros((3, 3)), np.zeros((1, 3), np.int64), "x", "no-such-key").ref()
+    with pytest.raises(KneenavError, match="sent to the workers once"):
+        fresh.surface()

@@ -148,3 +148,22 @@ def test_registration_independent_of_tracker_history(numba_atlas, distal_points)
     np.testing.assert_array_equal(a.transform, b.transform)
     assert a.rms_history == b.rms_history
     assert np.all(np.diff(a.rms_history) <= 0)
+
+
+def test_kernel_ties_and_distances_change_no_distance(numba_atlas):
+    """Issue 12: ``kernel_ties`` keeps the kernel's triangle on a shared edge/corner instead of
+    libigl's (same distances and points), only inside its block; ``distances`` is exact."""
+    S = numba_atlas
+    rng = np.random.default_rng(2)
+    P = S.vertices[rng.choice(len(S.vertices), 400)] + rng.normal(size=(400, 3))  # many ties
+    sq, tri, C = S.tracker(len(P)).query(P)
+    with S.kernel_ties():
+        t = S.tracker(len(P))
+        assert not t.libigl_ties
+        sq_k, tri_k, C_k = t.query(P)
+    assert S.tracker(len(P)).libigl_ties  # restored after the block
+    np.testing.assert_allclose(sq_k, sq, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(C_k, C, rtol=0, atol=1e-9)
+    assert (tri_k != tri).any()  # vertex ties: the kernel's choice is not libigl's
+    np.testing.assert_allclose(S.distances(P), np.sqrt(sq), rtol=0, atol=1e-12)
+    assert_exact((S.distances(P) ** 2, tri, C), S.vertices, S.faces, P)

@@ -27,29 +27,20 @@ def _case():
 
 
 def test_libigl_and_numba_engines_give_the_same_registration(monkeypatch):
-    """Plain ICP (closed-form steps from the exact closest points only) is the same on both
-    engines step by step. The default point-to-plane steps also use the face normal of the
-    closest triangle, and where a closest point lies on a shared edge or corner the engines
-    pick different (equally near) triangles; that moves the converged pose along the flat
-    bottom of the RMS valley (RMS within 1e-4 mm) but not out of the minimum."""
     atlas, P, init = _case()
     V, F = atlas.surface.vertices, atlas.surface.faces
+    results = {}
+    for engine in ("numba", "libigl"):
+        monkeypatch.setenv("KNEENAV_CLOSEST", engine)
+        S = Surface(V, F, name=engine)
+        assert S.engine == engine
+        results[engine] = register(P, S, init=init, model="affine")
+    a, b = results["numba"], results["libigl"]
+    assert abs(a.rms - b.rms) < 1e-4
+    # exact engines: the same minimum; rounding may flip the last accept/stop decision
+    dT = np.linalg.inv(a.transform) @ b.transform
     knee = atlas.landmarks.knee_center
-
-    def knee_shift(a, b):
-        dT = np.linalg.inv(a.transform) @ b.transform
-        return np.linalg.norm(dT[:3, :3] @ knee + dT[:3, 3] - knee)
-
-    for options, tol_mm in ((dict(accelerate=None, max_iterations=25), 1e-6), ({}, 0.6)):
-        results = {}
-        for engine in ("numba", "libigl"):
-            monkeypatch.setenv("KNEENAV_CLOSEST", engine)
-            S = Surface(V, F, name=engine)
-            assert S.engine == engine
-            results[engine] = register(P, S, init=init, model="affine", **options)
-        a, b = results["numba"], results["libigl"]
-        assert abs(a.rms - b.rms) < 1e-4, options
-        assert knee_shift(a, b) < tol_mm, options
+    assert np.linalg.norm(dT[:3, :3] @ knee + dT[:3, 3] - knee) < 0.01
 
 
 def test_engine_choice_errors(monkeypatch):

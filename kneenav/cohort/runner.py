@@ -21,7 +21,7 @@ deformation of itself measures nothing about other bones (knee AP error ~0.01 mm
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +110,14 @@ class CohortJob:
     @property
     def n_records(self) -> int:
         return len(self.atlases)
+
+    def shared_meshes(self) -> tuple[MeshData, ...]:
+        """The atlas meshes, the same in every job: sent once per dask worker."""
+        return tuple(a.mesh for a in self.atlases)
+
+    def without_shared(self) -> CohortJob:
+        """This job with its atlas meshes replaced by their keys (:meth:`MeshData.ref`)."""
+        return replace(self, atlases=tuple(replace(a, mesh=a.mesh.ref()) for a in self.atlases))
 
     def __call__(self) -> list[dict]:
         surface = self.mesh.surface(cache=False)

@@ -14,7 +14,10 @@ Ctrl-C cancels the jobs not yet started and re-raises ``KeyboardInterrupt``; fin
 records are already in the store, so a re-run continues where it stopped.
 
 Meshes travel to workers as :class:`MeshData` (vertex and face arrays with a content
-key); each worker process builds the exact-distance index once per mesh and caches it.
+key); each worker process builds the exact-distance index once per mesh and caches it. On a
+dask cluster a job's *shared* meshes (the atlas: the same in every job) go to every worker
+once (``client.scatter(..., broadcast=True)``), and each job carries only their keys
+(:meth:`MeshData.ref`): a job opts in with ``shared_meshes()`` and ``without_shared()``.
 
 Every record carries a configuration ``fingerprint`` (:func:`fingerprint`: a short hash of
 everything that determines its numbers: seed, points, noise, registration options,
@@ -76,9 +79,22 @@ class MeshData:
         h.update(np.ascontiguousarray(surface.faces).tobytes())
         return cls(surface.vertices, surface.faces, surface.name, h.hexdigest())
 
+    def ref(self) -> MeshData:
+        """This mesh without its arrays: its key only, for a process that has the mesh
+        already (see :func:`run_jobs` with a scheduler)."""
+        return MeshData(np.empty((0, 3)), np.empty((0, 3), np.int64), self.name, self.key)
+
+    @property
+    def is_ref(self) -> bool:
+        return len(self.vertices) == 0
+
     def surface(self, cache: bool = True) -> Surface:
         """The Surface (cached per process by ``key`` unless ``cache=False``)."""
         s = _SURFACES.get(self.key)
+        if s is None and self.is_ref:
+            raise KneenavError(
+                f"mesh {self.name!r} ({self.key[:12]}) was sent to the workers once and is not "
+                "in this process: run the job through run_jobs, which installs it first")
         if s is None:
             s = Surface(self.vertices, self.faces, name=self.name, check_units=False)
             if not cache:
@@ -339,12 +355,38 @@ def connect_scheduler(scheduler, timeout_s: float = CONNECT_TIMEOUT_S):
     )
 
 
+def _call_shared(job, meshes):
+    """A job whose shared meshes arrived once per worker: install them, then run it."""
+    for m in meshes:
+        m.surface()  # cached in this worker by key: the job's refs find it
+    return _call(job)
+
+
+def _shared(jobs) -> dict:
+    """key -> MeshData of every job's shared meshes (the atlas), in first-seen order."""
+    out: dict = {}
+    for j in jobs:
+        for m in getattr(j, "shared_meshes", tuple)():
+            out.setdefault(m.key, m)
+    return out
+
+
 def _run_dask(jobs, scheduler, collect) -> None:
     from dask.distributed import as_completed
 
     client, own = connect_scheduler(scheduler)
     try:
-        futures = client.map(_call, jobs, pure=False)
+        shared = _shared(jobs)
+        if shared:
+            # the atlas goes to every worker once, not inside every job's task
+            sent = dict(zip(shared, client.scatter(list(shared.values()), broadcast=True,
+                                                   hash=False), strict=True))
+            futures = [client.submit(_call_shared, j.without_shared(),
+                                     [sent[m.key] for m in j.shared_meshes()], pure=False)
+                       if hasattr(j, "shared_meshes") else client.submit(_call, j, pure=False)
+                       for j in jobs]
+        else:
+            futures = client.map(_call, jobs, pure=False)
         try:
             for fut in as_completed(futures):
                 collect(fut.result())

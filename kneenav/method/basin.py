@@ -14,6 +14,7 @@ reported in :class:`BasinCheck`.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
@@ -84,6 +85,12 @@ def _subsample(P: np.ndarray, n: int) -> np.ndarray:
     return P[idx]
 
 
+def _distances(surface, X: np.ndarray) -> np.ndarray:
+    """Exact distances of X to the surface (a kneenav Surface or anything with closest())."""
+    f = getattr(surface, "distances", None)
+    return f(X) if f is not None else surface.closest(X).distances
+
+
 def check_basin(
     points: np.ndarray,
     surface: Surface,
@@ -99,20 +106,25 @@ def check_basin(
     c = atlas_landmarks.knee_center
     Q = _subsample(np.asarray(points, float), search.n_points)
     sub_opts = dict(options, max_iterations=search.max_iterations, tolerance=search.tolerance)
-    d0 = surface.closest(apply(rigid.transform, Q)).distances
+    d0 = _distances(surface, apply(rigid.transform, Q))
     primary = float(np.sqrt(np.mean(d0**2)))
     names, rms, poses = [], [], []
-    for a in search.axes:
-        for sign in (1, -1):
-            R = rotation_about_axis(F[:3, _AXES[a]], sign * search.angle_deg, c)
-            name = f"{a}{'+' if sign > 0 else '-'}{search.angle_deg:g}"
-            try:
-                r = rigid_icp(Q, surface, R @ rigid.transform, **sub_opts)
-            except KneenavError:
-                continue  # a restart that finds nothing is no better basin
-            names.append(name)
-            rms.append(float(r.rms))
-            poses.append(r.transform)
+    # the restarts are only compared (their RMS) and, if one wins, refined on all points:
+    # the kernel's choice of a tied triangle serves them as well as libigl's, ~1 ms cheaper
+    # per query (see kneenav.closest)
+    ties = getattr(surface, "kernel_ties", None)
+    with ties() if ties is not None else contextlib.nullcontext():
+        for a in search.axes:
+            for sign in (1, -1):
+                R = rotation_about_axis(F[:3, _AXES[a]], sign * search.angle_deg, c)
+                name = f"{a}{'+' if sign > 0 else '-'}{search.angle_deg:g}"
+                try:
+                    r = rigid_icp(Q, surface, R @ rigid.transform, **sub_opts)
+                except KneenavError:
+                    continue  # a restart that finds nothing is no better basin
+                names.append(name)
+                rms.append(float(r.rms))
+                poses.append(r.transform)
     best, chosen = "primary", rigid
     if rms:
         k = int(np.argmin(rms))

@@ -165,7 +165,9 @@ def assess(
     """
     P = np.asarray(points, dtype=float)
     reasons, warnings = [], []
-    d = surface.closest(apply(result.transform, P)).distances
+    X = apply(result.transform, P)
+    dist = getattr(surface, "distances", None)  # exact; warm from the last ICP query
+    d = dist(X) if dist is not None else surface.closest(X).distances
     regions: dict[str, RegionQuality] = {}
     missing: tuple[str, ...] = ()
     thin: tuple[str, ...] = ()

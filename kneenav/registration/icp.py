@@ -264,7 +264,7 @@ def _icp(
     _check_units(P, S)
     _check_init(T0)
     mode = _accel_mode(accelerate)
-    if start_query is None or not M.rigid:
+    if not getattr(M, "fitter_checks_points", False) and (start_query is None or not M.rigid):
         M.check_points(P)
     fitter = M.fitter(P, T0)
     acc = _Accelerator(P, fitter) if mode == "besl-mckay" else None

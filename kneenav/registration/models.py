@@ -69,6 +69,8 @@ class RegistrationModel:
     min_points: int = 3
     #: True when every step of this model is a proper rigid motion
     rigid: bool = False
+    #: True when :meth:`fitter` raises what :meth:`check_points` would (ICP then skips it)
+    fitter_checks_points: bool = False
 
     def check_points(self, P: np.ndarray) -> None:
         """Raise :class:`KneenavError` when ``P`` cannot constrain this model."""
@@ -190,6 +192,7 @@ class AffineModel(RegistrationModel):
     name = "affine"
     min_points = 4
     rigid = False
+    fitter_checks_points = True  # its AffineSolver refuses what check_points refuses
 
     def check_points(self, P):
         AffineSolver(P)  # refuses fewer than 4 or coplanar points
