@@ -88,6 +88,23 @@ def test_basin_check_recovers_the_transepicondylar_false_minimum(atlas, patient,
     assert any("RMS" in r for r in off.verdict.reasons)
 
 
+def test_overlap_gives_the_same_result(atlas, patient, digitized):
+    """Issue 12: the basin check beside the affine stage (navigation) changes nothing, when
+    it keeps the rigid minimum and when it switches (the affine stage is then redone)."""
+    s, lm = patient
+    P, labels = digitized
+    good = rigid_icp(P, atlas.surface, initial_alignment(lm, atlas.landmarks))
+    turn = tf.rotation_about_axis(atlas.landmarks.frame()[:3, 0], 34.0,
+                                  atlas.landmarks.knee_center)
+    for start in (dict(landmarks=lm), dict(init=turn @ good.transform)):
+        a = run_method(P, atlas, labels=labels, **start)
+        b = run_method(P, atlas, labels=labels, overlap=True, **start)
+        assert b.basin.switched == a.basin.switched and b.accepted == a.accepted
+        np.testing.assert_array_equal(b.patient_to_atlas, a.patient_to_atlas)
+        assert b.verdict.to_dict() == a.verdict.to_dict()
+    assert b.basin.switched  # the second start is in the false basin
+
+
 def test_basin_check_keeps_a_good_minimum(atlas, patient, digitized):
     s, lm = patient
     P, _ = digitized

@@ -139,6 +139,28 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
+_POOL = None
+
+
+def _pool():
+    """The one extra thread that runs a basin check beside the next stage (overlap=True);
+    the compiled closest-point kernels release the GIL, so the two run side by side."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneenav-basin")
+    return _POOL
+
+
+def _next(P, surface, rigid, M, options) -> Stage:
+    """The stage after rigid, done or refused (with the reason)."""
+    try:
+        return Stage(M.name, "done", next_stage(P, surface, rigid, M, **options))
+    except KneenavError as exc:
+        return Stage(M.name, "refused", None, str(exc))
+
+
 def run_method(
     points,
     atlas,
@@ -150,6 +172,7 @@ def run_method(
     model="affine",
     policy: QualityPolicy = DEFAULT_POLICY,
     basin: BasinSearch | None = DEFAULT_BASIN_SEARCH,
+    overlap: bool = False,
     **options,
 ) -> MethodResult:
     """Register digitized ``points`` (N x 3, mm, patient frame) to ``atlas`` by the method.
@@ -163,8 +186,12 @@ def run_method(
     labels is still rejected for its missing regions. ``model``: the
     stage after rigid ("affine", the method; "rigid" to stop after the first; or any
     :class:`~kneenav.registration.RegistrationModel`). ``basin``: the restart search
-    (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``options`` go to
-    every ICP stage (see :func:`kneenav.registration.rigid_icp`).
+    (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``overlap``: run the
+    basin check in a second thread while the next stage starts from the rigid minimum (kept
+    when the check keeps that minimum, redone from the new one when it switches): the same
+    result, less wall time where a core is free (navigation); a study running one process
+    per core gains nothing from it. ``options`` go to every ICP stage (see
+    :func:`kneenav.registration.rigid_icp`).
 
     Raises :class:`KneenavError` for user mistakes (bad points, start, units, options);
     a stage that refuses its own outcome is recorded, and the verdict rejects.
@@ -199,16 +226,24 @@ def run_method(
 
     rigid = rigid_icp(P, surface, start, **options)
     report = None
-    if basin is not None and atlas_lm is not None:
+    check = basin is not None and atlas_lm is not None
+    ahead = None  # (rigid it started from, its stage): the next stage run beside the check
+    if check and overlap and M.name != "rigid":
+        pending = _pool().submit(check_basin, P, surface, rigid, atlas_lm, basin, **options)
+        try:
+            ahead = (rigid, _next(P, surface, rigid, M, options))
+        finally:
+            chosen, report = pending.result()
+        rigid = chosen
+    elif check:
         rigid, report = check_basin(P, surface, rigid, atlas_lm, basin, **options)
     stages = [Stage("rigid", "done", rigid)]
     refusal = None
     if M.name != "rigid":
-        try:
-            stages.append(Stage(M.name, "done", next_stage(P, surface, rigid, M, **options)))
-        except KneenavError as exc:
-            refusal = str(exc)
-            stages.append(Stage(M.name, "refused", None, refusal))
+        stage = ahead[1] if ahead is not None and ahead[0] is rigid else \
+            _next(P, surface, rigid, M, options)
+        stages.append(stage)
+        refusal = stage.reason or None
     final = [s.result for s in stages if s.status == "done"][-1]
     if infer:
         labels = nearest_regions(final.apply(P), surface, atlas_lm)

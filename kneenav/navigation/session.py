@@ -270,8 +270,9 @@ class NavigationSession:
         return m.registration
 
     def _run(self, P, labels, **start):
+        # overlap: the basin check beside the affine stage (same result, less latency)
         return run_method(P, self.atlas, labels=labels, model=self.model, policy=self.policy,
-                          **start, **self.registration_options)
+                          overlap=True, **start, **self.registration_options)
 
     def _labels(self) -> np.ndarray:
         return np.concatenate([[r] * len(self.regions[r]) for r in REGIONS if r in self.regions])

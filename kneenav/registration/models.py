@@ -15,7 +15,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
@@ -87,21 +88,34 @@ class RegistrationModel:
 
 
 def _normal_solve(J: np.ndarray, r: np.ndarray) -> np.ndarray | None:
-    """Least squares by Cholesky of the small normal matrix (a proposal needs no more)."""
+    """Least squares by Cholesky of the small normal matrix (a proposal needs no more).
+
+    LAPACK's potrf/potrs called directly: what scipy's cho_factor/cho_solve call, without
+    their per-call checks (ICP calls this every iteration)."""
     JtJ = J.T @ J
-    JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
-    try:
-        L = cho_factor(JtJ)
-    except np.linalg.LinAlgError:
+    k = np.arange(len(JtJ))
+    JtJ[k, k] += 1e-12 * JtJ[k, k].sum()
+    c, info = _potrf(JtJ, lower=0, clean=0)
+    if info != 0:
         return None
-    return cho_solve(L, J.T @ r)
+    x, info = _potrs(c, J.T @ r, lower=0)
+    return x if info == 0 else None
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of two N x 3 arrays (np.cross's arithmetic, less overhead)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def rigid_plane_update(X: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.ndarray | None:
     """Linearised point-to-plane rigid update D (small angles) carrying points X towards the
     tangent planes (C, N): the 6-parameter least squares, re-orthonormalised."""
     c0 = X.mean(axis=0)
-    J = np.hstack([np.cross(X - c0, N), N])
+    J = np.hstack([_cross(X - c0, N), N])
     r = np.einsum("ij,ij->i", C - X, N)
     sol = _normal_solve(J, r)
     if sol is None or not np.isfinite(sol).all():
