@@ -91,16 +91,34 @@ def _distances(surface, X: np.ndarray) -> np.ndarray:
     return f(X) if f is not None else surface.closest(X).distances
 
 
+def _restart(Q: np.ndarray, surface: Surface, T: np.ndarray, options: dict
+             ) -> RegistrationResult | None:
+    """One restart from pose T, or None when it finds no correspondences.
+
+    Restarts are only compared (their RMS) and, if one wins, refined on all points: the
+    closest-point kernel's choice of a tied triangle serves them as well as libigl's, ~1 ms
+    cheaper per query (see :mod:`kneenav.closest`)."""
+    ties = getattr(surface, "kernel_ties", None)
+    with ties() if ties is not None else contextlib.nullcontext():
+        try:
+            return rigid_icp(Q, surface, T, **options)
+        except KneenavError:
+            return None
+
+
 def check_basin(
     points: np.ndarray,
     surface: Surface,
     rigid: RegistrationResult,
     atlas_landmarks: FemurLandmarks,
     search: BasinSearch = DEFAULT_BASIN_SEARCH,
+    *,
+    pool=None,
     **options,
 ) -> tuple[RegistrationResult, BasinCheck]:
     """Restart rigid ICP around ``rigid`` (see module doc); returns the better rigid
-    result (on all points, its ``init`` the primary's) and the report."""
+    result (on all points, its ``init`` the primary's) and the report. ``pool``: an
+    executor (threads) to run the restarts side by side; the outcome is the same."""
     t0 = time.perf_counter()
     F = atlas_landmarks.frame()
     c = atlas_landmarks.knee_center
@@ -109,22 +127,25 @@ def check_basin(
     d0 = _distances(surface, apply(rigid.transform, Q))
     primary = float(np.sqrt(np.mean(d0**2)))
     names, rms, poses = [], [], []
-    # the restarts are only compared (their RMS) and, if one wins, refined on all points:
-    # the kernel's choice of a tied triangle serves them as well as libigl's, ~1 ms cheaper
-    # per query (see kneenav.closest)
-    ties = getattr(surface, "kernel_ties", None)
-    with ties() if ties is not None else contextlib.nullcontext():
-        for a in search.axes:
-            for sign in (1, -1):
-                R = rotation_about_axis(F[:3, _AXES[a]], sign * search.angle_deg, c)
-                name = f"{a}{'+' if sign > 0 else '-'}{search.angle_deg:g}"
-                try:
-                    r = rigid_icp(Q, surface, R @ rigid.transform, **sub_opts)
-                except KneenavError:
-                    continue  # a restart that finds nothing is no better basin
-                names.append(name)
-                rms.append(float(r.rms))
-                poses.append(r.transform)
+    starts = []
+    for a in search.axes:
+        for sign in (1, -1):
+            R = rotation_about_axis(F[:3, _AXES[a]], sign * search.angle_deg, c)
+            starts.append((f"{a}{'+' if sign > 0 else '-'}{search.angle_deg:g}",
+                           R @ rigid.transform))
+    if pool is not None and len(starts) > 1:
+        # every restart but the last in the pool, the last here, side by side: same results
+        ahead = [pool.submit(_restart, Q, surface, T, sub_opts) for _, T in starts[:-1]]
+        last = _restart(Q, surface, starts[-1][1], sub_opts)
+        done = [f.result() for f in ahead] + [last]
+    else:
+        done = [_restart(Q, surface, T, sub_opts) for _, T in starts]
+    for (name, _), r in zip(starts, done, strict=True):
+        if r is None:
+            continue  # a restart that finds nothing is no better basin
+        names.append(name)
+        rms.append(float(r.rms))
+        poses.append(r.transform)
     best, chosen = "primary", rigid
     if rms:
         k = int(np.argmin(rms))

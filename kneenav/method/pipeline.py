@@ -139,18 +139,18 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
-_POOL = None
+_POOLS: dict = {}
 
 
-def _pool():
-    """The one extra thread that runs a basin check beside the next stage (overlap=True);
-    the compiled closest-point kernels release the GIL, so the two run side by side."""
-    global _POOL
-    if _POOL is None:
+def _pool(name: str):
+    """One extra thread per role for overlap=True: ``basin`` runs the basin check beside the
+    next stage, ``restart`` one of its restarts beside the other. The compiled closest-point
+    kernels release the GIL, so they run side by side."""
+    if name not in _POOLS:
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kneenav-basin")
-    return _POOL
+        _POOLS[name] = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"kneenav-{name}")
+    return _POOLS[name]
 
 
 def _next(P, surface, rigid, M, options) -> Stage:
@@ -229,7 +229,8 @@ def run_method(
     check = basin is not None and atlas_lm is not None
     ahead = None  # (rigid it started from, its stage): the next stage run beside the check
     if check and overlap and M.name != "rigid":
-        pending = _pool().submit(check_basin, P, surface, rigid, atlas_lm, basin, **options)
+        pending = _pool("basin").submit(check_basin, P, surface, rigid, atlas_lm, basin,
+                                        pool=_pool("restart"), **options)
         try:
             ahead = (rigid, _next(P, surface, rigid, M, options))
         finally:
