@@ -105,6 +105,34 @@ def test_overlap_gives_the_same_result(atlas, patient, digitized):
     assert b.basin.switched  # the second start is in the false basin
 
 
+def test_rigid_stage_coarse_then_all_points_reaches_the_same_minimum(atlas, patient,
+                                                                     digitized):
+    """Issue 12: the rigid stage converges on 250 points first, then on all 600 with the
+    same stopping rule: the same minimum as rigid ICP on all points from the start."""
+    from kneenav.method.pipeline import rigid_stage
+
+    s, lm = patient
+    P, _ = digitized
+    init = initial_alignment(lm, atlas.landmarks)
+    direct = rigid_icp(P, atlas.surface, init)
+    staged = rigid_stage(P, atlas.surface, init)
+    tight = rigid_icp(P, atlas.surface, init, tolerance=1e-10)  # the minimum itself
+    # both stop on the flat bottom of the RMS valley, a few hundredths of a degree from the
+    # minimum (here 0.019 deg direct, 0.040 staged)
+    assert _rotation_deg(staged.transform, tight.transform) < 0.06
+    assert _rotation_deg(direct.transform, tight.transform) < 0.06
+    assert abs(staged.rms - direct.rms) < 1e-4 and staged.converged
+    assert np.array_equal(staged.init, init) and tf.is_rigid(staged.update)
+    assert staged.n_points == len(P)
+    # too few points for a coarse pass, or outlier rejection: rigid ICP as it is
+    few = P[:400]
+    assert np.array_equal(rigid_stage(few, atlas.surface, init).transform,
+                          rigid_icp(few, atlas.surface, init).transform)
+    trim = rigid_stage(P, atlas.surface, init, trim_fraction=0.9)
+    assert np.array_equal(trim.transform,
+                          rigid_icp(P, atlas.surface, init, trim_fraction=0.9).transform)
+
+
 def test_basin_check_keeps_a_good_minimum(atlas, patient, digitized):
     s, lm = patient
     P, _ = digitized

@@ -134,10 +134,12 @@ def registration_defaults() -> dict:
     as JSON-able values."""
     from ..method import DEFAULT_POLICY
     from ..method.basin import DEFAULT_BASIN_SEARCH
+    from ..method.pipeline import COARSE_POINTS
     from ..registration.icp import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
 
     return {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS,
-            "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH)}
+            "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH),
+            "coarse_points": COARSE_POINTS}
 
 
 def provenance() -> dict:

@@ -16,7 +16,7 @@ negative determinant; every rigid stage's own update is still a proper rigid mot
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,10 +26,11 @@ from ..errors import KneenavError
 from ..registration import RegistrationResult, get_model, next_stage, rigid_icp
 from ..transforms import as_points, as_transform, invert
 from .alignment import initial_alignment
-from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, check_basin
+from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, _subsample, check_basin
 from .verdict import DEFAULT_POLICY, QualityPolicy, Verdict, assess
 
-__all__ = ["Stage", "MethodResult", "AtlasView", "run_method", "START_SOURCES"]
+__all__ = ["Stage", "MethodResult", "AtlasView", "run_method", "rigid_stage", "START_SOURCES",
+           "COARSE_POINTS"]
 
 #: how a start pose was obtained
 START_SOURCES = ("landmarks", "given", "warm", "none")
@@ -139,6 +140,41 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
+#: the rigid stage first converges on this many evenly spread points (coarse), then on all
+#: of them from there with the same stopping rule; fewer points than twice this: all at once
+#: (0: no coarse pass)
+COARSE_POINTS = 250
+#: the coarse pass stops when the RMS falls by less than this fraction in one iteration
+COARSE_TOLERANCE = 1e-3
+
+
+def rigid_stage(points, surface, start, *, coarse_points: int | None = None,
+                **options) -> RegistrationResult:
+    """The method's rigid stage: rigid ICP on ``coarse_points`` (default
+    :data:`COARSE_POINTS`) evenly spread points (every k-th) from ``start``, then on all
+    points from where that converged, with the caller's stopping rule. The far-off first
+    iterations, whose closest points cannot be warm-started, then cost a quarter (issue 12:
+    1.8x less CPU per rigid stage; from 24 starts the same minimum, 0.006 deg median from
+    it as for the direct run). Without a coarse pass (too few points, outlier rejection,
+    or its failure) it is rigid ICP from ``start``.
+
+    The result is the all-points run (its RMS history and iterations), with ``init`` the
+    method's start and ``time_s`` both passes."""
+    n = COARSE_POINTS if coarse_points is None else int(coarse_points)
+    P = np.asarray(points, dtype=float)
+    rejecting = options.get("trim_fraction") is not None or \
+        options.get("max_distance_mm") is not None
+    if n <= 0 or len(P) < 2 * n or rejecting:
+        return rigid_icp(P, surface, start, **options)
+    coarse_opts = dict(options, tolerance=max(COARSE_TOLERANCE, options.get("tolerance", 0.0)))
+    try:
+        coarse = rigid_icp(_subsample(P, n), surface, start, **coarse_opts)
+    except KneenavError:
+        return rigid_icp(P, surface, start, **options)
+    fine = rigid_icp(P, surface, coarse.transform, **options)
+    return replace(fine, init=coarse.init, time_s=coarse.time_s + fine.time_s)
+
+
 _POOLS: dict = {}
 
 
@@ -224,7 +260,7 @@ def run_method(
     if source not in START_SOURCES:
         raise KneenavError(f"start_source must be one of {START_SOURCES}, got {source!r}")
 
-    rigid = rigid_icp(P, surface, start, **options)
+    rigid = rigid_stage(P, surface, start, **options)
     report = None
     check = basin is not None and atlas_lm is not None
     ahead = None  # (rigid it started from, its stage): the next stage run beside the check
