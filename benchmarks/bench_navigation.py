@@ -30,7 +30,10 @@ file (``--session``: every change journaled and fsync'd before its reply), two w
 
 Printed: medians and the ratio session file / memory.
 
+Stages (``--stages``): the method as the server calls it, in this process, stage by stage.
+
 Run:  python benchmarks/bench_navigation.py [--runs 10] [--baseline /work/main]
+      python benchmarks/bench_navigation.py --stages [--runs 3]
       python benchmarks/bench_navigation.py --in-process [--runs 10] [--burst-runs 5]
 """
 
@@ -378,6 +381,62 @@ def latency(runs: int, n: int, baseline: Path | None) -> None:
         print(f"  {case}: {what}")
 
 
+def stages(runs: int, n: int) -> None:
+    """Where the method's time goes as the server calls it (in this process, the demo
+    patient, n points): each stage alone, median thread CPU and wall (ms), then the whole
+    method sequential and with ``overlap=True`` (the navigation setting)."""
+    from kneenav.method import check_basin, initial_alignment, run_method
+    from kneenav.method.pipeline import rigid_stage
+    from kneenav.method.verdict import assess
+    from kneenav.navigation.display import session_scene
+    from kneenav.registration import next_stage
+
+    atlas = sim.demo_atlas()
+    S, alm = atlas.surface, atlas.landmarks
+    cases = []
+    for seed in range(1, 7):
+        patient, rng = sim.simulated_patient(seed), np.random.default_rng(seed)
+        s = NavigationSession(atlas, "right")
+        hip = patient.to_reference(patient.landmarks.hip_center[None])[0]
+        s.hip_center_from_pivoting(sim.circumduction_poses(hip, 200, 25.0, 0.3, rng))
+        for name, p in sim.digitize_landmarks(patient, 1.0, rng).items():
+            s.add_landmark(name, p)
+        for region, P in sim.digitize_regions(patient, _regions(n), 0.3, rng).items():
+            s.add_points(region, P)
+        s.register()  # warm: kernels, trees, trackers
+        cases.append(s)
+    rows: dict = {}
+
+    def timed(name, f):
+        w, c = time.perf_counter(), time.thread_time()
+        out = f()
+        rows.setdefault(name, []).append((time.perf_counter() - w, time.thread_time() - c))
+        return out
+
+    def one(s) -> None:
+        P, labels, lm = s.points(), s._labels(), s.patient_landmarks()
+        T0 = timed("initial alignment", lambda: initial_alignment(lm, alm))
+        r = timed("rigid stage (coarse + all points)", lambda: rigid_stage(P, S, T0))
+        r, _ = timed("basin check (2 restarts, sequential)", lambda: check_basin(P, S, r, alm))
+        a = timed("affine stage", lambda: next_stage(P, S, r, "affine"))
+        timed("verdict", lambda: assess(a, P, S, labels=labels))
+        timed("run_method, sequential", lambda: run_method(P, atlas, labels=labels,
+                                                           landmarks=lm))
+        timed("run_method, overlap=True (server)", lambda: run_method(
+            P, atlas, labels=labels, landmarks=lm, overlap=True))
+        timed("scene (after the transform is sent)", lambda: session_scene(s))
+
+    for _ in range(runs):
+        for s in cases:
+            one(s)
+    print(f"the method's stages, {n} points, {len(cases)} patients x {runs} runs "
+          "(median ms; CPU = this thread only)")
+    print(f"  {'stage':<40}{'wall':>8}{'CPU':>8}")
+    for name, v in rows.items():
+        v = 1000 * np.array(v)
+        print(f"  {name:<40}{np.median(v[:, 0]):>8.1f}{np.median(v[:, 1]):>8.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
@@ -386,7 +445,12 @@ def main() -> None:
     ap.add_argument("--in-process", action="store_true", help="the older measurements")
     ap.add_argument("--burst-runs", type=int, default=5)
     ap.add_argument("--burst-only", action="store_true")
+    ap.add_argument("--stages", action="store_true",
+                    help="instead: where the method's time goes, stage by stage (in-process)")
     args = ap.parse_args()
+    if args.stages:
+        stages(args.runs, args.points)
+        return
     if not args.in_process and not args.burst_only:
         latency(args.runs, args.points, args.baseline)
         return

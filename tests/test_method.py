@@ -107,15 +107,16 @@ def test_overlap_gives_the_same_result(atlas, patient, digitized):
 
 def test_rigid_stage_coarse_then_all_points_reaches_the_same_minimum(atlas, patient,
                                                                      digitized):
-    """Issue 12: the rigid stage converges on 250 points first, then on all 600 with the
-    same stopping rule: the same minimum as rigid ICP on all points from the start."""
+    """Issue 12: a coarse-to-fine rigid stage (250 points, then all 600 with the same
+    stopping rule) reaches the same minimum as rigid ICP on all points; off by default."""
     from kneenav.method.pipeline import rigid_stage
 
     s, lm = patient
     P, _ = digitized
     init = initial_alignment(lm, atlas.landmarks)
     direct = rigid_icp(P, atlas.surface, init)
-    staged = rigid_stage(P, atlas.surface, init)
+    staged = rigid_stage(P, atlas.surface, init, coarse_points=250)
+    assert np.array_equal(rigid_stage(P, atlas.surface, init).transform, direct.transform)
     tight = rigid_icp(P, atlas.surface, init, tolerance=1e-10)  # the minimum itself
     # both stop on the flat bottom of the RMS valley, a few hundredths of a degree from the
     # minimum (here 0.019 deg direct, 0.040 staged)
@@ -126,9 +127,9 @@ def test_rigid_stage_coarse_then_all_points_reaches_the_same_minimum(atlas, pati
     assert staged.n_points == len(P)
     # too few points for a coarse pass, or outlier rejection: rigid ICP as it is
     few = P[:400]
-    assert np.array_equal(rigid_stage(few, atlas.surface, init).transform,
+    assert np.array_equal(rigid_stage(few, atlas.surface, init, coarse_points=250).transform,
                           rigid_icp(few, atlas.surface, init).transform)
-    trim = rigid_stage(P, atlas.surface, init, trim_fraction=0.9)
+    trim = rigid_stage(P, atlas.surface, init, coarse_points=250, trim_fraction=0.9)
     assert np.array_equal(trim.transform,
                           rigid_icp(P, atlas.surface, init, trim_fraction=0.9).transform)
 

@@ -139,7 +139,7 @@ def registration_defaults() -> dict:
 
     return {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS,
             "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH),
-            "coarse_points": COARSE_POINTS}
+            **({"coarse_points": COARSE_POINTS} if COARSE_POINTS else {})}
 
 
 def provenance() -> dict:

@@ -140,10 +140,12 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
-#: the rigid stage first converges on this many evenly spread points (coarse), then on all
-#: of them from there with the same stopping rule; fewer points than twice this: all at once
-#: (0: no coarse pass)
-COARSE_POINTS = 250
+#: the rigid stage may first converge on this many evenly spread points (coarse), then on
+#: all of them from there with the same stopping rule; 0 (the default): no coarse pass. 250
+#: measured 1.5-1.8x less CPU per rigid stage at the same minima and verdicts (issue 12), but
+#: moved the 300-trial check's TREs by up to 0.034 deg, beyond the 0.028 deg the method
+#: reproduces under a 1e-9 mm atlas jitter, so it is not the default
+COARSE_POINTS = 0
 #: the coarse pass stops when the RMS falls by less than this fraction in one iteration
 COARSE_TOLERANCE = 1e-3
 
@@ -153,10 +155,9 @@ def rigid_stage(points, surface, start, *, coarse_points: int | None = None,
     """The method's rigid stage: rigid ICP on ``coarse_points`` (default
     :data:`COARSE_POINTS`) evenly spread points (every k-th) from ``start``, then on all
     points from where that converged, with the caller's stopping rule. The far-off first
-    iterations, whose closest points cannot be warm-started, then cost a quarter (issue 12:
-    1.8x less CPU per rigid stage; from 24 starts the same minimum, 0.006 deg median from
-    it as for the direct run). Without a coarse pass (too few points, outlier rejection,
-    or its failure) it is rigid ICP from ``start``.
+    iterations, whose closest points cannot be warm-started, then cost a quarter (see
+    :data:`COARSE_POINTS`). Without a coarse pass (the default; too few points, outlier
+    rejection, or its failure) it is rigid ICP from ``start``.
 
     The result is the all-points run (its RMS history and iterations), with ``init`` the
     method's start and ``time_s`` both passes."""
