@@ -416,7 +416,7 @@ def stages(runs: int, n: int) -> None:
     def one(s) -> None:
         P, labels, lm = s.points(), s._labels(), s.patient_landmarks()
         T0 = timed("initial alignment", lambda: initial_alignment(lm, alm))
-        r = timed("rigid stage (coarse + all points)", lambda: rigid_stage(P, S, T0))
+        r = timed("rigid stage", lambda: rigid_stage(P, S, T0))
         r, _ = timed("basin check (2 restarts, sequential)", lambda: check_basin(P, S, r, alm))
         a = timed("affine stage", lambda: next_stage(P, S, r, "affine"))
         timed("verdict", lambda: assess(a, P, S, labels=labels))
