@@ -280,7 +280,7 @@ def test_dask_cohort_sends_the_atlas_once_per_worker(manifest):
     entries = entries[:2]
     kw = dict(n_points=150, seed=3, progress=False)
     local = cohort_study(entries, atlas, workers=1, **kw)
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
         dask = cohort_study(entries, atlas, scheduler=client, **kw)
