@@ -153,9 +153,9 @@ def _box_sq(px, py, pz, nb, node):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True, inline="always")
 def _better(dd, t, best, bt):  # pragma: no cover - compiled
-    """dd at triangle t beats best at bt: nearer as computed (the rounded squared distance,
-    as libigl's AABB compares them), or exactly as near with a lower id, so the answer does
-    not depend on the search order."""
+    """dd at triangle t beats best at bt: nearer as computed (the rounded squared distance),
+    or exactly as near with a lower id: a total order, so the answer does not depend on the
+    search order."""
     if bt < 0:
         return True
     return dd < best or (dd == best and t < bt)
