@@ -11,10 +11,16 @@ any motion; a good previous triangle only makes it faster. A :class:`Tracker` go
 for points that move little: it keeps, per point, every triangle within a reach of it and
 answers from that list while the move provably cannot bring another triangle nearer.
 
-Where a closest point lies on an edge or corner shared by several triangles, all are at the
-same distance and the choice only decides which face normal ICP's point-to-plane step sees;
-those points (about 1-10%) are settled by libigl's AABB tree, the engine kneenav used
-before, so registrations are identical to its results (``TriangleTree.break_ties``).
+Where a closest point lies on an edge or corner shared by several triangles, all are at
+(nearly) the same distance and the choice only decides which face normal ICP's
+point-to-plane step sees. The kernels give a tie to the smaller rounded distance, then the
+lower triangle id (a total order: the answer does not depend on the search order or the warm
+start); by default those points (about 1-10%) are then settled by libigl's AABB tree, the
+engine kneenav used before, so registrations are identical to its results
+(``TriangleTree.break_ties``). That costs ~1 ms per query, so where only distances are
+needed, or in the basin check's restarts, the kernel's choice is kept (``ties=False``,
+:meth:`kneenav.surface.Surface.kernel_ties`): libigl's choice moves the converged pose along
+the flat bottom of the RMS valley by up to 0.05 deg against the kernel's (issue 12).
 
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
@@ -147,12 +153,12 @@ def _box_sq(px, py, pz, nb, node):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True, inline="always")
 def _better(dd, t, best, bt):  # pragma: no cover - compiled
-    """dd at triangle t beats best at bt: nearer, or as near (rounding) with a lower id,
-    so the answer does not depend on the search order."""
+    """dd at triangle t beats best at bt: nearer as computed (the rounded squared distance),
+    or exactly as near with a lower id: a total order, so the answer does not depend on the
+    search order."""
     if bt < 0:
         return True
-    eps = 1e-12 * best + 1e-24
-    return dd < best - eps or (dd <= best + eps and t < bt)
+    return dd < best or (dd == best and t < bt)
 
 
 @njit(cache=True, nogil=True)
@@ -393,12 +399,14 @@ class TriangleTree:
         return (self.A, self.AB, self.AC, self.tb, self.nb, self.left, self.start, self.count,
                 self.order, self.rank)
 
-    def query(self, P: np.ndarray, warm: np.ndarray | None = None
+    def query(self, P: np.ndarray, warm: np.ndarray | None = None, ties: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(squared distances, triangle ids, closest points) for N x 3 float64 points.
 
         ``warm``: per point a triangle id whose distance starts the search as its bound
-        (e.g. last iteration's), -1 for none; the answer is exact either way.
+        (e.g. last iteration's), -1 for none; the answer is exact either way. ``ties``:
+        settle ties as libigl does (:meth:`break_ties`); False keeps the kernel's choice
+        (same distances and points, only the triangle of a tie may differ).
         """
         P = np.ascontiguousarray(P, dtype=np.float64)
         n = len(P)
@@ -412,7 +420,8 @@ class TriangleTree:
                 raise ValueError("warm triangle ids out of range")
         sq, tri, C = np.empty(n), np.empty(n, np.int64), np.empty((n, 3))
         _query(P, warm, *self._arrays(), sq, tri, C)
-        self.break_ties(P, sq, tri, C)
+        if ties:
+            self.break_ties(P, sq, tri, C)
         return sq, tri, C
 
     def tracker(self, n: int, margin_mm: float = MARGIN_MM, capacity: int = CAPACITY
@@ -441,9 +450,13 @@ class Tracker:
         self.queries = 0
         #: how many point queries were ties settled by libigl (see TriangleTree.break_ties)
         self.ties = 0
+        #: settle ties as libigl does (set per ICP run by Surface.tracker)
+        self.libigl_ties = True
 
-    def query(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(squared distances, triangle ids, closest points) of the n points at P."""
+    def query(self, P: np.ndarray, ties: bool | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(squared distances, triangle ids, closest points) of the n points at P; ``ties``
+        as for :meth:`TriangleTree.query` (None: ``libigl_ties``)."""
         P = np.ascontiguousarray(P, dtype=np.float64)
         if P.shape != (self.n, 3):
             raise ValueError(f"the tracker follows {self.n} points, got an array {P.shape}")
@@ -451,6 +464,7 @@ class Tracker:
         self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in,
                                  self.prev, self.margin, self.factor, self.margin_max,
                                  *self.tree._arrays(), sq, tri, C)
-        self.ties += self.tree.break_ties(P, sq, tri, C)
+        if self.libigl_ties if ties is None else ties:
+            self.ties += self.tree.break_ties(P, sq, tri, C)
         self.queries += self.n
         return sq, tri, C

@@ -88,6 +88,52 @@ def test_basin_check_recovers_the_transepicondylar_false_minimum(atlas, patient,
     assert any("RMS" in r for r in off.verdict.reasons)
 
 
+def test_overlap_gives_the_same_result(atlas, patient, digitized):
+    """Issue 12: the basin check beside the affine stage (navigation) changes nothing, when
+    it keeps the rigid minimum and when it switches (the affine stage is then redone)."""
+    s, lm = patient
+    P, labels = digitized
+    good = rigid_icp(P, atlas.surface, initial_alignment(lm, atlas.landmarks))
+    turn = tf.rotation_about_axis(atlas.landmarks.frame()[:3, 0], 34.0,
+                                  atlas.landmarks.knee_center)
+    for start in (dict(landmarks=lm), dict(init=turn @ good.transform)):
+        a = run_method(P, atlas, labels=labels, **start)
+        b = run_method(P, atlas, labels=labels, overlap=True, **start)
+        assert b.basin.switched == a.basin.switched and b.accepted == a.accepted
+        np.testing.assert_array_equal(b.patient_to_atlas, a.patient_to_atlas)
+        assert b.verdict.to_dict() == a.verdict.to_dict()
+    assert b.basin.switched  # the second start is in the false basin
+
+
+def test_rigid_stage_coarse_then_all_points_reaches_the_same_minimum(atlas, patient,
+                                                                     digitized):
+    """Issue 12: a coarse-to-fine rigid stage (250 points, then all 600 with the same
+    stopping rule) reaches the same minimum as rigid ICP on all points; off by default."""
+    from kneenav.method.pipeline import rigid_stage
+
+    s, lm = patient
+    P, _ = digitized
+    init = initial_alignment(lm, atlas.landmarks)
+    direct = rigid_icp(P, atlas.surface, init)
+    staged = rigid_stage(P, atlas.surface, init, coarse_points=250)
+    assert np.array_equal(rigid_stage(P, atlas.surface, init).transform, direct.transform)
+    tight = rigid_icp(P, atlas.surface, init, tolerance=1e-10)  # the minimum itself
+    # both stop on the flat bottom of the RMS valley, a few hundredths of a degree from the
+    # minimum (here 0.019 deg direct, 0.040 staged)
+    assert _rotation_deg(staged.transform, tight.transform) < 0.06
+    assert _rotation_deg(direct.transform, tight.transform) < 0.06
+    assert abs(staged.rms - direct.rms) < 1e-4 and staged.converged
+    assert np.array_equal(staged.init, init) and tf.is_rigid(staged.update)
+    assert staged.n_points == len(P)
+    # too few points for a coarse pass, or outlier rejection: rigid ICP as it is
+    few = P[:400]
+    assert np.array_equal(rigid_stage(few, atlas.surface, init, coarse_points=250).transform,
+                          rigid_icp(few, atlas.surface, init).transform)
+    trim = rigid_stage(P, atlas.surface, init, coarse_points=250, trim_fraction=0.9)
+    assert np.array_equal(trim.transform,
+                          rigid_icp(P, atlas.surface, init, trim_fraction=0.9).transform)
+
+
 def test_basin_check_keeps_a_good_minimum(atlas, patient, digitized):
     s, lm = patient
     P, _ = digitized

@@ -16,7 +16,7 @@ negative determinant; every rigid stage's own update is still a proper rigid mot
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,10 +26,11 @@ from ..errors import KneenavError
 from ..registration import RegistrationResult, get_model, next_stage, rigid_icp
 from ..transforms import as_points, as_transform, invert
 from .alignment import initial_alignment
-from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, check_basin
+from .basin import DEFAULT_BASIN_SEARCH, BasinCheck, BasinSearch, _subsample, check_basin
 from .verdict import DEFAULT_POLICY, QualityPolicy, Verdict, assess
 
-__all__ = ["Stage", "MethodResult", "AtlasView", "run_method", "START_SOURCES"]
+__all__ = ["Stage", "MethodResult", "AtlasView", "run_method", "rigid_stage", "START_SOURCES",
+           "COARSE_POINTS"]
 
 #: how a start pose was obtained
 START_SOURCES = ("landmarks", "given", "warm", "none")
@@ -139,6 +140,64 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
+#: the rigid stage may first converge on this many evenly spread points (coarse), then on
+#: all of them from there with the same stopping rule; 0 (the default): no coarse pass. 250
+#: measured 1.5-1.8x less CPU per rigid stage at the same minima and verdicts (issue 12), but
+#: moved the 300-trial check's TREs by up to 0.034 deg, beyond the 0.028 deg the method
+#: reproduces under a 1e-9 mm atlas jitter, so it is not the default
+COARSE_POINTS = 0
+#: the coarse pass stops when the RMS falls by less than this fraction in one iteration
+COARSE_TOLERANCE = 1e-3
+
+
+def rigid_stage(points, surface, start, *, coarse_points: int | None = None,
+                **options) -> RegistrationResult:
+    """The method's rigid stage: rigid ICP on ``coarse_points`` (default
+    :data:`COARSE_POINTS`) evenly spread points (every k-th) from ``start``, then on all
+    points from where that converged, with the caller's stopping rule. The far-off first
+    iterations, whose closest points cannot be warm-started, then cost a quarter (see
+    :data:`COARSE_POINTS`). Without a coarse pass (the default; too few points, outlier
+    rejection, or its failure) it is rigid ICP from ``start``.
+
+    The result is the all-points run (its RMS history and iterations), with ``init`` the
+    method's start and ``time_s`` both passes."""
+    n = COARSE_POINTS if coarse_points is None else int(coarse_points)
+    P = np.asarray(points, dtype=float)
+    rejecting = options.get("trim_fraction") is not None or \
+        options.get("max_distance_mm") is not None
+    if n <= 0 or len(P) < 2 * n or rejecting:
+        return rigid_icp(P, surface, start, **options)
+    coarse_opts = dict(options, tolerance=max(COARSE_TOLERANCE, options.get("tolerance", 0.0)))
+    try:
+        coarse = rigid_icp(_subsample(P, n), surface, start, **coarse_opts)
+    except KneenavError:
+        return rigid_icp(P, surface, start, **options)
+    fine = rigid_icp(P, surface, coarse.transform, **options)
+    return replace(fine, init=coarse.init, time_s=coarse.time_s + fine.time_s)
+
+
+_POOLS: dict = {}
+
+
+def _pool(name: str):
+    """One extra thread per role for overlap=True: ``basin`` runs the basin check beside the
+    next stage, ``restart`` one of its restarts beside the other. The compiled closest-point
+    kernels release the GIL, so they run side by side."""
+    if name not in _POOLS:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOLS[name] = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"kneenav-{name}")
+    return _POOLS[name]
+
+
+def _next(P, surface, rigid, M, options) -> Stage:
+    """The stage after rigid, done or refused (with the reason)."""
+    try:
+        return Stage(M.name, "done", next_stage(P, surface, rigid, M, **options))
+    except KneenavError as exc:
+        return Stage(M.name, "refused", None, str(exc))
+
+
 def run_method(
     points,
     atlas,
@@ -150,6 +209,7 @@ def run_method(
     model="affine",
     policy: QualityPolicy = DEFAULT_POLICY,
     basin: BasinSearch | None = DEFAULT_BASIN_SEARCH,
+    overlap: bool = False,
     **options,
 ) -> MethodResult:
     """Register digitized ``points`` (N x 3, mm, patient frame) to ``atlas`` by the method.
@@ -163,8 +223,12 @@ def run_method(
     labels is still rejected for its missing regions. ``model``: the
     stage after rigid ("affine", the method; "rigid" to stop after the first; or any
     :class:`~kneenav.registration.RegistrationModel`). ``basin``: the restart search
-    (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``options`` go to
-    every ICP stage (see :func:`kneenav.registration.rigid_icp`).
+    (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``overlap``: run the
+    basin check in a second thread while the next stage starts from the rigid minimum (kept
+    when the check keeps that minimum, redone from the new one when it switches): the same
+    result, less wall time where a core is free (navigation); a study running one process
+    per core gains nothing from it. ``options`` go to every ICP stage (see
+    :func:`kneenav.registration.rigid_icp`).
 
     Raises :class:`KneenavError` for user mistakes (bad points, start, units, options);
     a stage that refuses its own outcome is recorded, and the verdict rejects.
@@ -197,18 +261,27 @@ def run_method(
     if source not in START_SOURCES:
         raise KneenavError(f"start_source must be one of {START_SOURCES}, got {source!r}")
 
-    rigid = rigid_icp(P, surface, start, **options)
+    rigid = rigid_stage(P, surface, start, **options)
     report = None
-    if basin is not None and atlas_lm is not None:
+    check = basin is not None and atlas_lm is not None
+    ahead = None  # (rigid it started from, its stage): the next stage run beside the check
+    if check and overlap and M.name != "rigid":
+        pending = _pool("basin").submit(check_basin, P, surface, rigid, atlas_lm, basin,
+                                        pool=_pool("restart"), **options)
+        try:
+            ahead = (rigid, _next(P, surface, rigid, M, options))
+        finally:
+            chosen, report = pending.result()
+        rigid = chosen
+    elif check:
         rigid, report = check_basin(P, surface, rigid, atlas_lm, basin, **options)
     stages = [Stage("rigid", "done", rigid)]
     refusal = None
     if M.name != "rigid":
-        try:
-            stages.append(Stage(M.name, "done", next_stage(P, surface, rigid, M, **options)))
-        except KneenavError as exc:
-            refusal = str(exc)
-            stages.append(Stage(M.name, "refused", None, refusal))
+        stage = ahead[1] if ahead is not None and ahead[0] is rigid else \
+            _next(P, surface, rigid, M, options)
+        stages.append(stage)
+        refusal = stage.reason or None
     final = [s.result for s in stages if s.status == "done"][-1]
     if infer:
         labels = nearest_regions(final.apply(P), surface, atlas_lm)
