@@ -301,6 +301,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="3 cases, for a smoke test")
     ap.add_argument("--repeatability", action="store_true",
                     help="only the 27 LHDL runs of the repeatability arms")
+    ap.add_argument("--arms", default=None,
+                    help="comma-separated arms to run (own,LHDL,MC22_r,contralateral); "
+                         "default all, with the repeatability re-runs")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -309,6 +312,9 @@ def main(argv=None) -> int:
     if args.repeatability:
         reps = {(j.pid, j.config) for j in todo if j.rep}
         todo = [j for j in todo if j.arm == "LHDL" and (j.pid, j.config) in reps]
+    if args.arms:
+        keep = set(args.arms.split(","))
+        todo = [j for j in todo if j.arm in keep and not j.rep]
     run_jobs(todo, store, workers=args.workers, scheduler=args.scheduler, desc="fracture cases")
     summary = analyse(store.records(), out)
     print_summary(summary)
