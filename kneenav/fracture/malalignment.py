@@ -37,6 +37,7 @@ from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
 from .align import SCREEN_TRIM, coarse, crop, multistart, reaches_end, sample, starts
+from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
 from .collision import Contact, contact
 from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
 from .frame import (
@@ -316,6 +317,8 @@ def malalignment(
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
+    if not head:  # a piece of shaft: its bow, not the RMS alone, tells its periaxial angle
+        proximal_candidates, _ = bow_checked(proximal_candidates, prox, Pp, A, diaphysis(A))
     best, failure, hint = None, None, {}
     for rigid, _ in proximal_candidates:
         try:
@@ -324,8 +327,10 @@ def malalignment(
         except KneenavError as exc:
             failure = exc
             continue
-        if best is None or out["cost"] < best["cost"]:
+        if best is None or (not out["bow_ok"], out["cost"]) < (not best["bow_ok"],
+                                                               best["cost"]):
             best = out
+    timings["bow_turn_deg"] = best["bow_turn"] if best is not None else None
     if best is None:
         raise failure
     t = time.perf_counter()
@@ -354,7 +359,7 @@ def malalignment(
         section_areas_mm2=(b["area_p"], b["area_d"]),
         comminution_volume_mm3=b["volume"],
         after_reduction=b["after"],
-        rotation_ambiguous=ambiguous,
+        rotation_ambiguous=bool(ambiguous or not best["bow_ok"]),
         fits_converged=bool(b["res9"].converged and b["res_d"].converged),
         time_s=time.perf_counter() - t_start,
         timings=timings,
@@ -463,8 +468,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                                                            full_matrices=False)[2][0]))
     zd_lo = A_dist.bounds[0, 2]
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
+    anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not _far_end_cut(
+        dist_w, prox_w.vertices.mean(axis=0))
     if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
         levels.append(h_p - gap_guess - d_len / 2)
+    dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
         # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
         # start from the first candidate's, moved into this candidate's frame
@@ -477,8 +485,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                       proximal_up=False)
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
-        rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                                keep=5, final=1)[0]
+        found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                           keep=5, final=1 if anchored else 3)
+        if not anchored:  # a piece of shaft: its bow tells its periaxial angle
+            found, _ = bow_checked(found, dist_w, Pd, A_dist, dia_w, keep=1)
+        rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
@@ -486,8 +497,17 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                 tolerance=1e-9)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
+    # the bow of each shaft piece against the atlas's, after the fits (None: not measured)
+    turns = []
+    if not head:
+        turns.append(bow_turn_deg(prox_w, np.eye(4), A_w.mesh, dia_w))
+    if not anchored:
+        turns.append(bow_turn_deg(dist_w, Td, A_w.mesh, dia_w))
+    bow_ok = all(d is not None and abs(d) <= BOW_TOLERANCE_DEG for d in turns)
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
-    return {"cost": res9.rms**2 + res_d.rms**2, "res9": res9, "res_d": res_d, "s": s,
+    return {"cost": res9.rms**2 + res_d.rms**2, "bow_ok": bow_ok,
+            "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
+            "res_d": res_d, "s": s,
             "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
             "dist_w": dist_w, "mask_p": mask_p, "level_p": level_p, "origin": origin,
             "area_p": area_p, "volume": volume}

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import KneenavError
 from ..transforms import apply, as_points, invert
 from .affine import AffineSolver
+from .damped import shortened
 from .horn import _horn_unchecked, _weights
 from .models import AFFINE_SCALE_RANGE, MODELS, Fitter, RegistrationModel
 
@@ -147,16 +148,16 @@ class _ScaledFitter(Fitter):
         return _matrix(R, s, t) @ self.T0
 
     def plane_step(self, T, P, C, N):
-        if not all(self.free):
-            return None
         # linearised point-to-plane in the model's own parameters, so the step stays in the
-        # family: rotate (omega), rescale (log s) and translate the current pose
+        # family: rotate (omega), rescale (the free log-scales; a tied axis follows their
+        # mean) and translate the current pose; a long step is shortened, not dropped
         L = T @ invert(self.T0)
         s = np.linalg.norm(L[:3, :3], axis=1)
         R = L[:3, :3] / s[:, None]
         Q = apply(self.T0, P) @ R.T
         X = Q * s + L[:3, 3]
-        J = np.hstack([np.cross(Q, N * s), N * (Q * s), N])
+        Bt = _tie_matrix(self.free)
+        J = np.hstack([np.cross(Q, N * s), (N * (Q * s)) @ Bt, N])
         r = np.einsum("ij,ij->i", C - X, N)
         JtJ = J.T @ J
         JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
@@ -166,11 +167,15 @@ class _ScaledFitter(Fitter):
             return None
         if not np.isfinite(sol).all():
             return None
-        R_n = Rotation.from_rotvec(sol[:3]).as_matrix() @ R
-        s_n = s * np.exp(sol[3:6])
-        # the translation absorbs the rotation/scale about the model origin
-        t_n = L[:3, 3] + sol[6:]
-        return _matrix(R_n, s_n, t_n) @ self.T0
+        k = Bt.shape[1]
+
+        def pose(a):
+            R_n = Rotation.from_rotvec(a * sol[:3]).as_matrix() @ R
+            s_n = s * np.exp(Bt @ (a * sol[3:3 + k]))
+            # the translation absorbs the rotation/scale about the model origin
+            return _matrix(R_n, s_n, L[:3, 3] + a * sol[3 + k:]) @ self.T0
+
+        return shortened(pose, T, P)
 
 
 class ScaledRigidModel(RegistrationModel):

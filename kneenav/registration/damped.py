@@ -1,0 +1,76 @@
+"""Damped point-to-plane proposals: a Gauss-Newton step shortened instead of dropped.
+
+The ICP loop (:mod:`kneenav.registration.icp`) tries a point-to-plane step once the
+closed-form steps have become small, and drops it when it would move the points by more than
+``PLANE_MAX_MOVE_MM``. Along a flat valley of the closest-point error (a piece of femoral
+shaft slides and turns almost freely) the Gauss-Newton step is long, so it is always dropped
+and the loop creeps on with point-to-point steps of ~0.003 mm until its iteration cap.
+Here the step is kept in its direction and shortened to :data:`MAX_MOVE_MM` (a damped,
+trust-region step); the loop still keeps it only when it lowers the exact RMS, so the RMS
+history stays monotone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..transforms import apply
+from .models import RigidModel, _normal_solve, _RigidFitter
+
+__all__ = ["MAX_MOVE_MM", "shortened", "DampedRigidModel", "DAMPED_RIGID"]
+
+#: the longest proposal (RMS displacement of the points, mm): below the loop's 2 mm limit
+MAX_MOVE_MM = 1.5
+
+
+def shortened(pose: Callable[[float], np.ndarray], T: np.ndarray, P: np.ndarray,
+              max_move_mm: float = MAX_MOVE_MM) -> np.ndarray:
+    """``pose(a)`` (the full step at a = 1) for the largest ``a`` in (0, 1] that moves the
+    points ``P`` (data coordinates; ``T`` the current pose) by at most ``max_move_mm`` RMS."""
+    X = apply(T, P)
+
+    def move(a):
+        d = apply(pose(a), P) - X
+        return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+    a = 1.0
+    for _ in range(4):  # the displacement is nearly linear in a: two rounds suffice
+        m = move(a)
+        if m <= max_move_mm:
+            break
+        a *= 0.95 * max_move_mm / m
+    return pose(a)
+
+
+class _DampedRigidFitter(_RigidFitter):
+    def plane_step(self, T, P, C, N):
+        X = apply(T, P)
+        c0 = X.mean(axis=0)
+        J = np.hstack([np.cross(X - c0, N), N])
+        sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N))
+        if sol is None or not np.isfinite(sol).all():
+            return None
+
+        def pose(a):
+            R = Rotation.from_rotvec(a * sol[:3]).as_matrix()
+            D = np.eye(4)
+            D[:3, :3] = R
+            D[:3, 3] = c0 + a * sol[3:] - R @ c0
+            return D @ T
+
+        return shortened(pose, T, P)
+
+
+class DampedRigidModel(RigidModel):
+    """Rigid ICP (Horn steps) whose point-to-plane proposals are shortened, not dropped."""
+
+    name = "rigid-damped"
+
+    def fitter(self, P, T0):
+        return _DampedRigidFitter(P, T0)
+
+
+DAMPED_RIGID = DampedRigidModel()
