@@ -20,9 +20,10 @@ from ..errors import KneenavError
 from ..registration import RIGID, RegistrationResult, icp
 from ..surface import Surface
 from ..transforms import apply
+from .frame import MIN_CAP_AREA_MM2
 
 __all__ = ["Start", "principal_axes", "starts", "multistart", "crop", "sample", "reaches_end",
-           "coarse"]
+           "coarse", "far_end_cut"]
 
 #: trimmed fraction kept while the fracture surfaces are not yet known
 SCREEN_TRIM = 0.8
@@ -67,6 +68,22 @@ def reaches_end(points: np.ndarray, away_from, ratio: float = 1.5) -> bool:
 
     near = width(u < 0.15)  # the shaft at the fracture
     return near > 0 and width(u > 0.85) > ratio * near
+
+
+def far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
+    """True when the fragment's far end is a planar cut (the edge of the field of view),
+    not an epiphysis: a large coplanar patch in its far 15 %."""
+    V = np.asarray(mesh.vertices)
+    c = V.mean(axis=0)
+    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    if (np.asarray(away_from) - c) @ e > 0:
+        e = -e
+    u = (V - c) @ e
+    lim = u.max() - 0.15 * np.ptp(u)
+    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
+        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
+            return True
+    return False
 
 
 def crop(surface: Surface, z_lo: float, z_hi: float, name: str = "atlas part") -> Surface:

@@ -106,8 +106,8 @@ def bow_checked(candidates, piece: trimesh.Trimesh, points: np.ndarray, surface:
     """Rigid fits of a shaft piece ``[(result, start), ...]`` (lowest RMS first) re-ranked by
     the bow: a fit turned by more than ``BOW_TOLERANCE_DEG`` from the atlas's bow is also
     tried turned back by that much (trimmed rigid ICP), and fits whose bow agrees come
-    first, by RMS. Returns the best ``keep`` and whether the first one's bow was measured
-    and agrees (False: the periaxial angle has no anatomical support)."""
+    first, by RMS, then those whose bow could not be measured. Returns the best ``keep``
+    and whether the first one's bow does not contradict the atlas's."""
     scored, seen = [], []
     for r, st in candidates:
         d = bow_turn_deg(piece, r.transform, surface.mesh, z_range)
@@ -121,16 +121,17 @@ def bow_checked(candidates, piece: trimesh.Trimesh, points: np.ndarray, surface:
                 continue
             scored.append((bow_turn_deg(piece, r2.transform, surface.mesh, z_range), r2, st))
     out = []
-    for d, r, st in sorted(scored, key=lambda x: (not _agrees(x[0]), x[1].rms)):
+    for d, r, st in sorted(scored, key=lambda x: (_rank(x[0]), x[1].rms)):
         if any(_same(r.transform, q) for q in seen):
             continue
         seen.append(r.transform)
         out.append((d, r, st))
-    return [(r, st) for _, r, st in out[:keep]], _agrees(out[0][0])
+    return [(r, st) for _, r, st in out[:keep]], _rank(out[0][0]) < 2
 
 
-def _agrees(d) -> bool:
-    return d is not None and abs(d) <= BOW_TOLERANCE_DEG
+def _rank(d) -> int:
+    """0: the bow agrees with the atlas's; 1: not measured; 2: turned away from it."""
+    return 1 if d is None else int(abs(d) > BOW_TOLERANCE_DEG) * 2
 
 
 def _same(Ta, Tb, mm: float = 1.0, deg: float = 2.0) -> bool:

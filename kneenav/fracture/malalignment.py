@@ -36,7 +36,16 @@ from ..registration import RIGID, icp
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
-from .align import SCREEN_TRIM, coarse, crop, multistart, reaches_end, sample, starts
+from .align import (
+    SCREEN_TRIM,
+    coarse,
+    crop,
+    far_end_cut,
+    multistart,
+    reaches_end,
+    sample,
+    starts,
+)
 from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
 from .collision import Contact, contact
 from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
@@ -60,6 +69,11 @@ MAX_GAP_MM = 150.0
 DISTAL_MARGIN_MM = 50.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
+#: levels tried either side of a piece of shaft's expected level (mm)
+ANCHOR_STEP_MM = 12.0
+#: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
+#: much as 1 mm^2 of closest-point RMS^2 (mm)
+AXIAL_SIGMA_MM = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -307,7 +321,7 @@ def malalignment(
     cd = dist.vertices.mean(axis=0)
     u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
                                                            full_matrices=False)[2][0]))
-    head = reaches_end(Pp, cd) and not _far_end_cut(prox, cd)
+    head = reaches_end(Pp, cd) and not far_end_cut(prox, cd)
     levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
@@ -364,24 +378,6 @@ def malalignment(
         time_s=time.perf_counter() - t_start,
         timings=timings,
     )
-
-
-def _far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
-    """True when the fragment's far end is a planar cut (the edge of the field of view),
-    not an epiphysis: a large coplanar patch in its far 15 %."""
-    from .frame import MIN_CAP_AREA_MM2
-
-    V = np.asarray(mesh.vertices)
-    c = V.mean(axis=0)
-    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
-    if (np.asarray(away_from) - c) @ e > 0:
-        e = -e
-    u = (V - c) @ e
-    lim = u.max() - 0.15 * np.ptp(u)
-    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
-        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
-            return True
-    return False
 
 
 #: proximal fits within this RMS ratio of the best ...
@@ -467,11 +463,13 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     d_len = float(np.ptp((Pd - Pd.mean(0)) @ np.linalg.svd(Pd - Pd.mean(0),
                                                            full_matrices=False)[2][0]))
     zd_lo = A_dist.bounds[0, 2]
-    levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
-    anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not _far_end_cut(
+    anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not far_end_cut(
         dist_w, prox_w.vertices.mean(axis=0))
-    if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
-        levels.append(h_p - gap_guess - d_len / 2)
+    if anchored:
+        levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
+    else:  # a piece of shaft: one gap below the proximal fracture
+        implied = h_p - gap_guess - d_len / 2
+        levels = [implied, implied - ANCHOR_STEP_MM, implied + ANCHOR_STEP_MM]
     dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
         # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
@@ -503,9 +501,19 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         turns.append(bow_turn_deg(prox_w, np.eye(4), A_w.mesh, dia_w))
     if not anchored:
         turns.append(bow_turn_deg(dist_w, Td, A_w.mesh, dia_w))
-    bow_ok = all(d is not None and abs(d) <= BOW_TOLERANCE_DEG for d in turns)
+    bow_ok = all(d is None or abs(d) <= BOW_TOLERANCE_DEG for d in turns)
+    # the fragments' fracture surfaces one gap apart: a fit slid along the shaft is not
+    mismatch = 0.0
+    if anchored and not head:
+        try:
+            c_p, _ = _cap_plane(prox_w, mask_p, "distal")
+            c_d = apply(Td, _cap_plane(dist_w, ~bone_d, "proximal")[0][None])[0]
+            mismatch = float(c_p[2] - c_d[2] - gap_guess)
+        except (KneenavError, ZeroDivisionError):
+            mismatch = 0.0
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
-    return {"cost": res9.rms**2 + res_d.rms**2, "bow_ok": bow_ok,
+    return {"cost": res9.rms**2 + res_d.rms**2 + (mismatch / AXIAL_SIGMA_MM) ** 2,
+            "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
             "res_d": res_d, "s": s,
             "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
