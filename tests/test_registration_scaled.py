@@ -99,3 +99,42 @@ def test_errors():
         scaled_rigid_fit(rng.normal(size=(5, 3)), rng.normal(size=(5, 3)), weights=[-1] * 5)
     with pytest.raises(KneenavError, match="degenerated"):
         SCALED.check_result(np.diag([3.0, 1, 1, 1]), np.eye(4))
+
+
+def test_tied_scales_get_a_shortened_point_to_plane_step(atlas_surface):
+    """With one isotropic scale (a piece of shaft) the point-to-plane proposal exists and
+    is shortened to MAX_MOVE_MM instead of being dropped; ICP then converges before its cap
+    with a monotone RMS and recovers the scale."""
+    import fast_simplification
+
+    from kneenav.registration.damped import MAX_MOVE_MM, shortened
+
+    V, F = fast_simplification.simplify(atlas_surface.vertices, atlas_surface.faces, 0.8)
+    S = Surface(V, F)
+    rng = np.random.default_rng(5)
+    T_true = _T(rng, [1.04, 1.04, 1.04])
+    P = apply(invert(T_true), S.sample(600, rng))
+    R0 = T_true[:3, :3] / axis_scales(T_true)[:, None]
+    T_start = np.eye(4)
+    T_start[:3, :3] = Rotation.from_rotvec([0.05, -0.03, 0.04]).as_matrix() @ R0
+    T_start[:3, 3] = apply(T_true, P).mean(axis=0) - T_start[:3, :3] @ P.mean(axis=0) + 3.0
+    model = ScaledRigidModel((True, False, False))
+    fitter = model.fitter(P, T_start)
+    sq, tri, C = S.closest_raw(np.ascontiguousarray(apply(T_start, P)))
+    T_try = fitter.plane_step(T_start, P, C, S.face_normals[tri])
+    assert T_try is not None
+    moved = np.sqrt(np.mean(np.sum((apply(T_try, P) - apply(T_start, P)) ** 2, axis=1)))
+    assert moved <= MAX_MOVE_MM + 1e-9
+    res = icp(P, S, init=T_start, model=model, max_iterations=200, tolerance=1e-9)
+    assert res.converged and np.all(np.diff(res.rms_history) <= 1e-12)
+    np.testing.assert_allclose(axis_scales(res.transform, T_start), 1.04, atol=5e-3)
+    # shortened() leaves a short step alone and cuts a long one to the limit
+    far = np.eye(4)
+    far[:3, 3] = [30.0, 0.0, 0.0]
+
+    def pose(a):
+        return np.eye(4) + a * (far - np.eye(4))
+
+    np.testing.assert_allclose(shortened(lambda a: np.eye(4), np.eye(4), P), np.eye(4))
+    d = apply(shortened(pose, np.eye(4), P), P) - P
+    assert 0.5 * MAX_MOVE_MM < np.sqrt(np.mean(np.sum(d * d, axis=1))) <= MAX_MOVE_MM
