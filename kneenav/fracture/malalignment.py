@@ -24,7 +24,7 @@ meaning on either side.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -33,6 +33,7 @@ from ..anatomy.mirror import reflection
 from ..atlas import Atlas, load_default_atlas
 from ..errors import KneenavError
 from ..registration import RIGID, icp
+from ..registration.damped import DAMPED_RIGID
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
@@ -439,6 +440,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             res9 = res9b
         except KneenavError:  # degenerate refit: keep the first fit and its start
             start = first_start
+    if m_try.free_axes == (True, False, False):  # one isotropic scale: composable
+        res9 = _settled(res9, Pp_bone, A_prox, m_try)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
@@ -491,8 +494,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
-    res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
-                tolerance=1e-9)
+    # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
+    res_d = _settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
+                         max_iterations=200, tolerance=1e-9), Pd_bone, A_dist, DAMPED_RIGID)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
     # the bow of each shaft piece against the atlas's, after the fits (None: not measured)
@@ -519,6 +523,28 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
             "dist_w": dist_w, "mask_p": mask_p, "level_p": level_p, "origin": origin,
             "area_p": area_p, "volume": volume}
+
+
+#: a fit stopped at its iteration cap has settled when this many more iterations ...
+SETTLE_ITERATIONS = 50
+#: ... move its points by less than this (RMS, mm)
+SETTLE_MM = 0.02
+
+
+def _settled(res, points, surface, model):
+    """A fit stopped at its cap, continued ``SETTLE_ITERATIONS``: converged when the pose
+    then moves the points by less than ``SETTLE_MM`` (the RMS still falls by ~1e-6 mm a
+    step, above a 1e-9 relative tolerance); else still creeping along a valley, and
+    returned as not converged. The continuation composes with the pose, so this is only
+    for rigid fits and fits with one isotropic scale."""
+    if res.converged:
+        return res
+    more = icp(points, surface, init=res.transform, model=model,
+               max_iterations=SETTLE_ITERATIONS, tolerance=1e-9)
+    d = apply(more.transform, points) - apply(res.transform, points)
+    moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    return replace(res, transform=more.transform, rms=more.rms,
+                   converged=more.converged or moved < SETTLE_MM)
 
 
 def _measure(b: dict, atlas_side: str) -> dict:
