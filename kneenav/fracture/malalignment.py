@@ -70,8 +70,6 @@ MAX_GAP_MM = 150.0
 DISTAL_MARGIN_MM = 50.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
-#: levels tried either side of a piece of shaft's expected level (mm)
-ANCHOR_STEP_MM = 12.0
 #: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
 #: much as 1 mm^2 of closest-point RMS^2 (mm)
 AXIAL_SIGMA_MM = 10.0
@@ -466,13 +464,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     d_len = float(np.ptp((Pd - Pd.mean(0)) @ np.linalg.svd(Pd - Pd.mean(0),
                                                            full_matrices=False)[2][0]))
     zd_lo = A_dist.bounds[0, 2]
+    levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
     anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not far_end_cut(
         dist_w, prox_w.vertices.mean(axis=0))
-    if anchored:
-        levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
-    else:  # a piece of shaft: one gap below the proximal fracture
-        implied = h_p - gap_guess - d_len / 2
-        levels = [implied, implied - ANCHOR_STEP_MM, implied + ANCHOR_STEP_MM]
+    if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
+        levels.append(h_p - gap_guess - d_len / 2)
     dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
         # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
@@ -486,11 +482,10 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                       proximal_up=False)
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
-        found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                           keep=5, final=1 if anchored else 3)
-        if not anchored:  # a piece of shaft: its bow tells its periaxial angle
-            found, _ = bow_checked(found, dist_w, Pd, A_dist, dia_w, keep=1)
-        rigid_d, _ = found[0]
+        # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
+        # atlas's where its fit was 110 deg off; so not used here)
+        rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                                keep=5, final=1)[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
@@ -499,12 +494,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                          max_iterations=200, tolerance=1e-9), Pd_bone, A_dist, DAMPED_RIGID)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
-    # the bow of each shaft piece against the atlas's, after the fits (None: not measured)
-    turns = []
-    if not head:
-        turns.append(bow_turn_deg(prox_w, np.eye(4), A_w.mesh, dia_w))
-    if not anchored:
-        turns.append(bow_turn_deg(dist_w, Td, A_w.mesh, dia_w))
+    # the bow of a proximal piece of shaft against the atlas's, after the fit (None: not
+    # measured)
+    turns = [] if head else [bow_turn_deg(prox_w, np.eye(4), A_w.mesh, dia_w)]
     bow_ok = all(d is None or abs(d) <= BOW_TOLERANCE_DEG for d in turns)
     # the fragments' fracture surfaces one gap apart: a fit slid along the shaft is not
     mismatch = 0.0
