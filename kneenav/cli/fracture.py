@@ -115,7 +115,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
     if getattr(r, "rotation_ambiguous", False):
         print("warning: the periaxial rotation is AMBIGUOUS (proximal fits turned apart fit "
-              "about equally well): do not use rotation_deg, x_mm or y_mm (measured: other "
+              "about equally well, or the fitted shaft's bow is turned from the atlas's): do "
+              "not use rotation_deg, x_mm or y_mm (measured: other "
               "surface samples moved them by up to 47 deg and 11 mm)")
     if not r.fits_converged:
         print("warning: a registration stopped at its iteration cap, still creeping along the "

@@ -11,7 +11,7 @@ by a short trimmed rigid ICP on few points; the best are refined; the lowest RMS
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -23,7 +23,7 @@ from ..transforms import apply
 from .frame import MIN_CAP_AREA_MM2
 
 __all__ = ["Start", "principal_axes", "starts", "multistart", "crop", "sample", "reaches_end",
-           "coarse", "far_end_cut"]
+           "coarse", "far_end_cut", "settled"]
 
 #: trimmed fraction kept while the fracture surfaces are not yet known
 SCREEN_TRIM = 0.8
@@ -179,3 +179,25 @@ def multistart(points_screen: np.ndarray, points: np.ndarray, surface: Surface,
 def rms_on(surface: Surface, T, points) -> float:
     sq, _, _ = surface.closest_raw(np.ascontiguousarray(apply(T, points)))
     return float(np.sqrt(np.mean(sq)))
+
+
+#: a fit stopped at its iteration cap has settled when this many more iterations ...
+SETTLE_ITERATIONS = 50
+#: ... move its points by less than this (RMS, mm)
+SETTLE_MM = 0.02
+
+
+def settled(res, points, surface, model):
+    """A fit stopped at its cap, continued ``SETTLE_ITERATIONS``: converged when the pose
+    then moves the points by less than ``SETTLE_MM`` (the RMS still falls by ~1e-6 mm a
+    step, above a 1e-9 relative tolerance); else still creeping along a valley, and
+    returned as not converged. The continuation composes with the pose, so this is only
+    for rigid fits and fits with one isotropic scale."""
+    if res.converged:
+        return res
+    more = icp(points, surface, init=res.transform, model=model,
+               max_iterations=SETTLE_ITERATIONS, tolerance=1e-9)
+    d = apply(more.transform, points) - apply(res.transform, points)
+    moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    return replace(res, transform=more.transform, rms=more.rms,
+                   converged=more.converged or moved < SETTLE_MM)

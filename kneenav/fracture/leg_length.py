@@ -13,9 +13,13 @@ import numpy as np
 import trimesh
 
 from ..errors import KneenavError
+from .align import crop
 
 __all__ = ["leg_length_mm", "leg_length_profile_mm", "mesh_volume_mm3", "voxel_volume_mm3",
-           "area_profile"]
+           "area_profile", "atlas_leg_length_mm", "cap_plane", "MAX_GAP_MM"]
+
+#: the longest missing segment the leg-length profile searches (mm)
+MAX_GAP_MM = 150.0
 
 
 def mesh_volume_mm3(meshes) -> float:
@@ -86,3 +90,50 @@ def leg_length_profile_mm(volume_mm3: float, depths_mm, areas_mm2, cos_tilt: flo
         raise KneenavError(f"the comminution ({volume_mm3:.0f} mm^3) is more bone than the "
                            f"atlas holds over {d[-1]:.0f} mm of shaft below the fracture")
     return float(np.interp(volume_mm3, cum, d) / cos_tilt)
+
+
+def cap_plane(mesh, mask, end: str) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid, unit normal pointing proximal) of a fragment's fracture surface at its
+    ``end`` ("distal": the lower half of the piece, "proximal": the upper half)."""
+    mid = 0.5 * sum(mesh.bounds[:, 2])
+    zc = mesh.triangles_center[:, 2]
+    sel = mask & ((zc < mid) if end == "distal" else (zc > mid))
+    w = mesh.area_faces[sel]
+    c = np.average(mesh.triangles_center[sel], axis=0, weights=w)
+    n = np.average(mesh.face_normals[sel], axis=0, weights=w)
+    n = n / np.linalg.norm(n)
+    return c, (n if n[2] > 0 else -n)
+
+
+def atlas_leg_length_mm(volume, prox_w, mask_p, A_w, sections) -> float:
+    """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
+    to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
+    if volume <= 0:
+        return 0.0
+    c, n = cap_plane(prox_w, mask_p, "distal")
+    # first only as deep as twice the two-section estimate (+ 20 mm), the whole range if
+    # the comminution holds more bone than that
+    guess = volume / max(np.mean([a for _, a in sections]), 1e-9)
+    reach = min(MAX_GAP_MM, 2.0 * np.ceil((2.0 * guess + 20.0) / 2.0))
+    while True:
+        try:
+            return _leg_length_to(volume, c, n, A_w, sections, reach)
+        except KneenavError:
+            if reach >= MAX_GAP_MM:
+                raise
+            reach = MAX_GAP_MM
+
+
+def _leg_length_to(volume, c, n, A_w, sections, reach) -> float:
+    depths = np.arange(0.0, reach + 2.0, 2.0)
+    zs = np.array([z for z, _ in sections])
+    A_gap = crop(A_w, min(c[2] - reach - 30.0, zs.min() - 10.0),
+                 max(c[2] + 30.0, zs.max() + 10.0)).mesh
+    areas = area_profile(A_gap, c, n, -depths)
+    # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
+    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
+                      for z, a in sections])
+    z_at = c[2] - depths / max(n[2], 1e-3)
+    order = np.argsort(zs)
+    k = np.interp(z_at, zs[order], ratio[order])
+    return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))

@@ -6,7 +6,10 @@ Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
    multi-start rigid alignment (:mod:`kneenav.fracture.align`), then 9-DOF scaled-rigid ICP
    (:class:`kneenav.registration.scaled.ScaledRigidModel`) to the atlas cropped to the
    fragment's extent, on the fragment's bone surface only (its fracture faces, found as the
-   faces lying inside the registered atlas, are left out and the fit repeated);
+   faces lying inside the registered atlas, are left out and the fit repeated); a piece of
+   shaft without the femoral head has its periaxial fits re-ranked by its anterior bow
+   (:mod:`kneenav.fracture.bow`), and fits whose fracture surfaces do not lie one gap
+   apart pay for it;
 2. the fit without its scales maps every piece into the atlas frame, and the atlas is
    scaled to the patient (patient millimetres throughout); the origin moves to the centre of
    the proximal fragment's most distal full cross-section;
@@ -24,7 +27,7 @@ meaning on either side.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -45,6 +48,7 @@ from .align import (
     multistart,
     reaches_end,
     sample,
+    settled,
     starts,
 )
 from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
@@ -57,15 +61,13 @@ from .frame import (
     section_area,
     section_centroid,
 )
-from .leg_length import area_profile, leg_length_mm, leg_length_profile_mm, mesh_volume_mm3
+from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
 from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
 #: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
 SCALE_RANGE = (0.8, 1.25)
-#: the longest missing segment the leg-length profile searches (mm)
-MAX_GAP_MM = 150.0
 #: the distal fragment may use this much atlas above the proximal fracture (mm)
 DISTAL_MARGIN_MM = 50.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
@@ -106,7 +108,9 @@ class MalalignmentResult:
     comminution_volume_mm3: float
     after_reduction: Contact
     #: True when proximal fits turned apart about the shaft fit the proximal fragment about
-    #: equally well (a piece of shaft without the femoral head): rotation is then unreliable
+    #: equally well, or when the chosen fit of a piece of shaft without the femoral head has
+    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's:
+    #: rotation (and x, y with it) is then unreliable
     rotation_ambiguous: bool
     #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
     #: creeping along a flat valley (a shaft): the result then depends on the sample set
@@ -206,53 +210,6 @@ def _levels(z_lo: float, z_hi: float, length: float, end: str, flush_only: bool,
         lo, hi = flush, z_hi - 0.3 * L - length / 2
     levels = [flush] + list(np.arange(hi, lo, -step) if end == "top" else np.arange(lo, hi, step))
     return sorted(set(np.round(levels, 3)), key=lambda v: abs(v - flush))
-
-
-def _cap_plane(mesh, mask, end: str) -> tuple[np.ndarray, np.ndarray]:
-    """(centroid, unit normal pointing proximal) of a fragment's fracture surface at its
-    ``end`` ("distal": the lower half of the piece, "proximal": the upper half)."""
-    mid = 0.5 * sum(mesh.bounds[:, 2])
-    zc = mesh.triangles_center[:, 2]
-    sel = mask & ((zc < mid) if end == "distal" else (zc > mid))
-    w = mesh.area_faces[sel]
-    c = np.average(mesh.triangles_center[sel], axis=0, weights=w)
-    n = np.average(mesh.face_normals[sel], axis=0, weights=w)
-    n = n / np.linalg.norm(n)
-    return c, (n if n[2] > 0 else -n)
-
-
-def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
-    """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
-    to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
-    if volume <= 0:
-        return 0.0
-    c, n = _cap_plane(prox_w, mask_p, "distal")
-    # first only as deep as twice the two-section estimate (+ 20 mm), the whole range if
-    # the comminution holds more bone than that
-    guess = volume / max(np.mean([a for _, a in sections]), 1e-9)
-    reach = min(MAX_GAP_MM, 2.0 * np.ceil((2.0 * guess + 20.0) / 2.0))
-    while True:
-        try:
-            return _leg_length_to(volume, c, n, A_w, sections, reach)
-        except KneenavError:
-            if reach >= MAX_GAP_MM:
-                raise
-            reach = MAX_GAP_MM
-
-
-def _leg_length_to(volume, c, n, A_w, sections, reach) -> float:
-    depths = np.arange(0.0, reach + 2.0, 2.0)
-    zs = np.array([z for z, _ in sections])
-    A_gap = crop(A_w, min(c[2] - reach - 30.0, zs.min() - 10.0),
-                 max(c[2] + 30.0, zs.max() + 10.0)).mesh
-    areas = area_profile(A_gap, c, n, -depths)
-    # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
-    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
-                      for z, a in sections])
-    z_at = c[2] - depths / max(n[2], 1e-3)
-    order = np.argsort(zs)
-    k = np.interp(z_at, zs[order], ratio[order])
-    return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))
 
 
 def _translation(t) -> np.ndarray:
@@ -439,7 +396,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         except KneenavError:  # degenerate refit: keep the first fit and its start
             start = first_start
     if m_try.free_axes == (True, False, False):  # one isotropic scale: composable
-        res9 = _settled(res9, Pp_bone, A_prox, m_try)
+        res9 = settled(res9, Pp_bone, A_prox, m_try)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
@@ -490,7 +447,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
-    res_d = _settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
+    res_d = settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
                          max_iterations=200, tolerance=1e-9), Pd_bone, A_dist, DAMPED_RIGID)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
@@ -502,8 +459,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     mismatch = 0.0
     if anchored and not head:
         try:
-            c_p, _ = _cap_plane(prox_w, mask_p, "distal")
-            c_d = apply(Td, _cap_plane(dist_w, ~bone_d, "proximal")[0][None])[0]
+            c_p, _ = cap_plane(prox_w, mask_p, "distal")
+            c_d = apply(Td, cap_plane(dist_w, ~bone_d, "proximal")[0][None])[0]
             mismatch = float(c_p[2] - c_d[2] - gap_guess)
         except (KneenavError, ZeroDivisionError):
             mismatch = 0.0
@@ -517,28 +474,6 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "area_p": area_p, "volume": volume}
 
 
-#: a fit stopped at its iteration cap has settled when this many more iterations ...
-SETTLE_ITERATIONS = 50
-#: ... move its points by less than this (RMS, mm)
-SETTLE_MM = 0.02
-
-
-def _settled(res, points, surface, model):
-    """A fit stopped at its cap, continued ``SETTLE_ITERATIONS``: converged when the pose
-    then moves the points by less than ``SETTLE_MM`` (the RMS still falls by ~1e-6 mm a
-    step, above a 1e-9 relative tolerance); else still creeping along a valley, and
-    returned as not converged. The continuation composes with the pose, so this is only
-    for rigid fits and fits with one isotropic scale."""
-    if res.converged:
-        return res
-    more = icp(points, surface, init=res.transform, model=model,
-               max_iterations=SETTLE_ITERATIONS, tolerance=1e-9)
-    d = apply(more.transform, points) - apply(res.transform, points)
-    moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
-    return replace(res, transform=more.transform, rms=more.rms,
-                   converged=more.converged or moved < SETTLE_MM)
-
-
 def _measure(b: dict, atlas_side: str) -> dict:
     """Step 4 for the chosen fit: decomposition about the case origin, leg length, the
     axial position from it, contact after reduction."""
@@ -550,13 +485,13 @@ def _measure(b: dict, atlas_side: str) -> dict:
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
     leg_sections = leg_length_mm(volume, [area_p, area_d])
-    leg = _leg_length(volume, prox_w, mask_p, A_w,
+    leg = atlas_leg_length_mm(volume, prox_w, mask_p, A_w,
                       [(level_p, area_p), (h_d - FULL_SECTION_OFFSET_MM, area_d)])
     # the axial position from the leg length, not from the atlas's length: the reduced
     # fragment's fracture plane sits ``leg`` below the proximal one (measured at the
     # proximal fracture surface's centre)
-    c_p, _ = _cap_plane(prox_w, mask_p, "distal")
-    c_d, n_d = _cap_plane(dist_red, mask_d, "proximal")
+    c_p, _ = cap_plane(prox_w, mask_p, "distal")
+    c_d, n_d = cap_plane(dist_red, mask_d, "proximal")
     z_b = c_d[2] - (n_d[:2] @ (c_p[:2] - c_d[:2])) / n_d[2]
     axial = (c_p[2] - z_b) - leg
     z_registration = decompose(recentre(invert(Td), origin), atlas_side).z_mm
