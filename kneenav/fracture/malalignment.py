@@ -109,7 +109,8 @@ class MalalignmentResult:
     after_reduction: Contact
     #: True when proximal fits turned apart about the shaft fit the proximal fragment about
     #: equally well, or when the chosen fit of a piece of shaft without the femoral head has
-    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's:
+    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's, or
+    #: when a distal piece of shaft without the condyles has such fits turned apart:
     #: rotation (and x, y with it) is then unreliable
     rotation_ambiguous: bool
     #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
@@ -329,7 +330,7 @@ def malalignment(
         section_areas_mm2=(b["area_p"], b["area_d"]),
         comminution_volume_mm3=b["volume"],
         after_reduction=b["after"],
-        rotation_ambiguous=bool(ambiguous or not best["bow_ok"]),
+        rotation_ambiguous=bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"]),
         fits_converged=bool(b["res9"].converged and b["res_d"].converged),
         time_s=time.perf_counter() - t_start,
         timings=timings,
@@ -441,8 +442,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                              h_p + DISTAL_MARGIN_MM)
         # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
         # atlas's where its fit was 110 deg off; so not used here)
-        rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                                keep=5, final=1)[0]
+        found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                           keep=5, final=1 if anchored else 3)
+        # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
+        hint["distal_ambiguous"] = not anchored and _ambiguous(found)
+        rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
@@ -466,6 +470,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             mismatch = 0.0
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
     return {"cost": res9.rms**2 + res_d.rms**2 + (mismatch / AXIAL_SIGMA_MM) ** 2,
+            "distal_ambiguous": bool(hint.get("distal_ambiguous", False)),
             "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
             "res_d": res_d, "s": s,
