@@ -123,8 +123,9 @@ def run_malalignment(args: argparse.Namespace) -> int:
               "shaft: the result depends on the start and the surface samples (measured: up "
               "to 4 mm / 5 deg); treat every DOF as unreliable")
     print("caution: research use only. With another person's atlas the measured mean errors "
-          "are 3-25 mm/deg per DOF on 27 simulated cases (README, 'Femoral shaft fractures'); "
-          "the pass/fail column compares the estimate, not the truth, with the tolerances")
+          "are 1.8-15 mm/deg per DOF on 27 simulated cases, 0.2-3.9 on the unflagged ones "
+          "(README, 'Femoral shaft fractures'); the pass/fail column compares the estimate, not "
+          "the truth, with the tolerances")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
