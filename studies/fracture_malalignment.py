@@ -21,6 +21,7 @@ OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultSto
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
+    python studies/fracture_malalignment.py --out results/fracture --arms LHDL,own  # 54 runs
 """
 
 from __future__ import annotations
