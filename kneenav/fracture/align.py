@@ -11,7 +11,7 @@ by a short trimmed rigid ICP on few points; the best are refined; the lowest RMS
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -20,9 +20,10 @@ from ..errors import KneenavError
 from ..registration import RIGID, RegistrationResult, icp
 from ..surface import Surface
 from ..transforms import apply
+from .frame import MIN_CAP_AREA_MM2
 
 __all__ = ["Start", "principal_axes", "starts", "multistart", "crop", "sample", "reaches_end",
-           "coarse"]
+           "coarse", "far_end_cut", "settled"]
 
 #: trimmed fraction kept while the fracture surfaces are not yet known
 SCREEN_TRIM = 0.8
@@ -67,6 +68,22 @@ def reaches_end(points: np.ndarray, away_from, ratio: float = 1.5) -> bool:
 
     near = width(u < 0.15)  # the shaft at the fracture
     return near > 0 and width(u > 0.85) > ratio * near
+
+
+def far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
+    """True when the fragment's far end is a planar cut (the edge of the field of view),
+    not an epiphysis: a large coplanar patch in its far 15 %."""
+    V = np.asarray(mesh.vertices)
+    c = V.mean(axis=0)
+    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
+    if (np.asarray(away_from) - c) @ e > 0:
+        e = -e
+    u = (V - c) @ e
+    lim = u.max() - 0.15 * np.ptp(u)
+    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
+        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
+            return True
+    return False
 
 
 def crop(surface: Surface, z_lo: float, z_hi: float, name: str = "atlas part") -> Surface:
@@ -162,3 +179,25 @@ def multistart(points_screen: np.ndarray, points: np.ndarray, surface: Surface,
 def rms_on(surface: Surface, T, points) -> float:
     sq, _, _ = surface.closest_raw(np.ascontiguousarray(apply(T, points)))
     return float(np.sqrt(np.mean(sq)))
+
+
+#: a fit stopped at its iteration cap has settled when this many more iterations ...
+SETTLE_ITERATIONS = 50
+#: ... move its points by less than this (RMS, mm)
+SETTLE_MM = 0.02
+
+
+def settled(res, points, surface, model):
+    """A fit stopped at its cap, continued ``SETTLE_ITERATIONS``: converged when the pose
+    then moves the points by less than ``SETTLE_MM`` (the RMS still falls by ~1e-6 mm a
+    step, above a 1e-9 relative tolerance); else still creeping along a valley, and
+    returned as not converged. The continuation composes with the pose, so this is only
+    for rigid fits and fits with one isotropic scale."""
+    if res.converged:
+        return res
+    more = icp(points, surface, init=res.transform, model=model,
+               max_iterations=SETTLE_ITERATIONS, tolerance=1e-9)
+    d = apply(more.transform, points) - apply(res.transform, points)
+    moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    return replace(res, transform=more.transform, rms=more.rms,
+                   converged=more.converged or moved < SETTLE_MM)

@@ -6,7 +6,10 @@ Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
    multi-start rigid alignment (:mod:`kneenav.fracture.align`), then 9-DOF scaled-rigid ICP
    (:class:`kneenav.registration.scaled.ScaledRigidModel`) to the atlas cropped to the
    fragment's extent, on the fragment's bone surface only (its fracture faces, found as the
-   faces lying inside the registered atlas, are left out and the fit repeated);
+   faces lying inside the registered atlas, are left out and the fit repeated); a piece of
+   shaft without the femoral head has its periaxial fits re-ranked by its anterior bow
+   (:mod:`kneenav.fracture.bow`), and fits whose fracture surfaces do not lie one gap
+   apart pay for it;
 2. the fit without its scales maps every piece into the atlas frame, and the atlas is
    scaled to the patient (patient millimetres throughout); the origin moves to the centre of
    the proximal fragment's most distal full cross-section;
@@ -33,10 +36,22 @@ from ..anatomy.mirror import reflection
 from ..atlas import Atlas, load_default_atlas
 from ..errors import KneenavError
 from ..registration import RIGID, icp
+from ..registration.damped import DAMPED_RIGID
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
 from ..transforms import apply, invert
-from .align import SCREEN_TRIM, coarse, crop, multistart, reaches_end, sample, starts
+from .align import (
+    SCREEN_TRIM,
+    coarse,
+    crop,
+    far_end_cut,
+    multistart,
+    reaches_end,
+    sample,
+    settled,
+    starts,
+)
+from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
 from .collision import Contact, contact
 from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
 from .frame import (
@@ -46,19 +61,20 @@ from .frame import (
     section_area,
     section_centroid,
 )
-from .leg_length import area_profile, leg_length_mm, leg_length_profile_mm, mesh_volume_mm3
+from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
 from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
 #: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
 SCALE_RANGE = (0.8, 1.25)
-#: the longest missing segment the leg-length profile searches (mm)
-MAX_GAP_MM = 150.0
 #: the distal fragment may use this much atlas above the proximal fracture (mm)
 DISTAL_MARGIN_MM = 50.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
+#: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
+#: much as 1 mm^2 of closest-point RMS^2 (mm)
+AXIAL_SIGMA_MM = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,7 +108,10 @@ class MalalignmentResult:
     comminution_volume_mm3: float
     after_reduction: Contact
     #: True when proximal fits turned apart about the shaft fit the proximal fragment about
-    #: equally well (a piece of shaft without the femoral head): rotation is then unreliable
+    #: equally well, or when the chosen fit of a piece of shaft without the femoral head has
+    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's, or
+    #: when a distal piece of shaft without the condyles has such fits turned apart:
+    #: rotation (and x, y with it) is then unreliable
     rotation_ambiguous: bool
     #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
     #: creeping along a flat valley (a shaft): the result then depends on the sample set
@@ -194,53 +213,6 @@ def _levels(z_lo: float, z_hi: float, length: float, end: str, flush_only: bool,
     return sorted(set(np.round(levels, 3)), key=lambda v: abs(v - flush))
 
 
-def _cap_plane(mesh, mask, end: str) -> tuple[np.ndarray, np.ndarray]:
-    """(centroid, unit normal pointing proximal) of a fragment's fracture surface at its
-    ``end`` ("distal": the lower half of the piece, "proximal": the upper half)."""
-    mid = 0.5 * sum(mesh.bounds[:, 2])
-    zc = mesh.triangles_center[:, 2]
-    sel = mask & ((zc < mid) if end == "distal" else (zc > mid))
-    w = mesh.area_faces[sel]
-    c = np.average(mesh.triangles_center[sel], axis=0, weights=w)
-    n = np.average(mesh.face_normals[sel], axis=0, weights=w)
-    n = n / np.linalg.norm(n)
-    return c, (n if n[2] > 0 else -n)
-
-
-def _leg_length(volume, prox_w, mask_p, A_w, sections) -> float:
-    """Leg length from the atlas's bone below the proximal fracture surface (a plane fitted
-    to it), calibrated to the patient's own full sections (``[(z, area), ...]``)."""
-    if volume <= 0:
-        return 0.0
-    c, n = _cap_plane(prox_w, mask_p, "distal")
-    # first only as deep as twice the two-section estimate (+ 20 mm), the whole range if
-    # the comminution holds more bone than that
-    guess = volume / max(np.mean([a for _, a in sections]), 1e-9)
-    reach = min(MAX_GAP_MM, 2.0 * np.ceil((2.0 * guess + 20.0) / 2.0))
-    while True:
-        try:
-            return _leg_length_to(volume, c, n, A_w, sections, reach)
-        except KneenavError:
-            if reach >= MAX_GAP_MM:
-                raise
-            reach = MAX_GAP_MM
-
-
-def _leg_length_to(volume, c, n, A_w, sections, reach) -> float:
-    depths = np.arange(0.0, reach + 2.0, 2.0)
-    zs = np.array([z for z, _ in sections])
-    A_gap = crop(A_w, min(c[2] - reach - 30.0, zs.min() - 10.0),
-                 max(c[2] + 30.0, zs.max() + 10.0)).mesh
-    areas = area_profile(A_gap, c, n, -depths)
-    # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
-    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
-                      for z, a in sections])
-    z_at = c[2] - depths / max(n[2], 1e-3)
-    order = np.argsort(zs)
-    k = np.interp(z_at, zs[order], ratio[order])
-    return leg_length_profile_mm(volume, depths, areas * k, cos_tilt=float(n[2]))
-
-
 def _translation(t) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = t
@@ -306,7 +278,7 @@ def malalignment(
     cd = dist.vertices.mean(axis=0)
     u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
                                                            full_matrices=False)[2][0]))
-    head = reaches_end(Pp, cd) and not _far_end_cut(prox, cd)
+    head = reaches_end(Pp, cd) and not far_end_cut(prox, cd)
     levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
@@ -316,6 +288,8 @@ def malalignment(
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
+    if not head:  # a piece of shaft: its bow, not the RMS alone, tells its periaxial angle
+        proximal_candidates, _ = bow_checked(proximal_candidates, prox, Pp, A, diaphysis(A))
     best, failure, hint = None, None, {}
     for rigid, _ in proximal_candidates:
         try:
@@ -324,8 +298,10 @@ def malalignment(
         except KneenavError as exc:
             failure = exc
             continue
-        if best is None or out["cost"] < best["cost"]:
+        if best is None or (not out["bow_ok"], out["cost"]) < (not best["bow_ok"],
+                                                               best["cost"]):
             best = out
+    timings["bow_turn_deg"] = best["bow_turn"] if best is not None else None
     if best is None:
         raise failure
     t = time.perf_counter()
@@ -354,29 +330,11 @@ def malalignment(
         section_areas_mm2=(b["area_p"], b["area_d"]),
         comminution_volume_mm3=b["volume"],
         after_reduction=b["after"],
-        rotation_ambiguous=ambiguous,
+        rotation_ambiguous=bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"]),
         fits_converged=bool(b["res9"].converged and b["res_d"].converged),
         time_s=time.perf_counter() - t_start,
         timings=timings,
     )
-
-
-def _far_end_cut(mesh: trimesh.Trimesh, away_from) -> bool:
-    """True when the fragment's far end is a planar cut (the edge of the field of view),
-    not an epiphysis: a large coplanar patch in its far 15 %."""
-    from .frame import MIN_CAP_AREA_MM2
-
-    V = np.asarray(mesh.vertices)
-    c = V.mean(axis=0)
-    e = np.linalg.svd(V - c, full_matrices=False)[2][0]
-    if (np.asarray(away_from) - c) @ e > 0:
-        e = -e
-    u = (V - c) @ e
-    lim = u.max() - 0.15 * np.ptp(u)
-    for f, a in zip(mesh.facets, mesh.facets_area, strict=True):
-        if a >= MIN_CAP_AREA_MM2 and ((mesh.triangles_center[f] - c) @ e).mean() > lim:
-            return True
-    return False
 
 
 #: proximal fits within this RMS ratio of the best ...
@@ -438,6 +396,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             res9 = res9b
         except KneenavError:  # degenerate refit: keep the first fit and its start
             start = first_start
+    if m_try.free_axes == (True, False, False):  # one isotropic scale: composable
+        res9 = settled(res9, Pp_bone, A_prox, m_try)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
@@ -463,8 +423,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                                                            full_matrices=False)[2][0]))
     zd_lo = A_dist.bounds[0, 2]
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
+    anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not far_end_cut(
+        dist_w, prox_w.vertices.mean(axis=0))
     if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
         levels.append(h_p - gap_guess - d_len / 2)
+    dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
         # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
         # start from the first candidate's, moved into this candidate's frame
@@ -477,17 +440,40 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                       proximal_up=False)
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
-        rigid_d, _ = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                                keep=5, final=1)[0]
+        # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
+        # atlas's where its fit was 110 deg off; so not used here)
+        found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
+                           keep=5, final=1 if anchored else 3)
+        # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
+        hint["distal_ambiguous"] = not anchored and _ambiguous(found)
+        rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
-    res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=RIGID, max_iterations=200,
-                tolerance=1e-9)
+    # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
+    res_d = settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
+                         max_iterations=200, tolerance=1e-9), Pd_bone, A_dist, DAMPED_RIGID)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
+    # the bow of a proximal piece of shaft against the atlas's, after the fit (None: not
+    # measured)
+    turns = [] if head else [bow_turn_deg(prox_w, np.eye(4), A_w.mesh, dia_w)]
+    bow_ok = all(d is None or abs(d) <= BOW_TOLERANCE_DEG for d in turns)
+    # the fragments' fracture surfaces one gap apart: a fit slid along the shaft is not
+    mismatch = 0.0
+    if anchored and not head:
+        try:
+            c_p, _ = cap_plane(prox_w, mask_p, "distal")
+            c_d = apply(Td, cap_plane(dist_w, ~bone_d, "proximal")[0][None])[0]
+            mismatch = float(c_p[2] - c_d[2] - gap_guess)
+        except (KneenavError, ZeroDivisionError):
+            mismatch = 0.0
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
-    return {"cost": res9.rms**2 + res_d.rms**2, "res9": res9, "res_d": res_d, "s": s,
+    return {"cost": res9.rms**2 + res_d.rms**2 + (mismatch / AXIAL_SIGMA_MM) ** 2,
+            "distal_ambiguous": bool(hint.get("distal_ambiguous", False)),
+            "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
+            "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
+            "res_d": res_d, "s": s,
             "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
             "dist_w": dist_w, "mask_p": mask_p, "level_p": level_p, "origin": origin,
             "area_p": area_p, "volume": volume}
@@ -504,13 +490,13 @@ def _measure(b: dict, atlas_side: str) -> dict:
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
     leg_sections = leg_length_mm(volume, [area_p, area_d])
-    leg = _leg_length(volume, prox_w, mask_p, A_w,
+    leg = atlas_leg_length_mm(volume, prox_w, mask_p, A_w,
                       [(level_p, area_p), (h_d - FULL_SECTION_OFFSET_MM, area_d)])
     # the axial position from the leg length, not from the atlas's length: the reduced
     # fragment's fracture plane sits ``leg`` below the proximal one (measured at the
     # proximal fracture surface's centre)
-    c_p, _ = _cap_plane(prox_w, mask_p, "distal")
-    c_d, n_d = _cap_plane(dist_red, mask_d, "proximal")
+    c_p, _ = cap_plane(prox_w, mask_p, "distal")
+    c_d, n_d = cap_plane(dist_red, mask_d, "proximal")
     z_b = c_d[2] - (n_d[:2] @ (c_p[:2] - c_d[:2])) / n_d[2]
     axial = (c_p[2] - z_b) - leg
     z_registration = decompose(recentre(invert(Td), origin), atlas_side).z_mm
