@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
@@ -240,3 +241,22 @@ def test_method_error_paths(atlas, patient, digitized):
         run_method(P, atlas.surface.vertices)
     with pytest.raises(KneenavError, match="model must be"):
         run_method(P, atlas, landmarks=lm, model="banana")
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork (POSIX)")
+def test_overlap_threads_survive_a_fork():
+    """Regression: a process forked after run_method(overlap=True) had made its thread pools
+    (a study's worker, the navigation crash test's child) waited forever on a basin check
+    submitted to a thread that did not exist in the child."""
+    from kneenav.method import pipeline
+
+    assert pipeline._pool("basin").submit(int, 7).result(timeout=5) == 7  # parent's pool
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - child
+        try:
+            ok = pipeline._pool("basin").submit(int, 8).result(timeout=5) == 8
+        except Exception:
+            ok = False
+        os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0

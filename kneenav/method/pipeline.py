@@ -16,6 +16,7 @@ negative determinant; every rigid stage's own update is still a proper rigid mot
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -177,6 +178,10 @@ def rigid_stage(points, surface, start, *, coarse_points: int | None = None,
 
 
 _POOLS: dict = {}
+# a forked child (a study's process pool, a crash test) inherits the executors but not their
+# threads: a job submitted there would never run, so the child starts with none
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_POOLS.clear)
 
 
 def _pool(name: str):
