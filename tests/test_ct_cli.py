@@ -59,13 +59,17 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
 
 def test_a_rejected_plan_exits_1_and_says_why(simulated, tmp_path, capsys):
     # a stricter policy than the CT's noise allows: the plan is made, written and rejected
+    # (at a non-default iso-level: recorded, and warned about)
     rc = main(["ct", "reduce", str(simulated / "ct.nii.gz"), "--max-rms", "0.05",
-               "--out", str(tmp_path)])
+               "--threshold", "650", "--out", str(tmp_path)])
     assert rc == 1
     out = capsys.readouterr().out
     assert "verdict: REJECT" in out and "> 0.05 mm" in out
+    assert "measured accuracy at 700 HU only" in out
     d = json.loads((tmp_path / "reduction.json").read_text())
     assert d["verdict"]["status"] == "rejected" and d["policy"]["max_rms_mm"] == 0.05
+    assert d["threshold_hu"] == 650
+    assert any("700 HU only" in w for w in d["verdict"]["warnings"])
 
 
 def test_mesh(simulated, tmp_path, capsys):
@@ -82,6 +86,8 @@ def test_mesh(simulated, tmp_path, capsys):
     (["ct", "reduce", "{ct}", "--truth", "{file}", "--out", "{tmp}"], "not valid JSON"),
     (["ct", "reduce", "{ct}", "--max-rms", "-1", "--out", "{tmp}"], "--max-rms"),
     (["ct", "reduce", "{ct}", "--min-overlap", "2", "--out", "{tmp}"], "--min-overlap"),
+    (["ct", "reduce", "{ct}", "--threshold", "nan", "--out", "{tmp}"], "--threshold nan"),
+    (["ct", "reduce", "{ct}", "--threshold", "-5000", "--out", "{tmp}"], "--threshold -5000"),
 ])
 def test_errors(simulated, tmp_path, capsys, argv, match):
     f = tmp_path / "x.txt"

@@ -151,13 +151,18 @@ def run_reduce(args: argparse.Namespace) -> int:
 
     policy = DEFAULT_REDUCTION_POLICY
     if args.max_rms is not None:
-        if not args.max_rms > 0:
+        if not (np.isfinite(args.max_rms) and args.max_rms > 0):
             raise KneenavError("--max-rms must be a positive distance in mm")
         policy = replace(policy, max_rms_mm=args.max_rms)
     if args.min_overlap is not None:
         if not 0 <= args.min_overlap <= 1:
             raise KneenavError("--min-overlap must be a fraction between 0 and 1")
         policy = replace(policy, min_overlap=args.min_overlap)
+    threshold = REDUCTION_THRESHOLD_HU if args.threshold is None else args.threshold
+    if not (np.isfinite(threshold) and -1024 <= threshold <= 4000):
+        raise KneenavError(
+            f"--threshold {args.threshold} is not a bone iso-level: give HU between -1024 "
+            f"and 4000 (default {REDUCTION_THRESHOLD_HU:g}, the level the study measured)")
     out = _out(args.out)
     truth = None
     if args.truth:
@@ -173,7 +178,7 @@ def run_reduce(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_description(stage)
 
-    red = reduce_fracture(vol, threshold_hu=args.threshold or REDUCTION_THRESHOLD_HU,
+    red = reduce_fracture(vol, threshold_hu=threshold,
                           coarse=not args.no_ndt, frame=args.frame, policy=policy,
                           progress=progress)
     bar.update(1)

@@ -28,7 +28,7 @@ Which fragment is proximal: of the two largest, the one whose centre lies furthe
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,6 +90,7 @@ class Reduction:
     wedge_robot: RobotParameters | None = None  #: the wedge's, about its fracture centre
     #: per pair of reduced pieces ("proximal-distal", ...): depth, deepest vertex, gap (mm)
     contacts: dict = field(default_factory=dict)
+    threshold_hu: float = REDUCTION_THRESHOLD_HU  #: fragment surface iso-level used
 
     @property
     def accepted(self) -> bool:
@@ -118,6 +119,7 @@ class Reduction:
                           "pose; CT patient coordinates (LPS, mm)",
             "verdict": self.verdict.to_dict(),
             "policy": self.policy.to_dict(),
+            "threshold_hu": self.threshold_hu,
             "robot": self.robot.to_dict(),
             "proximal_fragment": self.proximal,
             "distal_fragment": self.distal,
@@ -170,6 +172,8 @@ def reduce_fracture(
     """
     if frame not in ("patient", "anatomical"):
         raise KneenavError(f"frame must be 'patient' or 'anatomical', got {frame!r}")
+    if not np.isfinite(threshold_hu):
+        raise KneenavError(f"threshold_hu must be a finite HU value, got {threshold_hu}")
     times: dict[str, float] = {}
 
     def stage(name):
@@ -246,9 +250,14 @@ def reduce_fracture(
         dist.points).distances < 1.0))
     verdict = judge_reduction(fit, depth, touching=touching, policy=policy, wedge=wedge,
                               contacts={k: v[0] for k, v in contacts.items()})
+    if threshold_hu != REDUCTION_THRESHOLD_HU:
+        verdict = replace(verdict, warnings=verdict.warnings + (
+            f"fragment surfaces at {threshold_hu:g} HU: the study measured accuracy at "
+            f"{REDUCTION_THRESHOLD_HU:g} HU only; other iso-levels shift the fracture faces "
+            "(1200 HU plans were accepted 2 mm / 2.6 deg off, 300 HU 1.1 mm off)",))
     return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
                      meshes, prox_lab, dist_lab, policy, touching, wedge, wedge_robot,
-                     contacts)
+                     contacts, threshold_hu)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:
