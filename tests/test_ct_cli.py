@@ -96,3 +96,28 @@ def test_errors(simulated, tmp_path, capsys, argv, match):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and match in err
+
+
+@pytest.mark.parametrize("opt, value", [("--crop", "-5"), ("--noise", "nan"), ("--voxel", "0")])
+def test_simulate_option_errors_name_the_option(tmp_path, capsys, opt, value):
+    rc = main(["ct", "simulate", str(femur_path("LHDL_CT_femur_r.ply")), opt, value,
+               "--out", str(tmp_path)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and f"{opt} {float(value)}" in err
+
+
+def test_simulate_crop_0_is_the_whole_femur(tmp_path, monkeypatch):
+    import kneenav.ct.simulate as sim
+    from kneenav import KneenavError
+
+    seen = {}
+
+    def fake(surface, *a, **kw):
+        seen.update(kw)
+        raise KneenavError("stop here")
+
+    monkeypatch.setattr(sim, "simulate_fracture", fake)
+    assert main(["ct", "simulate", str(femur_path("LHDL_CT_femur_r.ply")), "--crop", "0",
+                 "--out", str(tmp_path)]) == 2
+    assert seen["crop_mm"] is None  # as studies/ct_reduction.py's --crop 0

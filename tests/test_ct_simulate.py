@@ -85,7 +85,10 @@ def test_faces_are_rough():
 
 @pytest.mark.parametrize("kw, match", [(dict(fracture="spiral"), "unknown fracture"),
                                        (dict(displacement="huge"), "small or large"),
-                                       (dict(voxel_mm=0.0), "voxel_mm")])
+                                       (dict(voxel_mm=0.0), "voxel_mm"),
+                                       (dict(noise_hu=float("nan")), "noise_hu .* got nan"),
+                                       (dict(crop_mm=0.0), "crop_mm"),
+                                       (dict(crop_mm=-5.0), "crop_mm .* got -5.0")])
 def test_bad_options(femur, kw, match):
     s, lm = femur
     with pytest.raises(KneenavError, match=match):

@@ -38,7 +38,8 @@ def add_parser(subparsers) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--voxel", type=float, default=0.8, metavar="MM", help="voxel size (0.8)")
     s.add_argument("--crop", type=float, metavar="MM",
-                   help="keep only the shaft within this distance of the fracture")
+                   help="keep only the shaft within this distance of the fracture (0 or "
+                   "absent: the whole femur)")
     s.add_argument("--full-size", action="store_true",
                    help="a 512 x 512 x 637 scan grid, like a clinical CT")
     s.add_argument("--noise", type=float, default=20.0, metavar="HU")
@@ -106,12 +107,19 @@ def run_simulate(args: argparse.Namespace) -> int:
     from ..surface import Surface
     from ..volume import write_volume
 
+    for opt, value, ok, what in (
+            ("--voxel", args.voxel, args.voxel > 0, "a positive voxel size in mm"),
+            ("--crop", args.crop, args.crop is None or args.crop >= 0,
+             "a distance in mm >= 0 (0: the whole femur, no crop)"),
+            ("--noise", args.noise, args.noise >= 0, "a noise SD in HU >= 0")):
+        if not (ok and (value is None or np.isfinite(value))):
+            raise KneenavError(f"{opt} {value} is not valid: give {what}")
     out = _out(args.out)
     surface = Surface.load(args.femur)
     t0 = time.perf_counter()
     case = simulate_fracture(surface, args.fracture, args.displacement,
                              rng=np.random.default_rng(args.seed), voxel_mm=args.voxel,
-                             crop_mm=args.crop, noise_hu=args.noise,
+                             crop_mm=args.crop or None, noise_hu=args.noise,
                              shape=(512, 512, 637) if args.full_size else None)
     write_volume(case.ct, out / "ct.nii.gz")
     write_volume(case.labels, out / "labels.nii.gz")

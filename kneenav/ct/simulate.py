@@ -199,8 +199,13 @@ def simulate_fracture(
         raise KneenavError(f"unknown fracture {fracture!r}; choose one of {', '.join(FRACTURES)}")
     if displacement not in DISPLACEMENTS:
         raise KneenavError(f"unknown displacement {displacement!r}; choose small or large")
-    if not voxel_mm > 0 or psf_mm < 0 or noise_hu < 0:
-        raise KneenavError("voxel_mm must be positive; psf_mm and noise_hu non-negative")
+    checks = (("voxel_mm", voxel_mm, voxel_mm > 0, "positive"),
+              ("psf_mm", psf_mm, psf_mm >= 0, "non-negative"),
+              ("noise_hu", noise_hu, noise_hu >= 0, "non-negative"),
+              ("crop_mm", crop_mm, crop_mm is None or crop_mm > 0, "positive (None: no crop)"))
+    for name, value, ok, what in checks:
+        if not (ok and (value is None or np.isfinite(value))):
+            raise KneenavError(f"{name} must be a finite {what} number, got {value}")
     if landmarks is None:
         from ..anatomy import detect_landmarks
 
