@@ -40,7 +40,11 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "error vs truth" in out and "robot parameters (anatomical frame" in out
     assert "verdict: ACCEPT" in out
-    d = json.loads((tmp_path / "reduction.json").read_text())
+
+    def strict(name):
+        raise ValueError(f"{name} in reduction.json is not valid JSON")
+
+    d = json.loads((tmp_path / "reduction.json").read_text(), parse_constant=strict)
     assert d["verdict"]["status"] == "accepted"
     T = np.asarray(d["transform"])
     tj = json.loads((simulated / "truth.json").read_text())

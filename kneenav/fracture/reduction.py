@@ -112,6 +112,10 @@ class Reduction:
         return self.interpenetration_mm > self.policy.max_interpenetration_mm
 
     def to_dict(self) -> dict:
+        """JSON-ready: every non-finite number (e.g. an undefined planarity) is None."""
+        return _finite(self._dict())
+
+    def _dict(self) -> dict:
         ref = self.fit.best.refinement
         return {
             "transform": self.transform.tolist(),
@@ -150,6 +154,19 @@ class Reduction:
             "wedge": None if self.wedge is None else {
                 **self.wedge.to_dict(), "robot": self.wedge_robot.to_dict()},
         }
+
+
+def _finite(obj):
+    """``obj`` with NaN / infinite floats replaced by None (strict JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def reduce_fracture(
