@@ -52,6 +52,7 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     # same convention as truth.json: both carry the fracture centre to the same place
     assert np.linalg.norm((T[:3, :3] @ c + T[:3, 3]) - (truth[:3, :3] @ c + truth[:3, 3])) < 1
     assert {"alpha", "beta", "gamma", "tx", "ty", "tz"} <= set(d["robot"])
+    np.testing.assert_allclose(_rebuild(d["robot"]), T, atol=1e-6)  # from reduction.json alone
     for name in ("reduction.tfm", "proximal.stl", "distal_scanned.stl", "distal_reduced.stl",
                  "before_after.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -59,6 +60,19 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     tf = sitk.ReadTransform(str(tmp_path / "reduction.tfm"))
     p = np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(tf.TransformPoint(tuple(T[:3, :3] @ p + T[:3, 3])), p, atol=1e-6)
+
+
+def _rebuild(r: dict) -> np.ndarray:
+    """The 4 x 4 a robot executes from reduction.json's parameters, pivot and axes."""
+    from scipy.spatial.transform import Rotation
+
+    F = np.eye(4)
+    F[:3, :3], F[:3, 3] = np.asarray(r["axes"]).T, r["pivot"]
+    local = np.eye(4)
+    local[:3, :3] = Rotation.from_euler("xyz", [r["alpha"], r["beta"], r["gamma"]],
+                                        degrees=True).as_matrix()
+    local[:3, 3] = [r["tx"], r["ty"], r["tz"]]
+    return F @ local @ np.linalg.inv(F)
 
 
 def test_a_rejected_plan_exits_1_and_says_why(simulated, tmp_path, capsys):

@@ -51,7 +51,7 @@ from .fracture_fit import (
     register_fragments,
 )
 from .reduction_verdict import DEFAULT_REDUCTION_POLICY, ReductionPolicy, judge_reduction
-from .robot import RobotParameters, anatomical_frame, patient_frame, robot_parameters
+from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
 __all__ = ["REDUCTION_THRESHOLD_HU", "FRACTURE_NORMAL_DEG", "FRACTURE_DEPTH_MM",
            "MAX_INTERPENETRATION_MM", "FractureSurface", "Reduction", "fracture_surface",
@@ -91,6 +91,8 @@ class Reduction:
     #: per pair of reduced pieces ("proximal-distal", ...): depth, deepest vertex, gap (mm)
     contacts: dict = field(default_factory=dict)
     threshold_hu: float = REDUCTION_THRESHOLD_HU  #: fragment surface iso-level used
+    robot_frame: RobotFrame | None = None  #: the distal's robot frame (pivot, axes)
+    wedge_robot_frame: RobotFrame | None = None
 
     @property
     def accepted(self) -> bool:
@@ -124,7 +126,8 @@ class Reduction:
             "verdict": self.verdict.to_dict(),
             "policy": self.policy.to_dict(),
             "threshold_hu": self.threshold_hu,
-            "robot": self.robot.to_dict(),
+            "robot": {**self.robot.to_dict(), **(
+                {} if self.robot_frame is None else self.robot_frame.to_dict())},
             "proximal_fragment": self.proximal,
             "distal_fragment": self.distal,
             "interpenetration_mm": self.interpenetration_mm,
@@ -152,7 +155,8 @@ class Reduction:
             "contacts": {k: dict(interpenetration_mm=v[0], deepest_vertex_mm=v[1], gap_mm=v[2])
                          for k, v in self.contacts.items()},
             "wedge": None if self.wedge is None else {
-                **self.wedge.to_dict(), "robot": self.wedge_robot.to_dict()},
+                **self.wedge.to_dict(), "robot": {**self.wedge_robot.to_dict(), **(
+                    {} if self.wedge_robot_frame is None else self.wedge_robot_frame.to_dict())}},
         }
 
 
@@ -260,9 +264,10 @@ def reduce_fracture(
     def frame_at(pivot):
         return patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
 
-    robot = robot_parameters(T, frame_at(dist.points.mean(axis=0)))
-    wedge_robot = None if wedge is None else robot_parameters(
-        wedge.transform, frame_at(wedge.points.mean(axis=0)))
+    robot_frame = frame_at(dist.points.mean(axis=0))
+    robot = robot_parameters(T, robot_frame)
+    wedge_frame = None if wedge is None else frame_at(wedge.points.mean(axis=0))
+    wedge_robot = None if wedge is None else robot_parameters(wedge.transform, wedge_frame)
     touching = float(np.mean(Surface.from_mesh(meshes[prox_lab], check_units=False).closest(
         dist.points).distances < 1.0))
     verdict = judge_reduction(fit, depth, touching=touching, policy=policy, wedge=wedge,
@@ -274,7 +279,7 @@ def reduce_fracture(
             "(1200 HU plans were accepted 2 mm / 2.6 deg off, 300 HU 1.1 mm off)",))
     return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
                      meshes, prox_lab, dist_lab, policy, touching, wedge, wedge_robot,
-                     contacts, threshold_hu)
+                     contacts, threshold_hu, robot_frame, wedge_frame)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:

@@ -46,6 +46,13 @@ class RobotFrame:
         object.__setattr__(self, "axes", A)
         object.__setattr__(self, "pivot", as_point(self.pivot, name="robot pivot"))
 
+    def to_dict(self) -> dict:
+        """Pivot and axes, enough to rebuild the 4 x 4 from the six parameters."""
+        return {"pivot": self.pivot.tolist(), "axes": self.axes.T.tolist(),
+                "frame_convention": "axes: the frame's x, y, z as LPS unit vectors (rows); "
+                "T = F @ [Rz(gamma) Ry(beta) Rx(alpha) | tx ty tz] @ inv(F), "
+                "F = [x y z | pivot] (columns)"}
+
     @property
     def matrix(self) -> np.ndarray:
         """4 x 4 taking frame coordinates to LPS."""
