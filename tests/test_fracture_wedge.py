@@ -167,6 +167,25 @@ def test_cli_writes_the_wedge(case, reduction, tmp_path, capsys, monkeypatch):
     scanned = trimesh.load(out / "wedge_scanned.stl")
     np.testing.assert_allclose(apply(W, scanned.vertices), reduced.vertices, atol=1e-3)
     assert {"alpha", "tx"} <= set(d["wedge"]["robot"])
+    from test_ct_cli import _rebuild
+
+    np.testing.assert_allclose(_rebuild(d["wedge"]["robot"]), W, atol=1e-6)
+    # the wedge's ITK file, the same convention as the distal's (resampling direction)
+    import SimpleITK as sitk
+
+    tf = sitk.ReadTransform(str(out / "wedge_reduction.tfm"))
+    p = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(tf.TransformPoint(tuple(apply(W, p[None])[0])), p, atol=1e-6)
+    # a later two-fragment plan in the same folder leaves no wedge files behind
+    from dataclasses import replace
+
+    two = replace(reduction, wedge=None, wedge_robot=None, wedge_robot_frame=None)
+    monkeypatch.setattr(reduction_module, "reduce_fracture", lambda *a, **k: two)
+    (out / "notes.txt").write_text("mine")
+    main(["ct", "reduce", str(tmp_path / "ct.nii.gz"), "--out", str(out)])
+    assert not any((out / n).exists() for n in ("wedge_reduction.tfm", "wedge_scanned.stl",
+                                                  "wedge_reduced.stl"))
+    assert (out / "notes.txt").exists() and (out / "reduction.tfm").exists()
 
 
 def test_fracture_surface_axis_override():

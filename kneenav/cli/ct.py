@@ -13,6 +13,8 @@ from ..errors import KneenavError
 
 #: exit status of ``kneenav ct reduce`` when the plan was made but its verdict rejects it
 REJECTED_STATUS = 1
+#: what ``kneenav ct reduce`` writes for a wedge (removed from --out when a plan has none)
+WEDGE_FILES = ("wedge_reduction.tfm", "wedge_scanned.stl", "wedge_reduced.stl")
 
 
 def add_parser(subparsers) -> None:
@@ -200,13 +202,17 @@ def run_reduce(args: argparse.Namespace) -> int:
     reduced = red.meshes[red.distal].copy()
     reduced.apply_transform(red.transform)
     write_mesh(reduced, out / "distal_reduced.stl")
-    written = "proximal.stl, distal_scanned.stl, distal_reduced.stl"
+    written = "reduction.tfm, proximal.stl, distal_scanned.stl, distal_reduced.stl"
     if red.wedge is not None:
+        write_itk_transform(red.wedge.transform, out / "wedge_reduction.tfm")
         write_mesh(red.meshes[red.wedge.label], out / "wedge_scanned.stl")
         w = red.meshes[red.wedge.label].copy()
         w.apply_transform(red.wedge.transform)
         write_mesh(w, out / "wedge_reduced.stl")
-        written += ", wedge_scanned.stl, wedge_reduced.stl"
+        written += ", " + ", ".join(WEDGE_FILES)
+    else:  # a wedge plan's files from an earlier run in this folder would contradict this one
+        for name in WEDGE_FILES:
+            (out / name).unlink(missing_ok=True)
     plot_reduction(red, out / "before_after.png")
     bar.close()
     p = red.robot
@@ -237,6 +243,6 @@ def run_reduce(args: argparse.Namespace) -> int:
                                            np.asarray(truth["wedge_reduction"], float),
                                            red.wedge.points)
             print(f"wedge error vs truth: {e_mm:.3f} mm, {e_deg:.3f} deg")
-    print(f"written {out / 'reduction.json'}, reduction.tfm, {written}, before_after.png")
+    print(f"written {out / 'reduction.json'}, {written}, before_after.png")
     print(f"verdict: {red.verdict.summary()}")
     return 0 if red.accepted else REJECTED_STATUS
