@@ -53,6 +53,9 @@ def test_reduce_writes_the_plan(simulated, tmp_path, capsys):
     assert np.linalg.norm((T[:3, :3] @ c + T[:3, 3]) - (truth[:3, :3] @ c + truth[:3, 3])) < 1
     assert {"alpha", "beta", "gamma", "tx", "ty", "tz"} <= set(d["robot"])
     np.testing.assert_allclose(_rebuild(d["robot"]), T, atol=1e-6)  # from reduction.json alone
+    # the anatomical z: the proximal cortex's shaft axis (its principal axis was ~15 deg off)
+    z, shaft = np.asarray(d["robot"]["axes"][2]), np.asarray(tj["shaft_axis"])
+    assert np.degrees(np.arccos(z @ shaft / np.linalg.norm(shaft))) < 8
     for name in ("reduction.tfm", "proximal.stl", "distal_scanned.stl", "distal_reduced.stl",
                  "before_after.png"):
         assert (tmp_path / name).stat().st_size > 0

@@ -43,7 +43,8 @@ from .fracture_fit import (
     register_fragments,
 )
 
-__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "main_faces",
+__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "hipward_axis",
+           "main_faces",
            "wedge_faces", "merge_faces", "wedge_starts", "fit_wedge", "joint_refine",
            "face_meeting", "assemble"]
 
@@ -227,6 +228,14 @@ def joint_refine(wedge: WedgeFit, T_dist: np.ndarray, dist: FractureSurface,
 def _principal(mesh: trimesh.Trimesh) -> np.ndarray:
     V = np.asarray(mesh.vertices)
     return np.linalg.svd(V - V.mean(axis=0), full_matrices=False)[2][0]
+
+
+def hipward_axis(proximal: trimesh.Trimesh, distal: trimesh.Trimesh) -> np.ndarray:
+    """The proximal fragment's :func:`shaft_axis` (its cortex's), unit, pointing from the
+    distal fragment towards the hip: the anatomical frame's z."""
+    a = shaft_axis(proximal, [_principal(proximal), _principal(distal)])
+    towards = np.asarray(proximal.vertices).mean(axis=0) - np.asarray(distal.vertices).mean(axis=0)
+    return a if a @ towards > 0 else -a
 
 
 def main_faces(proximal: trimesh.Trimesh, distal: trimesh.Trimesh

@@ -40,7 +40,7 @@ from ..registration.result import RegistrationResult
 from ..surface import Surface
 from ..transforms import apply, invert
 from ..volume import Volume
-from .assembly import WedgeFit, assemble, main_faces
+from .assembly import WedgeFit, assemble, hipward_axis, main_faces
 from .contact import contact
 from .fracture_fit import (
     FRACTURE_DEPTH_MM,
@@ -259,7 +259,9 @@ def reduce_fracture(
     deepest = max(v[1] for v in contacts.values())
     gap = contacts["proximal-distal"][2]
     done("contact")
-    up = prox.axis * -1
+    # the frame's z: the proximal cortex's shaft axis (a cropped fragment's principal axis,
+    # which cuts its fracture surface in the two-fragment path, was 15 deg off it)
+    up = -prox.axis if wedge is not None else hipward_axis(meshes[prox_lab], meshes[dist_lab])
 
     def frame_at(pivot):
         return patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
