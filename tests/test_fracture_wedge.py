@@ -194,3 +194,20 @@ def test_fracture_surface_axis_override():
     box = trimesh.creation.box([40.0, 10.0, 10.0]).subdivide().subdivide()
     f = fracture_surface(box, [100.0, 0, 0], axis=[1.0, 0, 0], depth_mm=5.0)
     assert isinstance(f, FractureSurface) and np.allclose(f.points[:, 0], 20.0)
+
+
+def test_assembled_candidates_are_scored_against_one_target(reduction):
+    """After the joint refinement every distal candidate, rivals included, is scored against
+    the same (post-joint) target, so the ambiguity check compares like with like."""
+    from kneenav.fracture.assembly import assemble, main_faces, merge_faces
+    from kneenav.fracture.fracture_fit import pose_score, rivals_of
+
+    r = reduction
+    prox, dist = main_faces(r.meshes[r.proximal], r.meshes[r.distal])
+    wedge, fit = assemble(r.meshes[r.wedge.label], r.wedge.label, dist, prox, coarse=False)
+    target = merge_faces(prox, wedge.to_distal, wedge.transform)
+    assert len(fit.candidates) > 1
+    for c in fit.candidates:
+        assert c.score == pytest.approx(pose_score(c.transform, dist, target), abs=1e-12)
+    assert fit.best in fit.candidates
+    assert fit.rivals == rivals_of(fit.best, fit.candidates, dist.points)

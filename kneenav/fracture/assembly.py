@@ -41,6 +41,7 @@ from .fracture_fit import (
     pose_score,
     refine_symmetric,
     register_fragments,
+    rivals_of,
 )
 
 __all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "hipward_axis",
@@ -257,6 +258,10 @@ def assemble(wedge_mesh: trimesh.Trimesh, label: int, dist: FractureSurface,
     fit = register_fragments(dist, target, coarse=coarse)
     wedge, Td, ref_d = joint_refine(wedge, fit.best.transform, dist, prox)
     target = merge_faces(prox, wedge.to_distal, wedge.transform)
-    best = replace(fit.best, transform=Td, refinement=ref_d, score=pose_score(Td, dist, target))
-    cands = tuple(best if c is fit.best else c for c in fit.candidates)
-    return wedge, FragmentFit(best, cands, fit.rivals)
+    # every candidate rescored against the same (post-joint) target, and the ambiguity
+    # checked again there: a rival must not keep a score against another target
+    cands = tuple(replace(c, transform=Td, refinement=ref_d, score=pose_score(Td, dist, target))
+                  if c is fit.best else replace(c, score=pose_score(c.transform, dist, target))
+                  for c in fit.candidates)
+    best = next(c for c in cands if c.start == fit.best.start)
+    return wedge, FragmentFit(best, cands, rivals_of(best, cands, dist.points))

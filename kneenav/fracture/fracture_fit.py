@@ -238,11 +238,19 @@ def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
     if not cands:
         raise KneenavError("no start pose gave a fit of the fracture surfaces")
     best = max(cands, key=lambda c: c.score)
+    return FragmentFit(best, tuple(cands), rivals_of(best, cands, dist.points))
+
+
+def rivals_of(best: Candidate, cands, points: np.ndarray
+              ) -> tuple[tuple[int, float, float, float], ...]:
+    """(start, score, mm, deg apart) of the candidates other than ``best`` scoring within
+    AMBIGUITY_SCORE of it at a pose more than 1 mm / 1 deg away on ``points``; every score
+    must be against the same target."""
     rivals = []
     for c in cands:
-        if c is best or c.score < best.score - AMBIGUITY_SCORE:
+        if c is best or c.start == best.start or c.score < best.score - AMBIGUITY_SCORE:
             continue
-        mm, deg = _apart(c.transform, best.transform, dist.points)
+        mm, deg = _apart(c.transform, best.transform, points)
         if mm > 1.0 or deg > 1.0:
             rivals.append((c.start, c.score, mm, deg))
-    return FragmentFit(best, tuple(cands), tuple(rivals))
+    return tuple(rivals)
