@@ -138,8 +138,11 @@ def test_four_main_fragments_are_refused(case):
     vols = fr.volumes_mm3 + (float((lab == 4).sum()),)
     four = replace(fr, labels=fr.labels.with_array(lab), volumes_mm3=vols,
                    small=(False,) * 4)
-    with pytest.raises(KneenavError, match="4 main fragments .*comminuted"):
+    with pytest.raises(KneenavError, match="4 main fragments .*comminuted") as e:
         reduce_fracture(c.ct, fragments=four)
+    # the message tells a command-line user it is the planner's limit and what to try
+    assert "limit of the planner, not a mistake" in str(e.value)
+    assert "--threshold" in str(e.value)
 
 
 def test_cli_writes_the_wedge(case, reduction, tmp_path, capsys, monkeypatch):
@@ -211,3 +214,11 @@ def test_assembled_candidates_are_scored_against_one_target(reduction):
         assert c.score == pytest.approx(pose_score(c.transform, dist, target), abs=1e-12)
     assert fit.best in fit.candidates
     assert fit.rivals == rivals_of(fit.best, fit.candidates, dist.points)
+
+
+def test_an_unplaceable_wedge_says_what_a_cli_user_can_do():
+    from kneenav.fracture.assembly import wedge_faces
+
+    with pytest.raises(KneenavError, match="limit of the planner, not a mistake") as e:
+        wedge_faces(trimesh.creation.box([5.0, 5.0, 5.0]), [0, 0, 1.0])
+    assert "--threshold" in str(e.value) and "pass fragments=" not in str(e.value)

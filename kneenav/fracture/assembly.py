@@ -144,8 +144,10 @@ def wedge_faces(mesh: trimesh.Trimesh, up, *, max_angle_deg: float = FRACTURE_NO
             raise KneenavError(
                 f"the wedge fragment has no {side}-facing fracture surface to register "
                 f"(fewer than {MIN_WEDGE_FACES} faces with normals within {max_angle_deg:g} deg "
-                "of the shaft axis): too small or too turned to plan; leave it out "
-                "(pass fragments= with the two main pieces)")
+                "of the shaft axis): too small or too turned for the planner to place (a limit "
+                "of the planner, not a mistake in the CT); try another --threshold, at which "
+                "the wedge may merge with a main fragment, or in Python give "
+                "reduce_fracture(fragments=...) the two main pieces")
         faces.append(_face(mesh, keep, sign * up))
     return faces[0], faces[1]
 
@@ -195,7 +197,9 @@ def fit_wedge(mesh: trimesh.Trimesh, label: int, prox: FractureSurface, *,
     except KneenavError as exc:
         raise KneenavError(
             f"the wedge fragment ({label}) could not be fitted to the proximal fragment: "
-            f"{exc}; check it by eye, or pass fragments= with the two main pieces") from exc
+            f"{exc} (a limit of the planner, not a mistake in the CT); check the scan by "
+            "eye, try another --threshold, or in Python give reduce_fracture(fragments=...) "
+            "the two main pieces") from exc
     return WedgeFit(label, fit.best.transform, fit, up_face, down_face)
 
 

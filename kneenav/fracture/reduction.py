@@ -219,10 +219,12 @@ def reduce_fracture(
         )
     if len(fr.main) > 3:
         raise KneenavError(
-            f"found {len(fr.main)} main fragments (a comminuted fracture); reduction to the "
-            "fracture surfaces plans two-fragment and wedge (three-fragment) fractures only. "
-            "Reduce to an atlas or the mirrored contralateral femur instead (not built yet), "
-            "or pass fragments= with the two or three pieces to align"
+            f"found {len(fr.main)} main fragments (a comminuted fracture): more pieces than "
+            "the planner handles, a limit of the planner, not a mistake in the CT (it plans "
+            "two-fragment and wedge, three-fragment, fractures only; reduction to an atlas or "
+            "the mirrored contralateral femur is not built yet). Try another --threshold (at "
+            "which small pieces may merge with their neighbours), or in Python give "
+            "reduce_fracture(fragments=...) the two or three pieces to align"
         )
     stage("surfaces")
     a, b = fr.main[:2]  # the wedge, when there is one, is the smallest main fragment
