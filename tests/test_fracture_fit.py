@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kneenav import Surface
+from kneenav import KneenavError, Surface
 from kneenav.fracture.fracture_fit import (
     FractureSurface,
     refine_symmetric,
@@ -110,3 +110,15 @@ def test_the_verdict_rejects_each_bad_sign(fit):
     assert judge_reduction(with_ref(converged=False), 0.0).warnings
     v = judge_reduction(fit, 0.0, touching=0.5)
     assert v.accepted and "50% of the distal fracture surface touched" in v.warnings[0]
+
+
+def test_a_failed_start_is_recorded_and_scores_are_by_start_id(faces):
+    prox, dist, truth = faces
+    far = np.eye(4)
+    far[:3, 3] = [500.0, 0, 0]  # the faces cannot meet from here
+    fit = register_fragments(dist, prox, coarse=False, starts=[far, np.eye(4)])
+    assert [k for k, _ in fit.failed] == [0] and fit.failed[0][1]
+    assert set(fit.scores) == {1} and fit.best.start == 1
+    assert fit.scores[1] == fit.best.score
+    with pytest.raises(KneenavError, match="no start pose gave a fit"):
+        register_fragments(dist, prox, coarse=False, starts=[far])

@@ -87,7 +87,8 @@ class WedgeFit:
             "joint_rms_mm": None if j is None else j.rms_mm,
             "joint_overlap": None if j is None else j.distal_fraction,
             "chosen_start": self.fit.best.start,
-            "scores": [c.score for c in self.fit.candidates],
+            "scores": {str(k): v for k, v in self.fit.scores.items()},  # by start id
+            "failed_starts": [dict(start=k, reason=w) for k, w in self.fit.failed],
             "ambiguous": self.fit.ambiguous,
             "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
                        for s, sc, mm, deg in self.fit.rivals],
@@ -268,4 +269,4 @@ def assemble(wedge_mesh: trimesh.Trimesh, label: int, dist: FractureSurface,
                   if c is fit.best else replace(c, score=pose_score(c.transform, dist, target))
                   for c in fit.candidates)
     best = next(c for c in cands if c.start == fit.best.start)
-    return wedge, FragmentFit(best, cands, rivals_of(best, cands, dist.points))
+    return wedge, FragmentFit(best, cands, rivals_of(best, cands, dist.points), fit.failed)

@@ -202,6 +202,13 @@ class FragmentFit:
     best: Candidate
     candidates: tuple[Candidate, ...]
     rivals: tuple[tuple[int, float, float, float], ...]  #: (start, score, mm, deg) apart
+    #: (start, why) of the starts whose fit failed (no candidate for them)
+    failed: tuple[tuple[int, str], ...] = ()
+
+    @property
+    def scores(self) -> dict[int, float]:
+        """Score per start id (a failed start has none)."""
+        return {c.start: c.score for c in self.candidates}
 
     @property
     def ambiguous(self) -> bool:
@@ -224,7 +231,7 @@ def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
     # ICP refuses a patch under 20 mm (a units check); the symmetric refinement, itself a
     # point-to-plane ICP, carries a small face (a wedge's) alone
     small = float(np.ptp(P, axis=0).max()) < MIN_POINTS_EXTENT_MM
-    cands = []
+    cands, failed = [], []
     for k, T0 in enumerate(_starts(dist, prox) if starts is None else starts):
         c_res = ndt(P_coarse, Y, init=T0) if coarse else None
         T1 = T0 if c_res is None else c_res.transform
@@ -232,13 +239,15 @@ def register_fragments(dist: FractureSurface, prox: FractureSurface, *,
             f_res = None if small else point_to_plane_icp(
                 P, prox.surface, init=T1, max_distance_mm=REFINE_DISTANCE_MM)
             T2, ref = refine_symmetric(T1 if f_res is None else f_res.transform, dist, prox)
-        except KneenavError:
+        except KneenavError as exc:
+            failed.append((k, str(exc)))
             continue
         cands.append(Candidate(k, T2, pose_score(T2, dist, prox), c_res, f_res, ref))
     if not cands:
-        raise KneenavError("no start pose gave a fit of the fracture surfaces")
+        why = "; ".join(sorted({w for _, w in failed}))
+        raise KneenavError(f"no start pose gave a fit of the fracture surfaces ({why})")
     best = max(cands, key=lambda c: c.score)
-    return FragmentFit(best, tuple(cands), rivals_of(best, cands, dist.points))
+    return FragmentFit(best, tuple(cands), rivals_of(best, cands, dist.points), tuple(failed))
 
 
 def rivals_of(best: Candidate, cands, points: np.ndarray
