@@ -92,11 +92,11 @@ def test_the_verdict_rejects_each_bad_sign(fit):
         return replace(fit, best=replace(fit.best, refinement=replace(ref, **kw)))
 
     assert "RMS 0.90" in " ".join(judge_reduction(with_ref(rms_mm=0.9), 0.0).reasons)
-    # each face must meet the other (the reviewer's 3 mm crop wedge: 39% / 47%, 12.6 mm off)
+    # the reviewer's 3 mm crop wedge fitted as two fragments: 39% / 47%, 12.6 mm off
     v = judge_reduction(with_ref(distal_fraction=0.39, proximal_fraction=0.47), 0.0)
     assert not v.accepted and "39% of the distal and 47% of the proximal" in v.reasons[0]
-    assert not judge_reduction(with_ref(proximal_fraction=0.2), 0.0).accepted
-    assert judge_reduction(with_ref(distal_fraction=0.41, proximal_fraction=0.9), 0.0).accepted
+    # one face suffices (a correct plan, 0.13 mm / 0.56 deg off, met 90% / 34%)
+    assert judge_reduction(with_ref(distal_fraction=0.9, proximal_fraction=0.34), 0.0).accepted
     v = judge_reduction(with_ref(proximal_fraction=0.2, distal_fraction=0.3), 0.0)
     assert not v.accepted and "30% of the distal and 20% of the proximal" in v.reasons[0]
     v = judge_reduction(fit, 0.8)

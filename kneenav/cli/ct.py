@@ -66,8 +66,9 @@ def add_parser(subparsers) -> None:
                    help="reject a plan whose fracture surfaces fit with a larger RMS "
                    "(default 0.65)")
     r.add_argument("--min-overlap", type=float, metavar="FRACTION",
-                   help="reject a plan where less of either fracture surface meets the other "
-                   "(default 0.40)")
+                   help="reject a plan where the better-meeting of the two main fracture "
+                   "surfaces, or either face of a wedge, meets its neighbour on less than this "
+                   "share (default 0.60)")
     r.add_argument("--truth", help="truth.json of a simulated case: print the error")
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=run_reduce)

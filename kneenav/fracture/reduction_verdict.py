@@ -5,10 +5,13 @@ A reduction is accepted only when every check passes (the reasons of a rejection
 * **fit**: the symmetric inlier RMS of the two fracture surfaces at the planned pose is at
   most ``max_rms_mm``. On the simulated two-fragment cases it lay at 0.38-0.55 mm (the
   CT's noise on rough faces); a fracture whose third fragment went unnoticed fitted at 0.66;
-* **overlap**: at least ``min_overlap`` of *each* fragment's fracture surface lies within
-  the pairing distance of the other's: a wedge between the fragments, or a pose that only
-  touches the faces at their rims, leaves less (a 3 mm crop wedge case was accepted 12.6 mm
-  / 70.8 deg off at 39% / 47% when only the better face had to meet);
+* **overlap**: at least ``min_overlap`` of one fragment's fracture surface lies within the
+  pairing distance of the other's (the better of the two faces: an extracted face may hold
+  flaring cortex that meets nothing, e.g. 34% of a proximal face on a plan 0.13 mm /
+  0.56 deg from the truth; the better face was 0.62-1.0 on the two-fragment cases). A wedge
+  between the fragments, or a pose that only touches the faces at their rims, leaves less:
+  a 3 mm crop wedge case fitted as two fragments, 12.6 mm / 70.8 deg off, met 39% / 47%,
+  which the former default of 0.40 accepted;
 * **interpenetration**: the reduced fragments overlap by at most ``max_interpenetration_mm``
   (median depth of the overlapping vertices, see :func:`kneenav.fracture.reduction.contact`);
 * **ambiguity**: no other start reached a pose more than 1 mm / 1 deg away that scores
@@ -49,7 +52,7 @@ class ReductionPolicy:
     """Acceptance thresholds of a planned reduction (mm)."""
 
     max_rms_mm: float = 0.65
-    min_overlap: float = 0.40
+    min_overlap: float = 0.60
     max_interpenetration_mm: float = 0.5
     reject_ambiguous: bool = True
     #: warn when more than this share of the distal fracture surface touched (< 1 mm) the
@@ -96,12 +99,12 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
         reasons.append(
             f"the fracture surfaces fit with RMS {ref.rms_mm:.2f} mm > {policy.max_rms_mm} mm: "
             "the faces do not match (a wrong pose, or a third fragment between them)")
-    worst_overlap = min(ref.distal_fraction, ref.proximal_fraction)
-    if not worst_overlap >= policy.min_overlap:
+    best_overlap = max(ref.distal_fraction, ref.proximal_fraction)
+    if not best_overlap >= policy.min_overlap:
         reasons.append(
             f"only {100 * ref.distal_fraction:.0f}% of the distal and "
             f"{100 * ref.proximal_fraction:.0f}% of the proximal fracture surface meet the "
-            f"other fragment (need {100 * policy.min_overlap:.0f}% of each): a wedge between "
+            f"other fragment (need {100 * policy.min_overlap:.0f}% of one): a wedge between "
             "them or a wrong pose")
     pairs = contacts if contacts else {"": interpenetration_mm}
     for pair, depth in pairs.items():
@@ -127,7 +130,7 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
     return Verdict(
         accepted=not reasons, reasons=tuple(reasons), warnings=tuple(warnings),
         rms_mm=float(ref.rms_mm),
-        inlier_fraction=float(worst_overlap),
+        inlier_fraction=float(best_overlap),
         n_points=0 if fit.best.fine is None else int(fit.best.fine.n_points),
         converged=bool(ref.converged), scales=(1.0, 1.0, 1.0),
     )
