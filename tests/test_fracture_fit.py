@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kneenav import Surface
+from kneenav import KneenavError, Surface
 from kneenav.fracture.fracture_fit import (
     FractureSurface,
     refine_symmetric,
@@ -92,7 +92,11 @@ def test_the_verdict_rejects_each_bad_sign(fit):
         return replace(fit, best=replace(fit.best, refinement=replace(ref, **kw)))
 
     assert "RMS 0.90" in " ".join(judge_reduction(with_ref(rms_mm=0.9), 0.0).reasons)
-    assert judge_reduction(with_ref(proximal_fraction=0.2), 0.0).accepted  # one face suffices
+    # the reviewer's 3 mm crop wedge fitted as two fragments: 39% / 47%, 12.6 mm off
+    v = judge_reduction(with_ref(distal_fraction=0.39, proximal_fraction=0.47), 0.0)
+    assert not v.accepted and "39% of the distal and 47% of the proximal" in v.reasons[0]
+    # one face suffices (a correct plan, 0.13 mm / 0.56 deg off, met 90% / 34%)
+    assert judge_reduction(with_ref(distal_fraction=0.9, proximal_fraction=0.34), 0.0).accepted
     v = judge_reduction(with_ref(proximal_fraction=0.2, distal_fraction=0.3), 0.0)
     assert not v.accepted and "30% of the distal and 20% of the proximal" in v.reasons[0]
     v = judge_reduction(fit, 0.8)
@@ -106,3 +110,15 @@ def test_the_verdict_rejects_each_bad_sign(fit):
     assert judge_reduction(with_ref(converged=False), 0.0).warnings
     v = judge_reduction(fit, 0.0, touching=0.5)
     assert v.accepted and "50% of the distal fracture surface touched" in v.warnings[0]
+
+
+def test_a_failed_start_is_recorded_and_scores_are_by_start_id(faces):
+    prox, dist, truth = faces
+    far = np.eye(4)
+    far[:3, 3] = [500.0, 0, 0]  # the faces cannot meet from here
+    fit = register_fragments(dist, prox, coarse=False, starts=[far, np.eye(4)])
+    assert [k for k, _ in fit.failed] == [0] and fit.failed[0][1]
+    assert set(fit.scores) == {1} and fit.best.start == 1
+    assert fit.scores[1] == fit.best.score
+    with pytest.raises(KneenavError, match="no start pose gave a fit"):
+        register_fragments(dist, prox, coarse=False, starts=[far])

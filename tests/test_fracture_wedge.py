@@ -138,8 +138,11 @@ def test_four_main_fragments_are_refused(case):
     vols = fr.volumes_mm3 + (float((lab == 4).sum()),)
     four = replace(fr, labels=fr.labels.with_array(lab), volumes_mm3=vols,
                    small=(False,) * 4)
-    with pytest.raises(KneenavError, match="4 main fragments .*comminuted"):
+    with pytest.raises(KneenavError, match="4 main fragments .*comminuted") as e:
         reduce_fracture(c.ct, fragments=four)
+    # the message tells a command-line user it is the planner's limit and what to try
+    assert "limit of the planner, not a mistake" in str(e.value)
+    assert "--threshold" in str(e.value)
 
 
 def test_cli_writes_the_wedge(case, reduction, tmp_path, capsys, monkeypatch):
@@ -167,6 +170,25 @@ def test_cli_writes_the_wedge(case, reduction, tmp_path, capsys, monkeypatch):
     scanned = trimesh.load(out / "wedge_scanned.stl")
     np.testing.assert_allclose(apply(W, scanned.vertices), reduced.vertices, atol=1e-3)
     assert {"alpha", "tx"} <= set(d["wedge"]["robot"])
+    from test_ct_cli import _rebuild
+
+    np.testing.assert_allclose(_rebuild(d["wedge"]["robot"]), W, atol=1e-6)
+    # the wedge's ITK file, the same convention as the distal's (resampling direction)
+    import SimpleITK as sitk
+
+    tf = sitk.ReadTransform(str(out / "wedge_reduction.tfm"))
+    p = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(tf.TransformPoint(tuple(apply(W, p[None])[0])), p, atol=1e-6)
+    # a later two-fragment plan in the same folder leaves no wedge files behind
+    from dataclasses import replace
+
+    two = replace(reduction, wedge=None, wedge_robot=None, wedge_robot_frame=None)
+    monkeypatch.setattr(reduction_module, "reduce_fracture", lambda *a, **k: two)
+    (out / "notes.txt").write_text("mine")
+    main(["ct", "reduce", str(tmp_path / "ct.nii.gz"), "--out", str(out)])
+    assert not any((out / n).exists() for n in ("wedge_reduction.tfm", "wedge_scanned.stl",
+                                                  "wedge_reduced.stl"))
+    assert (out / "notes.txt").exists() and (out / "reduction.tfm").exists()
 
 
 def test_fracture_surface_axis_override():
@@ -175,3 +197,28 @@ def test_fracture_surface_axis_override():
     box = trimesh.creation.box([40.0, 10.0, 10.0]).subdivide().subdivide()
     f = fracture_surface(box, [100.0, 0, 0], axis=[1.0, 0, 0], depth_mm=5.0)
     assert isinstance(f, FractureSurface) and np.allclose(f.points[:, 0], 20.0)
+
+
+def test_assembled_candidates_are_scored_against_one_target(reduction):
+    """After the joint refinement every distal candidate, rivals included, is scored against
+    the same (post-joint) target, so the ambiguity check compares like with like."""
+    from kneenav.fracture.assembly import assemble, main_faces, merge_faces
+    from kneenav.fracture.fracture_fit import pose_score, rivals_of
+
+    r = reduction
+    prox, dist = main_faces(r.meshes[r.proximal], r.meshes[r.distal])
+    wedge, fit = assemble(r.meshes[r.wedge.label], r.wedge.label, dist, prox, coarse=False)
+    target = merge_faces(prox, wedge.to_distal, wedge.transform)
+    assert len(fit.candidates) > 1
+    for c in fit.candidates:
+        assert c.score == pytest.approx(pose_score(c.transform, dist, target), abs=1e-12)
+    assert fit.best in fit.candidates
+    assert fit.rivals == rivals_of(fit.best, fit.candidates, dist.points)
+
+
+def test_an_unplaceable_wedge_says_what_a_cli_user_can_do():
+    from kneenav.fracture.assembly import wedge_faces
+
+    with pytest.raises(KneenavError, match="limit of the planner, not a mistake") as e:
+        wedge_faces(trimesh.creation.box([5.0, 5.0, 5.0]), [0, 0, 1.0])
+    assert "--threshold" in str(e.value) and "pass fragments=" not in str(e.value)

@@ -13,6 +13,8 @@ from ..errors import KneenavError
 
 #: exit status of ``kneenav ct reduce`` when the plan was made but its verdict rejects it
 REJECTED_STATUS = 1
+#: what ``kneenav ct reduce`` writes for a wedge (removed from --out when a plan has none)
+WEDGE_FILES = ("wedge_reduction.tfm", "wedge_scanned.stl", "wedge_reduced.stl")
 
 
 def add_parser(subparsers) -> None:
@@ -38,7 +40,8 @@ def add_parser(subparsers) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--voxel", type=float, default=0.8, metavar="MM", help="voxel size (0.8)")
     s.add_argument("--crop", type=float, metavar="MM",
-                   help="keep only the shaft within this distance of the fracture")
+                   help="keep only the shaft within this distance of the fracture (0 or "
+                   "absent: the whole femur)")
     s.add_argument("--full-size", action="store_true",
                    help="a 512 x 512 x 637 scan grid, like a clinical CT")
     s.add_argument("--noise", type=float, default=20.0, metavar="HU")
@@ -63,8 +66,9 @@ def add_parser(subparsers) -> None:
                    help="reject a plan whose fracture surfaces fit with a larger RMS "
                    "(default 0.65)")
     r.add_argument("--min-overlap", type=float, metavar="FRACTION",
-                   help="reject a plan where less of either fracture surface meets the other "
-                   "(default 0.40)")
+                   help="reject a plan where the better-meeting of the two main fracture "
+                   "surfaces, or either face of a wedge, meets its neighbour on less than this "
+                   "share (default 0.60)")
     r.add_argument("--truth", help="truth.json of a simulated case: print the error")
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=run_reduce)
@@ -106,12 +110,19 @@ def run_simulate(args: argparse.Namespace) -> int:
     from ..surface import Surface
     from ..volume import write_volume
 
+    for opt, value, ok, what in (
+            ("--voxel", args.voxel, args.voxel > 0, "a positive voxel size in mm"),
+            ("--crop", args.crop, args.crop is None or args.crop >= 0,
+             "a distance in mm >= 0 (0: the whole femur, no crop)"),
+            ("--noise", args.noise, args.noise >= 0, "a noise SD in HU >= 0")):
+        if not (ok and (value is None or np.isfinite(value))):
+            raise KneenavError(f"{opt} {value} is not valid: give {what}")
     out = _out(args.out)
     surface = Surface.load(args.femur)
     t0 = time.perf_counter()
     case = simulate_fracture(surface, args.fracture, args.displacement,
                              rng=np.random.default_rng(args.seed), voxel_mm=args.voxel,
-                             crop_mm=args.crop, noise_hu=args.noise,
+                             crop_mm=args.crop or None, noise_hu=args.noise,
                              shape=(512, 512, 637) if args.full_size else None)
     write_volume(case.ct, out / "ct.nii.gz")
     write_volume(case.labels, out / "labels.nii.gz")
@@ -151,13 +162,18 @@ def run_reduce(args: argparse.Namespace) -> int:
 
     policy = DEFAULT_REDUCTION_POLICY
     if args.max_rms is not None:
-        if not args.max_rms > 0:
+        if not (np.isfinite(args.max_rms) and args.max_rms > 0):
             raise KneenavError("--max-rms must be a positive distance in mm")
         policy = replace(policy, max_rms_mm=args.max_rms)
     if args.min_overlap is not None:
         if not 0 <= args.min_overlap <= 1:
             raise KneenavError("--min-overlap must be a fraction between 0 and 1")
         policy = replace(policy, min_overlap=args.min_overlap)
+    threshold = REDUCTION_THRESHOLD_HU if args.threshold is None else args.threshold
+    if not (np.isfinite(threshold) and -1024 <= threshold <= 4000):
+        raise KneenavError(
+            f"--threshold {args.threshold} is not a bone iso-level: give HU between -1024 "
+            f"and 4000 (default {REDUCTION_THRESHOLD_HU:g}, the level the study measured)")
     out = _out(args.out)
     truth = None
     if args.truth:
@@ -173,7 +189,7 @@ def run_reduce(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_description(stage)
 
-    red = reduce_fracture(vol, threshold_hu=args.threshold or REDUCTION_THRESHOLD_HU,
+    red = reduce_fracture(vol, threshold_hu=threshold,
                           coarse=not args.no_ndt, frame=args.frame, policy=policy,
                           progress=progress)
     bar.update(1)
@@ -187,13 +203,17 @@ def run_reduce(args: argparse.Namespace) -> int:
     reduced = red.meshes[red.distal].copy()
     reduced.apply_transform(red.transform)
     write_mesh(reduced, out / "distal_reduced.stl")
-    written = "proximal.stl, distal_scanned.stl, distal_reduced.stl"
+    written = "reduction.tfm, proximal.stl, distal_scanned.stl, distal_reduced.stl"
     if red.wedge is not None:
+        write_itk_transform(red.wedge.transform, out / "wedge_reduction.tfm")
         write_mesh(red.meshes[red.wedge.label], out / "wedge_scanned.stl")
         w = red.meshes[red.wedge.label].copy()
         w.apply_transform(red.wedge.transform)
         write_mesh(w, out / "wedge_reduced.stl")
-        written += ", wedge_scanned.stl, wedge_reduced.stl"
+        written += ", " + ", ".join(WEDGE_FILES)
+    else:  # a wedge plan's files from an earlier run in this folder would contradict this one
+        for name in WEDGE_FILES:
+            (out / name).unlink(missing_ok=True)
     plot_reduction(red, out / "before_after.png")
     bar.close()
     p = red.robot
@@ -224,6 +244,6 @@ def run_reduce(args: argparse.Namespace) -> int:
                                            np.asarray(truth["wedge_reduction"], float),
                                            red.wedge.points)
             print(f"wedge error vs truth: {e_mm:.3f} mm, {e_deg:.3f} deg")
-    print(f"written {out / 'reduction.json'}, reduction.tfm, {written}, before_after.png")
+    print(f"written {out / 'reduction.json'}, {written}, before_after.png")
     print(f"verdict: {red.verdict.summary()}")
     return 0 if red.accepted else REJECTED_STATUS

@@ -41,9 +41,11 @@ from .fracture_fit import (
     pose_score,
     refine_symmetric,
     register_fragments,
+    rivals_of,
 )
 
-__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "main_faces",
+__all__ = ["WEDGE_SHIFTS_MM", "MIN_WEDGE_FACES", "WedgeFit", "shaft_axis", "hipward_axis",
+           "main_faces",
            "wedge_faces", "merge_faces", "wedge_starts", "fit_wedge", "joint_refine",
            "face_meeting", "assemble"]
 
@@ -85,7 +87,8 @@ class WedgeFit:
             "joint_rms_mm": None if j is None else j.rms_mm,
             "joint_overlap": None if j is None else j.distal_fraction,
             "chosen_start": self.fit.best.start,
-            "scores": [c.score for c in self.fit.candidates],
+            "scores": {str(k): v for k, v in self.fit.scores.items()},  # by start id
+            "failed_starts": [dict(start=k, reason=w) for k, w in self.fit.failed],
             "ambiguous": self.fit.ambiguous,
             "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
                        for s, sc, mm, deg in self.fit.rivals],
@@ -142,8 +145,10 @@ def wedge_faces(mesh: trimesh.Trimesh, up, *, max_angle_deg: float = FRACTURE_NO
             raise KneenavError(
                 f"the wedge fragment has no {side}-facing fracture surface to register "
                 f"(fewer than {MIN_WEDGE_FACES} faces with normals within {max_angle_deg:g} deg "
-                "of the shaft axis): too small or too turned to plan; leave it out "
-                "(pass fragments= with the two main pieces)")
+                "of the shaft axis): too small or too turned for the planner to place (a limit "
+                "of the planner, not a mistake in the CT); try another --threshold, at which "
+                "the wedge may merge with a main fragment, or in Python give "
+                "reduce_fracture(fragments=...) the two main pieces")
         faces.append(_face(mesh, keep, sign * up))
     return faces[0], faces[1]
 
@@ -193,7 +198,9 @@ def fit_wedge(mesh: trimesh.Trimesh, label: int, prox: FractureSurface, *,
     except KneenavError as exc:
         raise KneenavError(
             f"the wedge fragment ({label}) could not be fitted to the proximal fragment: "
-            f"{exc}; check it by eye, or pass fragments= with the two main pieces") from exc
+            f"{exc} (a limit of the planner, not a mistake in the CT); check the scan by "
+            "eye, try another --threshold, or in Python give reduce_fracture(fragments=...) "
+            "the two main pieces") from exc
     return WedgeFit(label, fit.best.transform, fit, up_face, down_face)
 
 
@@ -229,6 +236,14 @@ def _principal(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.linalg.svd(V - V.mean(axis=0), full_matrices=False)[2][0]
 
 
+def hipward_axis(proximal: trimesh.Trimesh, distal: trimesh.Trimesh) -> np.ndarray:
+    """The proximal fragment's :func:`shaft_axis` (its cortex's), unit, pointing from the
+    distal fragment towards the hip: the anatomical frame's z."""
+    a = shaft_axis(proximal, [_principal(proximal), _principal(distal)])
+    towards = np.asarray(proximal.vertices).mean(axis=0) - np.asarray(distal.vertices).mean(axis=0)
+    return a if a @ towards > 0 else -a
+
+
 def main_faces(proximal: trimesh.Trimesh, distal: trimesh.Trimesh
                ) -> tuple[FractureSurface, FractureSurface]:
     """Fracture surfaces of the two main fragments of a wedge fracture, each about its
@@ -248,6 +263,10 @@ def assemble(wedge_mesh: trimesh.Trimesh, label: int, dist: FractureSurface,
     fit = register_fragments(dist, target, coarse=coarse)
     wedge, Td, ref_d = joint_refine(wedge, fit.best.transform, dist, prox)
     target = merge_faces(prox, wedge.to_distal, wedge.transform)
-    best = replace(fit.best, transform=Td, refinement=ref_d, score=pose_score(Td, dist, target))
-    cands = tuple(best if c is fit.best else c for c in fit.candidates)
-    return wedge, FragmentFit(best, cands, fit.rivals)
+    # every candidate rescored against the same (post-joint) target, and the ambiguity
+    # checked again there: a rival must not keep a score against another target
+    cands = tuple(replace(c, transform=Td, refinement=ref_d, score=pose_score(Td, dist, target))
+                  if c is fit.best else replace(c, score=pose_score(c.transform, dist, target))
+                  for c in fit.candidates)
+    best = next(c for c in cands if c.start == fit.best.start)
+    return wedge, FragmentFit(best, cands, rivals_of(best, cands, dist.points), fit.failed)

@@ -28,7 +28,7 @@ Which fragment is proximal: of the two largest, the one whose centre lies furthe
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -40,7 +40,7 @@ from ..registration.result import RegistrationResult
 from ..surface import Surface
 from ..transforms import apply, invert
 from ..volume import Volume
-from .assembly import WedgeFit, assemble, main_faces
+from .assembly import WedgeFit, assemble, hipward_axis, main_faces
 from .contact import contact
 from .fracture_fit import (
     FRACTURE_DEPTH_MM,
@@ -51,7 +51,7 @@ from .fracture_fit import (
     register_fragments,
 )
 from .reduction_verdict import DEFAULT_REDUCTION_POLICY, ReductionPolicy, judge_reduction
-from .robot import RobotParameters, anatomical_frame, patient_frame, robot_parameters
+from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
 __all__ = ["REDUCTION_THRESHOLD_HU", "FRACTURE_NORMAL_DEG", "FRACTURE_DEPTH_MM",
            "MAX_INTERPENETRATION_MM", "FractureSurface", "Reduction", "fracture_surface",
@@ -90,6 +90,9 @@ class Reduction:
     wedge_robot: RobotParameters | None = None  #: the wedge's, about its fracture centre
     #: per pair of reduced pieces ("proximal-distal", ...): depth, deepest vertex, gap (mm)
     contacts: dict = field(default_factory=dict)
+    threshold_hu: float = REDUCTION_THRESHOLD_HU  #: fragment surface iso-level used
+    robot_frame: RobotFrame | None = None  #: the distal's robot frame (pivot, axes)
+    wedge_robot_frame: RobotFrame | None = None
 
     @property
     def accepted(self) -> bool:
@@ -111,6 +114,10 @@ class Reduction:
         return self.interpenetration_mm > self.policy.max_interpenetration_mm
 
     def to_dict(self) -> dict:
+        """JSON-ready: every non-finite number (e.g. an undefined planarity) is None."""
+        return _finite(self._dict())
+
+    def _dict(self) -> dict:
         ref = self.fit.best.refinement
         return {
             "transform": self.transform.tolist(),
@@ -118,7 +125,9 @@ class Reduction:
                           "pose; CT patient coordinates (LPS, mm)",
             "verdict": self.verdict.to_dict(),
             "policy": self.policy.to_dict(),
-            "robot": self.robot.to_dict(),
+            "threshold_hu": self.threshold_hu,
+            "robot": {**self.robot.to_dict(), **(
+                {} if self.robot_frame is None else self.robot_frame.to_dict())},
             "proximal_fragment": self.proximal,
             "distal_fragment": self.distal,
             "interpenetration_mm": self.interpenetration_mm,
@@ -133,7 +142,8 @@ class Reduction:
                 "refinement_converged": ref.converged,
                 "touching_in_scan": self.touching,
                 "chosen_start": self.fit.best.start,
-                "scores": [c.score for c in self.fit.candidates],
+            "scores": {str(k): v for k, v in self.fit.scores.items()},  # by start id
+            "failed_starts": [dict(start=k, reason=w) for k, w in self.fit.failed],
                 "ambiguous": self.fit.ambiguous,
                 "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
                            for s, sc, mm, deg in self.fit.rivals],
@@ -146,8 +156,22 @@ class Reduction:
             "contacts": {k: dict(interpenetration_mm=v[0], deepest_vertex_mm=v[1], gap_mm=v[2])
                          for k, v in self.contacts.items()},
             "wedge": None if self.wedge is None else {
-                **self.wedge.to_dict(), "robot": self.wedge_robot.to_dict()},
+                **self.wedge.to_dict(), "robot": {**self.wedge_robot.to_dict(), **(
+                    {} if self.wedge_robot_frame is None else self.wedge_robot_frame.to_dict())}},
         }
+
+
+def _finite(obj):
+    """``obj`` with NaN / infinite floats replaced by None (strict JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def reduce_fracture(
@@ -170,6 +194,8 @@ def reduce_fracture(
     """
     if frame not in ("patient", "anatomical"):
         raise KneenavError(f"frame must be 'patient' or 'anatomical', got {frame!r}")
+    if not np.isfinite(threshold_hu):
+        raise KneenavError(f"threshold_hu must be a finite HU value, got {threshold_hu}")
     times: dict[str, float] = {}
 
     def stage(name):
@@ -194,10 +220,12 @@ def reduce_fracture(
         )
     if len(fr.main) > 3:
         raise KneenavError(
-            f"found {len(fr.main)} main fragments (a comminuted fracture); reduction to the "
-            "fracture surfaces plans two-fragment and wedge (three-fragment) fractures only. "
-            "Reduce to an atlas or the mirrored contralateral femur instead (not built yet), "
-            "or pass fragments= with the two or three pieces to align"
+            f"found {len(fr.main)} main fragments (a comminuted fracture): more pieces than "
+            "the planner handles, a limit of the planner, not a mistake in the CT (it plans "
+            "two-fragment and wedge, three-fragment, fractures only; reduction to an atlas or "
+            "the mirrored contralateral femur is not built yet). Try another --threshold (at "
+            "which small pieces may merge with their neighbours), or in Python give "
+            "reduce_fracture(fragments=...) the two or three pieces to align"
         )
     stage("surfaces")
     a, b = fr.main[:2]  # the wedge, when there is one, is the smallest main fragment
@@ -234,21 +262,29 @@ def reduce_fracture(
     deepest = max(v[1] for v in contacts.values())
     gap = contacts["proximal-distal"][2]
     done("contact")
-    up = prox.axis * -1
+    # the frame's z: the proximal cortex's shaft axis (a cropped fragment's principal axis,
+    # which cuts its fracture surface in the two-fragment path, was 15 deg off it)
+    up = -prox.axis if wedge is not None else hipward_axis(meshes[prox_lab], meshes[dist_lab])
 
     def frame_at(pivot):
         return patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
 
-    robot = robot_parameters(T, frame_at(dist.points.mean(axis=0)))
-    wedge_robot = None if wedge is None else robot_parameters(
-        wedge.transform, frame_at(wedge.points.mean(axis=0)))
+    robot_frame = frame_at(dist.points.mean(axis=0))
+    robot = robot_parameters(T, robot_frame)
+    wedge_frame = None if wedge is None else frame_at(wedge.points.mean(axis=0))
+    wedge_robot = None if wedge is None else robot_parameters(wedge.transform, wedge_frame)
     touching = float(np.mean(Surface.from_mesh(meshes[prox_lab], check_units=False).closest(
         dist.points).distances < 1.0))
     verdict = judge_reduction(fit, depth, touching=touching, policy=policy, wedge=wedge,
                               contacts={k: v[0] for k, v in contacts.items()})
+    if threshold_hu != REDUCTION_THRESHOLD_HU:
+        verdict = replace(verdict, warnings=verdict.warnings + (
+            f"fragment surfaces at {threshold_hu:g} HU: the study measured accuracy at "
+            f"{REDUCTION_THRESHOLD_HU:g} HU only; other iso-levels shift the fracture faces "
+            "(1200 HU plans were accepted 2 mm / 2.6 deg off, 300 HU 1.1 mm off)",))
     return Reduction(T, robot, fit, verdict, dist.points, depth, deepest, gap, times, fr,
                      meshes, prox_lab, dist_lab, policy, touching, wedge, wedge_robot,
-                     contacts)
+                     contacts, threshold_hu, robot_frame, wedge_frame)
 
 
 def reduction_errors(T_est, T_true, points) -> tuple[float, float]:
