@@ -86,12 +86,7 @@ class WedgeFit:
             "distal_face_rms_mm": self.distal_rms_mm,
             "joint_rms_mm": None if j is None else j.rms_mm,
             "joint_overlap": None if j is None else j.distal_fraction,
-            "chosen_start": self.fit.best.start,
-            "scores": {str(k): v for k, v in self.fit.scores.items()},  # by start id
-            "failed_starts": [dict(start=k, reason=w) for k, w in self.fit.failed],
-            "ambiguous": self.fit.ambiguous,
-            "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
-                       for s, sc, mm, deg in self.fit.rivals],
+            **self.fit.to_dict(),
         }
 
     @property

@@ -214,6 +214,18 @@ class FragmentFit:
     def ambiguous(self) -> bool:
         return bool(self.rivals)
 
+    def to_dict(self) -> dict:
+        """The starts' record for reduction.json: chosen start, scores by start id, failed
+        starts with their reasons, ambiguity and its rivals."""
+        return {
+            "chosen_start": self.best.start,
+            "scores": {str(k): v for k, v in self.scores.items()},
+            "failed_starts": [dict(start=k, reason=w) for k, w in self.failed],
+            "ambiguous": self.ambiguous,
+            "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
+                       for s, sc, mm, deg in self.rivals],
+        }
+
 
 def _apart(Ta: np.ndarray, Tb: np.ndarray, P: np.ndarray) -> tuple[float, float]:
     d = np.linalg.norm(apply(Ta, P) - apply(Tb, P), axis=1)

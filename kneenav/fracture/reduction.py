@@ -141,12 +141,7 @@ class Reduction:
                 "refinement_iterations": ref.iterations,
                 "refinement_converged": ref.converged,
                 "touching_in_scan": self.touching,
-                "chosen_start": self.fit.best.start,
-            "scores": {str(k): v for k, v in self.fit.scores.items()},  # by start id
-            "failed_starts": [dict(start=k, reason=w) for k, w in self.fit.failed],
-                "ambiguous": self.fit.ambiguous,
-                "rivals": [dict(start=s, score=sc, apart_mm=mm, apart_deg=deg)
-                           for s, sc, mm, deg in self.fit.rivals],
+                **self.fit.to_dict(),
             },
             "fine_rms_mm": None if self.fine is None else self.fine.rms,
             "coarse": None if self.coarse is None else self.coarse.model,
