@@ -72,23 +72,32 @@ REGIONS = ALL_REGIONS + EXTRA_REGIONS
 _CACHE: dict = {}
 
 
-def _face_frame(surface: Surface, landmarks: FemurLandmarks):
-    """Face centroids and smoothed face normals in the frame, x replaced by lateral u."""
+def _cached(surface: Surface, landmarks: FemurLandmarks, what: str, build):
+    """``build()`` once per (surface, landmarks) pair and ``what`` (the last pair only)."""
     key = (id(surface), id(landmarks))
     hit = _CACHE.get(key)
-    if hit is not None and hit[0] is surface and hit[1] is landmarks:
-        return hit[2], hit[3]
-    F = landmarks.frame()
-    C = landmarks.to_frame(surface.mesh.triangles_center)
-    vn = _smoothed_normals(surface.mesh)
-    fn = vn[surface.faces].sum(axis=1)
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    N = fn @ F[:3, :3]
-    sgn = np.array([landmarks.side_sign, 1.0, 1.0])
-    C, N = C * sgn, N * sgn
-    _CACHE.clear()
-    _CACHE[key] = (surface, landmarks, C, N)
-    return C, N
+    if hit is None or hit[0] is not surface or hit[1] is not landmarks:
+        _CACHE.clear()
+        hit = _CACHE[key] = (surface, landmarks, {})
+    if what not in hit[2]:
+        hit[2][what] = build()
+    return hit[2][what]
+
+
+def _face_frame(surface: Surface, landmarks: FemurLandmarks):
+    """Face centroids and smoothed face normals in the frame, x replaced by lateral u."""
+
+    def build():
+        F = landmarks.frame()
+        C = landmarks.to_frame(surface.mesh.triangles_center)
+        vn = _smoothed_normals(surface.mesh)
+        fn = vn[surface.faces].sum(axis=1)
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        N = fn @ F[:3, :3]
+        sgn = np.array([landmarks.side_sign, 1.0, 1.0])
+        return C * sgn, N * sgn
+
+    return _cached(surface, landmarks, "face_frame", build)
 
 
 def region_face_mask(surface: Surface, landmarks: FemurLandmarks, region: str) -> np.ndarray:
@@ -194,16 +203,21 @@ def nearest_regions(points, surface: Surface, landmarks: FemurLandmarks,
     """Digitization region of each point already registered into the atlas frame: the region
     whose faces lie nearest ("other" beyond ``max_distance_mm``). For points that came
     without labels, so the verdict's layout checks (a missing region) still apply."""
-    from scipy.spatial import cKDTree
-
     P = np.asarray(points, dtype=float).reshape(-1, 3)
-    centres, names = [], []
-    for r in REGIONS:
-        m = region_face_mask(surface, landmarks, r)
-        centres.append(surface.mesh.triangles_center[m])
-        names += [r] * int(m.sum())
-    d, i = cKDTree(np.vstack(centres)).query(P)
-    out = np.asarray(names, dtype=object)[i]
+
+    def build():
+        from scipy.spatial import cKDTree
+
+        centres, names = [], []
+        for r in REGIONS:
+            m = region_face_mask(surface, landmarks, r)
+            centres.append(surface.mesh.triangles_center[m])
+            names += [r] * int(m.sum())
+        return cKDTree(np.vstack(centres)), np.asarray(names, dtype=object)
+
+    tree, names = _cached(surface, landmarks, "region_tree", build)
+    d, i = tree.query(P)
+    out = names[i]
     out[d > max_distance_mm] = "other"
     return out.astype(str)
 
