@@ -15,10 +15,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..transforms import apply
-from .models import RigidModel, _normal_solve, _RigidFitter
+from .models import RigidModel, _RigidFitter, rigid_plane_pose, rigid_plane_solve
 
 __all__ = ["MAX_MOVE_MM", "shortened", "DampedRigidModel", "DAMPED_RIGID"]
 
@@ -47,21 +46,10 @@ def shortened(pose: Callable[[float], np.ndarray], T: np.ndarray, P: np.ndarray,
 
 class _DampedRigidFitter(_RigidFitter):
     def plane_step(self, T, P, C, N):
-        X = apply(T, P)
-        c0 = X.mean(axis=0)
-        J = np.hstack([np.cross(X - c0, N), N])
-        sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N))
-        if sol is None or not np.isfinite(sol).all():
+        solved = rigid_plane_solve(apply(T, P), C, N)
+        if solved is None:
             return None
-
-        def pose(a):
-            R = Rotation.from_rotvec(a * sol[:3]).as_matrix()
-            D = np.eye(4)
-            D[:3, :3] = R
-            D[:3, 3] = c0 + a * sol[3:] - R @ c0
-            return D @ T
-
-        return shortened(pose, T, P)
+        return shortened(lambda a: rigid_plane_pose(*solved, a) @ T, T, P)
 
 
 class DampedRigidModel(RigidModel):

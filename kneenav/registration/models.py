@@ -111,20 +111,32 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def rigid_plane_solve(X: np.ndarray, C: np.ndarray, N: np.ndarray):
+    """The 6-parameter linearised point-to-plane least squares carrying points X towards the
+    tangent planes (C, N): (centroid of X, [rotation vector, translation]), or None."""
+    c0 = X.mean(axis=0)
+    J = np.hstack([_cross(X - c0, N), N])
+    sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N))
+    if sol is None or not np.isfinite(sol).all():
+        return None
+    return c0, sol
+
+
+def rigid_plane_pose(c0: np.ndarray, sol: np.ndarray, fraction: float = 1.0) -> np.ndarray:
+    """The rigid update D of a :func:`rigid_plane_solve` solution, scaled by ``fraction``
+    (rotation vector and translation alike) and re-orthonormalised about the centroid."""
+    R = Rotation.from_rotvec(fraction * sol[:3]).as_matrix()
+    D = np.eye(4)
+    D[:3, :3] = R
+    D[:3, 3] = c0 + fraction * sol[3:] - R @ c0
+    return D
+
+
 def rigid_plane_update(X: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.ndarray | None:
     """Linearised point-to-plane rigid update D (small angles) carrying points X towards the
     tangent planes (C, N): the 6-parameter least squares, re-orthonormalised."""
-    c0 = X.mean(axis=0)
-    J = np.hstack([_cross(X - c0, N), N])
-    r = np.einsum("ij,ij->i", C - X, N)
-    sol = _normal_solve(J, r)
-    if sol is None or not np.isfinite(sol).all():
-        return None
-    R = Rotation.from_rotvec(sol[:3]).as_matrix()
-    D = np.eye(4)
-    D[:3, :3] = R
-    D[:3, 3] = c0 + sol[3:] - R @ c0
-    return D
+    solved = rigid_plane_solve(X, C, N)
+    return None if solved is None else rigid_plane_pose(*solved)
 
 
 class _RigidFitter(Fitter):
