@@ -71,7 +71,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="every fifth case only")
     ap.add_argument("--crop", type=float, default=40.0,
                     help="shaft kept around the fracture (mm); 0: the whole femur")
-    ap.add_argument("--only", help="comma-separated case numbers (0-29) to run")
+    ap.add_argument("--only", help="comma-separated case numbers to run "
+                                   "(0-29; 30-35 with --noisy-wedges)")
     ap.add_argument("--noisy-wedges", action="store_true",
                     help="add the 6 wedge cases at 60 HU noise (cases 30-35)")
     args = ap.parse_args()
@@ -107,23 +108,27 @@ def main() -> None:
                 accepted, reasons = red.accepted, "; ".join(red.verdict.reasons)
                 w_mm = w_deg = float("nan")
                 if red.wedge is not None:
-                    w_mm, w_deg = reduction_errors(
-                        red.wedge.transform, np.asarray(case.info["wedge_reduction"]),
-                        red.wedge.points)
+                    truth_w = case.info.get("wedge_reduction")
+                    if truth_w is None:  # a wedge the simulation never made: not a success
+                        w_mm = w_deg = float("inf")
+                        err = "the planner found a wedge in a two-fragment case"
+                    else:
+                        w_mm, w_deg = reduction_errors(red.wedge.transform,
+                                                       np.asarray(truth_w), red.wedge.points)
             except Exception as exc:  # a refused case is an outcome of the trial
                 e_mm = e_deg = depth = reg_s = w_mm = w_deg = float("nan")
                 flag, err = True, f"{type(exc).__name__}: {exc}"
                 accepted, reasons = False, "refused"
+            # a planned wedge must be within the bounds too (NaN: no wedge was planned)
+            ok = bool(e_mm <= SUCCESS_MM and e_deg <= SUCCESS_DEG
+                      and not (w_mm > SUCCESS_MM or w_deg > SUCCESS_DEG))
             rows.append(dict(case=i, femur=name.split(".")[0], fracture=fracture, displacement=disp,
                              noise_hu=noise, method=method,
                              translation_mm=case.info["translation_mm"],
                              rotation_deg=case.info["rotation_deg"], error_mm=e_mm,
                              error_deg=e_deg, wedge_error_mm=w_mm, wedge_error_deg=w_deg,
-                             success=bool(e_mm <= SUCCESS_MM
-                                                           and e_deg <= SUCCESS_DEG),
-                             flagged=flag, accepted=accepted,
-                             silently_wrong=bool(accepted and not (e_mm <= SUCCESS_MM
-                                                                   and e_deg <= SUCCESS_DEG)),
+                             success=ok, flagged=flag, accepted=accepted,
+                             silently_wrong=bool(accepted and not ok),
                              interpenetration_mm=depth,
                              registration_s=reg_s, total_s=time.perf_counter() - t0,
                              reasons=reasons, error=err))

@@ -306,6 +306,11 @@ def main(argv=None) -> int:
                     help="comma-separated arms to run (own,LHDL,MC22_r,contralateral); "
                          "default all, with the repeatability re-runs")
     args = ap.parse_args(argv)
+    unknown = set(args.arms.split(",")) - {"own", "LHDL", "MC22_r", "contralateral"} \
+        if args.arms else set()
+    if unknown:
+        ap.error(f"--arms: unknown {', '.join(sorted(unknown))}; choose from own, LHDL, "
+                 "MC22_r, contralateral")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out / "results.jsonl")

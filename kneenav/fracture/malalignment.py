@@ -423,9 +423,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                                                            full_matrices=False)[2][0]))
     zd_lo = A_dist.bounds[0, 2]
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
-    anchored = reaches_end(Pd, prox_w.vertices.mean(axis=0)) and not far_end_cut(
-        dist_w, prox_w.vertices.mean(axis=0))
-    if not reaches_end(Pd, prox_w.vertices.mean(axis=0)):
+    condyles = reaches_end(Pd, prox_w.vertices.mean(axis=0))
+    anchored = condyles and not far_end_cut(dist_w, prox_w.vertices.mean(axis=0))
+    if not condyles:
         levels.append(h_p - gap_guess - d_len / 2)
     dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
