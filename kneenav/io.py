@@ -8,9 +8,11 @@ for the OS, unreadable -> one KneenavError) and every JSON reader parses through
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,8 @@ __all__ = [
     "write_points",
     "read_json",
     "parse_json",
+    "json_ready",
+    "json_text",
     "write_json_atomic",
     "write_text_atomic",
     "fsync_dir",
@@ -421,13 +425,26 @@ def fsync_dir(path) -> None:
         os.close(fd)
 
 
+_UMASK_LOCK = threading.Lock()
+
+
+def _file_mode() -> int:
+    """The mode ``open()`` would give a new file under the process's umask."""
+    with _UMASK_LOCK:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
+
+
 def write_text_atomic(path, text: str) -> None:
     """Write text so that a crash leaves either the old file or the new one, never half of
-    one: a fsync'd temporary file beside it, renamed over it, and the folder fsync'd."""
+    one: a fsync'd temporary file beside it, renamed over it, and the folder fsync'd. The
+    file gets the permissions a plain ``open()`` would give it (``mkstemp``'s are 0600)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
     try:
+        os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
             fh.flush()
@@ -439,6 +456,30 @@ def write_text_atomic(path, text: str) -> None:
     fsync_dir(p.parent)
 
 
+def json_ready(obj, infinity=None):
+    """``obj`` as plain JSON values: NumPy arrays and scalars as lists and numbers, tuples
+    as lists, NaN as None and +/-infinity as ``infinity`` (None, or e.g. the text "inf").
+    Strict JSON has no NaN or Infinity; ``json.dumps`` would write them anyway."""
+    if isinstance(obj, dict):
+        return {k: json_ready(v, infinity) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v, infinity) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist(), infinity)
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        if math.isnan(obj) or infinity is None:
+            return None
+        return infinity if obj > 0 else f"-{infinity}"
+    return obj
+
+
+def json_text(obj, indent: int | None = 2) -> str:
+    """Strict JSON text of ``obj`` (see :func:`json_ready`)."""
+    return json.dumps(json_ready(obj), indent=indent, allow_nan=False)
+
+
 def write_json_atomic(path, obj) -> None:
-    """Write JSON atomically (see :func:`write_text_atomic`)."""
-    write_text_atomic(path, json.dumps(obj, indent=2))
+    """Write strict JSON (:func:`json_text`) atomically (see :func:`write_text_atomic`)."""
+    write_text_atomic(path, json_text(obj))

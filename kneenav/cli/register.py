@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 
 from ..errors import KneenavError
-from ..io import output_file, read_json, read_points, read_text
+from ..io import output_file, read_json, read_points, read_text, write_json_atomic
 from ..registration import RegistrationResult
 from ..transforms import as_transform
 
@@ -154,8 +153,7 @@ def run(args: argparse.Namespace) -> int:
           "inferred from where the registration puts each point")
     print_method(m)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(m.to_dict(), f, indent=2)
+        write_json_atomic(args.out, m.to_dict())
         print(f"wrote {args.out}")
     if args.plot:
         from ..navigation.residual_plot import plot_residuals

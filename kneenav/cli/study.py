@@ -167,10 +167,9 @@ def _run(args, store, scheduler) -> int:
 
 
 def _fracture(args, atlas, entries, kw) -> int:
-    import json
-
     from ..cohort import exclusion_note
     from ..fracture.study import fracture_study, summary
+    from ..io import write_json_atomic
 
     kw = {k: v for k, v in kw.items() if k in ("seed", "workers", "scheduler", "progress",
                                                "store")}
@@ -189,6 +188,6 @@ def _fracture(args, atlas, entries, kw) -> int:
               f"{t.attrs['not_converged']}; median time per case "
               f"{t.attrs['time_s_median']:.1f} s")
         t.to_csv(args.out / "fracture_summary.csv")
-    (args.out / "fracture_records.json").write_text(json.dumps(records, indent=1))
+    write_json_atomic(args.out / "fracture_records.json", records)
     print(f"wrote {args.out / 'fracture_records.json'}")
     return 0

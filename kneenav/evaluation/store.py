@@ -16,26 +16,14 @@ equal the computed ones bit for bit.
 from __future__ import annotations
 
 import json
-import math
 import os
 import warnings
 from pathlib import Path
 
 from ..errors import KneenavError
+from ..io import json_ready
 
 __all__ = ["ResultStore", "write_parquet", "parquet_available", "PARQUET_HINT"]
-
-
-def _clean(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if hasattr(v, "item") and not isinstance(v, (str, bytes)):  # numpy scalar
-        return _clean(v.item())
-    return v
 
 
 def _parse(line: bytes) -> tuple[dict | None, str | None]:
@@ -125,7 +113,8 @@ class ResultStore:
         key = str(record["key"])
         if key in self._records:
             return False
-        line = json.dumps(_clean(record), separators=(",", ":"), allow_nan=False) + "\n"
+        line = json.dumps(json_ready(record, infinity="inf"), separators=(",", ":"),
+                          allow_nan=False) + "\n"
         with open(self.path, "a", encoding="utf-8") as fh:
             fh.write(line)
             fh.flush()
