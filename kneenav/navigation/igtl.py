@@ -59,6 +59,7 @@ import threading
 import time
 import traceback
 from collections import OrderedDict
+from typing import NamedTuple
 
 import numpy as np
 import pyigtl
@@ -133,6 +134,32 @@ MAX_ECHO_CHARS = 4000
 #: most bytes one recv() of a client connection takes
 READ_CHUNK = 2**16
 _HEADER = struct.Struct("> H 12s 20s II Q Q")
+
+
+class Header(NamedTuple):
+    """An OpenIGTLink message header, its text fields decoded and stripped."""
+
+    version: int
+    raw_type: bytes
+    message_type: str
+    device_name: str
+    timestamp: float
+    body_size: int
+    crc: int
+
+    def fields(self) -> dict:
+        """The header as pyigtl's ``MessageBase.unpack`` takes it."""
+        return {"header_version": self.version, "message_type": self.message_type,
+                "device_name": self.device_name, "timestamp": self.timestamp,
+                "body_size": self.body_size}
+
+
+def parse_header(header: bytes) -> Header:
+    """Decode the 58-byte header (big-endian; timestamp as seconds + 2^-32 fractions)."""
+    version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
+    strip = " \t\r\n\0"
+    return Header(version, mtype, mtype.decode("utf-8", "replace").rstrip(strip),
+                  dev.decode("utf-8", "replace").rstrip(strip), ts1 + ts2 / 2.0**32, size, crc)
 _TRANSFORM_BODY = struct.Struct("> 12f")
 _BODY_SIZE = struct.Struct("> Q")
 #: most TRANSFORMs handed to the worker as one queue item
@@ -408,9 +435,9 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
                 continue
 
     def _receive(self, conn, header: bytes, read) -> None:
-        version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
-        mtype = mtype.decode("utf-8", "replace").rstrip(" \t\r\n\0")
-        dev = dev.decode("utf-8", "replace").rstrip(" \t\r\n\0")
+        h = parse_header(header)
+        version, mtype, dev = h.version, h.message_type, h.device_name
+        size, crc = h.body_size, h.crc
         if size > MAX_BODY_BYTES:
             self._error(conn, f"{mtype} message from {_q(dev)} claims a {size}-byte body (limit "
                         f"{MAX_BODY_BYTES}); closing the connection: reconnect and resend")
@@ -427,12 +454,11 @@ class _IGTLServer(socketserver.ThreadingMixIn, pyigtl.OpenIGTLinkServer):
             self._error(conn, f"{mtype} message from {_q(dev)} failed its CRC check; dropped")
             return
         if version == 1 and mtype == "TRANSFORM" and size == 48:  # the tracker's stream
-            conn.batch.append((dev, ts1 + ts2 / 2.0**32, body))
+            conn.batch.append((dev, h.timestamp, body))
             return
         self._queue_batch(conn)  # in order: the TRANSFORMs before this message first
         msg = MessageBase.create_message(mtype)
-        fields = {"header_version": version, "message_type": mtype, "device_name": dev,
-                  "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}
+        fields = h.fields()
         why = _check_body(version, mtype, body)
         if why is None:
             try:

@@ -23,7 +23,6 @@ import ipaddress
 import logging
 import re
 import socket
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -33,7 +32,7 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
-from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER
+from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER, parse_header
 
 __all__ = ["TrackerClient", "TrackerStatus", "parse_address", "is_this_machine",
            "check_device_name", "device_map", "STYLUS_MARKER"]
@@ -42,7 +41,6 @@ __all__ = ["TrackerClient", "TrackerStatus", "parse_address", "is_this_machine",
 MAX_TRANSFORM_BODY = 2**16
 #: distinct ignored device names a link reports (once each) before it stops reporting
 MAX_REPORTED_NAMES = 64
-_HEADER = struct.Struct("> H 12s 20s II Q Q")
 _TYPE_NAME = re.compile(rb"[A-Z0-9_]{1,12}")  # TRANSFORM, STT_TDATA, RTS_POLYDATA, ...
 _logger = logging.getLogger(__name__)
 
@@ -340,11 +338,10 @@ class TrackerClient:
         header = self._read(sock, MessageBase.IGTL_HEADER_SIZE, True)
         if header is None:
             return False
-        version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
-        if version not in (1, 2, 3) or not _TYPE_NAME.fullmatch(mtype.rstrip(b" \0")):
+        h = parse_header(header)
+        if h.version not in (1, 2, 3) or not _TYPE_NAME.fullmatch(h.raw_type.rstrip(b" \0")):
             raise _Lost("what arrived is not OpenIGTLink (is --tracker PlusServer's port?)")
-        mtype = mtype.decode("ascii", "replace").rstrip(" \0")
-        dev = dev.decode("ascii", "replace").rstrip(" \0")
+        mtype, dev, size, crc = h.message_type, h.device_name, h.body_size, h.crc
         target = self.names.get(dev) if mtype == "TRANSFORM" else None
         if target is None or size > MAX_TRANSFORM_BODY:
             self._skip(sock, size)
@@ -360,8 +357,7 @@ class TrackerClient:
             return False
         msg = pyigtl.TransformMessage()
         try:
-            msg.unpack({"header_version": version, "message_type": mtype, "device_name": dev,
-                        "timestamp": ts1 + ts2 / 2.0**32, "body_size": size}, body)
+            msg.unpack(h.fields(), body)
             M = np.asarray(msg.matrix, dtype=float)
         except Exception as exc:  # struct.error, UnicodeDecodeError, ... from a bad body
             self._count("rejected")
