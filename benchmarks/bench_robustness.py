@@ -74,7 +74,7 @@ def _job(args):
             P = digitization_points(s, lm, n=1000, noise_mm=0.3,
                                     rng=np.random.default_rng(1000 + i))
             init = initial_alignment(lm, alm)
-            ref = run_method(P, atlas, init=init)
+            ref = run_method(P, atlas, init=init, labels=None)
             cache[i] = (P, init, tre(lm, ref.patient_to_atlas, alm))
         P, init, eref = cache[i]
         D = perturbation(np.random.default_rng([i, k, int(rot)]), alm.knee_center, rot, tr)
@@ -87,7 +87,7 @@ def _job(args):
         t_bare = time.perf_counter() - t0
         t0 = time.perf_counter()
         try:
-            m = run_method(P, atlas, init=D @ init)
+            m = run_method(P, atlas, init=D @ init, labels=None)
             d = _diff(tre(lm, m.patient_to_atlas, alm), eref)
             acc, sw = m.accepted, m.basin.switched
         except KneenavError:

@@ -44,8 +44,12 @@ def test_sensitivity_study_command_writes_and_resumes(tmp_path, capsys):
 @needs_shared
 def test_cohort_and_patient_atlas_commands(tmp_path, capsys):
     out = tmp_path / "cohort"
-    assert main(["study", "cohort", "--synthetic", "3", "--points", "300", "--workers", "1",
+    # 5 femurs: P01 and P04 are the LHDL atlas's own bone, P02 (scale 1.27) is rejected
+    assert main(["study", "cohort", "--synthetic", "5", "--points", "300", "--workers", "1",
                  "--no-progress", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "(2 accepted patients; 1 rejected by the verdict, left out of this table: P02: " \
+        "implausible scales" in text
     manifest = next(out.rglob("manifest.csv"))
     ids = pd.read_csv(manifest)["id"].tolist()
     pa = tmp_path / "pa"
@@ -60,6 +64,25 @@ def test_study_errors(tmp_path, capsys):
     assert main(["study", "cohort", "--manifest", str(tmp_path / "none.csv"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "error:" in capsys.readouterr().err
+    # options are checked before any cohort is built (regressions from review 3)
+    afile = tmp_path / "taken.csv"
+    afile.write_text("x")
+    for extra, said in ((["cohort", "--out", str(afile)], "--out"),
+                        (["sensitivity", "--trials", "0"], "--trials"),
+                        (["sensitivity", "--rotation-deg", "nan"], "--rotation-deg"),
+                        (["cohort", "--points", "0"], "--points"),
+                        (["cohort", "--workers", "0"], "--workers"),
+                        (["patient-atlas", "--patient", "P01", "--synthetic", "2"], "--synthetic"),
+                        (["cohort", "--tolerance", "2"], "--tolerance")):
+        args = ["study", *extra]
+        if "--out" not in extra:
+            args += ["--out", str(tmp_path / "o2")]
+        if "--synthetic" not in extra:
+            args += ["--synthetic", "3"]
+        assert main(args) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and said in err[0], err
+    assert not (tmp_path / "o2").exists()
 
 
 @needs_shared

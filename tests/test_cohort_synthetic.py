@@ -299,3 +299,21 @@ def test_dask_cohort_sends_the_atlas_once_per_worker(manifest):
     fresh = MeshData(np.zeros((3, 3)), np.zeros((1, 3), np.int64), "x", "no-such-key").ref()
     with pytest.raises(KneenavError, match="sent to the workers once"):
         fresh.surface()
+
+
+def test_summary_leaves_out_and_names_rejected_registrations():
+    """Regression (review 3): a rejected registration's errors went into the mean and SD."""
+    from kneenav.cohort.runner import CohortStudy
+    from kneenav.evaluation.stats import summary_table
+
+    rows = [dict(atlas="A", patient=f"P0{i}", verdict="accepted", verdict_reasons=None,
+                 **dict.fromkeys(TRE_FIELDS, 1.0)) for i in range(1, 4)]
+    rows.append(dict(atlas="A", patient="P09", verdict="rejected",
+                     verdict_reasons="implausible scales 1.30", **dict.fromkeys(TRE_FIELDS, 40.0)))
+    df = pd.DataFrame(rows)
+    c = CohortStudy(results=df, summary=summary_table(df, by="atlas"))
+    t = c.summary_blocks()["A"]
+    assert (t["mean"] == 1.0).all() and (t["n"] == 3).all()
+    head = c.format_summary().splitlines()[0]
+    assert "3 accepted patients; 1 rejected" in head and "P09: implausible scales 1.30" in head
+    assert c.rejected() == {"A": [("P09", "implausible scales 1.30")]}

@@ -16,6 +16,7 @@ from kneenav.evaluation import (
     sensitivity_study,
 )
 from kneenav.evaluation.sensitivity import (
+    ACCEPTED_ONLY,
     ALL_TRIALS,
     LOCAL_MINIMUM_RULE,
     WITHOUT_LOCAL_MINIMA,
@@ -168,8 +169,9 @@ def test_table1_shows_both_columns_with_count_and_rule(tmp_path):
     t = pd.read_csv(paths["table_csv"], index_col=0)
     assert t.columns[0] == ALL_TRIALS
     assert t.columns[1].startswith(WITHOUT_LOCAL_MINIMA) and LOCAL_MINIMUM_RULE in t.columns[1]
-    assert t.loc["trials"].tolist() == [12, 10]
-    assert t.loc["trials in a worse local minimum"].tolist() == [2, 0]
+    assert t.columns[2] == ACCEPTED_ONLY
+    assert t.loc["trials"].tolist() == [12, 10, 12]  # the fake trials carry no verdict
+    assert t.loc["trials in a worse local minimum"].tolist() == [2, 0, 2]
     assert t.loc["mech_frontal_deg", ALL_TRIALS] > 10 > t.loc["mech_frontal_deg"].iloc[1]
     text = s.format_table()
     assert "2 of 12 trials ended in a worse ICP local minimum" in text
@@ -210,3 +212,16 @@ def test_refused_registration_is_a_recorded_trial(atlas, patients, monkeypatch):
     with pytest.raises(KneenavError, match="every registration of patient 'p0'.*metres"):
         sensitivity_study({"p0": patients["p0"]}, atlas, trials=2, n_points=150, seed=5,
                           workers=1, progress=False)
+
+
+def test_table1_has_a_column_over_the_accepted_trials_only():
+    """Regression (review 3): Table 1's SDs mixed rejected trials in, with no column without."""
+    s = _fake_study()
+    trials = s.trials.copy()
+    trials["verdict"] = "accepted"
+    trials.loc[trials["local_minimum"], "verdict"] = "rejected"
+    t = SensitivityStudy(trials, s.sd, s.table, s.table_without_local_minima).table1()
+    assert t.loc["trials", ACCEPTED_ONLY] == 10
+    assert t.loc["trials rejected by the verdict"].tolist()[0] == 2
+    np.testing.assert_allclose(t[ACCEPTED_ONLY].iloc[:-4].astype(float),
+                               t[WITHOUT_LOCAL_MINIMA].iloc[:-4].astype(float))

@@ -260,3 +260,57 @@ def test_overlap_threads_survive_a_fork():
         os._exit(0 if ok else 1)
     _, status = os.waitpid(pid, 0)
     assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+
+
+def test_unlabelled_single_region_digitization_is_rejected_by_default(atlas, patient):
+    """Regression (review 3): points of one region with no labels were accepted with the
+    knee 12 mm off; the default infers each point's region, so the layout check runs."""
+    s, lm = patient
+    P = digitization_points(s, lm, regions=["lateral"], n=300, noise_mm=0.3,
+                            rng=np.random.default_rng(0))
+    m = run_method(P, atlas, landmarks=lm)
+    assert not m.accepted
+    assert any("region" in r for r in m.verdict.reasons), m.verdict.reasons
+    # the full protocol without labels is still accepted
+    P_all, _ = digitization_points(s, lm, n=600, noise_mm=0.3, rng=np.random.default_rng(3),
+                                   return_labels=True)
+    assert run_method(P_all, atlas, landmarks=lm).accepted
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(max_rms_mm=float("nan")), "max_rms_mm"),
+    (dict(max_rms_mm="1.5"), "max_rms_mm"),
+    (dict(min_inlier_fraction=float("nan")), "min_inlier_fraction"),
+    (dict(min_inlier_fraction=1.5), "min_inlier_fraction"),
+    (dict(min_points=-1), "min_points"),
+    (dict(scale_range=(float("nan"), float("nan"))), "scale_range"),
+    (dict(scale_range=(1.1, 1.2)), "scale_range"),
+    (dict(require_start="yes"), "require_start"),
+    (dict(required_regions="anterior"), "required_regions"),
+])
+def test_policy_refuses_values_that_would_switch_a_check_off(kwargs, match):
+    with pytest.raises(KneenavError, match=match):
+        QualityPolicy(**kwargs)
+
+
+def test_wrong_kinds_of_arguments_are_one_clear_error(atlas, patient, digitized):
+    s, lm = patient
+    P, _ = digitized
+    with pytest.raises(KneenavError, match="policy must be"):
+        run_method(P, atlas, landmarks=lm, policy={"max_rms_mm": 1.5})
+    with pytest.raises(KneenavError, match="basin must be"):
+        run_method(P, atlas, landmarks=lm, basin="off")
+    with pytest.raises(KneenavError, match="unknown option.*max_iter\\b"):
+        run_method(P, atlas, landmarks=lm, max_iter=5)
+    with pytest.raises(KneenavError, match="landmarks must be"):
+        run_method(P, atlas, landmarks=lm.knee_center)
+    with pytest.raises(KneenavError, match="pass its .landmarks"):
+        initial_alignment(lm, atlas)
+    with pytest.raises(KneenavError, match="BasinSearch n_points"):
+        BasinSearch(n_points=0)
+    m = run_method(P, atlas, landmarks=lm)
+    with pytest.raises(KneenavError):
+        m.registration.apply(P[:, :2])
+    with pytest.raises(KneenavError):
+        m.registration.apply([[np.nan, 0, 0]])
+    assert m.registration.apply(P[0]).shape == (3,)

@@ -105,10 +105,43 @@ def _sensitivity_patients(entries, atlas):
     return patients
 
 
+def _check_options(args) -> None:
+    """Every option checked before any work (a cohort takes tens of seconds to build)."""
+    import math
+
+    from ..errors import KneenavError
+
+    def bad(flag, why):
+        raise KneenavError(f"{flag} {why}")
+
+    if args.out.exists() and not args.out.is_dir():
+        bad("--out", f"{args.out} is a file; give a folder (it is created if missing)")
+    for flag, value, least in (("--points", getattr(args, "points", None), 4),
+                               ("--trials", getattr(args, "trials", None), 1),
+                               ("--workers", args.workers, 1),
+                               ("--synthetic", args.synthetic, 1)):
+        if value is not None and value < least:
+            bad(flag, f"must be at least {least}, got {value}")
+    for flag, value in (("--rotation-deg", getattr(args, "rotation_deg", None)),
+                        ("--translation-mm", getattr(args, "translation_mm", None))):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            bad(flag, f"must be a finite number >= 0, got {value}")
+    tol = getattr(args, "tolerance", None)
+    if tol is not None and not (math.isfinite(tol) and 0 < tol < 1):
+        bad("--tolerance", f"is a relative RMS change, 0 < tolerance < 1, got {tol}")
+    conf = getattr(args, "configurations", None)
+    if conf is not None and not 1 <= conf <= 3:
+        bad("--configurations", f"must be 1, 2 or 3, got {conf}")
+    if args.study == "patient-atlas" and args.synthetic is not None and args.synthetic < 3:
+        bad("--synthetic", f"{args.synthetic} is too few for patient-atlas: the t/F tests need "
+            "at least two patients besides the one used as atlas")
+
+
 def run(args) -> int:
     from ..evaluation import ResultStore
     from ..evaluation.runner import connect_scheduler
 
+    _check_options(args)
     args.out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(args.out / "results.jsonl")  # a damaged file is reported first
     scheduler = own = None

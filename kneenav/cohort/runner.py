@@ -133,8 +133,10 @@ class CohortJob:
         for a in self.atlases:
             m, failure = None, None
             try:
+                # labels=None: the study digitizes every protocol region by construction, so
+                # the layout checks (and region inference) would judge nothing
                 m = run_method(P, AtlasView(a.mesh.surface(), a.landmarks, a.id),
-                               landmarks=lm, model=self.model, **self.options)
+                               landmarks=lm, labels=None, model=self.model, **self.options)
             except KneenavError as exc:
                 failure = f"patient {self.entry.id}: {exc}"  # recorded; the study goes on
             out.append(registration_record(
@@ -157,12 +159,28 @@ class CohortStudy:
         """One line per atlas: how many patients were excluded against it and why."""
         return [exclusion_note(a, ids) for a, ids in self.excluded.items()]
 
+    def rejected(self) -> dict[str, list[tuple[str, str]]]:
+        """Per atlas: (patient, reasons) of the registrations the verdict did not accept."""
+        out: dict[str, list[tuple[str, str]]] = {}
+        if self.results.empty or "verdict" not in self.results.columns:
+            return out
+        bad = self.results[self.results["verdict"] != "accepted"]
+        for _, r in bad.iterrows():
+            why = r.get("verdict_reasons")
+            out.setdefault(str(r["atlas"]), []).append(
+                (str(r["patient"]), str(why) if isinstance(why, str) else "rejected"))
+        return out
+
     def summary_blocks(self) -> dict[str, pd.DataFrame]:
-        """Per atlas: rows = measurements, columns = mean, SD, min, max, n."""
+        """Per atlas, over the registrations the verdict accepted: rows = measurements,
+        columns = mean, SD, min, max, n (:attr:`summary` keeps every registration, the
+        published protocol, which had no verdict)."""
         out = {}
         if self.results.empty:
             return out
         for aid, g in self.results.groupby("atlas", sort=False):
+            if "verdict" in g.columns:
+                g = g[g["verdict"] == "accepted"]
             t = summary_table(g)
             t.columns = ["mean", "SD", "min", "max", "n"]
             t["n"] = t["n"].astype(int)
@@ -170,12 +188,17 @@ class CohortStudy:
         return out
 
     def format_summary(self, float_format: str = "{:.3f}") -> str:
-        """The summary as readable text: one table per atlas (see :meth:`summary_blocks`)."""
+        """The summary as readable text: one table per atlas over its accepted registrations
+        (see :meth:`summary_blocks`), each rejected one named with its reasons."""
         blocks = []
+        rejected = self.rejected()
         for aid, t in self.summary_blocks().items():
             n = int(t["n"].max()) if len(t) else 0
-            blocks.append(f"atlas {aid} ({n} patients)\n"
-                          + t.to_string(float_format=float_format.format))
+            bad = rejected.get(aid, [])
+            head = f"atlas {aid} ({n} patients)" if not bad else (
+                f"atlas {aid} ({n} accepted patients; {len(bad)} rejected by the verdict, left "
+                "out of this table: " + "; ".join(f"{p}: {w}" for p, w in bad) + ")")
+            blocks.append(head + "\n" + t.to_string(float_format=float_format.format))
         text = "\n\n".join(blocks) if blocks else "(no results)"
         notes = [n for a, n in zip(self.excluded, self.exclusion_notes(), strict=True)
                  if self.excluded[a]]
@@ -320,7 +343,8 @@ def patient_as_atlas_study(
 
     Against each atlas the patients that are its own bone are left out (for the patient
     atlas: those deformed from the same real femur as ``patient_id``); the t- and F-tests
-    compare the two groups as they are. Keyword arguments as for :func:`cohort_study`.
+    compare the two groups' accepted registrations. Keyword arguments as for
+    :func:`cohort_study`.
     """
     chosen = [e for e in entries if e.id == patient_id]
     if not chosen:
@@ -336,7 +360,14 @@ def patient_as_atlas_study(
     study = cohort_study(others, [default_atlas, patient_atlas], exclude=exclude, **kwargs)
     df = study.results
     da, pa = _atlas_id(default_atlas), patient_atlas.name
-    a = df[df["atlas"] == da].set_index("patient").sort_index()
-    b = df[df["atlas"] == pa].set_index("patient").sort_index()
+    ok = df["verdict"] == "accepted" if "verdict" in df.columns else True
+    a = df[(df["atlas"] == da) & ok].set_index("patient").sort_index()
+    b = df[(df["atlas"] == pa) & ok].set_index("patient").sort_index()
+    for name, g in ((da, a), (pa, b)):
+        if len(g) < 2:
+            raise KneenavError(
+                f"only {len(g)} registration(s) to atlas {name} were accepted by the verdict "
+                f"(of {int((df['atlas'] == name).sum())}, after leaving out the atlas's own "
+                "bone): the t/F tests need two or more; use more patients")
     comp = compare_atlases(a, b, TRE_FIELDS, names=("default", "patient"))
     return PatientAtlasStudy(df, comp, da, pa, study.excluded)

@@ -61,6 +61,7 @@ LOCAL_MINIMUM_RULE = (
 )
 ALL_TRIALS = "all trials"
 WITHOUT_LOCAL_MINIMA = "excluding trials in a worse local minimum"
+ACCEPTED_ONLY = "trials the verdict accepted"
 
 
 def trial_key(atlas_id: str, patient_id: str, k: int) -> str:
@@ -116,8 +117,9 @@ class SensitivityJob:
             key = trial_key(self.atlas_id, self.patient_id, k)
             m, failure = None, None
             try:
+                # labels=None: every protocol region is digitized by construction
                 m = run_method(self.points, atlas, init=D @ self.init, start_source="given",
-                               model=self.model, **self.options)
+                               labels=None, model=self.model, **self.options)
             except KneenavError as exc:
                 failure = str(exc)  # the method refused the trial: an outcome, kept
             out.append(registration_record(
@@ -135,7 +137,8 @@ class SensitivityStudy:
     ``trials["local_minimum"]`` flags the trials that ended in a worse ICP local minimum
     (:data:`LOCAL_MINIMUM_RULE`); ``trials["failure"]`` holds the message of a trial whose
     registration refused its result (no TRE; such trials are flagged by their rigid RMS).
-    Table 1 is given over all trials (as published) and without the flagged ones.
+    Table 1 is given over all trials (as published), without the flagged ones, and over the
+    trials the method's verdict accepted.
     """
 
     trials: pd.DataFrame
@@ -167,15 +170,20 @@ class SensitivityStudy:
         t[WITHOUT_LOCAL_MINIMA] = (self.table_without_local_minima
                                    if self.table_without_local_minima is not None
                                    else float("nan"))
-        n, m = len(self.trials), self.n_local_minima
-        t.loc["trials"] = [n, n - m]
-        t.loc["trials in a worse local minimum"] = [m, 0]
-        t.loc["trials refused by the registration"] = [
-            self.n_refused, int((self.trials.get("failure", pd.Series(dtype=object)).notna()
-                                 & ~self.trials["local_minimum"]).sum())]
         verdict = self.trials.get("verdict", pd.Series("accepted", index=self.trials.index))
+        ok = self.trials[verdict == "accepted"]
+        t[ACCEPTED_ONLY] = sensitivity_table(ok, list(self.table.index))[1] if len(ok) \
+            else float("nan")
+        n, m = len(self.trials), self.n_local_minima
+        lm = ok["local_minimum"]
+        t.loc["trials"] = [n, n - m, len(ok)]
+        t.loc["trials in a worse local minimum"] = [m, 0, int(lm.sum())]
+        failure = self.trials.get("failure", pd.Series(dtype=object, index=self.trials.index))
+        t.loc["trials refused by the registration"] = [
+            self.n_refused, int((failure.notna() & ~self.trials["local_minimum"]).sum()), 0]
         t.loc["trials rejected by the verdict"] = [
-            self.n_rejected, int(((verdict != "accepted") & ~self.trials["local_minimum"]).sum())]
+            self.n_rejected, int(((verdict != "accepted") & ~self.trials["local_minimum"]).sum()),
+            0]
         t.index.name = "largest SD over patients"
         return t
 
@@ -194,7 +202,8 @@ class SensitivityStudy:
                          "see the trials' 'failure' column; their rigid-stage errors are the "
                          "'rigid_*' columns)")
         lines.append(f"{self.n_rejected} of {len(self.trials)} trials were rejected by the "
-                     "method's verdict (see 'verdict_reasons')")
+                     f"method's verdict (see 'verdict_reasons'); the column '{ACCEPTED_ONLY}' "
+                     "leaves them out")
         with pd.option_context("display.width", 200, "display.max_columns", 10):
             lines.append(body.to_string(float_format=float_format.format))
         return "\n".join(lines)
@@ -216,7 +225,8 @@ class SensitivityStudy:
             del paths["trials_parquet"]
         self.sd.to_csv(paths["sd_csv"])
         t = self.table1()
-        t.columns = [ALL_TRIALS, f"{WITHOUT_LOCAL_MINIMA} ({LOCAL_MINIMUM_RULE})"]
+        t.columns = [ALL_TRIALS, f"{WITHOUT_LOCAL_MINIMA} ({LOCAL_MINIMUM_RULE})",
+                     ACCEPTED_ONLY]
         t.to_csv(paths["table_csv"])
         paths["table_txt"].write_text(self.format_table() + "\n")
         return paths

@@ -49,6 +49,11 @@ def initial_alignment(
     ``scale=False`` gives the rigid alignment only. See the module docstring for the
     protocol and the handling of opposite sides (``mirror``).
     """
+    for lm, what in ((patient_landmarks, "patient_landmarks"),
+                     (atlas_landmarks, "atlas_landmarks")):
+        if not isinstance(lm, FemurLandmarks):
+            hint = " (an Atlas: pass its .landmarks)" if hasattr(lm, "surface") else ""
+            raise KneenavError(f"{what} must be FemurLandmarks, got {type(lm).__name__}{hint}")
     check_side(patient_landmarks, "patient landmarks")
     check_side(atlas_landmarks, "atlas landmarks")
     M = np.eye(4)

@@ -46,9 +46,20 @@ class BasinSearch:
     min_gain: float = 0.05
 
     def __post_init__(self):
+        if isinstance(self.axes, str):
+            raise KneenavError(f"basin-search axes must be a tuple such as ('x',), got "
+                               f"{self.axes!r}")
         bad = [a for a in self.axes if a not in _AXES]
         if bad:
             raise KneenavError(f"basin-search axes must be among x, y, z, got {bad}")
+        for name, lo, hi, whole in (("angle_deg", 0.0, 180.0, False), ("n_points", 3, 1e9, True),
+                                    ("max_iterations", 1, 1e6, True),
+                                    ("tolerance", 0.0, 1.0, False), ("min_gain", 0.0, 1.0, False)):
+            v = getattr(self, name)
+            if (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                    or not np.isfinite(v) or not lo <= v <= hi or (whole and v != int(v))):
+                raise KneenavError(f"BasinSearch {name} must be a number in [{lo:g}, {hi:g}]"
+                                   f"{' (whole)' if whole else ''}, got {v!r}")
 
     def to_dict(self) -> dict:
         return {"axes": list(self.axes), "angle_deg": self.angle_deg,

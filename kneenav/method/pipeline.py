@@ -141,6 +141,27 @@ def _atlas_parts(atlas):
     return surface, getattr(atlas, "landmarks", None), str(getattr(atlas, "name", "atlas"))
 
 
+#: the keyword options run_method passes on to every ICP stage
+ICP_OPTIONS = ("max_iterations", "tolerance", "trim_fraction", "max_distance_mm", "accelerate")
+
+
+def _check_arguments(landmarks, policy, basin, options) -> None:
+    """One KneenavError for an argument of the wrong kind (before any work)."""
+    if landmarks is not None and not isinstance(landmarks, FemurLandmarks):
+        raise KneenavError(f"landmarks must be the patient's FemurLandmarks (e.g. from "
+                           f"kneenav.read_landmarks), got {type(landmarks).__name__}")
+    if not isinstance(policy, QualityPolicy):
+        raise KneenavError(f"policy must be a kneenav.method.QualityPolicy, got "
+                           f"{type(policy).__name__}; e.g. QualityPolicy(max_rms_mm=1.5)")
+    if basin is not None and not isinstance(basin, BasinSearch):
+        raise KneenavError(f"basin must be a kneenav.method.BasinSearch or None (no basin "
+                           f"check), got {basin!r}")
+    unknown = sorted(set(options) - set(ICP_OPTIONS))
+    if unknown:
+        raise KneenavError(f"unknown option(s) {', '.join(unknown)} for run_method; the ICP "
+                           f"options are {', '.join(ICP_OPTIONS)}")
+
+
 #: the rigid stage may first converge on this many evenly spread points (coarse), then on
 #: all of them from there with the same stopping rule; 0 (the default): no coarse pass. 250
 #: measured 1.5-1.8x less CPU per rigid stage at the same minima and verdicts (issue 12), but
@@ -210,7 +231,7 @@ def run_method(
     landmarks: FemurLandmarks | None = None,
     init=None,
     start_source: str | None = None,
-    labels=None,
+    labels="infer",
     model="affine",
     policy: QualityPolicy = DEFAULT_POLICY,
     basin: BasinSearch | None = DEFAULT_BASIN_SEARCH,
@@ -222,10 +243,12 @@ def run_method(
     Start: the initial alignment from the patient's ``landmarks`` (same frame as the
     points; a patient of the other side is mirrored), or ``init`` (4 x 4, patient ->
     atlas; ``start_source`` "given" or "warm"), or neither (identity: the verdict rejects
-    it). ``labels``: the region of each point (enables the layout checks), or ``"infer"``:
-    each point takes the atlas region nearest to where the registration puts it
+    it). ``labels``: the region of each point (the layout checks), or ``"infer"`` (the
+    default): each point takes the atlas region nearest to where the registration puts it
     (:func:`kneenav.anatomy.regions.nearest_regions`), so a partial digitization without
-    labels is still rejected for its missing regions. ``model``: the
+    labels is still rejected for its missing regions; an atlas without landmarks has no
+    regions, and then ``"infer"`` skips the layout checks, as ``labels=None`` does on
+    purpose. ``model``: the
     stage after rigid ("affine", the method; "rigid" to stop after the first; or any
     :class:`~kneenav.registration.RegistrationModel`). ``basin``: the restart search
     (:mod:`kneenav.method.basin`; needs atlas landmarks; None to skip). ``overlap``: run the
@@ -241,13 +264,14 @@ def run_method(
     surface, atlas_lm, atlas_name = _atlas_parts(atlas)
     M = get_model(model)
     P = as_points(points, name="digitized points", min_count=3)
+    _check_arguments(landmarks, policy, basin, options)
     infer = isinstance(labels, str)
     if infer and labels != "infer":
         raise KneenavError(f"labels must be one label per point or 'infer', got {labels!r}")
     if not infer and labels is not None and len(labels) != len(P):
         raise KneenavError(f"{len(labels)} region labels for {len(P)} points")
     if infer and atlas_lm is None:
-        raise KneenavError("labels='infer' needs an atlas with landmarks (its regions)")
+        infer, labels = False, None  # no regions to infer: no layout checks
     mirrored = False
     if landmarks is not None:
         if init is not None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import KneenavError
 from ..registration import RegistrationResult
 from ..surface import Surface
 from ..transforms import apply
@@ -67,6 +68,37 @@ class QualityPolicy:
     min_region_points: int = 15
     #: ... and at least this many regions that well covered
     min_regions: int = 3
+
+    def __post_init__(self) -> None:
+        def number(name, lo=0.0, hi=np.inf, integer=False):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            if not ok or not np.isfinite(v) or not lo <= v <= hi or (integer and v != int(v)):
+                kind = "a whole number" if integer else "a number"
+                raise KneenavError(f"QualityPolicy {name} must be {kind} in [{lo:g}, {hi:g}], "
+                                   f"got {v!r}")
+
+        number("max_rms_mm")
+        number("inlier_distance_mm")
+        number("min_inlier_fraction", 0.0, 1.0)
+        number("min_points", integer=True)
+        number("min_planarity", 0.0, 1.0)
+        number("min_region_points", integer=True)
+        number("min_regions", integer=True)
+        sr = self.scale_range
+        if (not isinstance(sr, (tuple, list)) or len(sr) != 2
+                or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in sr)
+                or not 0 < sr[0] <= 1 <= sr[1]):
+            raise KneenavError(f"QualityPolicy scale_range must be (low, high) with 0 < low <= 1 "
+                               f"<= high, got {sr!r}")
+        for name in ("require_converged", "require_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise KneenavError(f"QualityPolicy {name} must be True or False, got "
+                                   f"{getattr(self, name)!r}")
+        if isinstance(self.required_regions, str) or not all(
+                isinstance(r, str) for r in self.required_regions):
+            raise KneenavError("QualityPolicy required_regions must be a tuple of region names, "
+                               f"got {self.required_regions!r}")
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self).items()}

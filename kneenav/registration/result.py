@@ -10,7 +10,7 @@ import numpy as np
 from scipy.linalg import polar
 
 from ..errors import KneenavError
-from ..transforms import apply, as_transform, invert, is_rigid, linear_singular_values
+from ..transforms import apply, as_points, as_transform, invert, is_rigid, linear_singular_values
 
 __all__ = ["RegistrationResult"]
 
@@ -138,8 +138,10 @@ class RegistrationResult:
         return self.n_correspondences / self.n_points if self.n_points else 0.0
 
     def apply(self, points) -> np.ndarray:
-        """Carry input-frame points (mm) into surface coordinates."""
-        return apply(self.transform, points)
+        """Carry input-frame points (mm; N x 3, or one point of 3) into surface coordinates."""
+        P = as_points(points, name="points to map")
+        out = apply(self.transform, P)
+        return out[0] if np.ndim(points) == 1 else out
 
     def inverse(self) -> np.ndarray:
         """The 4 x 4 taking surface (atlas) coordinates back to the input frame."""
