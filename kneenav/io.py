@@ -328,6 +328,10 @@ def read_points(path) -> np.ndarray:
     """
     p = input_file(path, "points file")
     name = p.name.lower()
+    if name.endswith((".ply", ".stl", ".obj", ".off", ".glb", ".gltf", ".vtk", ".vtp")):
+        raise KneenavError(f"{p.name} is a mesh file, but a points file was expected here (the "
+                           "digitized points: CSV/text x,y,z rows, a Slicer .mrk.json or "
+                           ".fcsv); give the mesh as --atlas or to `kneenav landmarks`")
     if name.endswith(".mrk.json") or name.endswith(".json"):
         P = _read_markups(p)
         return as_points(P, name=f"points in {p.name}")

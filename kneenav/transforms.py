@@ -88,7 +88,10 @@ def as_transform(T, *, name: str = "transform") -> np.ndarray:
     if not np.isfinite(M).all():
         raise KneenavError(f"{name} contains NaN or inf")
     if not np.allclose(M[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise KneenavError(f"{name} bottom row must be [0, 0, 0, 1]; got {M[3].tolist()}")
+        hint = ("; its last column is [0, 0, 0, 1]: is it transposed (column-major)? kneenav "
+                "reads 4 x 4s row by row, translation in the last column"
+                if np.allclose(M[:3, 3], 0) and np.isclose(M[3, 3], 1) else "")
+        raise KneenavError(f"{name} bottom row must be [0, 0, 0, 1]; got {M[3].tolist()}{hint}")
     s = np.linalg.svd(M[:3, :3], compute_uv=False)
     if s[-1] <= 1e-9 * max(s[0], 1e-300):
         raise KneenavError(

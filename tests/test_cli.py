@@ -126,3 +126,24 @@ def test_register_rejects_a_partial_digitization_without_labels(tmp_path, capsys
         text = capsys.readouterr().out
         assert rc == want, text
         assert ("missing regions" in text) == (want == 1), text
+
+
+def test_register_mistakes_name_the_flag_or_the_fix(tmp_path, capsys):
+    """Regressions (review 3): the messages say which flag, or that a mesh is not points."""
+    from kneenav.cli import main
+
+    p = tmp_path / "p.csv"
+    p.write_text("1,2,3\n4,5,6\n7,8,10\n3,1,4\n")
+    T = np.eye(4)
+    T[:3, 3] = [5, 6, 7]
+    np.savetxt(tmp_path / "T_transposed.txt", T.T)
+    mesh = tmp_path / "femur.ply"
+    mesh.write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    for args, said in ((["register", str(p), "--trim", "1.5"], "--trim"),
+                       (["register", str(p), "--max-distance", "-1"], "--max-distance"),
+                       (["register", str(mesh)], "is a mesh file"),
+                       (["register", str(p), "--init", str(tmp_path / "T_transposed.txt")],
+                        "transposed")):
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and said in err[0], err

@@ -152,6 +152,10 @@ def test_a_start_less_registration_is_rejected(atlas, patient, digitized):
     m = run_method(P, atlas, labels=labels)
     assert m.start_source == "none" and not m.accepted
     assert any("no start pose" in r for r in m.verdict.reasons)
+    # a rejected registration hands out no transform that carries the plan (review 3)
+    with pytest.raises(KneenavError, match="rejected.*no start pose"):
+        _ = m.atlas_to_patient
+    assert m.patient_to_atlas.shape == (4, 4)  # kept for review
 
 
 def test_a_refused_affine_stage_keeps_its_rigid_stage(atlas, patient):

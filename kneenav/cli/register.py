@@ -132,6 +132,11 @@ def run(args: argparse.Namespace) -> int:
         plot_path(args.plot)
     if args.landmarks and args.init:
         raise KneenavError("give --landmarks or --init, not both")
+    if args.trim is not None and not 0 < args.trim <= 1:
+        raise KneenavError(f"--trim is the fraction of closest pairs kept, 0 < FRACTION <= 1 "
+                           f"(e.g. 0.9), got {args.trim}")
+    if args.max_distance is not None and not args.max_distance > 0:
+        raise KneenavError(f"--max-distance must be a distance > 0 mm, got {args.max_distance}")
     pts = read_points(args.points)
     atlas = _load_atlas(args.atlas)
     lm = None

@@ -106,10 +106,18 @@ class MethodResult:
 
     @property
     def patient_to_atlas(self) -> np.ndarray:
+        """The registration's 4 x 4 (patient -> atlas), accepted or not: for residuals,
+        plots and studies; what carries the plan to the patient is :attr:`atlas_to_patient`."""
         return self.registration.transform
 
     @property
     def atlas_to_patient(self) -> np.ndarray:
+        """The 4 x 4 that carries the atlas and its plan to the patient; a rejected
+        registration has none (KneenavError with the verdict's reasons)."""
+        if not self.verdict.accepted:
+            raise KneenavError("the registration was rejected, so it must not carry the plan to "
+                               "the patient: " + "; ".join(self.verdict.reasons)
+                               + " (patient_to_atlas keeps the rejected transform for review)")
         return invert(self.registration.transform)
 
     @property
