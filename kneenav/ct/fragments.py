@@ -123,7 +123,9 @@ class SplitComponents:
 
     def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1500.0,
                  step_hu: float = 150.0, seed_fraction: float = 0.05,
-                 separation_fraction: float = 0.6) -> None:
+                 separation_fraction: float = 0.6, fused_openings_mm=(1.0, 1.2, 1.6),
+                 fused_raises_hu=(150.0, 300.0, 450.0, 600.0), fused_keep: float = 0.6,
+                 fused_cover: float = 0.9) -> None:
         if not opening_mm >= 0:
             raise KneenavError("opening_mm must be a non-negative radius in mm")
         self.opening_mm = float(opening_mm)
@@ -137,12 +139,74 @@ class SplitComponents:
         #: 1300 HU, where the second piece keeps 67-73%); 0.5-0.8 pick the same threshold
         #: in all 24 two-fragment study cases, 0.6 and 0.8 in 5 whole-femur scans
         self.separation_fraction = float(separation_fraction)
+        #: a seed that still holds two pieces (a wedge fused to a main fragment where their
+        #: faces touch, the crack thinner than a voxel) is split at the weakest of these
+        #: (opening radius mm, threshold raise HU) settings, radius first
+        self.fused_openings_mm = tuple(float(x) for x in fused_openings_mm)
+        self.fused_raises_hu = tuple(float(x) for x in fused_raises_hu)
+        #: ... where the stronger setting keeps this share of the seed's voxels (the seed
+        #: holds, it does not crumble) and its sizeable pieces this share of what is left
+        self.fused_keep = float(fused_keep)
+        self.fused_cover = float(fused_cover)
 
-    def _ball(self, volume: Volume) -> np.ndarray:
-        r = [max(int(np.floor(self.opening_mm / s)), 0) for s in volume.spacing[::-1]]
+    def _ball(self, volume: Volume, radius_mm: float | None = None) -> np.ndarray:
+        rad = self.opening_mm if radius_mm is None else radius_mm
+        r = [max(int(np.floor(rad / s)), 0) for s in volume.spacing[::-1]]
         g = np.ogrid[tuple(slice(-n, n + 1) for n in r)]
         s = volume.spacing[::-1]
-        return sum((gi * si) ** 2 for gi, si in zip(g, s, strict=True)) <= self.opening_mm**2 + 1e-9
+        return sum((gi * si) ** 2 for gi, si in zip(g, s, strict=True)) <= rad**2 + 1e-9
+
+    def split_fused(self, volume: Volume, seeds: np.ndarray, threshold_hu: float,
+                    min_volume_mm3: float) -> np.ndarray:
+        """Seeds with each seed that holds two pieces split into them.
+
+        Where a wedge's face touches a main fragment's (closer than a voxel) the crack is as
+        bright as cortex and the opening keeps a bridge. Each seed is opened more strongly
+        within itself (radius ``fused_openings_mm``, threshold raised by
+        ``fused_raises_hu``); at the weakest setting where two or more pieces of at least
+        ``min_volume_mm3`` appear, the seed holding its bulk (``fused_keep``) and those
+        pieces holding ``fused_cover`` of what remains (a crumbling seed is not split),
+        those pieces become seeds. Returns new seeds (0 background, 1..n).
+        """
+        v = np.asarray(volume.array, np.float32)
+        voxel = float(np.prod(volume.spacing))
+        out = np.zeros(seeds.shape, np.int32)
+        boxes = ndimage.find_objects(seeds)
+        n_out = 0
+        for lab, box in enumerate(boxes, start=1):
+            if box is None:
+                continue
+            own = seeds[box] == lab
+            pieces = self._pieces(v[box], own, voxel, threshold_hu, min_volume_mm3, volume)
+            if pieces is None:
+                n_out += 1
+                out[box][own] = n_out
+                continue
+            sub = out[box]
+            for p in pieces:
+                n_out += 1
+                sub[p] = n_out
+        return out
+
+    def _pieces(self, v, own, voxel, threshold_hu, min_volume_mm3, volume):
+        total = own.sum()
+        for rad in self.fused_openings_mm:
+            ball = self._ball(volume, rad)
+            for dt in self.fused_raises_hu:
+                if threshold_hu + dt > self.max_threshold_hu:
+                    break
+                m = ndimage.binary_opening(own & (v >= threshold_hu + dt), ball) & own
+                kept = m.sum()
+                if kept < self.fused_keep * total:
+                    break  # a stronger threshold keeps less still
+                lab, n = ndimage.label(m)
+                if n < 2:
+                    continue
+                counts = np.bincount(lab.ravel())[1:]
+                big = np.flatnonzero(counts * voxel >= min_volume_mm3)
+                if len(big) >= 2 and counts[big].sum() >= self.fused_cover * kept:
+                    return [lab == b + 1 for b in big]
+        return None
 
     def __call__(self, volume: Volume, mask: np.ndarray, threshold_hu: float,
                  min_volume_mm3: float) -> np.ndarray:
@@ -191,6 +255,8 @@ class SplitComponents:
             seeds = keep[lab]
         if seeds is None or seeds.max() == 0:
             seeds, _ = ndimage.label(mask)
+        elif self.fused_openings_mm and self.fused_raises_hu:
+            seeds = self.split_fused(volume, seeds, float(t), min_volume_mm3)
         smooth = ndimage.gaussian_filter(v, 0.7)
         out = watershed(-smooth, markers=seeds, mask=mask).astype(np.int32)
         # pieces no seed reaches (flakes below the size limit) keep labels of their own
