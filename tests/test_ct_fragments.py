@@ -65,6 +65,68 @@ def test_a_crack_darker_than_cortex_splits_by_raising_the_threshold():
         assert counts.max() / counts.sum() > 0.99 and vals[np.argmax(counts)] > 0
 
 
+def _fused_wedge(seed: int = 0, tilt_deg: float = 14.0, h: float = 0.8, ss: int = 4):
+    """Three 4 mm plates of cortex (0.8 mm voxels, 0.5 mm blur, 20 HU noise): A and B 2 mm
+    apart, and a wedge W beside A whose face is tilted by ``tilt_deg`` from A's end face,
+    so the two touch along a 16 mm line and open by tan(tilt) per mm away from it (case 11
+    of the study: a wedge whose face touches a main fragment's, 20 voxels in contact)."""
+    lo, hi = np.array([-3.0, -3.0, -9.0]), np.array([38.0, 19.0, 7.0])
+    n = np.ceil((hi - lo) / h).astype(int)
+    ax = [lo[a] + h / ss * (np.arange(n[a] * ss) + 0.5) for a in range(3)]
+    X, Y, Z = np.meshgrid(*ax, indexing="ij")
+
+    def box(a, lo_, hi_):
+        return (a >= lo_) & (a < hi_)
+
+    face = 24.0 + np.tan(np.radians(tilt_deg)) * Z
+    pieces = (box(X, 0, 24) & box(Y, 0, 16) & box(Z, 0, 4),
+              box(X, 0, 24) & box(Y, 0, 16) & box(Z, -6, -2),
+              box(X, face, face + 8) & box(Y, 0, 16) & box(Z, 0, 4))
+
+    def down(m):  # partial volume: the share of each voxel's sub-samples
+        return m.reshape(n[0], ss, n[1], ss, n[2], ss).mean((1, 3, 5))
+
+    occ = np.stack([down(p) for p in pieces])
+    truth = np.where(occ.max(0) >= 0.5, occ.argmax(0) + 1, 0)
+    hu = ndimage.gaussian_filter(40.0 + 1460.0 * occ.sum(0), 0.5 / h)
+    hu += np.random.default_rng(seed).normal(0.0, 20.0, hu.shape)
+    spacing, origin = (h, h, h), tuple(lo)
+    return (Volume(hu.T.astype(np.float32), spacing, origin),
+            Volume(truth.T.astype(np.int16), spacing, origin))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_wedge_fused_to_a_main_fragment_is_split_off(seed):
+    ct, truth = _fused_wedge(seed)
+    # the wedge touches A where the crack is thinner than a voxel: the opening and the
+    # threshold search keep it fused (the study's case 11 before the split of fused seeds)
+    fused = identify_fragments(ct, method=SplitComponents(fused_openings_mm=()),
+                               min_volume_mm3=100)
+    assert len(fused.main) == 2
+    fr = identify_fragments(ct, min_volume_mm3=100)
+    assert len(fr.main) == 3
+    assert _agreement(ct, fr, truth) >= 0.99
+    # the wedge (the smallest) is W, whole: >= 99% of W's bone voxels carry its label
+    got = fr.labels.array[(truth.array == 3) & (fr.labels.array > 0)]
+    assert np.mean(got == 3) > 0.99
+
+
+def test_a_seed_that_crumbles_is_not_split():
+    """A block mottled by 300 HU of noise crumbles when opened harder (two pieces above
+    10 mm^3 once fused_keep and fused_cover are off); by default it stays one seed: a split
+    needs the seed to keep fused_keep of its voxels (the study's false splits kept <= 45%,
+    case 11's wedge came off at 80%)."""
+    a = np.full((20, 20, 20), 40.0, np.float32)
+    a[3:17, 3:17, 3:17] = 1500.0
+    a = ndimage.gaussian_filter(a, 0.5) + np.random.default_rng(0).normal(0.0, 300.0, a.shape)
+    ct = Volume(a.astype(np.float32), (1.0, 1.0, 1.0))
+    lab = ndimage.label(ndimage.binary_opening(a >= 700))[0]
+    seeds = (lab == np.bincount(lab.ravel())[1:].argmax() + 1).astype(np.int32)
+    loose = SplitComponents(fused_keep=0.0, fused_cover=0.0)
+    assert loose.split_fused(ct, seeds, 700.0, 10.0).max() >= 2
+    assert SplitComponents().split_fused(ct, seeds, 700.0, 10.0).max() == 1
+
+
 def test_small_fragments_are_flagged():
     ct, _ = _two_blocks(bridge=False)
     a = ct.array.copy()

@@ -8,8 +8,10 @@ Two interchangeable strategies label the bone voxels:
 - :class:`SplitComponents` (default): seeds are the connected components of the bone after
   an opening that cuts thin bridges, at the threshold (raised in steps) where the second
   largest piece is largest, i.e. where the broken ends separate (the crack between touching
-  fragments is darker than solid cortex); every bone voxel then goes to the seed its
-  grey-value watershed reaches, so the border follows the crack.
+  fragments is darker than solid cortex); a seed that still holds two pieces (a wedge whose
+  face touches a main fragment's closer than a voxel, where no crack shows) is split by a
+  stronger opening within it (:meth:`SplitComponents.split_fused`); every bone voxel then
+  goes to the seed its grey-value watershed reaches, so the border follows the crack.
 
 Fragments are numbered by volume, largest first. Pieces smaller than ``min_volume_mm3``
 (default :data:`MIN_FRAGMENT_MM3`, 500 mm^3 = 0.5 ml, e.g. a flake of cortex) are flagged
@@ -123,7 +125,7 @@ class SplitComponents:
 
     def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1500.0,
                  step_hu: float = 150.0, seed_fraction: float = 0.05,
-                 separation_fraction: float = 0.6, fused_openings_mm=(1.0, 1.2, 1.6),
+                 separation_fraction: float = 0.6, fused_openings_mm=(1.0, 1.2),
                  fused_raises_hu=(150.0, 300.0, 450.0, 600.0), fused_keep: float = 0.6,
                  fused_cover: float = 0.9) -> None:
         if not opening_mm >= 0:
@@ -141,11 +143,14 @@ class SplitComponents:
         self.separation_fraction = float(separation_fraction)
         #: a seed that still holds two pieces (a wedge fused to a main fragment where their
         #: faces touch, the crack thinner than a voxel) is split at the weakest of these
-        #: (opening radius mm, threshold raise HU) settings, radius first
+        #: (opening radius mm, threshold raise HU) settings, radius first. A 1.6 mm opening
+        #: also split plain main fragments of 1 mm-voxel scans while they kept 62% of
+        #: their voxels; the study's case 11 wedge comes off at 1.2 mm, +450 HU, keeping 80%
         self.fused_openings_mm = tuple(float(x) for x in fused_openings_mm)
         self.fused_raises_hu = tuple(float(x) for x in fused_raises_hu)
         #: ... where the stronger setting keeps this share of the seed's voxels (the seed
-        #: holds, it does not crumble) and its sizeable pieces this share of what is left
+        #: holds, it does not crumble) and its sizeable pieces this share of what is left;
+        #: in the 36 study scans (0.8 mm) plain fragments split only when they kept <= 45%
         self.fused_keep = float(fused_keep)
         self.fused_cover = float(fused_cover)
 
