@@ -150,7 +150,8 @@ class SplitComponents:
         self.fused_raises_hu = tuple(float(x) for x in fused_raises_hu)
         #: ... where the stronger setting keeps this share of the seed's voxels (the seed
         #: holds, it does not crumble) and its sizeable pieces this share of what is left;
-        #: in the 36 study scans (0.8 mm) plain fragments split only when they kept <= 45%
+        #: in the 36 study scans (0.8 mm) plain fragments split at these settings only when
+        #: they kept <= 34% (at 1.6-2.0 mm openings <= 55%)
         self.fused_keep = float(fused_keep)
         self.fused_cover = float(fused_cover)
 
