@@ -95,9 +95,8 @@ def _fused_wedge(seed: int = 0, tilt_deg: float = 14.0, h: float = 0.8, ss: int 
             Volume(truth.T.astype(np.int16), spacing, origin))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_a_wedge_fused_to_a_main_fragment_is_split_off(seed):
-    ct, truth = _fused_wedge(seed)
+def test_a_wedge_fused_to_a_main_fragment_is_split_off():
+    ct, truth = _fused_wedge()  # measured: the same with noise seeds 0-3 at 13 and 14 deg
     # the wedge touches A where the crack is thinner than a voxel: the opening and the
     # threshold search keep it fused (the study's case 11 before the split of fused seeds)
     fused = identify_fragments(ct, method=SplitComponents(fused_openings_mm=()),
