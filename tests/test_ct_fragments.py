@@ -161,5 +161,7 @@ def test_errors():
         SliceSweep(radius_mm=0)
     with pytest.raises(KneenavError, match="opening_mm"):
         SplitComponents(opening_mm=-1)
+    with pytest.raises(KneenavError, match="fused_keep"):
+        SplitComponents(fused_keep=1.5)
     with pytest.raises(KneenavError, match="no voxel reaches"):
         identify_fragments(Volume(np.zeros((4, 4, 4), np.float32), (1, 1, 1)))

@@ -154,6 +154,10 @@ class SplitComponents:
         #: they kept <= 34% (at 1.6-2.0 mm openings <= 55%)
         self.fused_keep = float(fused_keep)
         self.fused_cover = float(fused_cover)
+        if not (all(r >= 0 for r in self.fused_openings_mm) and 0 <= self.fused_keep <= 1
+                and 0 <= self.fused_cover <= 1):
+            raise KneenavError("fused_openings_mm must be non-negative radii in mm and "
+                               "fused_keep, fused_cover shares between 0 and 1")
 
     def _ball(self, volume: Volume, radius_mm: float | None = None) -> np.ndarray:
         rad = self.opening_mm if radius_mm is None else radius_mm
@@ -169,10 +173,10 @@ class SplitComponents:
         Where a wedge's face touches a main fragment's (closer than a voxel) the crack is as
         bright as cortex and the opening keeps a bridge. Each seed is opened more strongly
         within itself (radius ``fused_openings_mm``, threshold raised by
-        ``fused_raises_hu``); at the weakest setting where two or more pieces of at least
-        ``min_volume_mm3`` appear, the seed holding its bulk (``fused_keep``) and those
-        pieces holding ``fused_cover`` of what remains (a crumbling seed is not split),
-        those pieces become seeds. Returns new seeds (0 background, 1..n).
+        ``fused_raises_hu``); at the weakest setting that leaves two or more pieces of at
+        least ``min_volume_mm3`` while the seed keeps ``fused_keep`` of its voxels and those
+        pieces ``fused_cover`` of what is left (a seed that crumbles is not split), those
+        pieces become seeds. Returns new seeds (0 background, 1..n).
         """
         v = np.asarray(volume.array, np.float32)
         voxel = float(np.prod(volume.spacing))
@@ -195,6 +199,7 @@ class SplitComponents:
         return out
 
     def _pieces(self, v, own, voxel, threshold_hu, min_volume_mm3, volume):
+        """The sizeable pieces (boolean masks) one seed ``own`` splits into, or None."""
         total = own.sum()
         for rad in self.fused_openings_mm:
             ball = self._ball(volume, rad)
