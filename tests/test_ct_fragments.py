@@ -108,22 +108,29 @@ def test_a_wedge_fused_to_a_main_fragment_is_split_off():
     # the wedge (the smallest) is W, whole: >= 99% of W's bone voxels carry its label
     got = fr.labels.array[(truth.array == 3) & (fr.labels.array > 0)]
     assert np.mean(got == 3) > 0.99
+    # a piece splits off only near another seed (a wedge lies in the fracture; the ends of
+    # a whole femur come apart first): W is 2 mm from B
+    far = identify_fragments(ct, method=SplitComponents(fused_reach_mm=1.5), min_volume_mm3=100)
+    assert len(far.main) == 2
 
 
 def test_a_seed_that_crumbles_is_not_split():
-    """A block mottled by 300 HU of noise crumbles when opened harder (two pieces above
-    10 mm^3 once fused_keep and fused_cover are off); by default it stays one seed: a split
+    """A block mottled by 300 HU of noise crumbles when opened harder (pieces above 10 mm^3
+    split off it once fused_keep and fused_cover are off); by default it stays one seed: a split
     needs the seed to keep fused_keep of its voxels (the study's false splits kept <= 45%,
     case 11's wedge came off at 80%)."""
-    a = np.full((20, 20, 20), 40.0, np.float32)
+    a = np.full((20, 20, 28), 40.0, np.float32)
     a[3:17, 3:17, 3:17] = 1500.0
-    a = ndimage.gaussian_filter(a, 0.5) + np.random.default_rng(0).normal(0.0, 300.0, a.shape)
+    a = ndimage.gaussian_filter(a, 0.5) + np.random.default_rng(1).normal(0.0, 300.0, a.shape)
+    a[:, :, 17:] = 40.0
+    a[3:17, 3:17, 20:25] = 1500.0  # a second fragment beside it
     ct = Volume(a.astype(np.float32), (1.0, 1.0, 1.0))
     lab = ndimage.label(ndimage.binary_opening(a >= 700))[0]
-    seeds = (lab == np.bincount(lab.ravel())[1:].argmax() + 1).astype(np.int32)
+    seeds = np.zeros(lab.shape, np.int32)
+    seeds[lab == lab[10, 10, 10]], seeds[lab == lab[10, 10, 22]] = 1, 2
     loose = SplitComponents(fused_keep=0.0, fused_cover=0.0)
-    assert loose.split_fused(ct, seeds, 700.0, 10.0).max() >= 2
-    assert SplitComponents().split_fused(ct, seeds, 700.0, 10.0).max() == 1
+    assert loose.split_fused(ct, seeds, 700.0, 10.0).max() >= 3
+    assert SplitComponents().split_fused(ct, seeds, 700.0, 10.0).max() == 2
 
 
 def test_small_fragments_are_flagged():

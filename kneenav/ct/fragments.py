@@ -127,7 +127,7 @@ class SplitComponents:
                  step_hu: float = 150.0, seed_fraction: float = 0.05,
                  separation_fraction: float = 0.6, fused_openings_mm=(1.0, 1.2),
                  fused_raises_hu=(150.0, 300.0, 450.0, 600.0), fused_keep: float = 0.6,
-                 fused_cover: float = 0.9) -> None:
+                 fused_cover: float = 0.9, fused_reach_mm: float = 30.0) -> None:
         if not opening_mm >= 0:
             raise KneenavError("opening_mm must be a non-negative radius in mm")
         self.opening_mm = float(opening_mm)
@@ -154,6 +154,10 @@ class SplitComponents:
         #: they kept <= 34% (at 1.6-2.0 mm openings <= 55%)
         self.fused_keep = float(fused_keep)
         self.fused_cover = float(fused_cover)
+        #: ... and a piece split off must come this close (mm) to another seed: case 11's
+        #: wedge comes within 2.7 mm of the distal fragment; the ends that come apart at
+        #: +150 HU in whole-femur scans (the 1.5 mm cortex there) lie >= 124 mm from it
+        self.fused_reach_mm = float(fused_reach_mm)
         if not (all(r >= 0 for r in self.fused_openings_mm) and 0 <= self.fused_keep <= 1
                 and 0 <= self.fused_cover <= 1):
             raise KneenavError("fused_openings_mm must be non-negative radii in mm and "
@@ -168,38 +172,58 @@ class SplitComponents:
 
     def split_fused(self, volume: Volume, seeds: np.ndarray, threshold_hu: float,
                     min_volume_mm3: float) -> np.ndarray:
-        """Seeds with each seed that holds two pieces split into them.
+        """Seeds with each seed that holds a wedge split in two.
 
         Where a wedge's face touches a main fragment's (closer than a voxel) the crack is as
         bright as cortex and the opening keeps a bridge. Each seed is opened more strongly
         within itself (radius ``fused_openings_mm``, threshold raised by
-        ``fused_raises_hu``); at the weakest setting that leaves two or more pieces of at
-        least ``min_volume_mm3`` while the seed keeps ``fused_keep`` of its voxels and those
-        pieces ``fused_cover`` of what is left (a seed that crumbles is not split), those
-        pieces become seeds. Returns new seeds (0 background, 1..n).
+        ``fused_raises_hu``); at the weakest setting that leaves pieces of at least
+        ``min_volume_mm3`` while the seed keeps ``fused_keep`` of its voxels and those
+        pieces ``fused_cover`` of what is left (a seed that crumbles is not split), each
+        piece but the largest that comes within ``fused_reach_mm`` of another seed (a wedge
+        lies in the fracture; the ends of a whole femur, whose thin cortex comes apart
+        first, do not) becomes a seed of its own. Returns new seeds (0 background, 1..n).
         """
+        from scipy.spatial import cKDTree
+
         v = np.asarray(volume.array, np.float32)
         voxel = float(np.prod(volume.spacing))
+        mm = np.asarray(volume.spacing[::-1], float)  # array axes (k, j, i)
+        edge = (seeds > 0) & ~ndimage.binary_erosion(seeds > 0)
+        edge_ijk = np.argwhere(edge)
+        edge_lab = seeds[edge]
         out = np.zeros(seeds.shape, np.int32)
-        boxes = ndimage.find_objects(seeds)
         n_out = 0
-        for lab, box in enumerate(boxes, start=1):
+        for lab, box in enumerate(ndimage.find_objects(seeds), start=1):
             if box is None:
                 continue
             own = seeds[box] == lab
-            pieces = self._pieces(v[box], own, voxel, threshold_hu, min_volume_mm3, volume)
-            if pieces is None:
-                n_out += 1
-                out[box][own] = n_out
-                continue
+            others = edge_ijk[edge_lab != lab] * mm
+            tree = cKDTree(others) if len(others) else None
+            corner = np.array([s.start for s in box])
+
+            def near(piece, tree=tree, corner=corner):
+                if tree is None:
+                    return False
+                d, _ = tree.query((np.argwhere(piece)[::5] + corner) * mm,
+                                  distance_upper_bound=self.fused_reach_mm)
+                return bool(np.isfinite(d).any())
+
+            split = self._pieces(v[box], own, voxel, threshold_hu, min_volume_mm3, volume,
+                                 near)
             sub = out[box]
-            for p in pieces:
+            n_out += 1
+            if split is None:
+                sub[own] = n_out
+                continue
+            sub[split[0]] = n_out
+            for p in split[1]:
                 n_out += 1
                 sub[p] = n_out
         return out
 
-    def _pieces(self, v, own, voxel, threshold_hu, min_volume_mm3, volume):
-        """The sizeable pieces (boolean masks) one seed ``own`` splits into, or None."""
+    def _pieces(self, v, own, voxel, threshold_hu, min_volume_mm3, volume, near):
+        """(the seed's own pieces, the pieces split off it) of one seed ``own``, or None."""
         total = own.sum()
         for rad in self.fused_openings_mm:
             ball = self._ball(volume, rad)
@@ -215,8 +239,12 @@ class SplitComponents:
                     continue
                 counts = np.bincount(lab.ravel())[1:]
                 big = np.flatnonzero(counts * voxel >= min_volume_mm3)
-                if len(big) >= 2 and counts[big].sum() >= self.fused_cover * kept:
-                    return [lab == b + 1 for b in big]
+                if len(big) < 2 or counts[big].sum() < self.fused_cover * kept:
+                    continue
+                largest = big[np.argmax(counts[big])]
+                off = [lab == b + 1 for b in big if b != largest and near(lab == b + 1)]
+                if off:
+                    return m & ~np.any(off, axis=0), off
         return None
 
     def __call__(self, volume: Volume, mask: np.ndarray, threshold_hu: float,
