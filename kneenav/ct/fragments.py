@@ -8,8 +8,10 @@ Two interchangeable strategies label the bone voxels:
 - :class:`SplitComponents` (default): seeds are the connected components of the bone after
   an opening that cuts thin bridges, at the threshold (raised in steps) where the second
   largest piece is largest, i.e. where the broken ends separate (the crack between touching
-  fragments is darker than solid cortex); every bone voxel then goes to the seed its
-  grey-value watershed reaches, so the border follows the crack.
+  fragments is darker than solid cortex); a seed that still holds two pieces (a wedge whose
+  face touches a main fragment's closer than a voxel, where no crack shows) is split by a
+  stronger opening within it (:meth:`SplitComponents.split_fused`); every bone voxel then
+  goes to the seed its grey-value watershed reaches, so the border follows the crack.
 
 Fragments are numbered by volume, largest first. Pieces smaller than ``min_volume_mm3``
 (default :data:`MIN_FRAGMENT_MM3`, 500 mm^3 = 0.5 ml, e.g. a flake of cortex) are flagged
@@ -123,7 +125,9 @@ class SplitComponents:
 
     def __init__(self, opening_mm: float = 1.0, max_threshold_hu: float = 1500.0,
                  step_hu: float = 150.0, seed_fraction: float = 0.05,
-                 separation_fraction: float = 0.6) -> None:
+                 separation_fraction: float = 0.6, fused_openings_mm=(1.0, 1.2),
+                 fused_raises_hu=(150.0, 300.0, 450.0, 600.0), fused_keep: float = 0.6,
+                 fused_cover: float = 0.9, fused_reach_mm: float = 30.0) -> None:
         if not opening_mm >= 0:
             raise KneenavError("opening_mm must be a non-negative radius in mm")
         self.opening_mm = float(opening_mm)
@@ -137,12 +141,111 @@ class SplitComponents:
         #: 1300 HU, where the second piece keeps 67-73%); 0.5-0.8 pick the same threshold
         #: in all 24 two-fragment study cases, 0.6 and 0.8 in 5 whole-femur scans
         self.separation_fraction = float(separation_fraction)
+        #: a seed that still holds two pieces (a wedge fused to a main fragment where their
+        #: faces touch, the crack thinner than a voxel) is split at the weakest of these
+        #: (opening radius mm, threshold raise HU) settings, radius first. A 1.6 mm opening
+        #: also split plain main fragments of 1 mm-voxel scans while they kept 62% of
+        #: their voxels; the study's case 11 wedge comes off at 1.2 mm, +450 HU, keeping 80%
+        self.fused_openings_mm = tuple(float(x) for x in fused_openings_mm)
+        self.fused_raises_hu = tuple(float(x) for x in fused_raises_hu)
+        #: ... where the stronger setting keeps this share of the seed's voxels (the seed
+        #: holds, it does not crumble) and its sizeable pieces this share of what is left;
+        #: in the 36 study scans (0.8 mm) plain fragments split at these settings only when
+        #: they kept <= 34% (at 1.6-2.0 mm openings <= 55%)
+        self.fused_keep = float(fused_keep)
+        self.fused_cover = float(fused_cover)
+        #: ... and a piece split off must come this close (mm) to another seed: case 11's
+        #: wedge comes within 2.7 mm of the distal fragment; the ends that come apart at
+        #: +150 HU in whole-femur scans (the 1.5 mm cortex there) lie >= 124 mm from it
+        self.fused_reach_mm = float(fused_reach_mm)
+        if not (all(r >= 0 for r in self.fused_openings_mm) and 0 <= self.fused_keep <= 1
+                and 0 <= self.fused_cover <= 1):
+            raise KneenavError("fused_openings_mm must be non-negative radii in mm and "
+                               "fused_keep, fused_cover shares between 0 and 1")
 
-    def _ball(self, volume: Volume) -> np.ndarray:
-        r = [max(int(np.floor(self.opening_mm / s)), 0) for s in volume.spacing[::-1]]
+    def _ball(self, volume: Volume, radius_mm: float | None = None) -> np.ndarray:
+        rad = self.opening_mm if radius_mm is None else radius_mm
+        r = [max(int(np.floor(rad / s)), 0) for s in volume.spacing[::-1]]
         g = np.ogrid[tuple(slice(-n, n + 1) for n in r)]
         s = volume.spacing[::-1]
-        return sum((gi * si) ** 2 for gi, si in zip(g, s, strict=True)) <= self.opening_mm**2 + 1e-9
+        return sum((gi * si) ** 2 for gi, si in zip(g, s, strict=True)) <= rad**2 + 1e-9
+
+    def split_fused(self, volume: Volume, seeds: np.ndarray, threshold_hu: float,
+                    min_volume_mm3: float) -> np.ndarray:
+        """Seeds with each seed that holds a wedge split in two.
+
+        Where a wedge's face touches a main fragment's (closer than a voxel) the crack is as
+        bright as cortex and the opening keeps a bridge. Each seed is opened more strongly
+        within itself (radius ``fused_openings_mm``, threshold raised by
+        ``fused_raises_hu``); at the weakest setting that leaves pieces of at least
+        ``min_volume_mm3`` while the seed keeps ``fused_keep`` of its voxels and those
+        pieces ``fused_cover`` of what is left (a seed that crumbles is not split), each
+        piece but the largest that comes within ``fused_reach_mm`` of another seed (a wedge
+        lies in the fracture; the ends of a whole femur, whose thin cortex comes apart
+        first, do not) becomes a seed of its own. Returns new seeds (0 background, 1..n).
+        """
+        from scipy.spatial import cKDTree
+
+        v = np.asarray(volume.array, np.float32)
+        voxel = float(np.prod(volume.spacing))
+        mm = np.asarray(volume.spacing[::-1], float)  # array axes (k, j, i)
+        edge = (seeds > 0) & ~ndimage.binary_erosion(seeds > 0)
+        edge_ijk = np.argwhere(edge)
+        edge_lab = seeds[edge]
+        out = np.zeros(seeds.shape, np.int32)
+        n_out = 0
+        for lab, box in enumerate(ndimage.find_objects(seeds), start=1):
+            if box is None:
+                continue
+            own = seeds[box] == lab
+            others = edge_ijk[edge_lab != lab] * mm
+            tree = cKDTree(others) if len(others) else None
+            corner = np.array([s.start for s in box])
+
+            def near(piece, tree=tree, corner=corner):
+                if tree is None:
+                    return False
+                d, _ = tree.query((np.argwhere(piece)[::5] + corner) * mm,
+                                  distance_upper_bound=self.fused_reach_mm)
+                return bool(np.isfinite(d).any())
+
+            split = self._pieces(v[box], own, voxel, threshold_hu, min_volume_mm3, volume,
+                                 near)
+            sub = out[box]
+            n_out += 1
+            if split is None:
+                sub[own] = n_out
+                continue
+            sub[split[0]] = n_out
+            for p in split[1]:
+                n_out += 1
+                sub[p] = n_out
+        return out
+
+    def _pieces(self, v, own, voxel, threshold_hu, min_volume_mm3, volume, near):
+        """(the seed's own pieces, the pieces split off it) of one seed ``own``, or None."""
+        total = own.sum()
+        for rad in self.fused_openings_mm:
+            ball = self._ball(volume, rad)
+            for dt in self.fused_raises_hu:
+                if threshold_hu + dt > self.max_threshold_hu:
+                    break
+                m = ndimage.binary_opening(own & (v >= threshold_hu + dt), ball) & own
+                kept = m.sum()
+                if kept < self.fused_keep * total:
+                    break  # a stronger threshold keeps less still
+                lab, n = ndimage.label(m)
+                if n < 2:
+                    continue
+                counts = np.bincount(lab.ravel())[1:]
+                big = np.flatnonzero(counts * voxel >= min_volume_mm3)
+                if len(big) < 2 or counts[big].sum() < self.fused_cover * kept:
+                    continue
+                largest = big[np.argmax(counts[big])]
+                off = [lab == b + 1 for b in big if b != largest and near(lab == b + 1)]
+                if off:
+                    return m & ~np.any(off, axis=0), off
+        return None
 
     def __call__(self, volume: Volume, mask: np.ndarray, threshold_hu: float,
                  min_volume_mm3: float) -> np.ndarray:
@@ -191,6 +294,8 @@ class SplitComponents:
             seeds = keep[lab]
         if seeds is None or seeds.max() == 0:
             seeds, _ = ndimage.label(mask)
+        elif self.fused_openings_mm and self.fused_raises_hu:
+            seeds = self.split_fused(volume, seeds, float(t), min_volume_mm3)
         smooth = ndimage.gaussian_filter(v, 0.7)
         out = watershed(-smooth, markers=seeds, mask=mask).astype(np.int32)
         # pieces no seed reaches (flakes below the size limit) keep labels of their own
