@@ -222,6 +222,94 @@ def bench_engines(atlas, rng, runs):
           f"{first_use_s():.2f} s")
 
 
+def with_settings(fn, tracker=None, plane_mm=None):
+    """Run fn with ICP's tracker kind and/or point-to-plane step cap changed (same process)."""
+    import importlib
+
+    from kneenav import closest
+
+    icp = importlib.import_module("kneenav.registration.icp")
+    old = closest.TRACKER_KIND, icp.PLANE_SWITCH_MM, icp.PLANE_MAX_MOVE_MM
+    if tracker is not None:
+        closest.TRACKER_KIND = tracker
+    if plane_mm is not None:
+        icp.PLANE_SWITCH_MM = icp.PLANE_MAX_MOVE_MM = plane_mm
+    try:
+        return fn()
+    finally:
+        closest.TRACKER_KIND, icp.PLANE_SWITCH_MM, icp.PLANE_MAX_MOVE_MM = old
+
+
+def bench_icp_queries(atlas, sampler, runs, n=1000):
+    """The closest-point queries ICP really asks (recorded from ``runs`` rigid registrations
+    of distinct problems), replayed per engine: ms per 1,000-point query (CPU time, robust to
+    the other sessions' load), the grid with no cells yet (as a first registration meets it)
+    and with its cells built."""
+    from kneenav.closest_grid import CandidateGrid
+
+    S = atlas.surface
+    seqs = []
+    for run in range(runs):
+        r = np.random.default_rng([n, 100 + run])
+        P, knee = sampler(n, r)
+        data = P + r.normal(scale=0.3, size=P.shape)
+        seq = []
+        orig = S.tracker
+
+        def rec(m, seq=seq, orig=orig):
+            t = orig(m)
+
+            class Rec:
+                def query(self, Q, ties=None):
+                    seq.append(np.array(Q))
+                    return t.query(Q, ties)
+            return Rec()
+        S.tracker = rec
+        try:
+            kneenav.register(data, S, tf.perturbation(r, knee, 15.0, 10.0), model="rigid")
+        finally:
+            del S.tracker
+        seqs.append(seq)
+    tree = S.tree
+    nq = sum(len(q) for q in seqs)
+    rows = []
+
+    def replay(name, make, reps=1):
+        best = np.inf
+        for _ in range(reps):
+            engines = [make() for _ in seqs]
+            t0 = time.process_time()
+            for eng, seq in zip(engines, seqs, strict=True):
+                for Q in seq:
+                    eng(Q)
+            best = min(best, time.process_time() - t0)
+        rows.append((name, best / nq))
+
+    replay("tree, cold (no warm start)", lambda: (lambda Q: tree.query(Q, ties=False)))
+    def list_engine():
+        t = tree.tracker(n, "list")
+        return lambda Q: t.query(Q, ties=False)
+    replay("Tracker (per-point lists)", list_engine, 2)
+    grid = CandidateGrid(tree)
+
+    def grid_engine():
+        prev = np.full(n, -1, np.int64)
+        out = np.empty(n), np.empty(n, np.int64), np.empty((n, 3))
+        return lambda Q: grid.query(Q, prev, *out)
+    replay("grid, no cells yet (builds them)", grid_engine)
+    t_built = grid.nbytes
+    replay("grid, cells built", grid_engine, 2)
+    replay("libigl ties settled (break_ties)",
+           lambda: (lambda Q: tree.break_ties(Q, *tree.query(Q, ties=False))))
+    print(f"\nICP's own queries ({nq} of {n} points from {runs} rigid registrations, CPU ms "
+          f"per query):")
+    for name, t in rows:
+        print(f"  {name:<40}{t * 1e3:>8.3f}")
+    print(f"  (grid: {grid.n_cells} cells, {int(grid.st[1])} list entries, "
+          f"{t_built / 1e6:.0f} MB; cell {grid.geo[3]:g} mm, band {grid.geo[4]:g} mm; "
+          "the last row includes the kernel's query)")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5)
@@ -244,6 +332,7 @@ def main(argv=None) -> None:
           f"{args.runs} runs per row")
     rng = np.random.default_rng(2026)
     bench_engines(atlas, rng, args.runs)
+    bench_icp_queries(atlas, sampler, args.runs)
     peer_fns = {} if args.no_peers else peers(atlas)
     igl_engine = LibiglEngine(S)
 
@@ -263,6 +352,12 @@ def main(argv=None) -> None:
             "kneenav rigid": lambda d, i: kneenav.register(d, S, i, model="rigid").transform,
             "kneenav rigid, plain ICP": lambda d, i: kneenav.rigid_icp(
                 d, S, i, accelerate=None).transform,
+            "kneenav rigid, grid tracker": lambda d, i: with_settings(
+                lambda: kneenav.register(d, S, i, model="rigid").transform, tracker="grid"),
+            "kneenav rigid, plane <= 8 mm": lambda d, i: with_settings(
+                lambda: kneenav.register(d, S, i, model="rigid").transform, plane_mm=8.0),
+            "kneenav rigid+affine, pl<=8": lambda d, i: with_settings(
+                lambda: kneenav.register(d, S, i).transform, plane_mm=8.0),
             "kneenav rigid, libigl engine": lambda d, i: with_engine(
                 S, igl_engine, lambda: kneenav.register(d, S, i, model="rigid").transform),
             "kneenav rigid+affine, libigl": lambda d, i: with_engine(

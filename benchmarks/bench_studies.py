@@ -48,7 +48,22 @@ def main(argv=None) -> int:
                     help="shuffle the atlas's triangle order (same surface): shows how far "
                          "the results move when an exact engine breaks distance ties "
                          "(closest point on a shared edge or vertex) differently")
+    ap.add_argument("--plane-max-move-mm", type=float, default=None, metavar="MM",
+                    help="instead of kneenav.registration.icp.PLANE_MAX_MOVE_MM (and the "
+                         "switch PLANE_SWITCH_MM): how far a point-to-plane trial step may "
+                         "move the points (issue 12: fewer iterations, another trajectory)")
+    ap.add_argument("--tracker", choices=("list", "grid"), default=None,
+                    help="closest-point tracker of ICP (kneenav.closest.TRACKER_KIND)")
     args = ap.parse_args(argv)
+    if args.plane_max_move_mm is not None:  # module settings: forked workers inherit them
+        import importlib
+
+        icp = importlib.import_module("kneenav.registration.icp")
+        icp.PLANE_MAX_MOVE_MM = icp.PLANE_SWITCH_MM = args.plane_max_move_mm
+    if args.tracker is not None:
+        from kneenav import closest
+
+        closest.TRACKER_KIND = args.tracker
     atlas = load_default_atlas()
     if args.scheduler_ratio:
         return scheduler_ratio(atlas, args.scheduler_ratio, args.points, args.seed)

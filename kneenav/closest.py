@@ -22,6 +22,11 @@ needed, or in the basin check's restarts, the kernel's choice is kept (``ties=Fa
 :meth:`kneenav.surface.Surface.kernel_ties`): libigl's choice moves the converged pose along
 the flat bottom of the RMS valley by up to 0.05 deg against the kernel's (issue 12).
 
+:mod:`kneenav.closest_grid` answers the same queries from a lazily built candidate-triangle
+grid (``TRACKER_KIND = "grid"``), bit for bit the same; measured (issue 12) about as fast
+as the lists for a fresh registration, whose far-off early iterations build most of their
+cells, so the lists stay the default.
+
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
 compares this engine with libigl's AABB tree in the same process.
@@ -43,6 +48,9 @@ MAX_MARGIN_MM = 1.0
 MARGIN_FACTOR = 3.0
 #: triangles listed per point at most
 CAPACITY = 24
+#: how ICP's trackers answer (TriangleTree.tracker): "grid" (the candidate grid,
+#: kneenav.closest_grid) or "list" (per-point lists, :class:`Tracker`); the same answers
+TRACKER_KIND = "list"
 
 
 @njit(cache=True, nogil=True)
@@ -372,6 +380,7 @@ class TriangleTree:
         self.n_triangles = len(F)
         self.V, self.F = V, F
         self._igl = None
+        self._grid = None
 
     def break_ties(self, P, sq, tri, C) -> int:
         """Where the closest point lies on a shared edge or corner, several triangles are
@@ -424,10 +433,29 @@ class TriangleTree:
             self.break_ties(P, sq, tri, C)
         return sq, tri, C
 
-    def tracker(self, n: int, margin_mm: float = MARGIN_MM, capacity: int = CAPACITY
-                ) -> Tracker:
-        """A warm-start state for n points that move between queries (one ICP run)."""
-        return Tracker(self, n, margin_mm, capacity)
+    @property
+    def grid(self):
+        """The lazily built :class:`~kneenav.closest_grid.CandidateGrid` of this tree."""
+        if self._grid is None:
+            from .closest_grid import CandidateGrid
+
+            self._grid = CandidateGrid(self)
+        return self._grid
+
+    def tracker(self, n: int, kind: str | None = None):
+        """A warm-start state for n points that move between queries (one ICP run):
+        ``"grid"`` answers from the candidate grid
+        (:class:`~kneenav.closest_grid.GridTracker`), ``"list"`` from per-point triangle
+        lists (:class:`Tracker`); both give the tree's exact answers. None:
+        :data:`TRACKER_KIND`."""
+        kind = TRACKER_KIND if kind is None else kind
+        if kind == "grid":
+            from .closest_grid import GridTracker
+
+            return GridTracker(self, n)
+        if kind == "list":
+            return Tracker(self, n, MARGIN_MM, CAPACITY)
+        raise ValueError(f"tracker kind must be 'grid' or 'list', got {kind!r}")
 
 
 class Tracker:
