@@ -271,6 +271,9 @@ def bench_icp_queries(atlas, sampler, runs, n=1000):
             del S.tracker
         seqs.append(seq)
     tree = S.tree
+    CandidateGrid(tree, build_after=0).query(seqs[0][0][:2], np.full(2, -1, np.int64),
+                                             np.empty(2), np.empty(2, np.int64),
+                                             np.empty((2, 3)))  # compile / load the kernel
     nq = sum(len(q) for q in seqs)
     rows = []
 

@@ -27,14 +27,19 @@ from .closest import _better, _box_sq, _search, _tri_closest
 __all__ = ["CandidateGrid", "CELL_MM", "BAND_MM"]
 
 #: cell side (mm)
-CELL_MM = 0.5
+CELL_MM = 0.35
 #: cells whose centre is farther than this from the surface hold no list (tree instead)
-BAND_MM = 4.0
+BAND_MM = 8.0
+#: a cell is built on its second visit (1) or its first (0): ICP's far-off first
+#: iterations visit most cells once per registration, where a build would cost more than
+#: the tree's answer
+BUILD_AFTER = 1
 #: the grid's box reaches this far beyond the surface's bounding box (mm)
 PAD_MM = 6.0
 _SQRT3 = 3.0 ** 0.5
 _HASH = 2654435761
-_FAR = -2
+_FAR = -3  # a cell beyond the band: the tree answers
+_SEEN = -4  # a cell visited once, not built yet
 #: relative and absolute slack (mm) on a cell's list radius, far above rounding
 _SLACK_REL = 1e-9
 _SLACK_ABS = 1e-9
@@ -84,23 +89,81 @@ def _range(cx, cy, cz, r_sq, A, AB, AC, tb, nb, left, start, count, stack, out_k
 
 
 @njit(cache=True, nogil=True)
+def _build_cell(ix, iy, iz, t_prev, geo, st, cell_start, cell_cnt, pool_k, pool_d,
+                A, AB, AC, tb, nb, left, start, count, order, rank, stack, stack_d, lst,
+                lst_d):  # pragma: no cover - compiled
+    """The list of cell (ix, iy, iz): its id, _FAR beyond the band, or -1 / -2 when the
+    list entries / the cell table must grow first (nothing is committed then)."""
+    ox, oy, oz, s, band = geo[0], geo[1], geo[2], geo[3], geo[4]
+    diag = s * np.sqrt(3.0)
+    if st[0] >= cell_start.shape[0]:
+        return -2
+    cx, cy, cz = ox + (ix + 0.5) * s, oy + (iy + 0.5) * s, oz + (iz + 0.5) * s
+    n0 = st[1]
+    # the point's last triangle bounds d(c): one range search to that bound plus the
+    # diagonal finds the nearest triangle and a superset of the list
+    u = np.inf
+    if t_prev >= 0:
+        qx, qy, qz = _tri_closest(cx, cy, cz, A, AB, AC, rank[t_prev])
+        u = np.sqrt((qx - cx) ** 2 + (qy - cy) ** 2 + (qz - cz) ** 2)
+    if u <= band:
+        r = (u + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
+        n1, b0 = _range(cx, cy, cz, r * r, A, AB, AC, tb, nb, left, start, count, stack,
+                        pool_k, pool_d, n0)
+        if n1 < 0:
+            return -1
+        d0 = np.sqrt(b0)
+        r = (d0 + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
+        m = n0
+        for j in range(n0, n1):  # keep those within d(c) + diagonal
+            if pool_d[j] <= r:
+                pool_k[m] = pool_k[j]
+                pool_d[m] = pool_d[j]
+                m += 1
+        n1 = m
+    else:
+        b0, _, _, _, _, _, _ = _search(cx, cy, cz, np.inf, -1, 0.0, 0.0, 0.0, -1.0, A, AB,
+                                       AC, tb, nb, left, start, count, order, stack, stack_d,
+                                       lst, lst_d, 0)
+        d0 = np.sqrt(b0)
+        if d0 > band:
+            return _FAR
+        r = (d0 + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
+        n1, _ = _range(cx, cy, cz, r * r, A, AB, AC, tb, nb, left, start, count, stack,
+                       pool_k, pool_d, n0)
+        if n1 < 0:
+            return -1
+    if d0 > band:
+        return _FAR
+    srt = np.argsort(pool_d[n0:n1], kind="mergesort")
+    pool_k[n0:n1] = pool_k[n0:n1][srt]
+    pool_d[n0:n1] = pool_d[n0:n1][srt]
+    cell = st[0]
+    cell_start[cell] = n0
+    cell_cnt[cell] = n1 - n0
+    st[0] += 1
+    st[1] = n1
+    return cell
+
+
+@njit(cache=True, nogil=True)
 def _grid_query(P, prev, i0, geo, dims, keys, vals, cell_start, cell_cnt, st, pool_k, pool_d,
                 A, AB, AC, tb, nb, left, start, count, order, rank,
                 sq_out, tri_out, C_out):  # pragma: no cover - compiled
     """Exact closest triangles of P[i0:], building missing cells on the way.
 
-    geo = (origin x, y, z, cell side, band); dims = (nx, ny, nz); st = (cells, list entries
-    used, keys used, points answered by the tree, 1 when no more cells may be built).
-    Returns (i, status): status 0 when all points are answered, else the point i at which a
-    table must grow (1 list entries, 2 cells, 3 keys)."""
+    geo = (origin x, y, z, cell side, band, visits before a cell is built); dims = (nx, ny,
+    nz); st = (cells, list entries used, keys used, points answered by the tree, 1 when no
+    more cells may be built). Returns (i, status): status 0 when all points are answered,
+    else the point i at which a table must grow (1 list entries, 2 cells, 3 keys)."""
     stack = np.empty(256, np.int64)
     stack_d = np.empty(256)
     lst = np.empty(1, np.int64)
     lst_d = np.empty(1)
-    ox, oy, oz, s, band = geo[0], geo[1], geo[2], geo[3], geo[4]
+    ox, oy, oz, s = geo[0], geo[1], geo[2], geo[3]
+    lazy = geo[5] > 0
     nx, ny, nz = dims[0], dims[1], dims[2]
     mask = keys.shape[0] - 1
-    diag = s * np.sqrt(3.0)
     ix, iy, iz = 0, 0, 0
     for i in range(i0, P.shape[0]):
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
@@ -114,55 +177,24 @@ def _grid_query(P, prev, i0, geo, dims, keys, vals, cell_start, cell_cnt, st, po
                 h = (h + 1) & mask
             if keys[h] == key:
                 cell = vals[h]
-            elif st[4] == 0:  # build the cell
+                if cell == _SEEN and st[4] == 0:  # second visit: build it now
+                    cell = _build_cell(ix, iy, iz, prev[i], geo, st, cell_start, cell_cnt,
+                                       pool_k, pool_d, A, AB, AC, tb, nb, left, start, count,
+                                       order, rank, stack, stack_d, lst, lst_d)
+                    if cell < 0 and cell != _FAR:
+                        return i, -cell
+                    vals[h] = cell
+            elif st[4] == 0:
                 if 2 * (st[2] + 1) > keys.shape[0]:
                     return i, 3
-                if st[0] >= cell_start.shape[0]:
-                    return i, 2
-                cx, cy, cz = ox + (ix + 0.5) * s, oy + (iy + 0.5) * s, oz + (iz + 0.5) * s
-                n0 = st[1]
-                # the point's last triangle bounds d(c): one range search to that bound plus
-                # the diagonal finds the nearest triangle and a superset of the list
-                u = np.inf
-                if prev[i] >= 0:
-                    qx, qy, qz = _tri_closest(cx, cy, cz, A, AB, AC, rank[prev[i]])
-                    u = np.sqrt((qx - cx) ** 2 + (qy - cy) ** 2 + (qz - cz) ** 2)
-                if u <= band:
-                    r = (u + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
-                    n1, b0 = _range(cx, cy, cz, r * r, A, AB, AC, tb, nb, left, start, count,
-                                    stack, pool_k, pool_d, n0)
-                    if n1 < 0:
-                        return i, 1
-                    d0 = np.sqrt(b0)
-                    r = (d0 + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
-                    m = n0
-                    for j in range(n0, n1):  # keep those within d(c) + diagonal
-                        if pool_d[j] <= r:
-                            pool_k[m] = pool_k[j]
-                            pool_d[m] = pool_d[j]
-                            m += 1
-                    n1 = m
+                if lazy:  # first visit: the tree answers, the cell is built if seen again
+                    cell = _SEEN
                 else:
-                    b0, _, _, _, _, _, _ = _search(cx, cy, cz, np.inf, -1, 0.0, 0.0, 0.0,
-                                                   -1.0, A, AB, AC, tb, nb, left, start,
-                                                   count, order, stack, stack_d, lst, lst_d, 0)
-                    d0 = np.sqrt(b0)
-                    n1 = n0
-                    if d0 <= band:
-                        r = (d0 + diag) * (1.0 + _SLACK_REL) + _SLACK_ABS
-                        n1, _ = _range(cx, cy, cz, r * r, A, AB, AC, tb, nb, left, start,
-                                       count, stack, pool_k, pool_d, n0)
-                        if n1 < 0:
-                            return i, 1
-                if d0 <= band:
-                    srt = np.argsort(pool_d[n0:n1], kind="mergesort")
-                    pool_k[n0:n1] = pool_k[n0:n1][srt]
-                    pool_d[n0:n1] = pool_d[n0:n1][srt]
-                    cell = st[0]
-                    cell_start[cell] = n0
-                    cell_cnt[cell] = n1 - n0
-                    st[0] += 1
-                    st[1] = n1
+                    cell = _build_cell(ix, iy, iz, prev[i], geo, st, cell_start, cell_cnt,
+                                       pool_k, pool_d, A, AB, AC, tb, nb, left, start, count,
+                                       order, rank, stack, stack_d, lst, lst_d)
+                    if cell < 0 and cell != _FAR:
+                        return i, -cell
                 keys[h] = key
                 vals[h] = cell
                 st[2] += 1
@@ -218,14 +250,15 @@ class CandidateGrid:
     Thread-safe (one query at a time per grid); its tables only grow."""
 
     def __init__(self, tree, cell_mm: float | None = None, band_mm: float | None = None,
-                 pad_mm: float = PAD_MM) -> None:
+                 pad_mm: float = PAD_MM, build_after: int | None = None) -> None:
         cell_mm = CELL_MM if cell_mm is None else float(cell_mm)
         band_mm = BAND_MM if band_mm is None else float(band_mm)
+        build_after = BUILD_AFTER if build_after is None else int(build_after)
         lo = tree.nb[0, :3] - pad_mm
         hi = tree.nb[0, 3:] + pad_mm
         self.tree = tree
         self.dims = np.maximum(np.ceil((hi - lo) / cell_mm), 1).astype(np.int64)
-        self.geo = np.array([*lo, float(cell_mm), float(band_mm)])
+        self.geo = np.array([*lo, float(cell_mm), float(band_mm), float(build_after)])
         self.keys = np.full(1 << 14, -1, np.int64)
         self.vals = np.zeros(1 << 14, np.int64)
         self.cell_start = np.zeros(1 << 12, np.int64)

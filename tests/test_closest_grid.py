@@ -62,7 +62,7 @@ def test_small_mesh_matches_tree_and_brute_force():
     rng = np.random.default_rng(3)
     P = _adversarial(V, F, rng, 400, 1.0)
     # cell-face points: exactly on the grid lines of a 0.5 mm grid
-    grid = CandidateGrid(tree, cell_mm=0.5, band_mm=3.0, pad_mm=2.0)
+    grid = CandidateGrid(tree, cell_mm=0.5, band_mm=3.0, pad_mm=2.0, build_after=0)
     g0 = grid.geo[:3]
     P = np.vstack([P, g0 + 0.5 * np.round((P[:100] - g0) / 0.5)])
     sq, tri, C = _assert_same_as_tree(tree, grid, P)
@@ -75,7 +75,7 @@ def test_small_mesh_matches_tree_and_brute_force():
 
 def test_atlas_random_points_match_libigl_through_growth(atlas_surface, tree):
     V, F = tree.V, tree.F
-    grid = CandidateGrid(tree, cell_mm=1.0, band_mm=6.0)
+    grid = CandidateGrid(tree, cell_mm=1.0, band_mm=6.0, build_after=0)
     # start from tiny tables: every growth path (keys, cells, list entries) runs
     grid.keys, grid.vals = np.full(4, -1, np.int64), np.zeros(4, np.int64)
     grid.cell_start, grid.cell_cnt = np.zeros(2, np.int64), np.zeros(2, np.int32)
@@ -94,7 +94,7 @@ def test_atlas_random_points_match_libigl_through_growth(atlas_surface, tree):
 
 def test_full_grid_answers_from_the_tree(atlas_surface, tree, monkeypatch):
     monkeypatch.setattr("kneenav.closest_grid.MAX_ENTRIES", 64)
-    grid = CandidateGrid(tree, cell_mm=1.0)
+    grid = CandidateGrid(tree, cell_mm=1.0, build_after=0)
     grid.pool_k, grid.pool_d = np.zeros(64, np.int32), np.zeros(64, np.float32)
     rng = np.random.default_rng(11)
     P = atlas_surface.vertices[rng.choice(len(atlas_surface.vertices), 300)]
@@ -119,6 +119,17 @@ def test_icp_with_the_grid_is_bit_identical(atlas_surface, distal_points, monkey
                                                        else "Tracker")
     assert np.array_equal(out["grid"].transform, out["list"].transform)
     assert out["grid"].rms_history == out["list"].rms_history
+
+
+def test_cells_are_built_on_their_second_visit(tree):
+    grid = CandidateGrid(tree)  # the default: a cell visited once is answered by the tree
+    rng = np.random.default_rng(13)
+    P = tree.V[rng.choice(len(tree.V), 500)] + rng.normal(0, 0.4, (500, 3))
+    _assert_same_as_tree(tree, grid, P)
+    assert grid.n_cells == 0 and grid.st[2] > 0
+    _assert_same_as_tree(tree, grid, P + 1e-6)  # the same cells again: built now
+    assert grid.n_cells > 0
+    _assert_same_as_tree(tree, grid, P - 1e-6)
 
 
 def test_tracker_refuses_wrong_shape(tree):
