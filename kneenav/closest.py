@@ -461,6 +461,8 @@ class TriangleTree:
 class Tracker:
     """Exact closest points for the same n points as they move (see ``_track``)."""
 
+    kind = "list"
+
     def __init__(self, tree: TriangleTree, n: int, margin_mm: float, capacity: int) -> None:
         self.tree = tree
         self.n = int(n)

@@ -317,6 +317,8 @@ class GridTracker:
     the tree's :class:`CandidateGrid`: the interface of :class:`kneenav.closest.Tracker`,
     the same answers."""
 
+    kind = "grid"
+
     def __init__(self, tree, n: int) -> None:
         self.tree = tree
         self.grid = tree.grid

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import os
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -284,7 +285,9 @@ class Surface:
         if pool is None:
             pool = self._trackers.pool = {}
         t = pool.get(int(n))
-        if t is None:
+        # the compiled engine's tracker kind (kneenav.closest.TRACKER_KIND) may change
+        kind = getattr(sys.modules.get("kneenav.closest"), "TRACKER_KIND", None)
+        if t is None or getattr(t, "kind", kind) != kind:
             if len(pool) >= 4:
                 pool.clear()
             t = pool[int(n)] = self.tree.tracker(int(n))

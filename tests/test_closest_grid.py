@@ -119,6 +119,9 @@ def test_icp_with_the_grid_is_bit_identical(atlas_surface, distal_points, monkey
                                                        else "Tracker")
     assert np.array_equal(out["grid"].transform, out["list"].transform)
     assert out["grid"].rms_history == out["list"].rms_history
+    for kind, name in (("list", "Tracker"), ("grid", "GridTracker"), ("list", "Tracker")):
+        monkeypatch.setattr(closest, "TRACKER_KIND", kind)  # one Surface, the kind changed
+        assert type(S.tracker(len(data))).__name__ == name
 
 
 def test_cells_are_built_on_their_second_visit(tree):
