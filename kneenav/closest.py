@@ -23,9 +23,11 @@ needed, or in the basin check's restarts, the kernel's choice is kept (``ties=Fa
 the flat bottom of the RMS valley by up to 0.05 deg against the kernel's (issue 12).
 
 :mod:`kneenav.closest_grid` answers the same queries from a lazily built candidate-triangle
-grid (``TRACKER_KIND = "grid"``), bit for bit the same; measured (issue 12) about as fast
-as the lists for a fresh registration, whose far-off early iterations build most of their
-cells, so the lists stay the default.
+grid (``TRACKER_KIND = "grid"``), bit for bit the same (the 300-trial check: every TRE
+identical). Measured (issue 12, CPU time, rigid, N = 1000): with its cells built the query
+kernel costs 18 ms per registration against the lists' 48, but a registration from a new
+start meets mostly unbuilt cells, and building them costs more than they save (kernel 56 and
+90 ms on the first two passes over 15 new problems), so the lists stay the default.
 
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
