@@ -10,7 +10,9 @@ affine) and Table 1. Not a test.
 The identity check of a speed change (issue 12): save the 300-trial study before it and
 compare after, e.g. ``--patients 3 --trials 100 --save-trials before.csv`` then
 ``--patients 3 --trials 100 --compare before.csv``; the largest TRE difference per trial
-(deg and mm) and the RMS difference are printed.
+(deg and mm) and the RMS difference are printed. ``--tracker grid`` runs ICP on the candidate
+grid (kneenav.closest_grid), ``--plane-max-move-mm 8`` with point-to-plane trial steps of up to
+8 mm (fewer iterations, another trajectory).
 """
 
 from __future__ import annotations
