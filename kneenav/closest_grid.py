@@ -48,6 +48,8 @@ _ROUND_DOWN = 1.0 - 1e-6
 #: the grid stops building cells beyond this many list entries (8 bytes each); the
 #: remaining cells are answered by the tree
 MAX_ENTRIES = 1 << 24
+#: ... or beyond this many hash slots (16 bytes each, at most half of them used)
+MAX_SLOTS = 1 << 22
 
 
 @njit(cache=True, nogil=True)
@@ -305,7 +307,10 @@ class CandidateGrid:
         elif status == 2:
             self.cell_start = np.concatenate([self.cell_start, np.zeros_like(self.cell_start)])
             self.cell_cnt = np.concatenate([self.cell_cnt, np.zeros_like(self.cell_cnt)])
-        else:
+        elif status == 3:
+            if len(self.keys) >= MAX_SLOTS:
+                self.st[4] = 1
+                return
             keys = np.full(2 * len(self.keys), -1, np.int64)
             vals = np.zeros(2 * len(self.vals), np.int64)
             _rehash(self.keys, self.vals, keys, vals)

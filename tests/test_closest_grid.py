@@ -100,6 +100,12 @@ def test_full_grid_answers_from_the_tree(atlas_surface, tree, monkeypatch):
     P = atlas_surface.vertices[rng.choice(len(atlas_surface.vertices), 300)]
     _assert_same_as_tree(tree, grid, P + rng.normal(0, 0.3, P.shape))
     assert grid.st[4] == 1 and grid.st[1] <= 64  # full: no more cells, exact answers still
+    monkeypatch.setattr("kneenav.closest_grid.MAX_SLOTS", 16)  # the hash table full
+    grid = CandidateGrid(tree, cell_mm=1.0)
+    grid.keys, grid.vals = np.full(16, -1, np.int64), np.zeros(16, np.int64)
+    _assert_same_as_tree(tree, grid, P)
+    _assert_same_as_tree(tree, grid, P)
+    assert grid.st[4] == 1 and grid.st[2] <= 8 and len(grid.keys) == 16
 
 
 def test_icp_with_the_grid_is_bit_identical(atlas_surface, distal_points, monkeypatch):
