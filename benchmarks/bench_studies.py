@@ -10,7 +10,9 @@ affine) and Table 1. Not a test.
 The identity check of a speed change (issue 12): save the 300-trial study before it and
 compare after, e.g. ``--patients 3 --trials 100 --save-trials before.csv`` then
 ``--patients 3 --trials 100 --compare before.csv``; the largest TRE difference per trial
-(deg and mm) and the RMS difference are printed.
+(deg and mm) and the RMS difference are printed. ``--tracker grid`` runs ICP on the candidate
+grid (kneenav.closest_grid), ``--plane-max-move-mm 8`` with point-to-plane trial steps of up to
+8 mm (fewer iterations, another trajectory).
 """
 
 from __future__ import annotations
@@ -48,7 +50,22 @@ def main(argv=None) -> int:
                     help="shuffle the atlas's triangle order (same surface): shows how far "
                          "the results move when an exact engine breaks distance ties "
                          "(closest point on a shared edge or vertex) differently")
+    ap.add_argument("--plane-max-move-mm", type=float, default=None, metavar="MM",
+                    help="instead of kneenav.registration.icp.PLANE_MAX_MOVE_MM (and the "
+                         "switch PLANE_SWITCH_MM): how far a point-to-plane trial step may "
+                         "move the points (issue 12: fewer iterations, another trajectory)")
+    ap.add_argument("--tracker", choices=("list", "grid"), default=None,
+                    help="closest-point tracker of ICP (kneenav.closest.TRACKER_KIND)")
     args = ap.parse_args(argv)
+    if args.plane_max_move_mm is not None:  # module settings: forked workers inherit them
+        import importlib
+
+        icp = importlib.import_module("kneenav.registration.icp")
+        icp.PLANE_MAX_MOVE_MM = icp.PLANE_SWITCH_MM = args.plane_max_move_mm
+    if args.tracker is not None:
+        from kneenav import closest
+
+        closest.TRACKER_KIND = args.tracker
     atlas = load_default_atlas()
     if args.scheduler_ratio:
         return scheduler_ratio(atlas, args.scheduler_ratio, args.points, args.seed)

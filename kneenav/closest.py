@@ -22,6 +22,13 @@ needed, or in the basin check's restarts, the kernel's choice is kept (``ties=Fa
 :meth:`kneenav.surface.Surface.kernel_ties`): libigl's choice moves the converged pose along
 the flat bottom of the RMS valley by up to 0.05 deg against the kernel's (issue 12).
 
+:mod:`kneenav.closest_grid` answers the same queries from a lazily built candidate-triangle
+grid (``TRACKER_KIND = "grid"``), bit for bit the same (the 300-trial check: every TRE
+identical). Measured (issue 12, CPU time, rigid, N = 1000): with its cells built the query
+kernel costs 18 ms per registration against the lists' 48, but a registration from a new
+start meets mostly unbuilt cells, and building them costs more than they save (kernel 56 and
+90 ms on the first two passes over 15 new problems), so the lists stay the default.
+
 Kernels are compiled with ``cache=True`` (first use in a fresh install compiles them, about
 a few seconds, later processes load the cache). ``benchmarks/bench_registration.py``
 compares this engine with libigl's AABB tree in the same process.
@@ -43,6 +50,9 @@ MAX_MARGIN_MM = 1.0
 MARGIN_FACTOR = 3.0
 #: triangles listed per point at most
 CAPACITY = 24
+#: how ICP's trackers answer (TriangleTree.tracker): "grid" (the candidate grid,
+#: kneenav.closest_grid) or "list" (per-point lists, :class:`Tracker`); the same answers
+TRACKER_KIND = "list"
 
 
 @njit(cache=True, nogil=True)
@@ -372,6 +382,7 @@ class TriangleTree:
         self.n_triangles = len(F)
         self.V, self.F = V, F
         self._igl = None
+        self._grid = None
 
     def break_ties(self, P, sq, tri, C) -> int:
         """Where the closest point lies on a shared edge or corner, several triangles are
@@ -424,14 +435,35 @@ class TriangleTree:
             self.break_ties(P, sq, tri, C)
         return sq, tri, C
 
-    def tracker(self, n: int, margin_mm: float = MARGIN_MM, capacity: int = CAPACITY
-                ) -> Tracker:
-        """A warm-start state for n points that move between queries (one ICP run)."""
-        return Tracker(self, n, margin_mm, capacity)
+    @property
+    def grid(self):
+        """The lazily built :class:`~kneenav.closest_grid.CandidateGrid` of this tree."""
+        if self._grid is None:
+            from .closest_grid import CandidateGrid
+
+            self._grid = CandidateGrid(self)
+        return self._grid
+
+    def tracker(self, n: int, kind: str | None = None):
+        """A warm-start state for n points that move between queries (one ICP run):
+        ``"grid"`` answers from the candidate grid
+        (:class:`~kneenav.closest_grid.GridTracker`), ``"list"`` from per-point triangle
+        lists (:class:`Tracker`); both give the tree's exact answers. None:
+        :data:`TRACKER_KIND`."""
+        kind = TRACKER_KIND if kind is None else kind
+        if kind == "grid":
+            from .closest_grid import GridTracker
+
+            return GridTracker(self, n)
+        if kind == "list":
+            return Tracker(self, n, MARGIN_MM, CAPACITY)
+        raise ValueError(f"tracker kind must be 'grid' or 'list', got {kind!r}")
 
 
 class Tracker:
     """Exact closest points for the same n points as they move (see ``_track``)."""
+
+    kind = "list"
 
     def __init__(self, tree: TriangleTree, n: int, margin_mm: float, capacity: int) -> None:
         self.tree = tree
