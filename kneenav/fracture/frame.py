@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from ..anatomy.landmarks import FemurLandmarks
 from ..errors import KneenavError
@@ -29,6 +31,7 @@ __all__ = [
     "section_centroid",
     "fracture_faces",
     "full_section_level",
+    "near_planar_faces",
 ]
 
 
@@ -105,7 +108,8 @@ MIN_CAP_AREA_MM2 = 150.0
 DEEP_MM = 3.0
 
 
-def fracture_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
+def fracture_faces(mesh, reference: Surface, transform=None, *,
+                   near_planar: bool = False) -> np.ndarray:
     """Faces of a piece that are its planar fracture (or cut) surfaces, not bone surface.
 
     A cut face is a patch of adjacent coplanar faces (trimesh facets) of at least
@@ -114,9 +118,12 @@ def fracture_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
     maps the piece into the reference's coordinates): it spans the bone's interior. Flat
     terraces of a voxel-staircase surface lie on the bone surface and are not taken. The
     fracture surfaces must be planar (osteotomy cuts, or a segmentation closed by planar
-    caps). Returns a boolean face mask.
+    caps). ``near_planar=True`` (a marching-cubes surface of a voxel label) takes
+    near-planar patches instead (:func:`near_planar_faces`). Returns a boolean face mask.
     """
     m = _as_trimesh(mesh)
+    if near_planar:
+        return near_planar_faces(m, reference, transform)
     mask = np.zeros(len(m.faces), dtype=bool)
     big = [f for f, a in zip(m.facets, m.facets_area, strict=True) if a >= MIN_CAP_AREA_MM2]
     if not big:
@@ -131,6 +138,63 @@ def fracture_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
     for f in big:
         if np.average(depth[f], weights=w[f]) > DEEP_MM:
             mask[f] = True
+    return mask
+
+
+#: a near-planar patch: faces within this distance of its fitted plane (mm) ...
+PLANE_TOLERANCE_MM = 1.0
+#: ... whose normals lie within this angle of the plane's normal (deg)
+PLANE_NORMAL_DEG = 45.0
+#: seeds of a near-planar patch: connected faces this deep inside the reference, at
+#: least this large together (mm^2)
+MIN_SEED_AREA_MM2 = 30.0
+
+
+def _components(m: trimesh.Trimesh, sel: np.ndarray) -> np.ndarray:
+    """Edge-connected components of the selected faces (-1 for the others)."""
+    adj = m.face_adjacency
+    a = adj[sel[adj[:, 0]] & sel[adj[:, 1]]]
+    n = len(m.faces)
+    g = coo_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    return np.where(sel, lab, -1)
+
+
+def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
+    """Fracture faces of a voxelized piece: near-planar patches spanning the bone's interior.
+
+    A marching-cubes face of a (lightly smoothed) label is a staircase, not one coplanar
+    facet. Seeds are connected faces lying more than ``DEEP_MM`` inside ``reference``
+    (``transform``: piece -> reference); a plane fitted to each seed (area-weighted) grows
+    to the connected faces within ``PLANE_TOLERANCE_MM`` of it whose normals lie within
+    ``PLANE_NORMAL_DEG`` of its normal (fitted again, twice). A patch of at least
+    ``MIN_CAP_AREA_MM2`` lying, area-weighted, deeper than ``DEEP_MM`` is a fracture face.
+    """
+    m = _as_trimesh(mesh)
+    c = np.asarray(m.triangles_center, float)
+    cr = c if transform is None else trimesh.transform_points(c, transform)
+    depth = -reference.signed_distance(cr)
+    w, nrm = m.area_faces, m.face_normals
+    cos_n = np.cos(np.radians(PLANE_NORMAL_DEG))
+    seeds = _components(m, depth > DEEP_MM)
+    mask = np.zeros(len(m.faces), dtype=bool)
+    for s in np.unique(seeds[seeds >= 0]):
+        f = seeds == s
+        if w[f].sum() < MIN_SEED_AREA_MM2 or mask[f].all():
+            continue
+        for _ in range(3):
+            cen = np.average(c[f], axis=0, weights=w[f])
+            n = np.linalg.svd((c[f] - cen) * np.sqrt(w[f])[:, None], full_matrices=False)[2][2]
+            n = n if (nrm[f] @ n) @ w[f] >= 0 else -n
+            ok = (np.abs((c - cen) @ n) < PLANE_TOLERANCE_MM) & (nrm @ n > cos_n)
+            grown = _components(m, ok)
+            ids = np.unique(grown[f & ok])
+            if not len(ids):
+                break
+            f = np.isin(grown, ids[ids >= 0])
+        if f.any() and w[f].sum() >= MIN_CAP_AREA_MM2 and np.average(
+                depth[f], weights=w[f]) > DEEP_MM:
+            mask |= f
     return mask
 
 

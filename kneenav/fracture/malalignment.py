@@ -119,6 +119,9 @@ class MalalignmentResult:
     fits_converged: bool
     time_s: float
     timings: dict = field(default_factory=dict)
+    #: case-frame z (mm) of the proximal fragment's and the reduced distal fragment's
+    #: gap-bordering full sections (where ``section_areas_mm2`` are measured)
+    section_levels_mm: tuple = ()
 
     def as_dict(self) -> dict:
         """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
@@ -136,6 +139,7 @@ class MalalignmentResult:
             "atlas": self.atlas,
             "mirrored": self.mirrored,
             "section_areas_mm2": list(self.section_areas_mm2),
+            "section_levels_mm": list(self.section_levels_mm),
             "comminution_volume_mm3": self.comminution_volume_mm3,
             "after_reduction": {"overlap": self.after_reduction.overlap,
                                 "depth_mm": self.after_reduction.depth_mm,
@@ -235,6 +239,7 @@ def malalignment(
     rng: np.random.Generator | None = None,
     n_points: int = 600,
     n_angles: int = 8,
+    near_planar: bool = False,
 ) -> MalalignmentResult:
     """Measure the distal fragment's malalignment from the three pieces of one scan.
 
@@ -242,7 +247,9 @@ def malalignment(
     ``comminution``: a closed mesh or a list of them (the bone missing between the
     fragments; an empty list means none); ``side``: "left" or "right"; ``atlas``: an
     intact femur with landmarks (default: the embedded LHDL CT right femur). ``rng``
-    draws the surface samples (default seed 0: deterministic).
+    draws the surface samples (default seed 0: deterministic). ``near_planar``: the pieces
+    are marching-cubes surfaces of voxel labels, whose fracture faces are near-planar
+    staircases, not planar caps (:func:`kneenav.fracture.frame.near_planar_faces`).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -294,7 +301,7 @@ def malalignment(
     for rigid, _ in proximal_candidates:
         try:
             out = _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
-                       rng, timings, hint)
+                       rng, timings, hint, near_planar)
         except KneenavError as exc:
             failure = exc
             continue
@@ -305,7 +312,7 @@ def malalignment(
     if best is None:
         raise failure
     t = time.perf_counter()
-    b = _measure(best, atlas_side)
+    b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
     timings["axial_correction_mm"] = b["axial"]
     ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
@@ -334,6 +341,7 @@ def malalignment(
         fits_converged=bool(b["res9"].converged and b["res_d"].converged),
         time_s=time.perf_counter() - t_start,
         timings=timings,
+        section_levels_mm=(b["level_p"] - b["origin"][2], b["level_d"] - b["origin"][2]),
     )
 
 
@@ -355,7 +363,7 @@ def _ambiguous(candidates) -> bool:
 
 
 def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
-         timings, hint) -> dict:
+         timings, hint, near_planar=False) -> dict:
     """Steps 1 (9 DOF) to 3 from one rigid proximal alignment; its cost decides between
     proximal candidates. ``hint`` carries the first candidate's distal fit (in input
     coordinates) to start the next candidates' distal fits from."""
@@ -367,7 +375,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     model = ScaledRigidModel((True, True, True) if head else (True, False, False))
     # the cut faces are deep inside the atlas already in the rigid pose: fit the 9 DOF to the
     # bone surface alone, untrimmed (trimmed scaled ICP can shrink into a false minimum)
-    bone_p = ~fracture_faces(prox, A, rigid.transform)
+    bone_p = ~fracture_faces(prox, A, rigid.transform, near_planar=near_planar)
     Pp_bone = sample(prox, n_points, rng, bone_p)
     start = rigid.transform
     res9 = None
@@ -384,7 +392,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     if res9 is None:
         raise KneenavError("the atlas could not be scaled to the proximal fragment within "
                            f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
-    bone2 = ~fracture_faces(prox, A, res9.transform)
+    bone2 = ~fracture_faces(prox, A, res9.transform, near_planar=near_planar)
     first_start = start
     if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
         Pp_bone = sample(prox, n_points, rng, bone2)
@@ -406,7 +414,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
     A_w = A.transformed(_scale(1.0 / s))
     prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
-    mask_p = fracture_faces(prox_w, A_w, None)
+    mask_p = fracture_faces(prox_w, A_w, None, near_planar=near_planar)
     h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
     level_p = h_p + FULL_SECTION_OFFSET_MM
     origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
@@ -448,7 +456,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         hint["distal_ambiguous"] = not anchored and _ambiguous(found)
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
-    bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform)
+    bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform, near_planar=near_planar)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
     res_d = settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
@@ -479,14 +487,14 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "area_p": area_p, "volume": volume}
 
 
-def _measure(b: dict, atlas_side: str) -> dict:
+def _measure(b: dict, atlas_side: str, near_planar: bool = False) -> dict:
     """Step 4 for the chosen fit: decomposition about the case origin, leg length, the
     axial position from it, contact after reduction."""
     A_w, prox_w, mask_p, origin = b["A_w"], b["prox_w"], b["mask_p"], b["origin"]
     level_p, area_p, volume, Td = b["level_p"], b["area_p"], b["volume"], b["Td"]
     Tc = _translation(-origin)
     dist_red = _moved(b["dist_w"], Td)
-    mask_d = fracture_faces(dist_red, A_w, None)
+    mask_d = fracture_faces(dist_red, A_w, None, near_planar=near_planar)
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
     leg_sections = leg_length_mm(volume, [area_p, area_d])
@@ -507,4 +515,5 @@ def _measure(b: dict, atlas_side: str) -> dict:
     after = contact(prox_w, dist_red)
     return {**b, "m": m, "leg": leg, "leg_sections": leg_sections,
             "z_registration": z_registration, "Tc": Tc, "Td": Td, "D_case": D_case,
-            "area_d": area_d, "after": after, "axial": float(axial)}
+            "area_d": area_d, "after": after, "axial": float(axial),
+            "level_d": h_d - FULL_SECTION_OFFSET_MM + axial}
