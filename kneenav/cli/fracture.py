@@ -32,6 +32,11 @@ def add_parser(subparsers) -> None:
                    help="crop the fragments to a scan this long around the fracture (305)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--format", choices=("ply", "stl"), default="ply")
+    s.add_argument("--labels", action="store_true",
+                   help="also write the pieces as one label volume, labels.nii.gz (proximal "
+                   "1, distal 2, comminution 3, 4, ...)")
+    s.add_argument("--voxel-size", type=float, default=0.8, metavar="MM",
+                   help="voxel size of labels.nii.gz (default 0.8 mm)")
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(func=run_simulate)
 
@@ -41,10 +46,19 @@ def add_parser(subparsers) -> None:
                        "signed DOF (+lateral, +anterior, +proximal, +extension, +varus, "
                        "+external) and leg length with pass/fail against the clinical "
                        "tolerances.")
-    m.add_argument("--proximal", required=True, help="proximal fragment mesh (closed, mm)")
-    m.add_argument("--distal", required=True, help="distal fragment mesh (closed, mm)")
-    m.add_argument("--comminution", nargs="*", default=[], metavar="MESH",
+    m.add_argument("--proximal", help="proximal fragment mesh (closed, mm)")
+    m.add_argument("--distal", help="distal fragment mesh (closed, mm)")
+    m.add_argument("--comminution", nargs="*", default=None, metavar="MESH",
                    help="comminution piece meshes (closed, mm)")
+    m.add_argument("--labels", metavar="VOL",
+                   help="instead of meshes: one label volume (NIfTI/NRRD) holding the pieces")
+    m.add_argument("--label-proximal", type=int, default=1, metavar="N",
+                   help="label of the proximal fragment (default 1)")
+    m.add_argument("--label-distal", type=int, default=2, metavar="N",
+                   help="label of the distal fragment (default 2)")
+    m.add_argument("--label-comminution", type=int, nargs="*", default=None, metavar="N",
+                   help="labels of the comminution pieces (default: every other non-zero "
+                   "label; none given: no comminution)")
     m.add_argument("--side", required=True, choices=("left", "right"))
     m.add_argument("--atlas", help="intact femur atlas mesh (default: embedded LHDL CT femur)")
     m.add_argument("--truth", help="a truth.json to score the measurement against")
@@ -64,6 +78,11 @@ def run_simulate(args: argparse.Namespace) -> int:
                              oblique_deg=args.oblique, comminution_pieces=args.pieces,
                              fov_mm=args.fov)
     out = case.save(args.out, fmt=args.format)
+    if args.labels:
+        path = case.save_labels(out, args.voxel_size)
+        print(f"{path.name}: proximal 1, distal 2, comminution "
+              f"{', '.join(str(3 + i) for i in range(len(case.comminution))) or 'none'} "
+              f"({args.voxel_size:g} mm voxels)")
     t = case.truth
     print(f"{femur.name} ({t['side']}): gap {t['gap_mm']:.1f} mm, oblique {t['oblique_deg']:.1f}"
           f" deg, {t['comminution_pieces']} comminution piece(s), shortest visible fragment "
@@ -95,8 +114,15 @@ def run_malalignment(args: argparse.Namespace) -> int:
     from ..fracture.plot import plot_reduction
     from ..io import read_mesh
 
-    prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
-    comm = [read_mesh(c) for c in args.comminution]
+    meshes = [a for a in ("proximal", "distal") if getattr(args, a)]
+    if args.comminution is not None:
+        meshes.append("comminution")
+    if args.labels and meshes:
+        raise KneenavError(f"give either --labels or meshes, not both (--labels with "
+                           f"--{', --'.join(meshes)})")
+    if not args.labels and len([m for m in meshes if m != "comminution"]) < 2:
+        raise KneenavError("give --proximal and --distal meshes (and --comminution), or one "
+                           "--labels volume")
     atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
     truth = None
     if args.truth:
@@ -104,12 +130,32 @@ def run_malalignment(args: argparse.Namespace) -> int:
             truth = json.loads(Path(args.truth).read_text())
         except (OSError, ValueError) as exc:
             raise KneenavError(f"cannot read the truth file {args.truth}: {exc}") from None
-    r = malalignment(prox, dist, comm, args.side, atlas)
-    d = r.as_dict()
+    if args.labels:
+        from ..fracture.labels import label_malalignment
+        from ..volume import read_volume
+
+        lr = label_malalignment(read_volume(args.labels), args.side, atlas,
+                                proximal=args.label_proximal, distal=args.label_distal,
+                                comminution=args.label_comminution)
+        r, d = lr.result, lr.as_dict()
+        prox, dist, comm = lr.pieces.proximal, lr.pieces.distal, list(lr.pieces.comminution)
+        print(f"labels {lr.pieces.labels}: {len(comm)} comminution piece(s), voxels "
+              f"{' x '.join(f'{v:g}' for v in lr.pieces.volume.spacing)} mm")
+    else:
+        prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
+        comm = [read_mesh(c) for c in args.comminution or []]
+        r = malalignment(prox, dist, comm, args.side, atlas)
+        d = r.as_dict()
     print(f"atlas {r.atlas}{' (mirrored case)' if r.mirrored else ''}: proximal RMS "
           f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
           f"distal RMS {r.distal_rms_mm:.2f} mm, {r.time_s:.1f} s")
     _table(d, truth, r.within_tolerance)
+    if args.labels:
+        print(f"leg length from voxel counts {d['leg_length_voxels_mm']:.2f} mm (comminution "
+              f"{d['comminution_volume_voxels_mm3']:.0f} mm^3 / mean section "
+              f"{np.mean(d['section_areas_voxels_mm2']):.0f} mm^2); from the meshes "
+              f"{d['leg_length_mm']:.2f} mm (atlas profile), {d['leg_length_sections_mm']:.2f}"
+              " mm (two sections)")
     a = r.after_reduction
     state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")

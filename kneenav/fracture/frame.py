@@ -183,6 +183,8 @@ def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
         if w[f].sum() < MIN_SEED_AREA_MM2 or mask[f].all():
             continue
         for _ in range(3):
+            if np.count_nonzero(f) < 3:  # no plane to fit
+                break
             cen = np.average(c[f], axis=0, weights=w[f])
             n = np.linalg.svd((c[f] - cen) * np.sqrt(w[f])[:, None], full_matrices=False)[2][2]
             n = n if (nrm[f] @ n) @ w[f] >= 0 else -n

@@ -30,6 +30,8 @@ __all__ = ["DEFAULT_LABELS", "SMOOTH_SIGMA_MM", "SLAB_MM", "LabelPieces", "Label
 DEFAULT_LABELS = {"proximal": 1, "distal": 2, "comminution": None}
 #: Gaussian smoothing of each label's mask before marching cubes (mm)
 SMOOTH_SIGMA_MM = 1.0
+#: fraction of the marching-cubes triangles kept for registration
+KEEP_FACES = 0.3
 #: thickness of the slab next to each gap-bordering full section whose voxels give its
 #: area (mm)
 SLAB_MM = 4.0
@@ -66,6 +68,16 @@ def _label_value(v, name: str) -> int:
     return iv
 
 
+def _decimated(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Marching cubes gives ~3 triangles per mm^2; keep ``KEEP_FACES`` of them (quadric
+    decimation keeps the volume to 0.01 %), the original when that would open it."""
+    import fast_simplification
+
+    V, F = fast_simplification.simplify(mesh.vertices, mesh.faces, 1.0 - KEEP_FACES)
+    out = trimesh.Trimesh(V, F, process=True)
+    return out if out.is_watertight and len(out.faces) else mesh
+
+
 def _piece(volume: Volume, mask: np.ndarray, name: str, sigma_mm: float | None):
     field = volume.with_array(mask.astype(np.float32))
     try:
@@ -76,7 +88,7 @@ def _piece(volume: Volume, mask: np.ndarray, name: str, sigma_mm: float | None):
     mesh = surf.mesh
     if not mesh.is_watertight:
         raise KneenavError(f"the {name} label's surface is not closed; check the segmentation")
-    return mesh
+    return _decimated(mesh)
 
 
 def label_pieces(volume: Volume, proximal: int = 1, distal: int = 2,
@@ -98,6 +110,9 @@ def label_pieces(volume: Volume, proximal: int = 1, distal: int = 2,
     a = a.astype(np.int64)
     p, d = _label_value(proximal, "proximal"), _label_value(distal, "distal")
     present = set(int(v) for v in np.unique(a)) - {0}
+    if not present:
+        raise KneenavError("the label volume is empty (every voxel is 0): give the "
+                           "segmentation holding the fracture's pieces")
     if comminution is None:
         comm = tuple(sorted(present - {p, d}))
     else:
@@ -201,27 +216,23 @@ def voxelize(meshes, values, spacing_mm: float = 0.8, margin_mm: float = 3.0) ->
     hi = np.max([m.bounds[1] for m in meshes], axis=0) + margin_mm
     n = np.ceil((hi - lo) / spacing_mm).astype(int) + 1
     labels = np.zeros(n[::-1], np.uint8 if max(values) < 256 else np.uint16)
-    xs = lo[0] + spacing_mm * np.arange(n[0])
-    ys = lo[1] + spacing_mm * np.arange(n[1])
-    X, Y = np.meshgrid(xs, ys)  # (j, i)
     for mesh, v in zip(meshes, values, strict=True):
         if not mesh.is_watertight:
             raise KneenavError(f"the piece of label {v} is not a closed mesh")
-        k0 = max(int(np.floor((mesh.bounds[0, 2] - lo[2]) / spacing_mm)), 0)
-        k1 = min(int(np.ceil((mesh.bounds[1, 2] - lo[2]) / spacing_mm)) + 1, n[2])
-        ks = np.arange(k0, k1)
-        heights = lo[2] + spacing_mm * ks
+        i0, j0, k0 = np.maximum(np.floor((mesh.bounds[0] - lo) / spacing_mm).astype(int), 0)
+        i1, j1, k1 = np.minimum(np.ceil((mesh.bounds[1] - lo) / spacing_mm).astype(int) + 1, n)
+        X, Y = np.meshgrid(lo[0] + spacing_mm * np.arange(i0, i1),
+                           lo[1] + spacing_mm * np.arange(j0, j1))  # (j, i)
+        heights = lo[2] + spacing_mm * np.arange(k0, k1)
         paths = mesh.section_multiplane(plane_origin=[0.0, 0.0, 0.0],
                                         plane_normal=[0.0, 0.0, 1.0], heights=heights)
-        for k, path in zip(ks, paths, strict=True):
+        for k, z, path in zip(range(k0, k1), heights, paths, strict=True):
             if path is None:
                 continue
-            to_2d = np.linalg.inv(path.metadata["to_3D"])
-            P = np.c_[X.ravel(), Y.ravel(), np.full(X.size, heights[k - k0]),
-                      np.ones(X.size)] @ to_2d.T
+            P = np.c_[X.ravel(), Y.ravel(), np.full(X.size, z), np.ones(X.size)] @ \
+                np.linalg.inv(path.metadata["to_3D"]).T
             inside = np.zeros(X.size, bool)
             for poly in path.polygons_full:
                 inside |= shapely.contains_xy(poly, P[:, 0], P[:, 1])
-            sl = labels[k].reshape(-1)
-            sl[inside] = v
+            labels[k, j0:j1, i0:i1][inside.reshape(X.shape)] = v
     return Volume(labels, (spacing_mm,) * 3, tuple(lo), np.eye(3))

@@ -82,6 +82,19 @@ class FractureCase:
         (out / "truth.json").write_text(json.dumps(self.truth, indent=2))
         return out
 
+    def save_labels(self, out_dir, voxel_mm: float = 0.8) -> Path:
+        """Write the pieces as one label volume, ``labels.nii.gz`` (``voxel_mm`` voxels,
+        axis-aligned, the meshes' coordinates as LPS mm): proximal 1, distal 2, the
+        comminution pieces 3, 4, ... (:data:`kneenav.fracture.labels.DEFAULT_LABELS`)."""
+        from ..volume import write_volume
+        from .labels import voxelize
+
+        pieces = [self.proximal, self.distal, *self.comminution]
+        vol = voxelize(pieces, list(range(1, len(pieces) + 1)), voxel_mm)
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        return write_volume(vol, out / "labels.nii.gz")
+
 
 def load_case(directory) -> tuple[trimesh.Trimesh, trimesh.Trimesh, list, dict]:
     """Read a saved case: (proximal, distal, [comminution pieces], truth)."""
