@@ -70,6 +70,13 @@ def add_parser(subparsers) -> None:
                    "surfaces, or either face of a wedge, meets its neighbour on less than this "
                    "share (default 0.60)")
     r.add_argument("--truth", help="truth.json of a simulated case: print the error")
+    r.add_argument("--to-atlas", action="store_true",
+                   help="for comminuted fractures: reduce the distal fragment to an intact "
+                   "femur atlas (the fracture malalignment's pipeline) instead of onto the "
+                   "proximal fracture surface; needs --side")
+    r.add_argument("--atlas", metavar="MESH",
+                   help="with --to-atlas: intact femur mesh (default: embedded LHDL femur)")
+    r.add_argument("--side", choices=("left", "right"), help="with --to-atlas: the femur's side")
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=run_reduce)
     p.set_defaults(func=lambda a: p.print_help() or 2)
@@ -174,12 +181,23 @@ def run_reduce(args: argparse.Namespace) -> int:
         raise KneenavError(
             f"--threshold {args.threshold} is not a bone iso-level: give HU between -1024 "
             f"and 4000 (default {REDUCTION_THRESHOLD_HU:g}, the level the study measured)")
+    if args.to_atlas:
+        bad = [o for o, v in (("--no-ndt", args.no_ndt), ("--max-rms", args.max_rms),
+                              ("--min-overlap", args.min_overlap)) if v]
+        if bad or args.side is None:
+            raise KneenavError("--to-atlas needs --side left|right" if not bad else
+                               f"{', '.join(bad)} apply to the fracture-surface reduction, "
+                               "not to --to-atlas")
+    elif args.atlas or args.side:
+        raise KneenavError("--atlas and --side apply only with --to-atlas")
     out = _out(args.out)
     truth = None
     if args.truth:
         truth = read_json(args.truth)
         if not isinstance(truth, dict) or "transform" not in truth:
             raise KneenavError(f"{args.truth} has no 'transform'; give a kneenav truth.json")
+    if args.to_atlas:
+        return _reduce_to_atlas(args, out, truth, threshold)
     t0 = time.perf_counter()
     vol = read_volume(args.ct)
     t_read = time.perf_counter() - t0
@@ -246,4 +264,49 @@ def run_reduce(args: argparse.Namespace) -> int:
             print(f"wedge error vs truth: {e_mm:.3f} mm, {e_deg:.3f} deg")
     print(f"written {out / 'reduction.json'}, {written}, before_after.png")
     print(f"verdict: {red.verdict.summary()}")
+    return 0 if red.accepted else REJECTED_STATUS
+
+
+def _reduce_to_atlas(args: argparse.Namespace, out: Path, truth, threshold: float) -> int:
+    from ..atlas import load_atlas, load_default_atlas
+    from ..ct import write_mesh
+    from ..fracture.atlas_reduction import reduce_to_atlas
+    from ..fracture.plot import plot_reduction
+    from ..fracture.reduction import reduction_errors
+    from ..io import write_json_atomic
+    from ..volume import read_volume
+
+    t0 = time.perf_counter()
+    vol = read_volume(args.ct)
+    atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
+    red = reduce_to_atlas(vol, args.side, atlas, threshold_hu=threshold, frame=args.frame)
+    d = {**red.to_dict(), "ct": str(args.ct), "frame": args.frame,
+         "times_s": {"total": time.perf_counter() - t0}}
+    write_json_atomic(out / "reduction.json", d)
+    write_itk_transform(red.transform, out / "reduction.tfm")
+    pieces = red.measurement.pieces
+    write_mesh(pieces.proximal, out / "proximal.stl")
+    write_mesh(pieces.distal, out / "distal_scanned.stl")
+    reduced = pieces.distal.copy()
+    reduced.apply_transform(red.transform)
+    write_mesh(reduced, out / "distal_reduced.stl")
+    for name in WEDGE_FILES:  # no wedge plan here: older files would contradict this one
+        (out / name).unlink(missing_ok=True)
+    plot_reduction(pieces.proximal, pieces.distal, list(pieces.comminution),
+                   red.measurement.result, out / "before_after.png")
+    r, p = red.measurement.result, red.robot
+    print(f"atlas {r.atlas}: fragments {red.proximal} (proximal), {red.distal} (distal), "
+          f"comminution {list(red.comminution) or 'none'}; proximal RMS "
+          f"{r.proximal_rms_mm:.2f} mm, distal RMS {r.distal_rms_mm:.2f} mm")
+    print(f"robot parameters ({args.frame} frame, about the distal full section's centre): "
+          f"alpha {p.alpha:.2f}, beta {p.beta:.2f}, gamma {p.gamma:.2f} deg; "
+          f"tx {p.tx:.2f}, ty {p.ty:.2f}, tz {p.tz:.2f} mm")
+    if truth is not None:
+        e_mm, e_deg = reduction_errors(red.transform, np.asarray(truth["transform"], float),
+                                       red.distal_points())
+        print(f"error vs truth: {e_mm:.3f} mm (distal points within 20 mm of the pivot, "
+              f"mean), {e_deg:.3f} deg")
+    print(f"written {out / 'reduction.json'}, reduction.tfm, proximal.stl, "
+          "distal_scanned.stl, distal_reduced.stl, before_after.png")
+    print(f"verdict: {red.summary()}")
     return 0 if red.accepted else REJECTED_STATUS

@@ -1,0 +1,149 @@
+"""Reduction of a comminuted fracture in a CT to an atlas (issue #11, item 5's option).
+
+When the fracture surfaces do not fit each other (comminution: bone missing between the
+fragments), the distal fragment's reduced pose comes from an intact femur instead: the
+CT's fragments (:func:`kneenav.ct.fragments.identify_fragments`) become a label volume,
+the two largest are the proximal (the higher along the CT's z, superior) and distal
+fragments and every other one comminution, and the label-volume malalignment
+(:func:`kneenav.fracture.labels.label_malalignment`) registers an atlas to the proximal
+fragment and the distal fragment to the atlas. Its reduction, brought back into the CT's
+patient coordinates, carries the distal fragment from its scanned pose to its reduced pose
+(LPS, mm), the convention of :func:`kneenav.fracture.reduction.reduce_fracture`; the robot
+parameters are about the distal fragment's gap-bordering full section's centre.
+
+With another person's atlas the reduced pose inherits the atlas's anatomy: errors of
+several mm / deg are expected (README, "Femoral shaft fractures").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..ct import crop_to_bone
+from ..ct.fragments import Fragments, identify_fragments
+from ..errors import KneenavError
+from ..method.verdict import Verdict
+from ..transforms import apply, invert
+from ..volume import Volume
+from .labels import LabelMalalignment, label_malalignment
+from .reduction import REDUCTION_THRESHOLD_HU
+from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
+
+__all__ = ["AtlasReduction", "reduce_to_atlas", "MAX_ATLAS_RMS_MM", "MAX_OVERLAP_MM"]
+
+#: an atlas fit worse than this (mm; another person's femur fits at 1-2 mm) is rejected
+MAX_ATLAS_RMS_MM = 2.5
+#: reduced fragments interpenetrating deeper than this (mm) are rejected
+MAX_OVERLAP_MM = 0.5
+ATLAS_WARNING = ("reduced to an atlas: the pose inherits the atlas's anatomy (another "
+                 "person's femur: errors of several mm / deg expected)")
+
+
+@dataclass(frozen=True, eq=False)
+class AtlasReduction:
+    """A reduction planned against an atlas, with the malalignment it came from."""
+
+    transform: np.ndarray  #: distal fragment, scanned -> reduced pose, CT LPS mm
+    robot: RobotParameters
+    robot_frame: RobotFrame
+    verdict: Verdict
+    measurement: LabelMalalignment
+    fragments: Fragments
+    proximal: int  #: fragment labels in ``fragments``
+    distal: int
+    comminution: tuple
+    threshold_hu: float
+
+    @property
+    def accepted(self) -> bool:
+        return self.verdict.accepted
+
+    def summary(self) -> str:
+        """One line: ACCEPT / REJECT, the atlas fits, the reasons and the warning."""
+        v = self.verdict
+        s = f"{'ACCEPT' if v.accepted else 'REJECT'}: atlas fit RMS {v.rms_mm:.2f} mm"
+        if v.reasons:
+            s += "; " + "; ".join(v.reasons)
+        return s + "; warning: " + "; ".join(v.warnings)
+
+    def distal_points(self, radius_mm: float = 20.0) -> np.ndarray:
+        """The distal fragment's surface vertices within ``radius_mm`` of the pivot (its
+        broken end, scanned pose; LPS mm), where the reduction's error is measured."""
+        v = self.measurement.pieces.distal.vertices
+        return v[np.linalg.norm(v - self.robot_frame.pivot, axis=1) < radius_mm]
+
+    def to_dict(self) -> dict:
+        m = self.measurement.as_dict()
+        v = self.verdict.to_dict()
+        v["inlier_fraction"] = None  # not measured by the atlas fits
+        return {
+            "transform": self.transform.tolist(),
+            "convention": "carries the distal fragment from its scanned pose to its reduced "
+                          "pose; CT patient coordinates (LPS, mm)",
+            "method": "atlas",
+            "atlas": m["atlas"],
+            "verdict": v,
+            "threshold_hu": self.threshold_hu,
+            "robot": {**self.robot.to_dict(), **self.robot_frame.to_dict()},
+            "proximal_fragment": self.proximal,
+            "distal_fragment": self.distal,
+            "comminution_fragments": list(self.comminution),
+            "fragments_mm3": list(self.fragments.volumes_mm3),
+            "malalignment": m,
+        }
+
+
+def _verdict(m: LabelMalalignment) -> Verdict:
+    r = m.result
+    reasons = []
+    if r.rotation_ambiguous:
+        reasons.append("the periaxial rotation is ambiguous (fits turned about the shaft fit "
+                       "about equally well): rotation and x/y unreliable")
+    if not r.fits_converged:
+        reasons.append("an atlas registration stopped at its iteration cap")
+    rms = max(r.proximal_rms_mm, r.distal_rms_mm)
+    if rms > MAX_ATLAS_RMS_MM:
+        reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")
+    a = r.after_reduction
+    if a.overlap and a.depth_mm > MAX_OVERLAP_MM:
+        reasons.append(f"reduced fragments interpenetrate by {a.depth_mm:.2f} mm > "
+                       f"{MAX_OVERLAP_MM:g} mm")
+    return Verdict(accepted=not reasons, reasons=tuple(reasons), warnings=(ATLAS_WARNING,),
+                   rms_mm=float(rms), inlier_fraction=float("nan"), n_points=0,
+                   converged=bool(r.fits_converged), scales=tuple(r.scales))
+
+
+def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
+                    threshold_hu: float = REDUCTION_THRESHOLD_HU, frame: str = "patient",
+                    fragments: Fragments | None = None) -> AtlasReduction:
+    """Plan the distal fragment's reduction in ``ct`` against an intact femur ``atlas``
+    (default: the embedded LHDL femur; a left ``side`` is mirrored onto a right atlas)."""
+    if frame not in ("patient", "anatomical"):
+        raise KneenavError(f"frame must be 'patient' or 'anatomical', got {frame!r}")
+    if fragments is None:
+        ct = crop_to_bone(ct, threshold_hu)
+        fragments = identify_fragments(ct, threshold_hu)
+    lab = fragments.labels
+    if len(fragments.main) < 2:
+        raise KneenavError(f"found {len(fragments.main)} main fragment(s) in the CT; a "
+                           "reduction needs two (is the bone broken and the threshold right?)")
+    a, b = fragments.main[:2]
+    T = lab.ijk_to_lps
+    z = {k: float((np.argwhere(lab.array == k)[:, ::-1].mean(axis=0) @ T[2, :3]) + T[2, 3])
+         for k in (a, b)}
+    prox, dist = (a, b) if z[a] > z[b] else (b, a)  # LPS z is superior: the hip's side
+    comm = tuple(k for k in range(1, len(fragments.volumes_mm3) + 1) if k not in (a, b))
+    m = label_malalignment(lab, side, atlas, proximal=prox, distal=dist, comminution=comm)
+    r = m.result
+    to_f = r.input_to_frame
+    T_red = invert(to_f) @ r.distal_reduction @ to_f
+    # the pivot: the centre of the distal fragment's full section beside the gap
+    # (case frame, reduced pose) brought back to its scanned pose in the CT
+    pivot = apply(invert(r.distal_reduction @ to_f),
+                  np.array([[0.0, 0.0, r.section_levels_mm[1]]]))[0]
+    up = invert(to_f)[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
+    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m), m, fragments,
+                          prox, dist, comm, float(threshold_hu))
