@@ -145,8 +145,11 @@ def fracture_faces(mesh, reference: Surface, transform=None, *,
 PLANE_TOLERANCE_MM = 1.0
 #: ... whose normals lie within this angle of the plane's normal (deg)
 PLANE_NORMAL_DEG = 45.0
-#: seeds of a near-planar patch: connected faces this deep inside the reference, at
-#: least this large together (mm^2)
+#: seeds of a near-planar patch: connected faces this deep inside the reference, facing
+#: within this angle of the shaft axis (deg; a shaft fracture's surface runs across the
+#: shaft, the bone surface along it) ...
+SEED_AXIS_DEG = 60.0
+#: ... at least this large together (mm^2)
 MIN_SEED_AREA_MM2 = 30.0
 
 
@@ -165,18 +168,24 @@ def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
 
     A marching-cubes face of a (lightly smoothed) label is a staircase, not one coplanar
     facet. Seeds are connected faces lying more than ``DEEP_MM`` inside ``reference``
-    (``transform``: piece -> reference); a plane fitted to each seed (area-weighted) grows
-    to the connected faces within ``PLANE_TOLERANCE_MM`` of it whose normals lie within
-    ``PLANE_NORMAL_DEG`` of its normal (fitted again, twice). A patch of at least
-    ``MIN_CAP_AREA_MM2`` lying, area-weighted, deeper than ``DEEP_MM`` is a fracture face.
+    (``transform``: piece -> reference, which lies in its fracture frame, z the shaft)
+    and facing within ``SEED_AXIS_DEG`` of its z axis (a thinner patient's shaft surface
+    can lie deep inside another person's atlas, but it faces sideways); a plane fitted to
+    each seed (area-weighted) grows to the connected faces within ``PLANE_TOLERANCE_MM``
+    of it whose normals lie within ``PLANE_NORMAL_DEG`` of its normal (fitted again,
+    twice). A patch of at least ``MIN_CAP_AREA_MM2`` lying, area-weighted, deeper than
+    ``DEEP_MM`` is a fracture face.
     """
     m = _as_trimesh(mesh)
     c = np.asarray(m.triangles_center, float)
     cr = c if transform is None else trimesh.transform_points(c, transform)
     depth = -reference.signed_distance(cr)
     w, nrm = m.area_faces, m.face_normals
+    nr = nrm if transform is None else nrm @ np.asarray(transform, float)[:3, :3].T
+    nz = nr[:, 2] / np.maximum(np.linalg.norm(nr, axis=1), 1e-12)
     cos_n = np.cos(np.radians(PLANE_NORMAL_DEG))
-    seeds = _components(m, depth > DEEP_MM)
+    across = np.abs(nz) > np.cos(np.radians(SEED_AXIS_DEG))
+    seeds = _components(m, (depth > DEEP_MM) & across)
     mask = np.zeros(len(m.faces), dtype=bool)
     for s in np.unique(seeds[seeds >= 0]):
         f = seeds == s
