@@ -4,7 +4,8 @@ When the fracture surfaces do not fit each other (comminution: bone missing betw
 fragments), the distal fragment's reduced pose comes from an intact femur instead: the
 CT's fragments (:func:`kneenav.ct.fragments.identify_fragments`) become a label volume,
 the two largest are the proximal (the higher along the CT's z, superior) and distal
-fragments and every other one comminution, and the label-volume malalignment
+fragments and every other main one comminution (pieces below the fragment size limit
+are left out, as in the default reduction), and the label-volume malalignment
 (:func:`kneenav.fracture.labels.label_malalignment`) registers an atlas to the proximal
 fragment and the distal fragment to the atlas. Its reduction, brought back into the CT's
 patient coordinates, carries the distal fragment from its scanned pose to its reduced pose
@@ -35,6 +36,9 @@ __all__ = ["AtlasReduction", "reduce_to_atlas", "MAX_ATLAS_RMS_MM", "MAX_OVERLAP
 
 #: an atlas fit worse than this (mm; another person's femur fits at 1-2 mm) is rejected
 MAX_ATLAS_RMS_MM = 2.5
+#: a broken CT fragment's fracture surface is rough (a 1-3 mm relief): its near-planar
+#: patch takes faces this far from its plane (mm)
+ROUGH_PLANE_TOLERANCE_MM = 3.0
 #: reduced fragments interpenetrating deeper than this (mm) are rejected
 MAX_OVERLAP_MM = 0.5
 ATLAS_WARNING = ("reduced to an atlas: the pose inherits the atlas's anatomy (another "
@@ -134,8 +138,10 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
     z = {k: float((np.argwhere(lab.array == k)[:, ::-1].mean(axis=0) @ T[2, :3]) + T[2, 3])
          for k in (a, b)}
     prox, dist = (a, b) if z[a] > z[b] else (b, a)  # LPS z is superior: the hip's side
-    comm = tuple(k for k in range(1, len(fragments.volumes_mm3) + 1) if k not in (a, b))
-    m = label_malalignment(lab, side, atlas, proximal=prox, distal=dist, comminution=comm)
+    # the other main fragments are the comminution; small ones (specks) are left out
+    comm = tuple(fragments.main[2:])
+    m = label_malalignment(lab, side, atlas, proximal=prox, distal=dist, comminution=comm,
+                           plane_tolerance_mm=ROUGH_PLANE_TOLERANCE_MM)
     r = m.result
     to_f = r.input_to_frame
     T_red = invert(to_f) @ r.distal_reduction @ to_f

@@ -109,7 +109,7 @@ DEEP_MM = 3.0
 
 
 def fracture_faces(mesh, reference: Surface, transform=None, *,
-                   near_planar: bool = False) -> np.ndarray:
+                   near_planar: bool | float = False) -> np.ndarray:
     """Faces of a piece that are its planar fracture (or cut) surfaces, not bone surface.
 
     A cut face is a patch of adjacent coplanar faces (trimesh facets) of at least
@@ -119,11 +119,13 @@ def fracture_faces(mesh, reference: Surface, transform=None, *,
     terraces of a voxel-staircase surface lie on the bone surface and are not taken. The
     fracture surfaces must be planar (osteotomy cuts, or a segmentation closed by planar
     caps). ``near_planar=True`` (a marching-cubes surface of a voxel label) takes
-    near-planar patches instead (:func:`near_planar_faces`). Returns a boolean face mask.
+    near-planar patches instead (:func:`near_planar_faces`; a number: their plane
+    tolerance in mm, for rough fracture surfaces). Returns a boolean face mask.
     """
     m = _as_trimesh(mesh)
-    if near_planar:
-        return near_planar_faces(m, reference, transform)
+    if near_planar is not False:
+        tol = PLANE_TOLERANCE_MM if near_planar is True else float(near_planar)
+        return near_planar_faces(m, reference, transform, tolerance_mm=tol)
     mask = np.zeros(len(m.faces), dtype=bool)
     big = [f for f, a in zip(m.facets, m.facets_area, strict=True) if a >= MIN_CAP_AREA_MM2]
     if not big:
@@ -163,7 +165,8 @@ def _components(m: trimesh.Trimesh, sel: np.ndarray) -> np.ndarray:
     return np.where(sel, lab, -1)
 
 
-def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
+def near_planar_faces(mesh, reference: Surface, transform=None, *,
+                      tolerance_mm: float = PLANE_TOLERANCE_MM) -> np.ndarray:
     """Fracture faces of a voxelized piece: near-planar patches spanning the bone's interior.
 
     A marching-cubes face of a (lightly smoothed) label is a staircase, not one coplanar
@@ -171,7 +174,7 @@ def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
     (``transform``: piece -> reference, which lies in its fracture frame, z the shaft)
     and facing within ``SEED_AXIS_DEG`` of its z axis (a thinner patient's shaft surface
     can lie deep inside another person's atlas, but it faces sideways); a plane fitted to
-    each seed (area-weighted) grows to the connected faces within ``PLANE_TOLERANCE_MM``
+    each seed (area-weighted) grows to the connected faces within ``tolerance_mm``
     of it whose normals lie within ``PLANE_NORMAL_DEG`` of its normal (fitted again,
     twice). A patch of at least ``MIN_CAP_AREA_MM2`` lying, area-weighted, deeper than
     ``DEEP_MM`` is a fracture face.
@@ -197,7 +200,7 @@ def near_planar_faces(mesh, reference: Surface, transform=None) -> np.ndarray:
             cen = np.average(c[f], axis=0, weights=w[f])
             n = np.linalg.svd((c[f] - cen) * np.sqrt(w[f])[:, None], full_matrices=False)[2][2]
             n = n if (nrm[f] @ n) @ w[f] >= 0 else -n
-            ok = (np.abs((c - cen) @ n) < PLANE_TOLERANCE_MM) & (nrm @ n > cos_n)
+            ok = (np.abs((c - cen) @ n) < tolerance_mm) & (nrm @ n > cos_n)
             grown = _components(m, ok)
             ids = np.unique(grown[f & ok])
             if not len(ids):

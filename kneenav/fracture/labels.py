@@ -162,6 +162,7 @@ class LabelMalalignment:
 def label_malalignment(volume: Volume, side: str, atlas=None, *, proximal: int = 1,
                        distal: int = 2, comminution=None,
                        smooth_sigma_mm: float | None = SMOOTH_SIGMA_MM,
+                       plane_tolerance_mm: float | None = None,
                        **kwargs) -> LabelMalalignment:
     """:func:`kneenav.fracture.malalignment.malalignment` of a label volume's pieces.
 
@@ -169,11 +170,14 @@ def label_malalignment(volume: Volume, side: str, atlas=None, *, proximal: int =
     also given from voxel counts: the comminution's voxels over the mean area of the two
     gap-bordering full sections, each counted in a ``SLAB_MM`` slab beside the section
     (proximal above, distal below, in the case frame after reduction).
+    ``plane_tolerance_mm``: of the near-planar fracture faces (default
+    :data:`kneenav.fracture.frame.PLANE_TOLERANCE_MM`; larger for rough fracture surfaces).
     """
     pieces = label_pieces(volume, proximal, distal, comminution,
                           smooth_sigma_mm=smooth_sigma_mm)
     r = malalignment(pieces.proximal, pieces.distal, list(pieces.comminution), side, atlas,
-                     near_planar=True, **kwargs)
+                     near_planar=True if plane_tolerance_mm is None else plane_tolerance_mm,
+                     **kwargs)
     lp, ld = r.section_levels_mm
     to_f = r.input_to_frame
     a_p = slab_area_mm2(pieces.masks[pieces.labels["proximal"]], volume, to_f, lp,

@@ -239,7 +239,7 @@ def malalignment(
     rng: np.random.Generator | None = None,
     n_points: int = 600,
     n_angles: int = 8,
-    near_planar: bool = False,
+    near_planar: bool | float = False,
 ) -> MalalignmentResult:
     """Measure the distal fragment's malalignment from the three pieces of one scan.
 
@@ -249,7 +249,8 @@ def malalignment(
     intact femur with landmarks (default: the embedded LHDL CT right femur). ``rng``
     draws the surface samples (default seed 0: deterministic). ``near_planar``: the pieces
     are marching-cubes surfaces of voxel labels, whose fracture faces are near-planar
-    staircases, not planar caps (:func:`kneenav.fracture.frame.near_planar_faces`).
+    staircases, not planar caps (:func:`kneenav.fracture.frame.near_planar_faces`; a
+    number: the patches' plane tolerance in mm, for rough fracture surfaces).
     """
     t_start = time.perf_counter()
     timings = {}
