@@ -59,6 +59,9 @@ class AtlasReduction:
     distal: int
     comminution: tuple
     threshold_hu: float
+    #: where the distal fragment's axial position came from: "leg length" (the
+    #: comminution's volume) or "registration" (no comminution: its fit to the atlas)
+    axial_from: str = "leg length"
 
     @property
     def accepted(self) -> bool:
@@ -94,6 +97,7 @@ class AtlasReduction:
             "proximal_fragment": self.proximal,
             "distal_fragment": self.distal,
             "comminution_fragments": list(self.comminution),
+            "axial_from": self.axial_from,
             "fragments_mm3": list(self.fragments.volumes_mm3),
             "malalignment": m,
         }
@@ -144,12 +148,20 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
                            plane_tolerance_mm=ROUGH_PLANE_TOLERANCE_MM)
     r = m.result
     to_f = r.input_to_frame
-    T_red = invert(to_f) @ r.distal_reduction @ to_f
+    # the axial position: from the leg length the comminution implies; with no
+    # comminution (the faces interlock) from the distal fit to the atlas itself (measured:
+    # the leg-length placement of two rough faces put an oracle 19 mm off along the shaft)
+    shift = 0.0 if comm else -float(r.timings.get("axial_correction_mm", 0.0))
+    S = np.eye(4)
+    S[2, 3] = shift
+    reduction = S @ r.distal_reduction  # case frame; the shift is along its z
+    T_red = invert(to_f) @ reduction @ to_f
     # the pivot: the centre of the distal fragment's full section beside the gap
     # (case frame, reduced pose) brought back to its scanned pose in the CT
-    pivot = apply(invert(r.distal_reduction @ to_f),
-                  np.array([[0.0, 0.0, r.section_levels_mm[1]]]))[0]
+    pivot = apply(invert(reduction @ to_f),
+                  np.array([[0.0, 0.0, r.section_levels_mm[1] + shift]]))[0]
     up = invert(to_f)[:3, :3] @ np.array([0.0, 0.0, 1.0])
     rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
     return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m), m, fragments,
-                          prox, dist, comm, float(threshold_hu))
+                          prox, dist, comm, float(threshold_hu),
+                          "leg length" if comm else "registration")
