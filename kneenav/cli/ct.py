@@ -301,6 +301,10 @@ def _reduce_to_atlas(args: argparse.Namespace, out: Path, truth, threshold: floa
     print(f"robot parameters ({args.frame} frame, about the distal full section's centre): "
           f"alpha {p.alpha:.2f}, beta {p.beta:.2f}, gamma {p.gamma:.2f} deg; "
           f"tx {p.tx:.2f}, ty {p.ty:.2f}, tz {p.tz:.2f} mm")
+    a = red.after
+    state = f"interpenetration {a.depth_mm:.2f} mm" if a.overlap else "no overlap"
+    print(f"after reduction: {state}, gap {a.gap_mm:.2f} mm; distal axial position from the "
+          f"{red.axial_from}")
     if truth is not None:
         e_mm, e_deg = reduction_errors(red.transform, np.asarray(truth["transform"], float),
                                        red.distal_points())

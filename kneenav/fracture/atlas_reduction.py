@@ -28,6 +28,7 @@ from ..errors import KneenavError
 from ..method.verdict import Verdict
 from ..transforms import apply, invert
 from ..volume import Volume
+from .collision import Contact, contact
 from .labels import LabelMalalignment, label_malalignment
 from .reduction import REDUCTION_THRESHOLD_HU
 from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
@@ -62,6 +63,8 @@ class AtlasReduction:
     #: where the distal fragment's axial position came from: "leg length" (the
     #: comminution's volume) or "registration" (no comminution: its fit to the atlas)
     axial_from: str = "leg length"
+    #: python-fcl contact of the proximal and the reduced distal fragment
+    after: Contact | None = None
 
     @property
     def accepted(self) -> bool:
@@ -98,12 +101,14 @@ class AtlasReduction:
             "distal_fragment": self.distal,
             "comminution_fragments": list(self.comminution),
             "axial_from": self.axial_from,
+            "interpenetration_mm": None if self.after is None else self.after.depth_mm,
+            "gap_mm": None if self.after is None else self.after.gap_mm,
             "fragments_mm3": list(self.fragments.volumes_mm3),
             "malalignment": m,
         }
 
 
-def _verdict(m: LabelMalalignment) -> Verdict:
+def _verdict(m: LabelMalalignment, after: Contact) -> Verdict:
     r = m.result
     reasons = []
     if r.rotation_ambiguous:
@@ -114,7 +119,7 @@ def _verdict(m: LabelMalalignment) -> Verdict:
     rms = max(r.proximal_rms_mm, r.distal_rms_mm)
     if rms > MAX_ATLAS_RMS_MM:
         reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")
-    a = r.after_reduction
+    a = after
     if a.overlap and a.depth_mm > MAX_OVERLAP_MM:
         reasons.append(f"reduced fragments interpenetrate by {a.depth_mm:.2f} mm > "
                        f"{MAX_OVERLAP_MM:g} mm")
@@ -162,6 +167,10 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
                   np.array([[0.0, 0.0, r.section_levels_mm[1] + shift]]))[0]
     up = invert(to_f)[:3, :3] @ np.array([0.0, 0.0, 1.0])
     rf = patient_frame(pivot) if frame == "patient" else anatomical_frame(pivot, up)
-    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m), m, fragments,
+    reduced = m.pieces.distal.copy()
+    reduced.apply_transform(T_red)
+    after = contact(m.pieces.proximal, reduced)  # the fragments in the planned pose
+    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m, after), m,
+                          fragments,
                           prox, dist, comm, float(threshold_hu),
-                          "leg length" if comm else "registration")
+                          "leg length" if comm else "registration", after)
