@@ -33,13 +33,16 @@ from .labels import LabelMalalignment, label_malalignment
 from .reduction import REDUCTION_THRESHOLD_HU
 from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
-__all__ = ["AtlasReduction", "reduce_to_atlas", "MAX_ATLAS_RMS_MM", "MAX_OVERLAP_MM"]
+__all__ = ["AtlasReduction", "reduce_to_atlas", "MAX_ATLAS_RMS_MM", "MAX_OVERLAP_MM",
+           "MAX_GAP_MM"]
 
 #: an atlas fit worse than this (mm; another person's femur fits at 1-2 mm) is rejected
 MAX_ATLAS_RMS_MM = 2.5
 #: a broken CT fragment's fracture surface is rough (a 1-3 mm relief): its near-planar
 #: patch takes faces this far from its plane (mm)
 ROUGH_PLANE_TOLERANCE_MM = 3.0
+#: with no comminution the reduced fragments must meet: a larger gap (mm) is rejected
+MAX_GAP_MM = 2.0
 #: reduced fragments interpenetrating deeper than this (mm) are rejected
 MAX_OVERLAP_MM = 0.5
 ATLAS_WARNING = ("reduced to an atlas: the pose inherits the atlas's anatomy (another "
@@ -108,9 +111,13 @@ class AtlasReduction:
         }
 
 
-def _verdict(m: LabelMalalignment, after: Contact) -> Verdict:
+def _verdict(m: LabelMalalignment, after: Contact, comminuted: bool) -> Verdict:
     r = m.result
     reasons = []
+    if not comminuted and not after.overlap and after.gap_mm > MAX_GAP_MM:
+        reasons.append(f"no comminution between the fragments, yet the reduced fragments are "
+                       f"{after.gap_mm:.1f} mm apart (> {MAX_GAP_MM:g} mm): the atlas's "
+                       "length does not fit this femur")
     if r.rotation_ambiguous:
         reasons.append("the periaxial rotation is ambiguous (fits turned about the shaft fit "
                        "about equally well): rotation and x/y unreliable")
@@ -170,7 +177,7 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
     reduced = m.pieces.distal.copy()
     reduced.apply_transform(T_red)
     after = contact(m.pieces.proximal, reduced)  # the fragments in the planned pose
-    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m, after), m,
+    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m, after, bool(comm)), m,
                           fragments,
                           prox, dist, comm, float(threshold_hu),
                           "leg length" if comm else "registration", after)
