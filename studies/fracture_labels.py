@@ -1,7 +1,8 @@
 """Label-volume input against mesh input for the fracture malalignment (issue #10, item 5).
 
-Each case of the fracture study's configurations (the same simulated fractures as
-``studies/fracture_malalignment.py``, seed 0) is measured twice per atlas: from the
+Each case (a femur x one of the fracture study's 3 configurations,
+``kneenav.fracture.study.CONFIGURATIONS``, drawn from ``--seed``) is measured twice per
+atlas: from the
 simulator's closed meshes, and from the same pieces voxelized into one label volume
 (``kneenav.fracture.labels.voxelize``, 0.8 mm voxels) read back through marching cubes
 (``label_malalignment``). Arms: ``own`` (the patient's own intact femur, the oracle) and
