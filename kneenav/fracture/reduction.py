@@ -217,10 +217,11 @@ def reduce_fracture(
         raise KneenavError(
             f"found {len(fr.main)} main fragments (a comminuted fracture): more pieces than "
             "the planner handles, a limit of the planner, not a mistake in the CT (it plans "
-            "two-fragment and wedge, three-fragment, fractures only; reduction to an atlas or "
-            "the mirrored contralateral femur is not built yet). Try another --threshold (at "
-            "which small pieces may merge with their neighbours), or in Python give "
-            "reduce_fracture(fragments=...) the two or three pieces to align"
+            "two-fragment and wedge, three-fragment, fractures only). Plan it against an atlas "
+            "instead (`kneenav ct reduce CT --to-atlas --side left|right [--atlas MESH]`: the "
+            "two largest pieces as proximal and distal, the others as comminution), try "
+            "another --threshold (at which small pieces may merge with their neighbours), or "
+            "in Python give reduce_fracture(fragments=...) the two or three pieces to align"
         )
     stage("surfaces")
     a, b = fr.main[:2]  # the wedge, when there is one, is the smallest main fragment
