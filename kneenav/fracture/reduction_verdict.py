@@ -123,8 +123,8 @@ def judge_reduction(fit: FragmentFit, interpenetration_mm: float, *,
     if touching > policy.warn_touching:
         warnings.append(
             f"{100 * touching:.0f}% of the distal fracture surface touched the proximal "
-            "fragment in the scan (< 1 mm): the CT does not resolve the faces there; expect "
-            "up to ~1 deg error")
+            "fragment in the scan (< 1 mm): the CT does not resolve the faces there; such "
+            "plans erred 0.5-1.2 deg about the shaft on synthetic CTs: check the rotation")
     if not ref.converged:
         warnings.append(f"the symmetric refinement stopped at {ref.iterations} iterations")
     return Verdict(
