@@ -460,30 +460,27 @@ class TriangleTree:
         raise ValueError(f"tracker kind must be 'grid' or 'list', got {kind!r}")
 
 
-class Tracker:
-    """Exact closest points for the same n points as they move (see ``_track``)."""
+class Follower:
+    """What every tracker shares: the same n points followed through one ICP run, their
+    previous triangles, counters, and libigl's tie settling; a subclass answers the
+    queries (``_answer``: fills sq, tri, C and returns how many fell back to the tree)."""
 
-    kind = "list"
+    kind = "?"
 
-    def __init__(self, tree: TriangleTree, n: int, margin_mm: float, capacity: int) -> None:
+    def __init__(self, tree: TriangleTree, n: int) -> None:
         self.tree = tree
         self.n = int(n)
-        self.margin = float(margin_mm)
-        self.factor = MARGIN_FACTOR
-        self.margin_max = MAX_MARGIN_MM
-        self.p0 = np.zeros((self.n, 3))
-        self.reach = np.zeros(self.n)
-        self.lists = np.zeros((self.n, int(capacity)), np.int64)
-        self.lists_d = np.zeros((self.n, int(capacity)))
-        self.n_in = np.full(self.n, -1, np.int64)
         self.prev = np.full(self.n, -1, np.int64)
-        #: how many point queries fell back to the tree (the rest: certified from the list)
+        #: how many point queries fell back to the tree (the rest: answered by the tracker)
         self.fallbacks = 0
         self.queries = 0
         #: how many point queries were ties settled by libigl (see TriangleTree.break_ties)
         self.ties = 0
         #: settle ties as libigl does (set per ICP run by Surface.tracker)
         self.libigl_ties = True
+
+    def _answer(self, P, sq, tri, C) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def query(self, P: np.ndarray, ties: bool | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -493,10 +490,30 @@ class Tracker:
         if P.shape != (self.n, 3):
             raise ValueError(f"the tracker follows {self.n} points, got an array {P.shape}")
         sq, tri, C = np.empty(self.n), np.empty(self.n, np.int64), np.empty((self.n, 3))
-        self.fallbacks += _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in,
-                                 self.prev, self.margin, self.factor, self.margin_max,
-                                 *self.tree._arrays(), sq, tri, C)
+        self.fallbacks += self._answer(P, sq, tri, C)
         if self.libigl_ties if ties is None else ties:
             self.ties += self.tree.break_ties(P, sq, tri, C)
         self.queries += self.n
         return sq, tri, C
+
+
+class Tracker(Follower):
+    """Exact closest points for the same n points as they move (see ``_track``)."""
+
+    kind = "list"
+
+    def __init__(self, tree: TriangleTree, n: int, margin_mm: float, capacity: int) -> None:
+        super().__init__(tree, n)
+        self.margin = float(margin_mm)
+        self.factor = MARGIN_FACTOR
+        self.margin_max = MAX_MARGIN_MM
+        self.p0 = np.zeros((self.n, 3))
+        self.reach = np.zeros(self.n)
+        self.lists = np.zeros((self.n, int(capacity)), np.int64)
+        self.lists_d = np.zeros((self.n, int(capacity)))
+        self.n_in = np.full(self.n, -1, np.int64)
+
+    def _answer(self, P, sq, tri, C) -> int:
+        return _track(P, self.p0, self.reach, self.lists, self.lists_d, self.n_in, self.prev,
+                      self.margin, self.factor, self.margin_max, *self.tree._arrays(), sq, tri,
+                      C)

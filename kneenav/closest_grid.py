@@ -22,7 +22,7 @@ import threading
 import numpy as np
 from numba import njit
 
-from .closest import _better, _box_sq, _search, _tri_closest
+from .closest import Follower, _better, _box_sq, _search, _tri_closest
 
 __all__ = ["CandidateGrid", "CELL_MM", "BAND_MM"]
 
@@ -317,38 +317,19 @@ class CandidateGrid:
             self.keys, self.vals = keys, vals
 
 
-class GridTracker:
+class GridTracker(Follower):
     """Exact closest points of the same n points as they move (one ICP run), answered by
     the tree's :class:`CandidateGrid`: the interface of :class:`kneenav.closest.Tracker`,
-    the same answers."""
+    the same answers; ``fallbacks`` counts the queries answered by the tree (outside the
+    grid's box or band)."""
 
     kind = "grid"
 
     def __init__(self, tree, n: int) -> None:
-        self.tree = tree
+        super().__init__(tree, n)
         self.grid = tree.grid
-        self.n = int(n)
-        self.prev = np.full(self.n, -1, np.int64)
-        #: point queries answered by the tree (outside the grid's box or band)
-        self.fallbacks = 0
-        self.queries = 0
-        #: point queries that were ties settled by libigl (TriangleTree.break_ties)
-        self.ties = 0
-        #: settle ties as libigl does (set per ICP run by Surface.tracker)
-        self.libigl_ties = True
 
-    def query(self, P: np.ndarray, ties: bool | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(squared distances, triangle ids, closest points) of the n points at P; ``ties``
-        as for :meth:`~kneenav.closest.TriangleTree.query` (None: ``libigl_ties``)."""
-        P = np.ascontiguousarray(P, dtype=np.float64)
-        if P.shape != (self.n, 3):
-            raise ValueError(f"the tracker follows {self.n} points, got an array {P.shape}")
-        sq, tri, C = np.empty(self.n), np.empty(self.n, np.int64), np.empty((self.n, 3))
+    def _answer(self, P, sq, tri, C) -> int:
         before = int(self.grid.st[3])
         self.grid.query(P, self.prev, sq, tri, C)
-        self.fallbacks += int(self.grid.st[3]) - before
-        if self.libigl_ties if ties is None else ties:
-            self.ties += self.tree.break_ties(P, sq, tri, C)
-        self.queries += self.n
-        return sq, tri, C
+        return int(self.grid.st[3]) - before
