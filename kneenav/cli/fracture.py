@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import KneenavError
+from ..io import read_json, write_json_atomic
 
 
 def add_parser(subparsers) -> None:
@@ -127,7 +127,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
     truth = None
     if args.truth:
         try:
-            truth = json.loads(Path(args.truth).read_text())
+            truth = read_json(args.truth)
         except (OSError, ValueError) as exc:
             raise KneenavError(f"cannot read the truth file {args.truth}: {exc}") from None
     if args.labels:
@@ -175,7 +175,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "malalignment.json").write_text(json.dumps(d, indent=2))
+        write_json_atomic(out / "malalignment.json", d)
         png = plot_reduction(prox, dist, comm, r, out / "malalignment.png")
         print(f"malalignment.json and {png.name} written to {out}")
     return 0

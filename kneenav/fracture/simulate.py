@@ -21,6 +21,7 @@ import trimesh
 
 from ..anatomy.landmarks import FemurLandmarks
 from ..errors import KneenavError
+from ..io import write_json_atomic
 from ..surface import Surface
 from ..transforms import invert, rotation_about_axis
 from .collision import overlaps
@@ -79,7 +80,7 @@ class FractureCase:
         self.distal.export(out / f"distal.{fmt}")
         for i, m in enumerate(self.comminution):
             m.export(out / f"comminution_{i}.{fmt}")
-        (out / "truth.json").write_text(json.dumps(self.truth, indent=2))
+        write_json_atomic(out / "truth.json", self.truth)
         return out
 
     def save_labels(self, out_dir, voxel_mm: float = 0.8) -> Path:
