@@ -4,6 +4,7 @@ import json
 
 from conftest import femur_path
 
+from kneenav.atlas import data_path
 from kneenav.cli import main
 from kneenav.fracture.decompose import DOF
 
@@ -19,11 +20,16 @@ def test_simulate_then_measure(tmp_path, capsys):
     rc = main(["fracture", "malalignment", "--proximal", str(case / "proximal.ply"),
                "--distal", str(case / "distal.ply"), "--comminution",
                *[str(p) for p in sorted(case.glob("comminution_*.ply"))],
-               "--side", "right", "--atlas", str(femur), "--truth", str(case / "truth.json"),
-               "--out", str(out)])
+               "--side", "right", "--atlas", str(data_path("LHDL_CT_femur_r.ply")),
+               "--atlas", str(femur), "--truth", str(case / "truth.json"), "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0 and "varus/valgus" in text and "error" in text
     est = json.loads((out / "malalignment.json").read_text())
+    # of two atlases the one with the better proximal fit is kept: the patient's own femur
+    choice = est["atlas_choice"]
+    assert [c["error"] for c in choice] == [None, None]
+    assert choice[1]["proximal_rms_mm"] < choice[0]["proximal_rms_mm"]
+    assert est["atlas"] == choice[1]["atlas"] and "<- kept" in text
     for k in DOF:  # the patient's own femur as the atlas: the oracle
         assert abs(est[k] - truth[k]) <= 0.5
     assert (out / "malalignment.png").stat().st_size > 10_000

@@ -60,7 +60,9 @@ def add_parser(subparsers) -> None:
                    help="labels of the comminution pieces (default: every other non-zero "
                    "label; none given: no comminution)")
     m.add_argument("--side", required=True, choices=("left", "right"))
-    m.add_argument("--atlas", help="intact femur atlas mesh (default: embedded LHDL CT femur)")
+    m.add_argument("--atlas", action="append", metavar="MESH",
+                   help="intact femur atlas mesh (default: embedded LHDL CT femur); give it "
+                   "several times to keep the atlas whose proximal fit is best (lowest RMS)")
     m.add_argument("--truth", help="a truth.json to score the measurement against")
     m.add_argument("--out", help="directory for malalignment.json and malalignment.png")
     m.set_defaults(func=run_malalignment)
@@ -110,6 +112,7 @@ def _table(values: dict, truth: dict | None = None, within: dict | None = None) 
 
 def run_malalignment(args: argparse.Namespace) -> int:
     from ..atlas import load_atlas, load_default_atlas
+    from ..fracture.atlas_choice import choose_atlas
     from ..fracture.malalignment import malalignment
     from ..fracture.plot import plot_reduction
     from ..io import read_mesh
@@ -123,7 +126,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
     if not args.labels and len([m for m in meshes if m != "comminution"]) < 2:
         raise KneenavError("give --proximal and --distal meshes (and --comminution), or one "
                            "--labels volume")
-    atlas = load_atlas(args.atlas) if args.atlas else load_default_atlas()
+    atlases = [load_atlas(a) for a in args.atlas] if args.atlas else [load_default_atlas()]
     truth = None
     if args.truth:
         try:
@@ -134,9 +137,13 @@ def run_malalignment(args: argparse.Namespace) -> int:
         from ..fracture.labels import label_malalignment
         from ..volume import read_volume
 
-        lr = label_malalignment(read_volume(args.labels), args.side, atlas,
-                                proximal=args.label_proximal, distal=args.label_distal,
-                                comminution=args.label_comminution)
+        volume = read_volume(args.labels)
+        lr, trials = choose_atlas(
+            lambda atlas: label_malalignment(volume, args.side, atlas,
+                                             proximal=args.label_proximal,
+                                             distal=args.label_distal,
+                                             comminution=args.label_comminution),
+            atlases, rms=lambda lr: lr.result.proximal_rms_mm)
         r, d = lr.result, lr.as_dict()
         prox, dist, comm = lr.pieces.proximal, lr.pieces.distal, list(lr.pieces.comminution)
         print(f"labels {lr.pieces.labels}: {len(comm)} comminution piece(s), voxels "
@@ -144,8 +151,15 @@ def run_malalignment(args: argparse.Namespace) -> int:
     else:
         prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
         comm = [read_mesh(c) for c in args.comminution or []]
-        r = malalignment(prox, dist, comm, args.side, atlas)
+        r, trials = choose_atlas(lambda atlas: malalignment(prox, dist, comm, args.side, atlas),
+                                 atlases)
         d = r.as_dict()
+    if len(atlases) > 1:
+        d["atlas_choice"] = [t.to_dict() for t in trials]
+        for t in trials:
+            said = (f"proximal RMS {t.proximal_rms_mm:.3f} mm" if t.error is None
+                    else f"failed: {t.error}")
+            print(f"atlas {t.atlas}: {said}{'  <- kept' if t.atlas == r.atlas else ''}")
     print(f"atlas {r.atlas}{' (mirrored case)' if r.mirrored else ''}: proximal RMS "
           f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
           f"distal RMS {r.distal_rms_mm:.2f} mm, {r.time_s:.1f} s")

@@ -1,0 +1,61 @@
+"""Several atlases, one measurement: keep the atlas whose proximal fit is best.
+
+An atlas's femoral version (and shaft shape) differs from the patient's, and that
+difference becomes rotation error. With more than one atlas, the one that fits the proximal
+fragment best (lowest proximal 9-DOF RMS; no truth used) is kept. Measured on the 27-case
+study (README, "Femoral shaft fractures"): of the LHDL CT and the MC22 MRI femur, the better
+proximal fit gave 25 of 27 cases within the x, y, leg-length, flexion/extension and
+varus/valgus tolerances, against 19 (LHDL) and 17 of 23 (MC22_r) for either alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from ..errors import KneenavError
+
+__all__ = ["AtlasTrial", "choose_atlas"]
+
+
+@dataclass(frozen=True)
+class AtlasTrial:
+    """One atlas tried: its name, its proximal fit RMS (mm), or why it failed."""
+
+    atlas: str
+    proximal_rms_mm: float | None
+    error: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"atlas": self.atlas, "proximal_rms_mm": self.proximal_rms_mm,
+                "error": self.error}
+
+
+def choose_atlas(measure: Callable, atlases: Sequence, *,
+                 rms: Callable = lambda r: r.proximal_rms_mm) -> tuple[object, tuple]:
+    """Run ``measure(atlas)`` for each atlas; return (the result with the lowest proximal
+    RMS, the :class:`AtlasTrial` of every atlas in the order given). An atlas whose run
+    raises a :class:`KneenavError` is recorded and skipped; if every one fails, the first
+    failure is raised with all the reasons."""
+    if not atlases:
+        raise KneenavError("give at least one atlas")
+    if len(atlases) == 1:  # nothing to choose: its own errors, unchanged
+        result = measure(atlases[0])
+        return result, (AtlasTrial(str(getattr(atlases[0], "name", "atlas")),
+                                   float(rms(result))),)
+    best, best_rms, trials = None, None, []
+    for atlas in atlases:
+        name = str(getattr(atlas, "name", "atlas"))
+        try:
+            result = measure(atlas)
+        except KneenavError as exc:
+            trials.append(AtlasTrial(name, None, str(exc)))
+            continue
+        value = float(rms(result))
+        trials.append(AtlasTrial(name, value))
+        if best_rms is None or value < best_rms:
+            best, best_rms = result, value
+    if best is None:
+        raise KneenavError("no atlas could measure this case: "
+                           + "; ".join(f"{t.atlas}: {t.error}" for t in trials))
+    return best, tuple(trials)

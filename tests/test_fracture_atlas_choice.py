@@ -1,0 +1,39 @@
+"""Choosing among several atlases by the proximal fit (kneenav.fracture.atlas_choice)."""
+
+from types import SimpleNamespace
+
+import pytest
+
+from kneenav.errors import KneenavError
+from kneenav.fracture.atlas_choice import choose_atlas
+
+
+def _atlases(*names):
+    return [SimpleNamespace(name=n) for n in names]
+
+
+def test_the_lowest_proximal_rms_wins_and_failures_are_recorded():
+    rms = {"A": 1.9, "B": 0.8, "C": None}
+
+    def measure(atlas):
+        if rms[atlas.name] is None:
+            raise KneenavError("no fracture surface found")
+        return SimpleNamespace(proximal_rms_mm=rms[atlas.name], atlas=atlas.name)
+
+    best, trials = choose_atlas(measure, _atlases("A", "B", "C"))
+    assert best.atlas == "B"
+    assert [t.atlas for t in trials] == ["A", "B", "C"]
+    assert trials[2].error == "no fracture surface found" and trials[2].proximal_rms_mm is None
+    assert trials[0].to_dict() == {"atlas": "A", "proximal_rms_mm": 1.9, "error": None}
+
+
+def test_every_atlas_failing_or_none_given_is_an_error():
+    def fail(atlas):
+        raise KneenavError(f"{atlas.name} broke")
+
+    with pytest.raises(KneenavError, match="no atlas could measure.*A: A broke; B: B broke"):
+        choose_atlas(fail, _atlases("A", "B"))
+    with pytest.raises(KneenavError, match="^A broke$"):  # one atlas: its own error
+        choose_atlas(fail, _atlases("A"))
+    with pytest.raises(KneenavError, match="at least one atlas"):
+        choose_atlas(fail, [])
