@@ -33,8 +33,8 @@ import trimesh
 from .errors import KneenavError
 from .transforms import as_points
 
-__all__ = ["Surface", "ClosestPoints", "MIN_EXTENT_MM", "MAX_COORDINATE_MM", "robust_extent_mm",
-           "closest_engine", "CLOSEST_ENGINES"]
+__all__ = ["Surface", "ClosestPoints", "collision_object", "MIN_EXTENT_MM", "MAX_COORDINATE_MM",
+           "robust_extent_mm", "closest_engine", "CLOSEST_ENGINES"]
 
 #: exact closest-point engines, fastest first (see the module docstring)
 CLOSEST_ENGINES = ("numba", "libigl")
@@ -76,6 +76,19 @@ class _LibiglTree:
 MIN_EXTENT_MM = 1.0
 #: no scanner or tracker frame reaches this far (mm); larger coordinates are garbage
 MAX_COORDINATE_MM = 1e6
+
+
+def collision_object(mesh, T=None):
+    """A python-fcl collision object (BVH) of a triangle mesh, placed by the 4 x 4 ``T``
+    (collision and distance between bone pieces)."""
+    import fcl
+
+    T = np.eye(4) if T is None else np.asarray(T, float)
+    m = fcl.BVHModel()
+    m.beginModel(len(mesh.vertices), len(mesh.faces))
+    m.addSubModel(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int32))
+    m.endModel()
+    return fcl.CollisionObject(m, fcl.Transform(T[:3, :3], T[:3, 3]))
 
 
 def robust_extent_mm(vertices) -> float:

@@ -61,12 +61,14 @@ def test_contact_detects_a_constructed_overlap_and_a_gap():
     a = trimesh.creation.icosphere(4, 10.0)
     b = a.copy()
     b.apply_translation([19.0, 0, 0])  # the balls overlap by 1 mm
-    depth, deepest, gap = contact(a, b)
-    assert deepest == pytest.approx(1.0, abs=0.1) and 0.2 < depth < 1.0 and gap == 0.0
+    r = contact(a, b)
+    depth, deepest, gap = r.median_depth_mm, r.depth_mm, r.gap_mm
+    assert r.overlap and deepest == pytest.approx(1.0, abs=0.1) and 0.2 < depth < 1.0 and gap == 0.0
     c = a.copy()
     c.apply_translation([22.5, 0, 0])  # 2.5 mm apart
-    depth, deepest, gap = contact(a, c)
-    assert depth == deepest == 0.0 and gap == pytest.approx(2.5, abs=0.01)
+    r = contact(a, c)
+    depth, deepest, gap = r.median_depth_mm, r.depth_mm, r.gap_mm
+    assert not r.overlap and depth == deepest == 0.0 and gap == pytest.approx(2.5, abs=0.01)
 
 
 def test_no_fracture_surface_is_an_error():

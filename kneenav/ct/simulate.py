@@ -21,7 +21,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import KneenavError
-from ..surface import Surface
+from ..surface import Surface, collision_object
 from ..transforms import apply, invert, random_unit_vector, rotation_about_axis
 from ..volume import Volume
 
@@ -299,18 +299,6 @@ def _fragment_meshes(sdf: _Field, cuts, center, axis, reach: float, h: float = 1
     return out
 
 
-def fcl_object(mesh, T=None):
-    """A python-fcl collision object of a triangle mesh placed by the 4 x 4 T."""
-    import fcl
-
-    T = np.eye(4) if T is None else np.asarray(T, float)
-    m = fcl.BVHModel()
-    m.beginModel(len(mesh.vertices), len(mesh.faces))
-    m.addSubModel(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int32))
-    m.endModel()
-    return fcl.CollisionObject(m, fcl.Transform(T[:3, :3], T[:3, 3]))
-
-
 def _collides(objects: dict, motions: dict, moving: int) -> bool:
     """Does piece ``moving`` (at its motion) overlap any other piece (at theirs)?"""
     import fcl
@@ -334,7 +322,7 @@ def _displace(surface, sdf, cuts, center, axis, displacement, rng, max_tries):
     t_max, r_max = DISPLACEMENTS[displacement]
     lo = 0.2 if displacement == "small" else 0.25
     meshes = _fragment_meshes(sdf, cuts, center, axis, reach=40.0)
-    objects = {k: fcl_object(m) for k, m in meshes.items()}
+    objects = {k: collision_object(m) for k, m in meshes.items()}
     for tries in range(1, max_tries + 1):
         R = rotation_about_axis(random_unit_vector(rng), rng.uniform(lo, 1.0) * r_max, center)
         t = random_unit_vector(rng) * rng.uniform(lo, 0.8) * t_max

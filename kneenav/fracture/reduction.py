@@ -41,7 +41,7 @@ from ..surface import Surface
 from ..transforms import apply, invert
 from ..volume import Volume
 from .assembly import WedgeFit, assemble, hipward_axis, main_faces
-from .contact import contact
+from .collision import contact
 from .fracture_fit import (
     FRACTURE_DEPTH_MM,
     FRACTURE_NORMAL_DEG,
@@ -88,7 +88,7 @@ class Reduction:
     touching: float = 0.0  #: distal fracture surface within 1 mm of the proximal, as scanned
     wedge: WedgeFit | None = None  #: a wedge fracture's third fragment, reduced too
     wedge_robot: RobotParameters | None = None  #: the wedge's, about its fracture centre
-    #: per pair of reduced pieces ("proximal-distal", ...): depth, deepest vertex, gap (mm)
+    #: per pair of reduced pieces ("proximal-distal", ...): its collision.Contact (mm)
     contacts: dict = field(default_factory=dict)
     threshold_hu: float = REDUCTION_THRESHOLD_HU  #: fragment surface iso-level used
     robot_frame: RobotFrame | None = None  #: the distal's robot frame (pivot, axes)
@@ -148,8 +148,9 @@ class Reduction:
             "times_s": dict(self.times_s),
             "fragments_mm3": None if self.fragments is None else list(
                 self.fragments.volumes_mm3),
-            "contacts": {k: dict(interpenetration_mm=v[0], deepest_vertex_mm=v[1], gap_mm=v[2])
-                         for k, v in self.contacts.items()},
+            "contacts": {k: dict(interpenetration_mm=c.median_depth_mm,
+                                 deepest_vertex_mm=c.depth_mm, gap_mm=c.gap_mm)
+                         for k, c in self.contacts.items()},
             "wedge": None if self.wedge is None else {
                 **self.wedge.to_dict(), "robot": {**self.wedge_robot.to_dict(), **(
                     {} if self.wedge_robot_frame is None else self.wedge_robot_frame.to_dict())}},
@@ -254,9 +255,9 @@ def reduce_fracture(
     names = list(placed)
     contacts = {f"{p}-{q}": contact(placed[p], placed[q], near=near)
                 for i, p in enumerate(names) for q in names[i + 1:]}
-    depth = max(v[0] for v in contacts.values())
-    deepest = max(v[1] for v in contacts.values())
-    gap = contacts["proximal-distal"][2]
+    depth = max(c.median_depth_mm for c in contacts.values())
+    deepest = max(c.depth_mm for c in contacts.values())
+    gap = contacts["proximal-distal"].gap_mm
     done("contact")
     # the frame's z: the proximal cortex's shaft axis (a cropped fragment's principal axis,
     # which cuts its fracture surface in the two-fragment path, was 15 deg off it)
@@ -272,7 +273,7 @@ def reduce_fracture(
     touching = float(np.mean(Surface.from_mesh(meshes[prox_lab], check_units=False).closest(
         dist.points).distances < 1.0))
     verdict = judge_reduction(fit, depth, touching=touching, policy=policy, wedge=wedge,
-                              contacts={k: v[0] for k, v in contacts.items()})
+                              contacts={k: c.median_depth_mm for k, c in contacts.items()})
     if threshold_hu != REDUCTION_THRESHOLD_HU:
         verdict = replace(verdict, warnings=verdict.warnings + (
             f"fragment surfaces at {threshold_hu:g} HU: the study measured accuracy at "
