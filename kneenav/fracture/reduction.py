@@ -35,6 +35,7 @@ import numpy as np
 from ..ct.fragments import Fragments, fragment_surface, identify_fragments
 from ..ct.surface import crop_to_bone
 from ..errors import KneenavError
+from ..io import json_ready
 from ..method.verdict import Verdict
 from ..registration.result import RegistrationResult
 from ..surface import Surface
@@ -115,7 +116,7 @@ class Reduction:
 
     def to_dict(self) -> dict:
         """JSON-ready: every non-finite number (e.g. an undefined planarity) is None."""
-        return _finite(self._dict())
+        return json_ready(self._dict())
 
     def _dict(self) -> dict:
         ref = self.fit.best.refinement
@@ -155,19 +156,6 @@ class Reduction:
                 **self.wedge.to_dict(), "robot": {**self.wedge_robot.to_dict(), **(
                     {} if self.wedge_robot_frame is None else self.wedge_robot_frame.to_dict())}},
         }
-
-
-def _finite(obj):
-    """``obj`` with NaN / infinite floats replaced by None (strict JSON has neither)."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    if isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def reduce_fracture(
