@@ -163,7 +163,7 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
     # the axial position: from the leg length the comminution implies; with no
     # comminution (the faces interlock) from the distal fit to the atlas itself (measured:
     # the leg-length placement of two rough faces put an oracle 19 mm off along the shaft)
-    shift = 0.0 if comm else -float(r.timings.get("axial_correction_mm", 0.0))
+    shift = 0.0 if comm else -r.axial_correction_mm
     S = np.eye(4)
     S[2, 3] = shift
     reduction = S @ r.distal_reduction  # case frame; the shift is along its z
@@ -177,7 +177,6 @@ def reduce_to_atlas(ct: Volume, side: str, atlas=None, *,
     reduced = m.pieces.distal.copy()
     reduced.apply_transform(T_red)
     after = contact(m.pieces.proximal, reduced)  # the fragments in the planned pose
-    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m, after, bool(comm)), m,
-                          fragments,
-                          prox, dist, comm, float(threshold_hu),
+    return AtlasReduction(T_red, robot_parameters(T_red, rf), rf, _verdict(m, after, bool(comm)),
+                          m, fragments, prox, dist, comm, float(threshold_hu),
                           "leg length" if comm else "registration", after)

@@ -122,6 +122,9 @@ class MalalignmentResult:
     #: case-frame z (mm) of the proximal fragment's and the reduced distal fragment's
     #: gap-bordering full sections (where ``section_areas_mm2`` are measured)
     section_levels_mm: tuple = ()
+    #: the shift (mm, case-frame z) that moved the distal fragment from where its atlas fit
+    #: put it to where the leg length puts it
+    axial_correction_mm: float = 0.0
 
     def as_dict(self) -> dict:
         """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
@@ -140,6 +143,7 @@ class MalalignmentResult:
             "mirrored": self.mirrored,
             "section_areas_mm2": list(self.section_areas_mm2),
             "section_levels_mm": list(self.section_levels_mm),
+            "axial_correction_mm": self.axial_correction_mm,
             "comminution_volume_mm3": self.comminution_volume_mm3,
             "after_reduction": {"overlap": self.after_reduction.overlap,
                                 "depth_mm": self.after_reduction.depth_mm,
@@ -315,7 +319,6 @@ def malalignment(
     t = time.perf_counter()
     b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
-    timings["axial_correction_mm"] = b["axial"]
     ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
     Tc = b["Tc"]
     return MalalignmentResult(
@@ -343,6 +346,7 @@ def malalignment(
         time_s=time.perf_counter() - t_start,
         timings=timings,
         section_levels_mm=(b["level_p"] - b["origin"][2], b["level_d"] - b["origin"][2]),
+        axial_correction_mm=b["axial"],
     )
 
 
