@@ -184,8 +184,6 @@ class SplitComponents:
         lies in the fracture; the ends of a whole femur, whose thin cortex comes apart
         first, do not) becomes a seed of its own. Returns new seeds (0 background, 1..n).
         """
-        from scipy.spatial import cKDTree
-
         v = np.asarray(volume.array, np.float32)
         voxel = float(np.prod(volume.spacing))
         mm = np.asarray(volume.spacing[::-1], float)  # array axes (k, j, i)
