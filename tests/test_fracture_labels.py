@@ -106,3 +106,35 @@ def test_label_values_and_errors(tilted):
         voxelize(pieces, [1, 2])
     with pytest.raises(KneenavError, match="voxel size"):
         voxelize(pieces, [1, 2, 3], 0.0)
+
+
+def test_a_field_of_view_cut_through_the_widened_shaft_is_not_the_femoral_head():
+    # regression (the label study's MC22 left, configuration 2, oracle: first "no fracture
+    # surface found", then x 9 mm off with the proximal fit scaled 1.2): the proximal
+    # fragment widens toward the trochanters but is cut by the field of view; the voxelized
+    # cut is a staircase, no planar facet, so it was taken for the femoral head and the
+    # fragment placed flush with the atlas's top with three free scales
+    from conftest import femur_path
+
+    from kneenav.anatomy.detection import detect_landmarks
+    from kneenav.anatomy.mirror import mirror
+    from kneenav.atlas import Atlas
+    from kneenav.fracture.labels import label_malalignment
+    from kneenav.fracture.malalignment import score
+    from kneenav.fracture.simulate import simulate_fracture
+
+    s = Surface.load(femur_path("MC22_femur_l.ply"))
+    lm = detect_landmarks(s)
+    rng = np.random.default_rng([0, 2, sum(map(ord, "MC22_femur_l"))])
+    case = simulate_fracture(s, lm, rng, gap_mm=rng.uniform(50.0, 76.0),
+                             oblique_deg=rng.uniform(0.0, 20.0), comminution_pieces=3,
+                             fov_mm=305.0)
+    vol = voxelize([case.proximal, case.distal, *case.comminution],
+                   [1, 2, *range(3, 3 + len(case.comminution))], 0.8)
+    r = label_malalignment(vol, "left", Atlas(*mirror(s, lm)[:2], "own mirrored")).result
+    err = score(r.as_dict(), case.truth)["error"]
+    np.testing.assert_allclose(r.scales, 1.0, atol=0.01)
+    # meshes give 0.01 mm here; the voxelized surfaces 0.24 mm, 0.03 deg, 0.54 mm in z
+    for k in ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg"):
+        assert abs(err[k]) < 0.5, (k, err)
+    assert abs(err["z_mm"]) < 1.0 and abs(err["leg_length_mm"]) < 1.0

@@ -29,6 +29,7 @@ __all__ = [
     "version_deg",
     "section_area",
     "section_centroid",
+    "end_fracture_faces",
     "fracture_faces",
     "full_section_level",
     "near_planar_faces",
@@ -109,7 +110,8 @@ DEEP_MM = 3.0
 
 
 def fracture_faces(mesh, reference: Surface, transform=None, *,
-                   near_planar: bool | float = False) -> np.ndarray:
+                   near_planar: bool | float = False, deep_mm: float = DEEP_MM,
+                   across_deg: float | None = None) -> np.ndarray:
     """Faces of a piece that are its planar fracture (or cut) surfaces, not bone surface.
 
     A cut face is a patch of adjacent coplanar faces (trimesh facets) of at least
@@ -120,14 +122,20 @@ def fracture_faces(mesh, reference: Surface, transform=None, *,
     fracture surfaces must be planar (osteotomy cuts, or a segmentation closed by planar
     caps). ``near_planar=True`` (a marching-cubes surface of a voxel label) takes
     near-planar patches instead (:func:`near_planar_faces`; a number: their plane
-    tolerance in mm, for rough fracture surfaces). Returns a boolean face mask.
+    tolerance in mm, for rough fracture surfaces). ``deep_mm``: the depth rule;
+    ``across_deg``: take only patches facing within this angle of the reference's z (the
+    shaft). Returns a boolean face mask.
     """
     m = _as_trimesh(mesh)
     if near_planar is not False:
         tol = PLANE_TOLERANCE_MM if near_planar is True else float(near_planar)
-        return near_planar_faces(m, reference, transform, tolerance_mm=tol)
+        return near_planar_faces(m, reference, transform, tolerance_mm=tol, deep_mm=deep_mm)
     mask = np.zeros(len(m.faces), dtype=bool)
     big = [f for f, a in zip(m.facets, m.facets_area, strict=True) if a >= MIN_CAP_AREA_MM2]
+    if across_deg is not None:
+        R = np.eye(3) if transform is None else np.asarray(transform, float)[:3, :3]
+        nz = (m.face_normals @ R.T)[:, 2] / np.linalg.norm(m.face_normals @ R.T, axis=1)
+        big = [f for f in big if abs(nz[f[0]]) > np.cos(np.radians(across_deg))]
     if not big:
         return mask
     idx = np.concatenate(big)
@@ -138,9 +146,44 @@ def fracture_faces(mesh, reference: Surface, transform=None, *,
     depth[idx] = -reference.signed_distance(c)
     w = m.area_faces
     for f in big:
-        if np.average(depth[f], weights=w[f]) > DEEP_MM:
+        if np.average(depth[f], weights=w[f]) > deep_mm:
             mask[f] = True
     return mask
+
+
+#: the relaxed depth rule at the end of a fragment that must carry a fracture surface: a
+#: patient's shaft wider than the (scaled) atlas's leaves a true cap only 1.5-2.7 mm deep on
+#: average (measured), where a bone-surface terrace lies about on the surface
+SHALLOW_MM = 1.0
+
+
+def end_fracture_faces(mesh, reference: Surface, end: str, transform=None, *,
+                       near_planar: bool | float = False) -> np.ndarray:
+    """:func:`fracture_faces`, sure to find the fracture surface a fragment must have.
+
+    ``end``: "distal" for the proximal fragment (its fracture is at its lower end),
+    "proximal" for the distal fragment. Where the ``DEEP_MM`` rule finds nothing at that
+    end (a patient's shaft wider than the atlas's), patches there facing along the shaft
+    and lying more than ``SHALLOW_MM`` inside ``reference`` are taken instead.
+    """
+    m = _as_trimesh(mesh)
+    mask = fracture_faces(m, reference, transform, near_planar=near_planar)
+    z = m.vertices if transform is None else trimesh.transform_points(m.vertices, transform)
+    half = _end_half(z[:, 2], m.faces, end)
+    if (mask & half).any():
+        return mask
+    relaxed = fracture_faces(m, reference, transform, near_planar=near_planar,
+                             deep_mm=SHALLOW_MM, across_deg=SEED_AXIS_DEG)
+    return mask | (relaxed & half)
+
+
+def _end_half(z_vertices: np.ndarray, faces: np.ndarray, end: str) -> np.ndarray:
+    """Faces whose centre lies in the ``end`` half of the piece along z."""
+    if end not in ("distal", "proximal"):
+        raise KneenavError(f"end must be 'distal' or 'proximal', got {end!r}")
+    mid = 0.5 * (z_vertices.min() + z_vertices.max())
+    fc = z_vertices[faces].mean(axis=1)
+    return (fc < mid) if end == "distal" else (fc > mid)
 
 
 #: a near-planar patch: faces within this distance of its fitted plane (mm) ...
@@ -166,7 +209,8 @@ def _components(m: trimesh.Trimesh, sel: np.ndarray) -> np.ndarray:
 
 
 def near_planar_faces(mesh, reference: Surface, transform=None, *,
-                      tolerance_mm: float = PLANE_TOLERANCE_MM) -> np.ndarray:
+                      tolerance_mm: float = PLANE_TOLERANCE_MM,
+                      deep_mm: float = DEEP_MM) -> np.ndarray:
     """Fracture faces of a voxelized piece: near-planar patches spanning the bone's interior.
 
     A marching-cubes face of a (lightly smoothed) label is a staircase, not one coplanar
@@ -177,7 +221,7 @@ def near_planar_faces(mesh, reference: Surface, transform=None, *,
     each seed (area-weighted) grows to the connected faces within ``tolerance_mm``
     of it whose normals lie within ``PLANE_NORMAL_DEG`` of its normal (fitted again,
     twice). A patch of at least ``MIN_CAP_AREA_MM2`` lying, area-weighted, deeper than
-    ``DEEP_MM`` is a fracture face.
+    ``DEEP_MM`` (``deep_mm``) is a fracture face.
     """
     m = _as_trimesh(mesh)
     c = np.asarray(m.triangles_center, float)
@@ -188,28 +232,39 @@ def near_planar_faces(mesh, reference: Surface, transform=None, *,
     nz = nr[:, 2] / np.maximum(np.linalg.norm(nr, axis=1), 1e-12)
     cos_n = np.cos(np.radians(PLANE_NORMAL_DEG))
     across = np.abs(nz) > np.cos(np.radians(SEED_AXIS_DEG))
-    seeds = _components(m, (depth > DEEP_MM) & across)
+    seeds = _components(m, (depth > deep_mm) & across)
     mask = np.zeros(len(m.faces), dtype=bool)
     for s in np.unique(seeds[seeds >= 0]):
         f = seeds == s
         if w[f].sum() < MIN_SEED_AREA_MM2 or mask[f].all():
             continue
-        for _ in range(3):
-            if np.count_nonzero(f) < 3:  # no plane to fit
-                break
-            cen = np.average(c[f], axis=0, weights=w[f])
-            n = np.linalg.svd((c[f] - cen) * np.sqrt(w[f])[:, None], full_matrices=False)[2][2]
-            n = n if (nrm[f] @ n) @ w[f] >= 0 else -n
-            ok = (np.abs((c - cen) @ n) < tolerance_mm) & (nrm @ n > cos_n)
-            grown = _components(m, ok)
-            ids = np.unique(grown[f & ok])
-            if not len(ids):
-                break
-            f = np.isin(grown, ids[ids >= 0])
+        f = grow_plane(m, f, tolerance_mm, cos_n)
         if f.any() and w[f].sum() >= MIN_CAP_AREA_MM2 and np.average(
-                depth[f], weights=w[f]) > DEEP_MM:
+                depth[f], weights=w[f]) > deep_mm:
             mask |= f
     return mask
+
+
+def grow_plane(m: trimesh.Trimesh, seed: np.ndarray, tolerance_mm: float,
+               cos_normal: float) -> np.ndarray:
+    """The near-planar patch grown from the ``seed`` faces: a plane fitted to them
+    (area-weighted) grows to the connected faces within ``tolerance_mm`` of it whose normals
+    lie within ``acos(cos_normal)`` of its normal (fitted again, twice)."""
+    c, w, nrm = np.asarray(m.triangles_center, float), m.area_faces, m.face_normals
+    f = seed
+    for _ in range(3):
+        if np.count_nonzero(f) < 3:  # no plane to fit
+            break
+        cen = np.average(c[f], axis=0, weights=w[f])
+        n = np.linalg.svd((c[f] - cen) * np.sqrt(w[f])[:, None], full_matrices=False)[2][2]
+        n = n if (nrm[f] @ n) @ w[f] >= 0 else -n
+        ok = (np.abs((c - cen) @ n) < tolerance_mm) & (nrm @ n > cos_normal)
+        grown = _components(m, ok)
+        ids = np.unique(grown[f & ok])
+        if not len(ids):
+            break
+        f = np.isin(grown, ids[ids >= 0])
+    return f
 
 
 def full_section_level(z_vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray,
@@ -222,12 +277,8 @@ def full_section_level(z_vertices: np.ndarray, faces: np.ndarray, mask: np.ndarr
     fragment): the level just below the lowest point of the fracture surface at its upper
     end. Fracture faces in the other half of the piece (a field-of-view cut) are ignored.
     """
-    if end not in ("distal", "proximal"):
-        raise KneenavError(f"end must be 'distal' or 'proximal', got {end!r}")
     fz = z_vertices[faces]  # F x 3
-    mid = 0.5 * (z_vertices.min() + z_vertices.max())
-    fc = fz.mean(axis=1)
-    sel = mask & ((fc < mid) if end == "distal" else (fc > mid))
+    sel = mask & _end_half(z_vertices, faces, end)
     if not sel.any():
         raise KneenavError(f"no fracture surface found at the {end} end of the fragment: is it "
                            "the right piece (proximal/distal swapped?) and a closed mesh?")

@@ -55,7 +55,7 @@ from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
 from .collision import Contact, contact
 from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
 from .frame import (
-    fracture_faces,
+    end_fracture_faces,
     fracture_frame,
     full_section_level,
     section_area,
@@ -70,6 +70,8 @@ __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 SCALE_RANGE = (0.8, 1.25)
 #: the distal fragment may use this much atlas above the proximal fracture (mm)
 DISTAL_MARGIN_MM = 50.0
+#: a fit reaching this close to the atlas's top (mm) has the femoral head in view
+FLUSH_MM = 10.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
 #: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
@@ -291,12 +293,19 @@ def malalignment(
     u_len = float(np.ptp((Pp - Pp.mean(0)) @ np.linalg.svd(Pp - Pp.mean(0),
                                                            full_matrices=False)[2][0]))
     head = reaches_end(Pp, cd) and not far_end_cut(prox, cd)
+    # a voxel label's field-of-view cut is no planar facet: search the diaphysis too, and
+    # take the femoral head as seen only when the best fit reaches the atlas's top
+    unsure = head and near_planar is not False
+    head = head and not unsure
     levels = _levels(z_lo, z_hi, u_len, "top", head)
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
     # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
     proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
                                      keep=5, final=1 if head else 3)
+    if unsure and apply(proximal_candidates[0][0].transform, Pp)[:, 2].max() > \
+            z_hi - FLUSH_MM:
+        head, proximal_candidates = True, proximal_candidates[:1]
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
@@ -380,7 +389,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     model = ScaledRigidModel((True, True, True) if head else (True, False, False))
     # the cut faces are deep inside the atlas already in the rigid pose: fit the 9 DOF to the
     # bone surface alone, untrimmed (trimmed scaled ICP can shrink into a false minimum)
-    bone_p = ~fracture_faces(prox, A, rigid.transform, near_planar=near_planar)
+    bone_p = ~end_fracture_faces(prox, A, "distal", rigid.transform, near_planar=near_planar)
     Pp_bone = sample(prox, n_points, rng, bone_p)
     start = rigid.transform
     res9 = None
@@ -397,7 +406,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     if res9 is None:
         raise KneenavError("the atlas could not be scaled to the proximal fragment within "
                            f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
-    bone2 = ~fracture_faces(prox, A, res9.transform, near_planar=near_planar)
+    bone2 = ~end_fracture_faces(prox, A, "distal", res9.transform, near_planar=near_planar)
     first_start = start
     if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
         Pp_bone = sample(prox, n_points, rng, bone2)
@@ -419,7 +428,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
     A_w = A.transformed(_scale(1.0 / s))
     prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
-    mask_p = fracture_faces(prox_w, A_w, None, near_planar=near_planar)
+    mask_p = end_fracture_faces(prox_w, A_w, "distal", near_planar=near_planar)
     h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
     level_p = h_p + FULL_SECTION_OFFSET_MM
     origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
@@ -461,7 +470,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         hint["distal_ambiguous"] = not anchored and _ambiguous(found)
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
-    bone_d = ~fracture_faces(dist_w, A_w, rigid_d.transform, near_planar=near_planar)
+    bone_d = ~end_fracture_faces(dist_w, A_w, "proximal", rigid_d.transform,
+                                 near_planar=near_planar)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
     res_d = settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
@@ -499,7 +509,7 @@ def _measure(b: dict, atlas_side: str, near_planar: bool = False) -> dict:
     level_p, area_p, volume, Td = b["level_p"], b["area_p"], b["volume"], b["Td"]
     Tc = _translation(-origin)
     dist_red = _moved(b["dist_w"], Td)
-    mask_d = fracture_faces(dist_red, A_w, None, near_planar=near_planar)
+    mask_d = end_fracture_faces(dist_red, A_w, "proximal", near_planar=near_planar)
     h_d = full_section_level(dist_red.vertices[:, 2], dist_red.faces, mask_d, "proximal")
     area_d = section_area(dist_red, [0, 0, h_d - FULL_SECTION_OFFSET_MM], [0, 0, 1])
     leg_sections = leg_length_mm(volume, [area_p, area_d])
