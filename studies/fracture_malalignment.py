@@ -36,6 +36,9 @@ import numpy as np
 from kneenav.evaluation.runner import ResultStore, run_jobs
 from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
+#: the issue's clinical tolerances for the cases that must all pass (mm, deg)
+FIVE_TOLERANCES = {"x_mm": 10.0, "y_mm": 10.0, "leg_length_mm": 10.0,
+                   "flexion_extension_deg": 10.0, "varus_valgus_deg": 5.0}
 PAPER = {"x_mm": 1.71, "y_mm": 2.24, "varus_valgus_deg": 3.45, "flexion_extension_deg": 1.86,
          "rotation_deg": 3.4, "leg_length_mm": 1.41}
 
@@ -133,7 +136,8 @@ class CaseJob:
                    distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
                    overlap_after=r.after_reduction.overlap,
                    rotation_ambiguous=r.rotation_ambiguous,
-                   fits_converged=r.fits_converged)
+                   fits_converged=r.fits_converged, accepted=r.accepted,
+                   unreliable=list(r.unreliable))
         return [rec]
 
 
@@ -176,13 +180,17 @@ def analyse(records: list[dict], out: Path) -> dict:
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
              "rotation_ambiguous": r["rotation_ambiguous"],
              "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
+             "accepted": not _unreliable(r), "n_unreliable": len(_unreliable(r)),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
-             **{k: r["error"][k] for k in DOFS}} for r in ok]
+             **{k: r["error"][k] for k in DOFS},
+             **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
     base = df[df.rep == 0]
-    # best of LHDL / MC22_r by the proximal fit (no truth used)
+    # best of LHDL / MC22_r: an accepted measurement first, then the proximal fit (no truth
+    # used; kneenav.fracture.atlas_choice's rule)
     two = base[base.arm.isin(["LHDL", "MC22_r"])]
-    best = two.loc[two.groupby(["patient", "config"]).proximal_rms_mm.idxmin()].copy()
+    best = two.sort_values(["n_unreliable", "proximal_rms_mm"]).groupby(
+        ["patient", "config"]).head(1).copy()
     best["arm"] = "best"
     arms = pd.concat([base, best])
     summary = {"cases": int(base[base.arm == "own"].shape[0]),
@@ -195,7 +203,7 @@ def analyse(records: list[dict], out: Path) -> dict:
                                 "max": {k: float(a[k].max()) for k in DOFS},
                                 "time_s_median": float(g.time_s.median()),
                                 "rotation_ambiguous": int(g.rotation_ambiguous.sum()),
-                                "flagged": int(g.flagged.sum())}
+                                "flagged": int(g.flagged.sum()), **_verdicts(g)}
     # paired t-test LHDL vs MC22_r on |error|
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
@@ -221,6 +229,39 @@ def analyse(records: list[dict], out: Path) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _figure(base, out / "error_vs_gap.png")
     return summary
+
+
+def _unreliable(r: dict) -> list:
+    """The DOFs the record's verdict did not vouch for (derived from its flags for records
+    written before the verdict existed)."""
+    if "unreliable" in r:
+        return list(r["unreliable"])
+    from kneenav.fracture.malalignment_result import KEYS, ROTATION_DEPENDENT
+
+    if not r.get("fits_converged", True):
+        return list(KEYS)
+    return list(ROTATION_DEPENDENT) if r["rotation_ambiguous"] else []
+
+
+def _verdicts(g) -> dict:
+    """Cases within the five tolerances (x, y, leg length, flexion/extension, varus/valgus):
+    all of them as estimated; accepted and within; rejected; and accepted but outside (a
+    wrong answer the verdict let through), plus each DOF's |error| over its measured cases."""
+    five = list(FIVE_TOLERANCES)
+    inside = np.all([g[k].abs() <= v for k, v in FIVE_TOLERANCES.items()], axis=0)
+    out = {"within_five": int(inside.sum()), "accepted": int(g.accepted.sum()),
+           "accepted_within_five": int((inside & g.accepted).sum()),
+           "accepted_outside_five": int((~inside & g.accepted).sum()),
+           "measured": {}}
+    # per DOF over the cases whose verdict measured it
+    for k in DOFS:
+        m = g[f"{k}_measured"].astype(bool)
+        v = g.loc[m, k].abs()
+        out["measured"][k] = {"n": int(m.sum()), "mean": float(v.mean()) if len(v) else None,
+                              "max": float(v.max()) if len(v) else None,
+                              **({"outside": int((v > FIVE_TOLERANCES[k]).sum())}
+                                 if k in five else {})}
+    return out
 
 
 def repeatability(df, rep: int) -> dict:
@@ -275,6 +316,15 @@ def print_summary(s: dict) -> None:
         print(f"{arm:14s}" + "".join(f"{a[k][0]:>10.2f} +- {a[k][1]:5.2f} ({a['max'][k]:5.1f})"
                                      for k in DOFS) + f"{a['time_s_median']:8.2f}")
     print("(mean +- SD (max) of |error| per DOF)")
+    print("measured only (the verdict's unreliable DOFs left out; n, mean (max)):")
+    for arm, a in s["arms"].items():
+        print(f"{arm:14s}" + "".join(
+            f"{m['n']:>6d} {m['mean']:7.2f} ({m['max']:5.1f})   " if m["n"] else f"{'-':>24s}"
+            for m in a["measured"].values()))
+    print("within x, y, leg length, flexion/extension, varus/valgus tolerances: "
+          + "; ".join(f"{arm} {a['within_five']} of {a['n']} (accepted {a['accepted']}: "
+                      f"{a['accepted_within_five']} within, {a['accepted_outside_five']} "
+                      "outside)" for arm, a in s["arms"].items()))
     print("flagged (rotation ambiguous / any flag incl. a fit at its iteration cap): "
           + ", ".join(f"{arm} {a['rotation_ambiguous']}/{a['flagged']} of {a['n']}"
                       for arm, a in s["arms"].items()))

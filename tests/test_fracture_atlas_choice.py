@@ -24,7 +24,23 @@ def test_the_lowest_proximal_rms_wins_and_failures_are_recorded():
     assert best.atlas == "B"
     assert [t.atlas for t in trials] == ["A", "B", "C"]
     assert trials[2].error == "no fracture surface found" and trials[2].proximal_rms_mm is None
-    assert trials[0].to_dict() == {"atlas": "A", "proximal_rms_mm": 1.9, "error": None}
+    assert trials[0].to_dict() == {"atlas": "A", "proximal_rms_mm": 1.9, "accepted": True,
+                                   "error": None}
+
+
+def test_an_accepted_measurement_is_kept_before_a_better_fitting_rejected_one():
+    fits = {"A": (0.7, False), "B": (0.9, True), "C": (1.2, True)}
+
+    def measure(atlas):
+        rms, ok = fits[atlas.name]
+        return SimpleNamespace(proximal_rms_mm=rms, accepted=ok, atlas=atlas.name)
+
+    best, trials = choose_atlas(measure, _atlases("A", "B", "C"))
+    assert best.atlas == "B" and [t.accepted for t in trials] == [False, True, True]
+    fits["B"] = (0.9, False)
+    fits["C"] = (1.2, False)  # none accepted: the lowest RMS, rejected as it is
+    best, _ = choose_atlas(measure, _atlases("A", "B", "C"))
+    assert best.atlas == "A" and not best.accepted
 
 
 def test_every_atlas_failing_or_none_given_is_an_error():

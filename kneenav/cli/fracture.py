@@ -10,6 +10,9 @@ import numpy as np
 from ..errors import KneenavError
 from ..io import read_json, write_json_atomic
 
+#: exit status of a measurement whose verdict names DOFs that cannot be trusted
+REJECTED_STATUS = 1
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -45,7 +48,9 @@ def add_parser(subparsers) -> None:
                        "distal fragment to the atlas (6 DOF), no manual step; print the six "
                        "signed DOF (+lateral, +anterior, +proximal, +extension, +varus, "
                        "+external) and leg length with pass/fail against the clinical "
-                       "tolerances.")
+                       "tolerances. Exit status 0: every DOF measured; 1: measured, but "
+                       "the verdict names DOFs that cannot be trusted (printed as "
+                       "'unreliable', with the reasons); 2: a user mistake.")
     m.add_argument("--proximal", help="proximal fragment mesh (closed, mm)")
     m.add_argument("--distal", help="distal fragment mesh (closed, mm)")
     m.add_argument("--comminution", nargs="*", default=None, metavar="MESH",
@@ -101,10 +106,13 @@ def _table(values: dict, truth: dict | None = None, within: dict | None = None) 
     head += f" {'within':>7s}" if within is not None else ""
     head += f" {'truth':>9s} {'error':>8s}" if truth is not None else ""
     print(head)
+    unreliable = set(values.get("unreliable", ()))
     for k in [*DOF, "leg_length_mm"]:
-        row = f"  {LABELS[k]:40s} {values[k]:9.2f} {TOLERANCES[k]:9.1f}"
+        value = "unreliable" if k in unreliable else f"{values[k]:9.2f}"
+        row = f"  {LABELS[k]:40s} {value:>10s} {TOLERANCES[k]:8.1f}"
         if within is not None:
-            row += f" {('yes' if within[k] else 'NO') if k in within else '-':>7s}"
+            w = within.get(k, "-")
+            row += f" {'-' if w is None or w == '-' else ('yes' if w else 'NO'):>7s}"
         if truth is not None:
             row += f" {truth[k]:9.2f} {values[k] - truth[k]:8.2f}"
         print(row)
@@ -159,6 +167,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
         for t in trials:
             said = (f"proximal RMS {t.proximal_rms_mm:.3f} mm" if t.error is None
                     else f"failed: {t.error}")
+            said += "" if t.accepted is None else (", accepted" if t.accepted else ", rejected")
             print(f"atlas {t.atlas}: {said}{'  <- kept' if t.atlas == r.atlas else ''}")
     print(f"atlas {r.atlas}{' (mirrored case)' if r.mirrored else ''}: proximal RMS "
           f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
@@ -173,15 +182,12 @@ def run_malalignment(args: argparse.Namespace) -> int:
     a = r.after_reduction
     state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
-    if getattr(r, "rotation_ambiguous", False):
-        print("warning: the periaxial rotation is AMBIGUOUS (proximal fits turned apart fit "
-              "about equally well, or the fitted shaft's bow is turned from the atlas's): do "
-              "not use rotation_deg, x_mm or y_mm (measured: other "
-              "surface samples moved them by up to 47 deg and 11 mm)")
-    if not r.fits_converged:
-        print("warning: a registration stopped at its iteration cap, still creeping along the "
-              "shaft: the result depends on the start and the surface samples (measured: up "
-              "to 4 mm / 5 deg); treat every DOF as unreliable")
+    if r.accepted:
+        print("verdict: accepted, every DOF measured")
+    else:
+        print(f"verdict: REJECTED for {', '.join(r.unreliable)}:")
+        for why in r.reasons:
+            print(f"  - {why}")
     print("caution: research use only. With another person's atlas the measured mean errors "
           "are 1.8-15 mm/deg per DOF on 27 simulated cases, 0.2-3.9 on the unflagged ones "
           "(README, 'Femoral shaft fractures'); the pass/fail column compares the estimate, not "
@@ -192,4 +198,4 @@ def run_malalignment(args: argparse.Namespace) -> int:
         write_json_atomic(out / "malalignment.json", d)
         png = plot_reduction(prox, dist, comm, r, out / "malalignment.png")
         print(f"malalignment.json and {png.name} written to {out}")
-    return 0
+    return 0 if r.accepted else REJECTED_STATUS

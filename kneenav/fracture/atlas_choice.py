@@ -20,30 +20,33 @@ __all__ = ["AtlasTrial", "choose_atlas"]
 
 @dataclass(frozen=True)
 class AtlasTrial:
-    """One atlas tried: its name, its proximal fit RMS (mm), or why it failed."""
+    """One atlas tried: its name, its proximal fit RMS (mm) and verdict, or why it failed."""
 
     atlas: str
     proximal_rms_mm: float | None
     error: str | None = None
+    accepted: bool | None = None
 
     def to_dict(self) -> dict:
         return {"atlas": self.atlas, "proximal_rms_mm": self.proximal_rms_mm,
-                "error": self.error}
+                "accepted": self.accepted, "error": self.error}
 
 
 def choose_atlas(measure: Callable, atlases: Sequence, *,
                  rms: Callable = lambda r: r.proximal_rms_mm) -> tuple[object, tuple]:
-    """Run ``measure(atlas)`` for each atlas; return (the result with the lowest proximal
-    RMS, the :class:`AtlasTrial` of every atlas in the order given). An atlas whose run
-    raises a :class:`KneenavError` is recorded and skipped; if every one fails, the first
-    failure is raised with all the reasons."""
+    """Run ``measure(atlas)`` for each atlas; return (the accepted result with the lowest
+    proximal RMS, else the rejected one with the lowest; the :class:`AtlasTrial` of every
+    atlas in the order given). A result's ``accepted`` attribute is its verdict (none:
+    accepted). An atlas whose run raises a :class:`KneenavError` is recorded and skipped; if
+    every one fails, the first failure is raised with all the reasons."""
     if not atlases:
         raise KneenavError("give at least one atlas")
     if len(atlases) == 1:  # nothing to choose: its own errors, unchanged
         result = measure(atlases[0])
         return result, (AtlasTrial(str(getattr(atlases[0], "name", "atlas")),
-                                   float(rms(result))),)
-    best, best_rms, trials = None, None, []
+                                   float(rms(result)), None,
+                                   bool(getattr(result, "accepted", True))),)
+    best, best_rank, trials = None, None, []
     for atlas in atlases:
         name = str(getattr(atlas, "name", "atlas"))
         try:
@@ -51,10 +54,11 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
         except KneenavError as exc:
             trials.append(AtlasTrial(name, None, str(exc)))
             continue
-        value = float(rms(result))
-        trials.append(AtlasTrial(name, value))
-        if best_rms is None or value < best_rms:
-            best, best_rms = result, value
+        ok = bool(getattr(result, "accepted", True))
+        trials.append(AtlasTrial(name, float(rms(result)), None, ok))
+        rank = (not ok, float(rms(result)))
+        if best_rank is None or rank < best_rank:
+            best, best_rank = result, rank
     if best is None:
         raise KneenavError("no atlas could measure this case: "
                            + "; ".join(f"{t.atlas}: {t.error}" for t in trials))

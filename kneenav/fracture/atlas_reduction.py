@@ -118,11 +118,7 @@ def _verdict(m: LabelMalalignment, after: Contact, comminuted: bool) -> Verdict:
         reasons.append(f"no comminution between the fragments, yet the reduced fragments are "
                        f"{after.gap_mm:.1f} mm apart (> {MAX_GAP_MM:g} mm): the atlas's "
                        "length does not fit this femur")
-    if r.rotation_ambiguous:
-        reasons.append("the periaxial rotation is ambiguous (fits turned about the shaft fit "
-                       "about equally well): rotation and x/y unreliable")
-    if not r.fits_converged:
-        reasons.append("an atlas registration stopped at its iteration cap")
+    reasons.extend(r.reasons)  # the malalignment's own verdict
     rms = max(r.proximal_rms_mm, r.distal_rms_mm)
     if rms > MAX_ATLAS_RMS_MM:
         reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")

@@ -148,6 +148,11 @@ class LabelMalalignment:
     section_areas_voxels_mm2: tuple
     comminution_volume_voxels_mm3: float
 
+    @property
+    def accepted(self) -> bool:
+        """The mesh pipeline's verdict (:attr:`MalalignmentResult.accepted`)."""
+        return self.result.accepted
+
     def as_dict(self) -> dict:
         """``malalignment.json`` (the mesh pipeline's keys) plus the voxel-count values."""
         return {**self.result.as_dict(), "input": "labels",

@@ -27,7 +27,6 @@ meaning on either side.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
@@ -52,8 +51,8 @@ from .align import (
     starts,
 )
 from .bow import BOW_TOLERANCE_DEG, bow_checked, bow_turn_deg, diaphysis
-from .collision import Contact, contact
-from .decompose import DOF, TOLERANCES, Malalignment, decompose, recentre, side_sign
+from .collision import contact
+from .decompose import DOF, TOLERANCES, decompose, recentre, side_sign
 from .frame import (
     end_fracture_faces,
     fracture_frame,
@@ -62,6 +61,7 @@ from .frame import (
     section_centroid,
 )
 from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
+from .malalignment_result import MalalignmentResult, score, verdict
 from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
@@ -77,98 +77,6 @@ MIN_FRAGMENT_MM = 30.0
 #: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
 #: much as 1 mm^2 of closest-point RMS^2 (mm)
 AXIAL_SIGMA_MM = 10.0
-
-
-@dataclass(frozen=True, eq=False)
-class MalalignmentResult:
-    """The measured malalignment of the distal fragment and how it was obtained.
-
-    Transforms: ``input_to_frame`` maps the input (scan) coordinates rigidly into the case
-    frame (patient mm; x toward the atlas side's right, y anterior, z proximal, origin at
-    the proximal fragment's most distal full section; for a mirrored case it includes the
-    mirror); ``distal_reduction`` maps the distal fragment, in the case frame, to its
-    neutral position; ``displacement`` is its inverse (the malalignment as a motion).
-    """
-
-    malalignment: Malalignment
-    leg_length_mm: float
-    leg_length_sections_mm: float
-    z_registration_mm: float
-    side: str
-    tolerances: dict
-    within_tolerance: dict
-    proximal_rms_mm: float
-    distal_rms_mm: float
-    scales: tuple
-    input_to_frame: np.ndarray
-    distal_reduction: np.ndarray
-    displacement: np.ndarray
-    proximal_to_atlas: np.ndarray
-    atlas: str
-    mirrored: bool
-    section_areas_mm2: tuple
-    comminution_volume_mm3: float
-    after_reduction: Contact
-    #: True when proximal fits turned apart about the shaft fit the proximal fragment about
-    #: equally well, or when the chosen fit of a piece of shaft without the femoral head has
-    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's, or
-    #: when a distal piece of shaft without the condyles has such fits turned apart:
-    #: rotation (and x, y with it) is then unreliable
-    rotation_ambiguous: bool
-    #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
-    #: creeping along a flat valley (a shaft): the result then depends on the sample set
-    #: and the start (measured: up to 4 mm / 5 deg), so treat it as unreliable
-    fits_converged: bool
-    time_s: float
-    timings: dict = field(default_factory=dict)
-    #: case-frame z (mm) of the proximal fragment's and the reduced distal fragment's
-    #: gap-bordering full sections (where ``section_areas_mm2`` are measured)
-    section_levels_mm: tuple = ()
-    #: the shift (mm, case-frame z) that moved the distal fragment from where its atlas fit
-    #: put it to where the leg length puts it
-    axial_correction_mm: float = 0.0
-
-    def as_dict(self) -> dict:
-        """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
-        return {
-            **self.malalignment.as_dict(),
-            "leg_length_mm": self.leg_length_mm,
-            "leg_length_sections_mm": self.leg_length_sections_mm,
-            "z_registration_mm": self.z_registration_mm,
-            "side": self.side,
-            "within_tolerance": dict(self.within_tolerance),
-            "tolerances": dict(self.tolerances),
-            "proximal_rms_mm": self.proximal_rms_mm,
-            "distal_rms_mm": self.distal_rms_mm,
-            "scales": list(self.scales),
-            "atlas": self.atlas,
-            "mirrored": self.mirrored,
-            "section_areas_mm2": list(self.section_areas_mm2),
-            "section_levels_mm": list(self.section_levels_mm),
-            "axial_correction_mm": self.axial_correction_mm,
-            "comminution_volume_mm3": self.comminution_volume_mm3,
-            "after_reduction": {"overlap": self.after_reduction.overlap,
-                                "depth_mm": self.after_reduction.depth_mm,
-                                "gap_mm": self.after_reduction.gap_mm},
-            "input_to_frame": self.input_to_frame.tolist(),
-            "distal_reduction": self.distal_reduction.tolist(),
-            "displacement": self.displacement.tolist(),
-            "proximal_to_atlas": self.proximal_to_atlas.tolist(),
-            "rotation_ambiguous": self.rotation_ambiguous,
-            "fits_converged": self.fits_converged,
-            "time_s": self.time_s,
-            "timings": dict(self.timings),
-        }
-
-
-def score(estimate: dict, truth: dict) -> dict:
-    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance."""
-    keys = [*DOF, "leg_length_mm"]
-    missing = [k for k in keys if k not in estimate or k not in truth]
-    if missing:
-        raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
-    err = {k: float(estimate[k]) - float(truth[k]) for k in keys}
-    return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}
 
 
 def _mesh(piece, name: str) -> trimesh.Trimesh:
@@ -328,7 +236,11 @@ def malalignment(
     t = time.perf_counter()
     b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
-    ok = {k: abs(getattr(b["m"], k)) <= TOLERANCES[k] for k in DOF}
+    ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
+    converged = bool(b["res9"].converged and b["res_d"].converged)
+    unreliable, reasons = verdict(ambiguous, converged, b["after"])
+    ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
+          for k in DOF}
     Tc = b["Tc"]
     return MalalignmentResult(
         malalignment=b["m"],
@@ -350,12 +262,14 @@ def malalignment(
         section_areas_mm2=(b["area_p"], b["area_d"]),
         comminution_volume_mm3=b["volume"],
         after_reduction=b["after"],
-        rotation_ambiguous=bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"]),
-        fits_converged=bool(b["res9"].converged and b["res_d"].converged),
+        rotation_ambiguous=ambiguous,
+        fits_converged=converged,
         time_s=time.perf_counter() - t_start,
         timings=timings,
         section_levels_mm=(b["level_p"] - b["origin"][2], b["level_d"] - b["origin"][2]),
         axial_correction_mm=b["axial"],
+        unreliable=unreliable,
+        reasons=reasons,
     )
 
 

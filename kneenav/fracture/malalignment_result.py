@@ -1,0 +1,157 @@
+"""The result of a malalignment measurement, its verdict, and scoring against a truth.
+
+Never a good-looking number that cannot be trusted: :func:`verdict` names the DOFs a
+measurement cannot vouch for (their ``within_tolerance`` is None, the CLI prints no value
+for them and exits 1), with the reasons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import KneenavError
+from .collision import Contact
+from .decompose import DOF, TOLERANCES, Malalignment
+
+__all__ = ["MalalignmentResult", "score", "verdict", "KEYS"]
+
+#: every measured value: the six DOFs and leg length
+KEYS = (*DOF, "leg_length_mm")
+#: what an undetermined periaxial angle of the proximal fit takes with it: the frame's x
+#: and y axes, so the translations and the rotations about them, and the rotation itself
+#: (measured on 27 simulated cases with another person's atlas: flagged fits moved x and y by
+#: up to 64 mm, flexion/extension and varus/valgus by up to 24 deg)
+ROTATION_DEPENDENT = ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg",
+                      "rotation_deg")
+
+
+#: the reduced fragments may touch: rough fracture faces reduced exactly cross by up to
+#: about 1 mm at their deepest vertex (measured on CT-derived faces)
+MAX_OVERLAP_MM = 2.0
+
+
+def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact) -> tuple:
+    """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth)."""
+    bad, why = set(), []
+    if not fits_converged:
+        bad |= set(KEYS)
+        why.append("a registration stopped at its iteration cap, still creeping along the "
+                   "shaft: every DOF depends on the start and the surface samples (measured: "
+                   "up to 4 mm / 5 deg)")
+    if after.overlap and after.depth_mm > MAX_OVERLAP_MM:
+        bad |= set(KEYS)
+        why.append(f"the reduced fragments interpenetrate by {after.depth_mm:.1f} mm: the "
+                   "two fits disagree")
+    if rotation_ambiguous:
+        bad |= set(ROTATION_DEPENDENT)
+        why.append("the periaxial rotation is ambiguous (proximal fits turned apart about the "
+                   "shaft fit about equally well, or the fitted shaft's bow is turned from "
+                   "the atlas's): rotation, x, y, flexion/extension and varus/valgus are not "
+                   "measured; a scan showing the femoral head or the condyles, or several "
+                   "atlases (--atlas A --atlas B), may settle it")
+    return tuple(k for k in KEYS if k in bad), tuple(why)
+
+
+@dataclass(frozen=True, eq=False)
+class MalalignmentResult:
+    """The measured malalignment of the distal fragment and how it was obtained.
+
+    Transforms: ``input_to_frame`` maps the input (scan) coordinates rigidly into the case
+    frame (patient mm; x toward the atlas side's right, y anterior, z proximal, origin at
+    the proximal fragment's most distal full section; for a mirrored case it includes the
+    mirror); ``distal_reduction`` maps the distal fragment, in the case frame, to its
+    neutral position; ``displacement`` is its inverse (the malalignment as a motion).
+    """
+
+    malalignment: Malalignment
+    leg_length_mm: float
+    leg_length_sections_mm: float
+    z_registration_mm: float
+    side: str
+    tolerances: dict
+    within_tolerance: dict
+    proximal_rms_mm: float
+    distal_rms_mm: float
+    scales: tuple
+    input_to_frame: np.ndarray
+    distal_reduction: np.ndarray
+    displacement: np.ndarray
+    proximal_to_atlas: np.ndarray
+    atlas: str
+    mirrored: bool
+    section_areas_mm2: tuple
+    comminution_volume_mm3: float
+    after_reduction: Contact
+    #: True when proximal fits turned apart about the shaft fit the proximal fragment about
+    #: equally well, or when the chosen fit of a piece of shaft without the femoral head has
+    #: its anterior bow turned by more than ``bow.BOW_TOLERANCE_DEG`` from the atlas's, or
+    #: when a distal piece of shaft without the condyles has such fits turned apart:
+    #: rotation (and x, y with it) is then unreliable
+    rotation_ambiguous: bool
+    #: False when the proximal 9-DOF or the distal fit stopped at its iteration cap, still
+    #: creeping along a flat valley (a shaft): the result then depends on the sample set
+    #: and the start (measured: up to 4 mm / 5 deg), so treat it as unreliable
+    fits_converged: bool
+    time_s: float
+    timings: dict = field(default_factory=dict)
+    #: case-frame z (mm) of the proximal fragment's and the reduced distal fragment's
+    #: gap-bordering full sections (where ``section_areas_mm2`` are measured)
+    section_levels_mm: tuple = ()
+    #: the shift (mm, case-frame z) that moved the distal fragment from where its atlas fit
+    #: put it to where the leg length puts it
+    axial_correction_mm: float = 0.0
+    #: the DOFs (``DOF`` keys and ``leg_length_mm``) this measurement cannot vouch for, and
+    #: why (:func:`verdict`); their ``within_tolerance`` is None
+    unreliable: tuple = ()
+    reasons: tuple = ()
+
+    @property
+    def accepted(self) -> bool:
+        """True when every DOF can be used; else see ``reasons`` and ``unreliable``."""
+        return not self.unreliable
+
+    def as_dict(self) -> dict:
+        """The ``malalignment.json`` layout (the simulator's ``truth.json`` keys) and more."""
+        return {
+            **self.malalignment.as_dict(),
+            "leg_length_mm": self.leg_length_mm,
+            "leg_length_sections_mm": self.leg_length_sections_mm,
+            "z_registration_mm": self.z_registration_mm,
+            "side": self.side,
+            "within_tolerance": dict(self.within_tolerance),
+            "tolerances": dict(self.tolerances),
+            "proximal_rms_mm": self.proximal_rms_mm,
+            "distal_rms_mm": self.distal_rms_mm,
+            "scales": list(self.scales),
+            "atlas": self.atlas,
+            "mirrored": self.mirrored,
+            "section_areas_mm2": list(self.section_areas_mm2),
+            "section_levels_mm": list(self.section_levels_mm),
+            "axial_correction_mm": self.axial_correction_mm,
+            "comminution_volume_mm3": self.comminution_volume_mm3,
+            "after_reduction": {"overlap": self.after_reduction.overlap,
+                                "depth_mm": self.after_reduction.depth_mm,
+                                "gap_mm": self.after_reduction.gap_mm},
+            "input_to_frame": self.input_to_frame.tolist(),
+            "distal_reduction": self.distal_reduction.tolist(),
+            "displacement": self.displacement.tolist(),
+            "proximal_to_atlas": self.proximal_to_atlas.tolist(),
+            "accepted": self.accepted,
+            "unreliable": list(self.unreliable),
+            "reasons": list(self.reasons),
+            "rotation_ambiguous": self.rotation_ambiguous,
+            "fits_converged": self.fits_converged,
+            "time_s": self.time_s,
+            "timings": dict(self.timings),
+        }
+
+
+def score(estimate: dict, truth: dict) -> dict:
+    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance."""
+    missing = [k for k in KEYS if k not in estimate or k not in truth]
+    if missing:
+        raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
+    err = {k: float(estimate[k]) - float(truth[k]) for k in KEYS}
+    return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}

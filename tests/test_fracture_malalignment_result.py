@@ -1,0 +1,53 @@
+"""The malalignment verdict: the DOFs a measurement cannot vouch for, from its own signals."""
+
+import pytest
+
+from kneenav.cli.fracture import _table
+from kneenav.fracture.collision import Contact
+from kneenav.fracture.decompose import DOF
+from kneenav.fracture.malalignment_result import (
+    KEYS,
+    MAX_OVERLAP_MM,
+    ROTATION_DEPENDENT,
+    score,
+    verdict,
+)
+
+APART = Contact(False, 0.0, 1.5)
+
+
+def test_a_clean_measurement_is_accepted():
+    assert verdict(False, True, APART) == ((), ())
+    # touching within the rough faces' noise is no rejection
+    assert verdict(False, True, Contact(True, MAX_OVERLAP_MM - 0.1, 0.0)) == ((), ())
+
+
+def test_an_ambiguous_periaxial_angle_takes_the_frame_dependent_dofs():
+    bad, why = verdict(True, True, APART)
+    assert bad == ROTATION_DEPENDENT and len(why) == 1 and "ambiguous" in why[0]
+    # leg length and the shift along the shaft do not depend on the periaxial angle
+    assert "z_mm" not in bad and "leg_length_mm" not in bad
+
+
+@pytest.mark.parametrize("converged, contact, word", [
+    (False, APART, "iteration cap"),
+    (True, Contact(True, MAX_OVERLAP_MM + 0.5, 0.0), "interpenetrate by 2.5 mm")])
+def test_a_creeping_fit_or_interpenetrating_fragments_take_every_dof(converged, contact, word):
+    bad, why = verdict(True, converged, contact)
+    assert bad == KEYS and len(why) == 2 and word in " ".join(why)
+
+
+def test_the_table_prints_no_value_for_an_unreliable_dof(capsys):
+    values = {k: 1.25 for k in KEYS} | {"unreliable": list(ROTATION_DEPENDENT)}
+    within = {k: (None if k in ROTATION_DEPENDENT else True) for k in DOF}
+    _table(values, None, within)
+    rows = {line.split("  ")[1].strip(): line for line in capsys.readouterr().out.splitlines()[1:]}
+    assert sum("unreliable" in r for r in rows.values()) == len(ROTATION_DEPENDENT)
+    assert sum("1.25" in r for r in rows.values()) == len(KEYS) - len(ROTATION_DEPENDENT)
+
+
+def test_score_names_what_is_missing():
+    from kneenav.errors import KneenavError
+
+    with pytest.raises(KneenavError, match="leg_length_mm"):
+        score({k: 0.0 for k in DOF}, {k: 0.0 for k in KEYS})
