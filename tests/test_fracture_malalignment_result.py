@@ -8,6 +8,7 @@ from kneenav.fracture.decompose import DOF
 from kneenav.fracture.malalignment_result import (
     KEYS,
     MAX_OVERLAP_MM,
+    MAX_ROTATION_DEG,
     ROTATION_DEPENDENT,
     score,
     verdict,
@@ -27,6 +28,17 @@ def test_an_ambiguous_periaxial_angle_takes_the_frame_dependent_dofs():
     assert bad == ROTATION_DEPENDENT and len(why) == 1 and "ambiguous" in why[0]
     # leg length and the shift along the shaft do not depend on the periaxial angle
     assert "z_mm" not in bad and "leg_length_mm" not in bad
+
+
+def test_a_fragment_turned_about_the_shaft_is_implausible():
+    # regression (label study, MC22 left configuration 2 with the LHDL atlas: rotation off
+    # by 204 deg, varus/valgus by 16 deg, and not flagged ambiguous)
+    bad, why = verdict(False, True, APART, -150.0)
+    assert bad == ROTATION_DEPENDENT and "-150 deg is implausible" in why[0]
+    assert verdict(False, True, APART, MAX_ROTATION_DEG - 1.0) == ((), ())
+    # both signals: one reason each, the DOFs once
+    bad, why = verdict(True, True, APART, 150.0)
+    assert bad == ROTATION_DEPENDENT and len(why) == 2
 
 
 @pytest.mark.parametrize("converged, contact, word", [

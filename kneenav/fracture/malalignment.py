@@ -238,7 +238,7 @@ def malalignment(
     timings["measure_s"] = time.perf_counter() - t
     ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
     converged = bool(b["res9"].converged and b["res_d"].converged)
-    unreliable, reasons = verdict(ambiguous, converged, b["after"])
+    unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg)
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]

@@ -32,9 +32,20 @@ ROTATION_DEPENDENT = ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg
 MAX_OVERLAP_MM = 2.0
 
 
-def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact) -> tuple:
+#: a periaxial malrotation beyond this (deg) is no shaft fracture's (the paper's largest of
+#: 27 cases: 83 deg) but a fit turned about the shaft (measured: errors of 141-224 deg on
+#: flagged simulated cases and on one unflagged label case)
+MAX_ROTATION_DEG = 90.0
+
+
+def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
+            rotation_deg: float = 0.0) -> tuple:
     """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth)."""
     bad, why = set(), []
+    if abs(rotation_deg) > MAX_ROTATION_DEG:
+        bad |= set(ROTATION_DEPENDENT)
+        why.append(f"a periaxial rotation of {rotation_deg:.0f} deg is implausible (beyond "
+                   f"+-{MAX_ROTATION_DEG:.0f} deg): a fragment's fit is turned about the shaft")
     if not fits_converged:
         bad |= set(KEYS)
         why.append("a registration stopped at its iteration cap, still creeping along the "
