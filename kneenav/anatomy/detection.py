@@ -72,7 +72,8 @@ from ..surface import Surface
 from .landmarks import SIDES, FemurLandmarks
 from .plausibility import DEFAULT_PLAUSIBILITY, PlausibleFemur, check_plausible
 
-__all__ = ["detect_landmarks", "fit_sphere", "detect_side", "measurements", "MIN_FEMUR_LENGTH_MM"]
+__all__ = ["detect_landmarks", "fit_sphere", "detect_side", "measurements", "MIN_FEMUR_LENGTH_MM",
+           "section_area_centroid"]
 
 #: shortest bone accepted as a whole femur (adult femora are 350-550 mm)
 MIN_FEMUR_LENGTH_MM = 250.0
@@ -139,7 +140,7 @@ def _smoothed_normals(mesh: trimesh.Trimesh, iterations: int = 4) -> np.ndarray:
     return n
 
 
-def _section_centroid(seg3: np.ndarray, faces: np.ndarray, normals: np.ndarray, origin, nrm):
+def section_area_centroid(seg3: np.ndarray, faces: np.ndarray, normals: np.ndarray, origin, nrm):
     """Area and area centroid (3-D) of a cross-section given its segments (Green's theorem).
 
     Segments from different faces come unordered; each is oriented so that the bone's
@@ -181,7 +182,7 @@ def _shaft_line(
         for hi in hs:
             o = center + hi * d
             seg3, fi = mesh_plane(mesh, d, o, return_faces=True)
-            _area, c = _section_centroid(seg3, fi, mesh.face_normals, o, d)
+            _area, c = section_area_centroid(seg3, fi, mesh.face_normals, o, d)
             if c is not None:
                 cents.append(c)
         if len(cents) < 5:
@@ -399,7 +400,7 @@ def detect_landmarks(
         for frac in (0.03, 0.06):
             o = axis_pt + (end + sgn * frac * L) * z
             seg, fi = mesh_plane(mesh, z, o, return_faces=True)
-            a += _section_centroid(seg, fi, mesh.face_normals, o, z)[0]
+            a += section_area_centroid(seg, fi, mesh.face_normals, o, z)[0]
         end_area.append(a)
     if end_area[1] > end_area[0]:  # the condyles make the distal end the bulkier one
         z, s = -z, -s

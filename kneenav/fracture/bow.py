@@ -21,7 +21,7 @@ from ..registration import RIGID, icp
 from ..surface import Surface
 from ..transforms import apply
 from .align import SCREEN_TRIM
-from .frame import MIN_CAP_AREA_MM2, section_centroid
+from .frame import MIN_CAP_AREA_MM2, section_centroids
 
 __all__ = ["bow_deg", "bow_turn_deg", "bow_checked", "cap_free_window", "diaphysis",
            "MIN_WINDOW_MM", "BOW_TOLERANCE_DEG"]
@@ -56,7 +56,7 @@ def bow_deg(mesh, z_lo: float, z_hi: float, n: int = 10) -> float | None:
     if z_hi - z_lo < MIN_WINDOW_MM:
         return None
     zs = np.linspace(z_lo, z_hi, n)
-    c = np.array([section_centroid(mesh, [0.0, 0.0, z], [0.0, 0.0, 1.0]) for z in zs])
+    c = section_centroids(mesh, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], zs)
     ax = np.polyfit(zs, c[:, 0], 2)[0]
     ay = np.polyfit(zs, c[:, 1], 2)[0]
     return float(np.degrees(np.arctan2(ay, ax)))

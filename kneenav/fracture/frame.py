@@ -19,7 +19,9 @@ import numpy as np
 import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from trimesh.intersections import mesh_multiplane
 
+from ..anatomy.detection import section_area_centroid
 from ..anatomy.landmarks import FemurLandmarks
 from ..errors import KneenavError
 from ..surface import Surface
@@ -29,6 +31,8 @@ __all__ = [
     "version_deg",
     "section_area",
     "section_centroid",
+    "section_centroids",
+    "section_moments",
     "end_fracture_faces",
     "fracture_faces",
     "full_section_level",
@@ -85,22 +89,63 @@ def _section(mesh, origin, normal):
     return planar, to_3d
 
 
-def section_area(mesh, origin, normal) -> float:
-    """Area (mm^2) of the mesh's planar cross-section (0 where the plane misses it)."""
-    planar, _ = _section(mesh, origin, normal)
-    return 0.0 if planar is None else float(planar.area)
+def section_moments(mesh, origin, normal, offsets=(0.0,), closed: bool | None = None) -> list:
+    """``[(area mm^2, area centroid or None), ...]`` of the closed mesh's cross-sections on
+    the planes ``origin + offset * normal``.
+
+    The section's segments (trimesh's plane intersection) are oriented by their faces'
+    outward normals and summed by Green's theorem
+    (:func:`kneenav.anatomy.detection.section_area_centroid`) without building polygons:
+    the same values as trimesh's ``Path2D`` to 1e-12 mm^2, several times faster. A mesh that is
+    not closed goes through trimesh's polygons instead (its open contours have no area),
+    unless ``closed=True``: the caller knows every plane cuts it where it is closed (a crop
+    of a closed mesh, the planes well inside the cropped range).
+    """
+    m = _as_trimesh(mesh)
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    o = np.asarray(origin, float)
+    offsets = np.atleast_1d(np.asarray(offsets, float))
+    if not (m.is_watertight if closed is None else closed):
+        return [_polygon_moments(m, o + h * n, n) for h in offsets]
+    out = []
+    for h, seg, T, f in zip(offsets, *mesh_multiplane(m, o, n, offsets), strict=True):
+        seg3 = np.asarray(seg, float).reshape(-1, 2) @ np.asarray(T)[:3, :2].T + \
+            np.asarray(T)[:3, 3]  # the plane's 2-D segments back in 3-D
+        area, c = section_area_centroid(seg3.reshape(-1, 2, 3), f, m.face_normals,
+                                        o + h * n, n)
+        out.append((area, c) if c is not None else (0.0, None))
+    return out
 
 
-def section_centroid(mesh, origin, normal) -> np.ndarray:
-    """Area centroid (mm, 3D) of the planar cross-section through ``origin``."""
-    planar, to_3d = _section(mesh, origin, normal)
+def _polygon_moments(m, origin, normal) -> tuple:
+    planar, to_3d = _section(m, origin, normal)
     if planar is None or planar.area <= 0:
-        raise KneenavError("the cross-section plane misses the bone piece: no full section")
+        return 0.0, None
     polys = planar.polygons_full
     a = np.array([p.area for p in polys])
     c = np.array([[p.centroid.x, p.centroid.y] for p in polys])
     c2 = (a[:, None] * c).sum(0) / a.sum()
-    return trimesh.transform_points(np.array([[c2[0], c2[1], 0.0]]), to_3d)[0]
+    return float(planar.area), trimesh.transform_points(np.array([[c2[0], c2[1], 0.0]]),
+                                                        to_3d)[0]
+
+
+def section_area(mesh, origin, normal) -> float:
+    """Area (mm^2) of the mesh's planar cross-section (0 where the plane misses it)."""
+    return section_moments(mesh, origin, normal)[0][0]
+
+
+def section_centroid(mesh, origin, normal) -> np.ndarray:
+    """Area centroid (mm, 3D) of the planar cross-section through ``origin``."""
+    return section_centroids(mesh, origin, normal, (0.0,))[0]
+
+
+def section_centroids(mesh, origin, normal, offsets) -> np.ndarray:
+    """Area centroids (K x 3 mm) of the cross-sections ``origin + offset * normal``."""
+    out = section_moments(mesh, origin, normal, offsets)
+    if any(c is None for _, c in out):
+        raise KneenavError("the cross-section plane misses the bone piece: no full section")
+    return np.array([c for _, c in out])
 
 
 #: a cut face is a coplanar patch at least this large (mm^2; a shaft section is 300-700) ...

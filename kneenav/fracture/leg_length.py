@@ -14,6 +14,7 @@ import trimesh
 
 from ..errors import KneenavError
 from .align import crop
+from .frame import section_moments
 
 __all__ = ["leg_length_mm", "leg_length_profile_mm", "mesh_volume_mm3", "voxel_volume_mm3",
            "area_profile", "atlas_leg_length_mm", "cap_plane", "MAX_GAP_MM"]
@@ -54,13 +55,13 @@ def leg_length_mm(volume_mm3: float, areas_mm2) -> float:
     return float(volume_mm3 / a.mean())
 
 
-def area_profile(mesh: trimesh.Trimesh, origin, normal, offsets_mm) -> np.ndarray:
-    """Cross-section areas (mm^2) of a mesh on the planes ``origin + offset * normal``."""
+def area_profile(mesh: trimesh.Trimesh, origin, normal, offsets_mm,
+                 closed: bool | None = None) -> np.ndarray:
+    """Cross-section areas (mm^2) of a mesh on the planes ``origin + offset * normal``
+    (``closed``: as for :func:`kneenav.fracture.frame.section_moments`)."""
     n = np.asarray(normal, float)
     n = n / np.linalg.norm(n)
-    paths = mesh.section_multiplane(plane_origin=np.asarray(origin, float), plane_normal=n,
-                                    heights=np.asarray(offsets_mm, float))
-    return np.array([0.0 if p is None else float(p.area) for p in paths])
+    return np.array([a for a, _ in section_moments(mesh, origin, n, offsets_mm, closed)])
 
 
 def leg_length_profile_mm(volume_mm3: float, depths_mm, areas_mm2, cos_tilt: float = 1.0) -> float:
@@ -129,10 +130,11 @@ def _leg_length_to(volume, c, n, A_w, sections, reach) -> float:
     zs = np.array([z for z, _ in sections])
     A_gap = crop(A_w, min(c[2] - reach - 30.0, zs.min() - 10.0),
                  max(c[2] + 30.0, zs.max() + 10.0)).mesh
-    areas = area_profile(A_gap, c, n, -depths)
+    # (a crop of the closed atlas, 10-30 mm beyond every plane: each section is closed)
+    areas = area_profile(A_gap, c, n, -depths, closed=True)
     # patient / atlas area ratio at the gap-bordering full sections, linear along the gap
-    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0])[0], 1e-9)
-                      for z, a in sections])
+    ratio = np.array([a / max(area_profile(A_gap, [0, 0, z], [0, 0, 1], [0.0], True)[0],
+                              1e-9) for z, a in sections])
     z_at = c[2] - depths / max(n[2], 1e-3)
     order = np.argsort(zs)
     k = np.interp(z_at, zs[order], ratio[order])
