@@ -33,8 +33,8 @@ import trimesh
 from .errors import KneenavError
 from .transforms import as_points
 
-__all__ = ["Surface", "ClosestPoints", "collision_object", "MIN_EXTENT_MM", "MAX_COORDINATE_MM",
-           "robust_extent_mm", "closest_engine", "CLOSEST_ENGINES"]
+__all__ = ["Surface", "ClosestPoints", "collision_object", "kernel_ties", "MIN_EXTENT_MM",
+           "MAX_COORDINATE_MM", "robust_extent_mm", "closest_engine", "CLOSEST_ENGINES"]
 
 #: exact closest-point engines, fastest first (see the module docstring)
 CLOSEST_ENGINES = ("numba", "libigl")
@@ -129,6 +129,25 @@ class ClosestPoints:
     distances: np.ndarray  #: N unsigned distances (mm)
     triangles: np.ndarray  #: N triangle indices
     normals: np.ndarray  #: N x 3 outward unit normals of those triangles
+
+
+#: per thread: ICP on every surface keeps the kernel's tie choice (:func:`kernel_ties`)
+_EVERY_SURFACE = threading.local()
+
+
+@contextlib.contextmanager
+def kernel_ties():
+    """Inside this block (this thread), ICP runs on *every* surface keep the compiled
+    kernel's choice of triangle at a tie (as :meth:`Surface.kernel_ties` does for one): exact
+    distances and closest points either way, ~1 ms per query cheaper. For pipelines whose
+    many cropped and scaled atlas parts need no parity with libigl's choice (the fracture
+    malalignment); the knee registration keeps libigl's."""
+    old = getattr(_EVERY_SURFACE, "kernel_ties", False)
+    _EVERY_SURFACE.kernel_ties = True
+    try:
+        yield
+    finally:
+        _EVERY_SURFACE.kernel_ties = old
 
 
 class Surface:
@@ -305,7 +324,8 @@ class Surface:
                 pool.clear()
             t = pool[int(n)] = self.tree.tracker(int(n))
         if hasattr(t, "libigl_ties"):
-            t.libigl_ties = not getattr(self._trackers, "kernel_ties", False)
+            t.libigl_ties = not (getattr(self._trackers, "kernel_ties", False)
+                                 or getattr(_EVERY_SURFACE, "kernel_ties", False))
         return t
 
     @contextlib.contextmanager

@@ -37,7 +37,7 @@ from ..errors import KneenavError
 from ..registration import RIGID, icp
 from ..registration.damped import DAMPED_RIGID
 from ..registration.scaled import ScaledRigidModel, axis_scales
-from ..surface import Surface
+from ..surface import Surface, kernel_ties
 from ..transforms import apply, invert
 from .align import (
     SCREEN_TRIM,
@@ -143,6 +143,7 @@ def _scale(s) -> np.ndarray:
     return S
 
 
+@kernel_ties()  # its many cropped, scaled atlas parts need no parity with libigl's ties
 def malalignment(
     proximal,
     distal,
