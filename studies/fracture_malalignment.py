@@ -11,6 +11,8 @@ fracture configurations = 27 virtual cases with exact ground truth, each measure
 
 Per arm and DOF: mean +- SD of the absolute error, paired t-test LHDL vs MC22_r (alpha
 0.05), Pearson correlation of each error with the gap and the shortest visible fragment,
+the floor of every LHDL and contralateral case (``rep 3``: its distal fragment moved back
+to where it broke off, so what is measured is the atlas's shape against the patient's),
 repeatability (9 LHDL cases re-run: ``rep 1`` with other surface samples, ``rep 2`` with
 the pipeline's own deterministic samples but every piece moved by a random rigid motion, a
 different scan pose and so a different automatic start; mean and max absolute difference,
@@ -36,6 +38,10 @@ import numpy as np
 from kneenav.evaluation.runner import ResultStore, run_jobs
 from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
+#: ``rep`` of a run whose distal fragment is moved back to where it broke off: no
+#: malalignment, so what it measures is the atlas's shape against the patient's (the
+#: left-right asymmetry for the contralateral atlas), the floor of that case's error
+UNDISPLACED = 3
 #: the issue's clinical tolerances for the cases that must all pass (mm, deg)
 FIVE_TOLERANCES = {"x_mm": 10.0, "y_mm": 10.0, "leg_length_mm": 10.0,
                    "flexion_extension_deg": 10.0, "varus_valgus_deg": 5.0}
@@ -115,6 +121,10 @@ class CaseJob:
                "patient_version_deg": version_deg(lm),
                "atlas_version_deg": version_deg(atlas.landmarks)}
         pieces = [case.proximal, case.distal, list(case.comminution)]
+        if self.rep == UNDISPLACED:  # the same pieces, the distal one back in place
+            back = np.linalg.inv(np.asarray(case.truth["distal_displacement_mesh"]))
+            pieces[1] = _moved(case.distal, back)
+            rec["truth"] = {k: 0.0 for k in DOFS} | {"leg_length_mm": case.truth["gap_mm"]}
         if self.rep == 2:  # the same scan in another pose: every piece moved rigidly
             from scipy.spatial.transform import Rotation
 
@@ -132,7 +142,7 @@ class CaseJob:
             return [rec]
         d = r.as_dict()
         rec.update(ok=True, estimate={k: d[k] for k in DOFS},
-                   error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
+                   error=score(d, rec["truth"])["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, scales=list(r.scales), time_s=r.time_s,
                    overlap_after=r.after_reduction.overlap,
                    rotation_ambiguous=r.rotation_ambiguous,
@@ -162,6 +172,10 @@ def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
             if pid.startswith("MC22"):
                 other = "MC22_l" if pid.endswith("_r") else "MC22_r"
                 out.append(CaseJob(pid, c, "contralateral", other, n_synthetic, seed))
+    # the anatomical floor: every LHDL and contralateral case with its distal fragment
+    # back in place (rep 3)
+    out += [CaseJob(j.pid, j.config, j.arm, j.atlas_name, n_synthetic, seed, rep=UNDISPLACED)
+            for j in list(out) if j.arm in ("LHDL", "contralateral")]
     # repeatability: the first 9 LHDL cases again with other surface samples (rep 1) and
     # in another scan pose (rep 2)
     rep = [j for j in out if j.arm == "LHDL"][:9]
@@ -221,6 +235,7 @@ def analyse(records: list[dict], out: Path) -> dict:
                     "shortest_visible": float(stats.pearsonr(g.shortest_visible_mm,
                                                              g[k].abs())[0])}
                 for k in DOFS if g[k].abs().std() > 0}
+    summary["floor"] = floor(df)
     summary["repeatability"] = {name: repeatability(df, k)
                                 for name, k in (("samples", 1), ("pose", 2))}
     summary["rotation_vs_version"] = base[base.arm != "own"][
@@ -261,6 +276,29 @@ def _verdicts(g) -> dict:
                               "max": float(v.max()) if len(v) else None,
                               **({"outside": int((v > FIVE_TOLERANCES[k]).sum())}
                                  if k in five else {})}
+    return out
+
+
+def floor(df) -> dict:
+    """Per arm with undisplaced runs: each case's error against its floor (the same pieces
+    undisplaced: the atlas's shape against the patient's, for the contralateral atlas the
+    person's left-right asymmetry as the pipeline sees it). ``within`` counts the cases whose
+    |error| <= |floor| + 0.5 mm / 0.5 deg (the issue's contralateral target), per DOF and in
+    all DOFs; ``excess``: mean / max of |error - floor|, what the displacement itself cost."""
+    out = {}
+    for arm in sorted(set(df[df.rep == UNDISPLACED].arm)):
+        r0 = df[(df.arm == arm) & (df.rep == 0)].set_index(["patient", "config"])
+        rf = df[(df.arm == arm) & (df.rep == UNDISPLACED)].set_index(["patient", "config"])
+        common = r0.index.intersection(rf.index)
+        if not len(common):
+            continue
+        e, f = r0.loc[common, list(DOFS)], rf.loc[common, list(DOFS)]
+        ok = e.abs() <= f.abs() + 0.5
+        out[arm] = {"n": int(len(common)), "all_within": int(ok.all(axis=1).sum()),
+                    **{k: {"within": int(ok[k].sum()),
+                           "floor_mean": float(f[k].abs().mean()),
+                           "excess_mean": float((e[k] - f[k]).abs().mean()),
+                           "excess_max": float((e[k] - f[k]).abs().max())} for k in DOFS}}
     return out
 
 
@@ -328,6 +366,11 @@ def print_summary(s: dict) -> None:
     print("flagged (rotation ambiguous / any flag incl. a fit at its iteration cap): "
           + ", ".join(f"{arm} {a['rotation_ambiguous']}/{a['flagged']} of {a['n']}"
                       for arm, a in s["arms"].items()))
+    for arm, f in s.get("floor", {}).items():
+        print(f"floor, {arm} ({f['n']} cases; undisplaced pieces; |error| <= |floor| + 0.5 in "
+              f"every DOF: {f['all_within']}): " + ", ".join(
+                  f"{k} {f[k]['floor_mean']:.2f} (within {f[k]['within']}, excess "
+                  f"{f[k]['excess_mean']:.2f}/{f[k]['excess_max']:.2f})" for k in DOFS))
     for name, rep in s["repeatability"].items():
         if not rep:
             continue
