@@ -105,3 +105,28 @@ def test_same_answer_in_another_scan_pose(right):
     for k in [*DOF, "leg_length_mm"]:
         assert abs(a.as_dict()[k] - b.as_dict()[k]) < 0.1, k
     np.testing.assert_allclose(a.input_to_frame, b.input_to_frame @ T, atol=0.1)
+
+
+def test_oracle_distal_metaphysis_cut_by_the_field_of_view():
+    """Regression (study case S03, configuration 1, own atlas): the distal fragment widens
+    into the metaphysis but the 305 mm field of view cuts its far end, so it does not reach
+    the atlas's distal end. Its starts were placed as if it did (25 and 50 mm up), none in
+    the true basin (~80 mm up): a 1.3 mm RMS fit turned 147 deg about the shaft was
+    accepted. The starts below the proximal cap minus the gap find it."""
+    from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+    from kneenav.fracture.align import far_end_cut, reaches_end
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    f = {p.id: p for p in synthetic_cohort(3, 0, bases=base_femurs(), prefix="S")}["S03"]
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
+    rng = np.random.default_rng([0, 1, sum(map(ord, "S03"))])
+    case = simulate_fracture(f.surface, f.landmarks, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    V = np.asarray(case.distal.vertices)
+    away = np.asarray(case.proximal.vertices).mean(axis=0)
+    assert reaches_end(V, away) and far_end_cut(case.distal, away)  # the case's shape
+    r = malalignment(case.proximal, case.distal, list(case.comminution), f.landmarks.side,
+                     Atlas(f.surface, f.landmarks, "S03 (oracle)"),
+                     rng=np.random.default_rng(0))
+    _check_oracle(case, r)

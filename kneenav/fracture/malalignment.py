@@ -362,7 +362,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
     condyles = reaches_end(Pd, prox_w.vertices.mean(axis=0))
     anchored = condyles and not far_end_cut(dist_w, prox_w.vertices.mean(axis=0))
-    if not condyles:
+    if not anchored:  # a piece cut by the field of view does not reach the atlas's end
         levels.append(h_p - gap_guess - d_len / 2)
     dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
