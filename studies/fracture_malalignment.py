@@ -279,6 +279,11 @@ def _verdicts(g) -> dict:
     return out
 
 
+#: magnitudes compared with the floor: the distal fragment's tilt (deg) and shift (mm)
+PAIRS = {"tilt_deg": ("flexion_extension_deg", "varus_valgus_deg"),
+         "shift_mm": ("x_mm", "y_mm")}
+
+
 def floor(df) -> dict:
     """Per arm with undisplaced runs: each case's error against its floor (the same pieces
     undisplaced: the atlas's shape against the patient's, for the contralateral atlas the
@@ -292,13 +297,21 @@ def floor(df) -> dict:
         common = r0.index.intersection(rf.index)
         if not len(common):
             continue
-        e, f = r0.loc[common, list(DOFS)], rf.loc[common, list(DOFS)]
+        e, f = r0.loc[common, list(DOFS)].copy(), rf.loc[common, list(DOFS)].copy()
+        # the same shape mismatch is seen in other DOFs once the fragment is turned about
+        # the shaft (a tilt fixed in the fragment: flexion/extension undisplaced, partly
+        # varus/valgus turned 60 deg), so tilt and shift are also compared as magnitudes
+        for name, (a, b) in PAIRS.items():
+            e[name], f[name] = np.hypot(e[a], e[b]), np.hypot(f[a], f[b])
+        keys = [*DOFS, *PAIRS]
         ok = e.abs() <= f.abs() + 0.5
-        out[arm] = {"n": int(len(common)), "all_within": int(ok.all(axis=1).sum()),
+        out[arm] = {"n": int(len(common)), "all_within": int(ok[list(DOFS)].all(axis=1).sum()),
+                    "magnitudes_within": int(ok[["z_mm", "rotation_deg", "leg_length_mm",
+                                                 *PAIRS]].all(axis=1).sum()),
                     **{k: {"within": int(ok[k].sum()),
                            "floor_mean": float(f[k].abs().mean()),
                            "excess_mean": float((e[k] - f[k]).abs().mean()),
-                           "excess_max": float((e[k] - f[k]).abs().max())} for k in DOFS}}
+                           "excess_max": float((e[k] - f[k]).abs().max())} for k in keys}}
     return out
 
 
@@ -368,9 +381,11 @@ def print_summary(s: dict) -> None:
                       for arm, a in s["arms"].items()))
     for arm, f in s.get("floor", {}).items():
         print(f"floor, {arm} ({f['n']} cases; undisplaced pieces; |error| <= |floor| + 0.5 in "
-              f"every DOF: {f['all_within']}): " + ", ".join(
+              f"every DOF: {f['all_within']}; in z, rotation, leg length, tilt and shift: "
+              f"{f['magnitudes_within']}): " + ", ".join(
                   f"{k} {f[k]['floor_mean']:.2f} (within {f[k]['within']}, excess "
-                  f"{f[k]['excess_mean']:.2f}/{f[k]['excess_max']:.2f})" for k in DOFS))
+                  f"{f[k]['excess_mean']:.2f}/{f[k]['excess_max']:.2f})"
+                  for k in (*DOFS, *PAIRS)))
     for name, rep in s["repeatability"].items():
         if not rep:
             continue
