@@ -190,6 +190,7 @@ def analyse(records: list[dict], out: Path) -> dict:
 
     ok = [r for r in records if r["ok"]]
     rows = [{"patient": r["patient"], "config": r["config"], "arm": r["arm"], "rep": r["rep"],
+             "independent": _independent(r),
              "gap_mm": r["gap_mm"], "shortest_visible_mm": r["shortest_visible_mm"],
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
              "rotation_ambiguous": r["rotation_ambiguous"],
@@ -206,6 +207,10 @@ def analyse(records: list[dict], out: Path) -> dict:
     best = two.sort_values(["n_unreliable", "proximal_rms_mm"]).groupby(
         ["patient", "config"]).head(1).copy()
     best["arm"] = "best"
+    # best of two is independent only where neither atlas is the patient's base bone
+    both = two.groupby(["patient", "config"]).independent.all()
+    best["independent"] = [bool(both.get((p, c), False))
+                           for p, c in zip(best.patient, best.config, strict=True)]
     arms = pd.concat([base, best])
     summary = {"cases": int(base[base.arm == "own"].shape[0]),
                "failed": [{"key": r["key"], "reason": r["reason"]} for r in records
@@ -218,6 +223,11 @@ def analyse(records: list[dict], out: Path) -> dict:
                                 "time_s_median": float(g.time_s.median()),
                                 "rotation_ambiguous": int(g.rotation_ambiguous.sum()),
                                 "flagged": int(g.flagged.sum()), **_verdicts(g)}
+    # the cases whose patient is not derived from the atlas's own bone (a synthetic femur
+    # is a deformed copy of a real one; with its base bone as the atlas it is near-oracle)
+    summary["independent"] = {arm: {"n": len(g), **_verdicts(g)}
+                              for arm, g in arms[arms.independent].groupby("arm")
+                              if arm != "own"}
     # paired t-test LHDL vs MC22_r on |error|
     p = two.pivot_table(index=["patient", "config"], columns="arm", values=list(DOFS))
     summary["ttest_LHDL_vs_MC22_r"] = {}
@@ -256,6 +266,19 @@ def _unreliable(r: dict) -> list:
     if not r.get("fits_converged", True):
         return list(KEYS)
     return list(ROTATION_DEPENDENT) if r["rotation_ambiguous"] else []
+
+
+#: the real bone behind each atlas arm (``own``: the patient's own, never independent)
+ATLAS_BONE = {"LHDL": "LHDL_CT_femur_r", "MC22_r": "MC22_femur_r", "MC22_l": "MC22_femur_l"}
+
+
+def _independent(r: dict) -> bool:
+    """False where the atlas is the patient's own bone or the bone the synthetic patient was
+    derived from (a deformed copy of it: near-oracle, 0.01-0.5 mm proximal RMS)."""
+    if r["arm"] == "own":
+        return False
+    bone = ATLAS_BONE.get(r["atlas"], r["atlas"])
+    return r.get("base", r["patient"]) != bone and r["patient"] != bone
 
 
 def _verdicts(g) -> dict:
@@ -376,6 +399,11 @@ def print_summary(s: dict) -> None:
           + "; ".join(f"{arm} {a['within_five']} of {a['n']} (accepted {a['accepted']}: "
                       f"{a['accepted_within_five']} within, {a['accepted_outside_five']} "
                       "outside)" for arm, a in s["arms"].items()))
+    print("independent cases only (the patient not derived from the atlas's bone), within "
+          "the five: " + "; ".join(
+              f"{arm} {a['within_five']} of {a['n']} (accepted {a['accepted']}: "
+              f"{a['accepted_within_five']} within, {a['accepted_outside_five']} outside)"
+              for arm, a in s.get("independent", {}).items()))
     print("flagged (rotation ambiguous / any flag incl. a fit at its iteration cap): "
           + ", ".join(f"{arm} {a['rotation_ambiguous']}/{a['flagged']} of {a['n']}"
                       for arm, a in s["arms"].items()))
