@@ -188,10 +188,10 @@ def run_malalignment(args: argparse.Namespace) -> int:
         print(f"verdict: REJECTED for {', '.join(r.unreliable)}:")
         for why in r.reasons:
             print(f"  - {why}")
-    print("caution: research use only. With another person's atlas the measured mean errors "
-          "are 1.8-15 mm/deg per DOF on 27 simulated cases, 0.2-3.9 on the unflagged ones "
-          "(README, 'Femoral shaft fractures'); the pass/fail column compares the estimate, not "
-          "the truth, with the tolerances")
+    print("caution: research use only. With another person's atlas, accepted results measured "
+          "mean errors of 1-6.5 mm/deg per DOF on simulated cases, some outside a tolerance (up to "
+          "6.5 deg varus/valgus, 10.8 mm; README, 'Femoral shaft fractures'); the pass/fail "
+          "column compares the estimate, not the truth, with the tolerances")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
