@@ -83,6 +83,7 @@ def run_one(job) -> dict:
     err = score(d, case.truth)["error"]
     rec.update(ok=True, error=err, time_s=time.perf_counter() - t,
                rotation_ambiguous=d["rotation_ambiguous"], fits_converged=d["fits_converged"],
+               accepted=d["accepted"], unreliable=list(d["unreliable"]),
                leg_length_sections_mm=d["leg_length_sections_mm"] - case.truth["leg_length_mm"])
     if "leg_length_voxels_mm" in d:
         rec["leg_length_voxels_mm"] = d["leg_length_voxels_mm"] - case.truth["leg_length_mm"]
@@ -103,9 +104,11 @@ def summary(records: list[dict]) -> None:
                      (k in DOFS or k in r)]
                 cells.append(f"{k} {np.mean(v):.2f} ({np.max(v):.2f})" if v else f"{k} -")
             flag = sum(r["rotation_ambiguous"] or not r["fits_converged"] for r in ok)
+            acc = sum(r.get("accepted", not (r["rotation_ambiguous"] or not r["fits_converged"]))
+                      for r in ok)
             t = np.median([r["time_s"] for r in ok]) if ok else float("nan")
-            print(f"{arm:5s} {inp:6s} {len(ok)}/{len(rs)} ok, {flag} flagged, median "
-                  f"{t:.1f} s: " + "; ".join(cells))
+            print(f"{arm:5s} {inp:6s} {len(ok)}/{len(rs)} ok, {flag} flagged, {acc} accepted, "
+                  f"median {t:.1f} s: " + "; ".join(cells))
 
 
 def main() -> None:
