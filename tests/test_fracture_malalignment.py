@@ -117,7 +117,8 @@ def test_oracle_distal_metaphysis_cut_by_the_field_of_view():
     from kneenav.fracture.align import far_end_cut, reaches_end
     from kneenav.fracture.study import CONFIGURATIONS
 
-    f = {p.id: p for p in synthetic_cohort(3, 0, bases=base_femurs(), prefix="S")}["S03"]
+    femurs = femur_path("MC22_femur_r.ply").parent  # skips without the shared femurs
+    f = {p.id: p for p in synthetic_cohort(3, 0, bases=base_femurs(femurs), prefix="S")}["S03"]
     (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
     rng = np.random.default_rng([0, 1, sum(map(ord, "S03"))])
     case = simulate_fracture(f.surface, f.landmarks, rng, gap_mm=rng.uniform(g0, g1),

@@ -114,9 +114,10 @@ def test_simulated_surgery_over_igtl_survives_a_crash(tmp_path):
             client.close()
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:  # reaped too: a killed, unreaped server holds the file
             proc.kill()
+            proc.wait(10)
     final = NavigationSession.open(f, atlas)
     assert final.n_points == 1000 and final.registration is not None
 
