@@ -113,7 +113,10 @@ def test_a_field_of_view_cut_through_the_widened_shaft_is_not_the_femoral_head()
     # surface found", then x 9 mm off with the proximal fit scaled 1.2): the proximal
     # fragment widens toward the trochanters but is cut by the field of view; the voxelized
     # cut is a staircase, no planar facet, so it was taken for the femoral head and the
-    # fragment placed flush with the atlas's top with three free scales
+    # fragment placed flush with the atlas's top with three free scales. Then (spread
+    # surface samples) the same for the distal piece: its field-of-view cut through the
+    # widened metaphysis taken for the condyles, every start 40-65 mm too low, rotation
+    # 185 deg off (rejected, but the oracle must not fail)
     from conftest import femur_path
 
     from kneenav.anatomy.detection import detect_landmarks
@@ -134,7 +137,7 @@ def test_a_field_of_view_cut_through_the_widened_shaft_is_not_the_femoral_head()
     r = label_malalignment(vol, "left", Atlas(*mirror(s, lm)[:2], "own mirrored")).result
     err = score(r.as_dict(), case.truth)["error"]
     np.testing.assert_allclose(r.scales, 1.0, atol=0.01)
-    # meshes give 0.01 mm here; the voxelized surfaces 0.24 mm, 0.03 deg, 0.54 mm in z
+    # meshes give 0.01 mm here; the voxelized surfaces 0.26 mm, 0.44 deg, 0.48 mm in z
     for k in ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg"):
         assert abs(err[k]) < 0.5, (k, err)
     assert abs(err["z_mm"]) < 1.0 and abs(err["leg_length_mm"]) < 1.0

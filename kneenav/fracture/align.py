@@ -36,13 +36,26 @@ class Start:
     periaxial_deg: float
 
 
+#: a piece's samples are spread out of this many times as many area-uniform draws
+CANDIDATES_PER_SAMPLE = 10
+
+
 def sample(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator, faces=None) -> np.ndarray:
-    """Area-uniform points on a piece (optionally only on the faces in the mask)."""
+    """``n`` evenly spread points on a piece (optionally only on the faces in the mask):
+    farthest-point sampling (fpsample) of ``CANDIDATES_PER_SAMPLE * n`` area-uniform draws,
+    in farthest-point order, so any leading subset is spread over the whole piece too. Against
+    another person's atlas the fit is a sum of systematic residuals, and n i.i.d. draws made
+    it move with the draw (up to 1.4 mm); spread samples move it 2-7x less."""
+    import fpsample
+
     m = mesh if faces is None else mesh.submesh([np.flatnonzero(faces)], append=True)
     if len(m.faces) == 0:
         raise KneenavError("the fragment has no bone surface left to register")
-    pts, _ = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(2**31)))
-    return np.asarray(pts, float)
+    pts, _ = trimesh.sample.sample_surface(m, CANDIDATES_PER_SAMPLE * n,
+                                           seed=int(rng.integers(2**31)))
+    pts = np.ascontiguousarray(pts, dtype=float)
+    idx = fpsample.fps_sampling(pts, n, start_idx=0)
+    return pts[np.asarray(idx, dtype=np.intp)]
 
 
 def principal_axes(points: np.ndarray, away_from) -> tuple[np.ndarray, np.ndarray]:

@@ -362,7 +362,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     levels = [zd_lo + d_len / 2, zd_lo + d_len / 2 + 25.0]
     condyles = reaches_end(Pd, prox_w.vertices.mean(axis=0))
     anchored = condyles and not far_end_cut(dist_w, prox_w.vertices.mean(axis=0))
-    if not anchored:  # a piece cut by the field of view does not reach the atlas's end
+    # as for the proximal piece: a voxel label's field-of-view cut is no planar facet, so a
+    # widened metaphysis cut by it looks like the condyles; take the condyles as seen only
+    # when the best fit reaches the atlas's distal end
+    unsure = anchored and near_planar is not False
+    if not anchored or unsure:  # a piece cut by the field of view does not reach the end
         levels.append(h_p - gap_guess - d_len / 2)
     dia_w = tuple(z / s[2] for z in diaphysis(A))
     if "distal_in_input" in hint:
@@ -380,7 +384,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
         # atlas's where its fit was 110 deg off; so not used here)
         found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                           keep=5, final=1 if anchored else 3)
+                           keep=5, final=1 if anchored and not unsure else 3)
+        if unsure:
+            anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
         hint["distal_ambiguous"] = not anchored and _ambiguous(found)
         rigid_d, _ = found[0]
