@@ -51,3 +51,35 @@ def test_to_atlas_user_errors(tmp_path, capsys, argv, message):
                  str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and message in err
+
+
+def _measured(reasons=(), ambiguous=False, converged=True, rotation_deg=2.0):
+    from types import SimpleNamespace
+
+    r = SimpleNamespace(reasons=tuple(reasons), rotation_ambiguous=ambiguous,
+                        fits_converged=converged, proximal_rms_mm=0.5, distal_rms_mm=0.5,
+                        scales=(1.0, 1.0, 1.0),
+                        malalignment=SimpleNamespace(rotation_deg=rotation_deg))
+    return SimpleNamespace(result=r)
+
+
+def test_without_comminution_the_plan_judges_its_own_pose_not_the_leg_length_one():
+    # regression (ct simulate LHDL oblique small seed 0, own atlas, 2026-12-23): the plan
+    # was 0.62 mm / 0.02 deg from the truth and its fragments 0.14 mm deep, yet rejected for
+    # the measurement's "interpenetrate by 6.2 mm", a pose along the shaft the plan does not
+    # use without comminution
+    from kneenav.fracture.atlas_reduction import _verdict
+    from kneenav.fracture.collision import Contact
+
+    leg_pose = ("the reduced fragments interpenetrate by 6.2 mm: the two fits disagree",)
+    touching = Contact(True, 0.14, 0.0)
+    assert _verdict(_measured(leg_pose), touching, comminuted=False).accepted
+    # with comminution the plan is the measurement's pose: its verdict stands
+    assert not _verdict(_measured(leg_pose), touching, comminuted=True).accepted
+    # the planned pose's own contact, and every other signal, still reject
+    v = _verdict(_measured(), Contact(True, 0.9, 0.0), comminuted=False)
+    assert not v.accepted and "0.90 mm > 0.5 mm" in v.reasons[-1]
+    v = _verdict(_measured(ambiguous=True, converged=False, rotation_deg=150.0), touching,
+                 comminuted=False)
+    assert len(v.reasons) == 3 and not v.accepted
+    assert "150 deg is implausible" in v.reasons[0]

@@ -30,6 +30,7 @@ from ..transforms import apply, invert
 from ..volume import Volume
 from .collision import Contact, contact
 from .labels import LabelMalalignment, label_malalignment
+from .malalignment_result import verdict
 from .reduction import REDUCTION_THRESHOLD_HU
 from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
@@ -118,7 +119,15 @@ def _verdict(m: LabelMalalignment, after: Contact, comminuted: bool) -> Verdict:
         reasons.append(f"no comminution between the fragments, yet the reduced fragments are "
                        f"{after.gap_mm:.1f} mm apart (> {MAX_GAP_MM:g} mm): the atlas's "
                        "length does not fit this femur")
-    reasons.extend(r.reasons)  # the malalignment's own verdict
+    if comminuted:
+        reasons.extend(r.reasons)  # the malalignment's own verdict, in the planned pose
+    else:
+        # the plan moves the distal fragment along the shaft from the measurement's
+        # leg-length pose (meaningless without comminution): the measurement's own verdict
+        # but with its contact check left to the planned pose's, below (stricter)
+        reasons.extend(verdict(r.rotation_ambiguous, r.fits_converged,
+                               Contact(False, 0.0, after.gap_mm),
+                               r.malalignment.rotation_deg)[1])
     rms = max(r.proximal_rms_mm, r.distal_rms_mm)
     if rms > MAX_ATLAS_RMS_MM:
         reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")
