@@ -43,3 +43,21 @@ def test_user_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "x")]) == 2
     assert "gap_mm" in capsys.readouterr().err
     assert main(["fracture"]) == 2
+
+
+def test_a_truth_file_without_every_dof_is_refused_before_the_measurement(tmp_path, capsys):
+    # regression (review 2026-12-23): a truth.json missing rotation_deg raised a raw
+    # KeyError after the whole measurement, exit 1 (the code of a rejected result)
+    pieces = ["--proximal", str(tmp_path / "p.ply"), "--distal", str(tmp_path / "d.ply"),
+              "--side", "right"]
+    bad = tmp_path / "truth.json"
+    bad.write_text(json.dumps({k: 1.0 for k in DOF if k != "rotation_deg"}))
+    assert main(["fracture", "malalignment", *pieces, "--truth", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "rotation_deg" in err and "leg_length_mm" in err
+    bad.write_text(json.dumps([1, 2, 3]))
+    assert main(["fracture", "malalignment", *pieces, "--truth", str(bad)]) == 2
+    assert "JSON object" in capsys.readouterr().err
+    bad.write_text(json.dumps({**{k: 1.0 for k in DOF}, "leg_length_mm": "30"}))
+    assert main(["fracture", "malalignment", *pieces, "--truth", str(bad)]) == 2
+    assert "leg_length_mm" in capsys.readouterr().err

@@ -131,3 +131,38 @@ def test_oracle_distal_metaphysis_cut_by_the_field_of_view():
                      Atlas(f.surface, f.landmarks, "S03 (oracle)"),
                      rng=np.random.default_rng(0))
     _check_oracle(case, r)
+
+
+def test_a_piece_with_flipped_faces_is_rewound_before_its_sections_are_cut():
+    # regression (review 2026-12-23): a closed piece with 20 faces flipped by an exporter
+    # passed the watertight check, and its cross-section read 216 mm^2 instead of 314
+    from kneenav.fracture.frame import section_area
+    from kneenav.fracture.malalignment import _mesh
+
+    cyl = trimesh.creation.cylinder(radius=10.0, height=60.0, sections=256)
+    flipped = cyl.copy()
+    f = flipped.faces.copy()
+    side = np.flatnonzero(np.abs(flipped.face_normals[:, 2]) < 0.5)[:20]
+    f[side] = f[side][:, ::-1]
+    flipped = trimesh.Trimesh(flipped.vertices, f, process=False)
+    assert flipped.is_watertight and not flipped.is_winding_consistent
+    fixed = _mesh(flipped, "distal fragment")
+    assert fixed.is_winding_consistent and fixed.volume > 0
+    area = section_area(fixed, [0, 0, 5.0], [0, 0, 1])
+    assert abs(area - cyl.volume / 60.0) < 0.1, area
+    inside_out = trimesh.Trimesh(cyl.vertices, cyl.faces[:, ::-1], process=False)
+    assert _mesh(inside_out, "distal fragment").volume > 0
+    assert _mesh(cyl, "distal fragment") is cyl  # a sound piece is not copied
+
+
+def test_the_wrong_side_is_rejected_not_measured():
+    # regression (review 2026-12-23): MC22 right measured as a left femur was accepted,
+    # x 49 mm and rotation -87 deg against the truth's 26 mm and -39 deg
+    s = Surface.load(femur_path("MC22_femur_r.ply"))
+    lm = detect_landmarks(s)
+    case = simulate_fracture(s, lm, np.random.default_rng(3), gap_mm=30.0,
+                             comminution_pieces=1)
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "left")
+    assert not r.accepted and set(r.unreliable) == {*DOF, "leg_length_mm"}
+    assert any("--side" in why for why in r.reasons), r.reasons
+    assert all(v is None for v in r.within_tolerance.values())

@@ -7,6 +7,7 @@ from kneenav.fracture.collision import Contact
 from kneenav.fracture.decompose import DOF
 from kneenav.fracture.malalignment_result import (
     KEYS,
+    MAX_FIT_RMS_MM,
     MAX_OVERLAP_MM,
     MAX_ROTATION_DEG,
     ROTATION_DEPENDENT,
@@ -49,6 +50,18 @@ def test_a_creeping_fit_or_interpenetrating_fragments_take_every_dof(converged, 
     assert bad == KEYS and len(why) == 2 and word in " ".join(why)
 
 
+def test_a_fragment_that_does_not_fit_the_atlas_takes_every_dof():
+    # regression (review 2026-12-23): a right femur measured with --side left fitted the
+    # atlas at 3.52 / 2.85 mm RMS and was accepted with 49 mm and 87 deg of error
+    bad, why = verdict(False, True, APART, -86.9, (3.52, 2.85))
+    assert bad == KEYS and len(why) == 1 and "3.52 mm RMS" in why[0] and "--side" in why[0]
+    assert verdict(False, True, APART, 10.0, (MAX_FIT_RMS_MM - 0.5, 2.45)) == ((), ())
+    assert verdict(False, True, APART, 10.0, (1.0, float("nan")))[0] == KEYS
+    # a rotation that is not a number is no pass
+    bad, why = verdict(False, True, APART, float("nan"), (1.0, 1.0))
+    assert bad == ROTATION_DEPENDENT and "not a number" in why[0]
+
+
 def test_the_table_prints_no_value_for_an_unreliable_dof(capsys):
     values = {k: 1.25 for k in KEYS} | {"unreliable": list(ROTATION_DEPENDENT)}
     within = {k: (None if k in ROTATION_DEPENDENT else True) for k in DOF}
@@ -56,6 +69,10 @@ def test_the_table_prints_no_value_for_an_unreliable_dof(capsys):
     rows = {line.split("  ")[1].strip(): line for line in capsys.readouterr().out.splitlines()[1:]}
     assert sum("unreliable" in r for r in rows.values()) == len(ROTATION_DEPENDENT)
     assert sum("1.25" in r for r in rows.values()) == len(KEYS) - len(ROTATION_DEPENDENT)
+    # with a truth: no error printed for an unreliable DOF either
+    _table(values, {k: 1.0 for k in KEYS}, within)
+    rows = capsys.readouterr().out.splitlines()[1:]
+    assert sum(r.rstrip().endswith("0.25") for r in rows) == len(KEYS) - len(ROTATION_DEPENDENT)
 
 
 def test_score_names_what_is_missing():

@@ -114,8 +114,26 @@ def _table(values: dict, truth: dict | None = None, within: dict | None = None) 
             w = within.get(k, "-")
             row += f" {'-' if w is None or w == '-' else ('yes' if w else 'NO'):>7s}"
         if truth is not None:
-            row += f" {truth[k]:9.2f} {values[k] - truth[k]:8.2f}"
+            err = "-" if k in unreliable else f"{values[k] - truth[k]:8.2f}"
+            row += f" {truth[k]:9.2f} {err:>8s}"
         print(row)
+
+
+def _check_truth(truth, path: str) -> None:
+    """A truth file holds every DOF and the leg length as numbers (the simulator's
+    truth.json): checked before the measurement, not after it."""
+    from ..fracture.decompose import DOF
+
+    keys = [*DOF, "leg_length_mm"]
+    if not isinstance(truth, dict):
+        raise KneenavError(f"the truth file {path} must hold a JSON object with "
+                           f"{', '.join(keys)} (as `kneenav fracture simulate` writes), got a "
+                           f"{type(truth).__name__}")
+    bad = [k for k in keys if not isinstance(truth.get(k), (int, float))
+           or isinstance(truth.get(k), bool) or not np.isfinite(truth[k])]
+    if bad:
+        raise KneenavError(f"the truth file {path} lacks a number for {', '.join(bad)} (as "
+                           "`kneenav fracture simulate` writes it)")
 
 
 def run_malalignment(args: argparse.Namespace) -> int:
@@ -141,6 +159,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
             truth = read_json(args.truth)
         except (OSError, ValueError) as exc:
             raise KneenavError(f"cannot read the truth file {args.truth}: {exc}") from None
+        _check_truth(truth, args.truth)
     if args.labels:
         from ..fracture.labels import label_malalignment
         from ..volume import read_volume
@@ -173,7 +192,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
           f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
           f"distal RMS {r.distal_rms_mm:.2f} mm, {r.time_s:.1f} s")
     _table(d, truth, r.within_tolerance)
-    if args.labels:
+    if args.labels and "leg_length_mm" not in r.unreliable:
         print(f"leg length from voxel counts {d['leg_length_voxels_mm']:.2f} mm (comminution "
               f"{d['comminution_volume_voxels_mm3']:.0f} mm^3 / mean section "
               f"{np.mean(d['section_areas_voxels_mm2']):.0f} mm^2); from the meshes "

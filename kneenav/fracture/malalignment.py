@@ -88,6 +88,11 @@ def _mesh(piece, name: str) -> trimesh.Trimesh:
     if not piece.is_watertight:
         raise KneenavError(f"the {name} mesh is not closed (watertight); segment it as a solid "
                            "piece with its fracture surface")
+    if not piece.is_winding_consistent or piece.volume < 0:
+        # sections, volumes and fracture faces read the winding: faces flipped by an
+        # exporter made a cylinder's section 216 mm^2 instead of 314
+        piece = piece.copy()
+        trimesh.repair.fix_normals(piece)
     return piece
 
 
@@ -239,7 +244,8 @@ def malalignment(
     timings["measure_s"] = time.perf_counter() - t
     ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
     converged = bool(b["res9"].converged and b["res_d"].converged)
-    unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg)
+    unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
+                                  (b["res9"].rms, b["res_d"].rms))
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]
@@ -373,6 +379,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         # the distal fragment's fit to the atlas hardly depends on the proximal candidate:
         # start from the first candidate's, moved into this candidate's frame
         init = hint["distal_in_input"] @ invert(to_w)
+        anchored = hint["distal_anchored"]  # as the first candidate's fit resolved it
         rigid_d = icp(Pd, A_dist, init=init, model=RIGID, max_iterations=60,
                       trim_fraction=SCREEN_TRIM, tolerance=1e-6)
     else:
@@ -389,6 +396,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
         hint["distal_ambiguous"] = not anchored and _ambiguous(found)
+        hint["distal_anchored"] = anchored
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~end_fracture_faces(dist_w, A_w, "proximal", rigid_d.transform,

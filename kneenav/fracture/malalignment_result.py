@@ -36,12 +36,26 @@ MAX_OVERLAP_MM = 2.0
 #: 27 cases: 83 deg) but a fit turned about the shaft (measured: errors of 141-224 deg on
 #: flagged simulated cases and on one unflagged label case)
 MAX_ROTATION_DEG = 90.0
+#: a fit of either fragment to the atlas with a larger RMS (mm) does not fit this femur:
+#: the largest of 135 study runs that were right was 2.45 mm; a right femur measured as
+#: a left one fitted at 3.52 mm and was accepted with 49 mm and 87 deg of error
+MAX_FIT_RMS_MM = 3.0
 
 
 def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
-            rotation_deg: float = 0.0) -> tuple:
-    """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth)."""
+            rotation_deg: float = 0.0, fit_rms_mm: tuple = ()) -> tuple:
+    """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth);
+    ``fit_rms_mm``: the (proximal, distal) fits' RMS."""
     bad, why = set(), []
+    worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
+    if not np.isfinite(worst) or worst > MAX_FIT_RMS_MM:
+        bad |= set(KEYS)
+        why.append(f"a fragment fits the atlas at {worst:.2f} mm RMS (> {MAX_FIT_RMS_MM:g} mm): "
+                   "it does not look like this femur; check --side, which piece is proximal "
+                   "and which distal, and the atlas")
+    if not np.isfinite(rotation_deg):
+        bad |= set(ROTATION_DEPENDENT)
+        why.append("the periaxial rotation is not a number: the distal fit failed")
     if abs(rotation_deg) > MAX_ROTATION_DEG:
         bad |= set(ROTATION_DEPENDENT)
         why.append(f"a periaxial rotation of {rotation_deg:.0f} deg is implausible (beyond "
