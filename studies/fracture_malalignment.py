@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from kneenav.evaluation.runner import ResultStore, run_jobs
+from kneenav.fracture.atlas_choice import atlas_rank
 from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
 #: ``rep`` of a run whose distal fragment is moved back to where it broke off: no
@@ -195,7 +196,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "proximal_rms_mm": r["proximal_rms_mm"], "time_s": r["time_s"],
              "rotation_ambiguous": r["rotation_ambiguous"],
              "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
-             "accepted": not _unreliable(r), "n_unreliable": len(_unreliable(r)),
+             "accepted": not _unreliable(r),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              **{k: r["error"][k] for k in DOFS},
              **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
@@ -204,8 +205,9 @@ def analyse(records: list[dict], out: Path) -> dict:
     # best of LHDL / MC22_r: an accepted measurement first, then the proximal fit (no truth
     # used; kneenav.fracture.atlas_choice's rule)
     two = base[base.arm.isin(["LHDL", "MC22_r"])]
-    best = two.sort_values(["n_unreliable", "proximal_rms_mm"]).groupby(
-        ["patient", "config"]).head(1).copy()
+    best = two.loc[[min(g.index, key=lambda i: atlas_rank(two.accepted[i],
+                                                          two.proximal_rms_mm[i]))
+                    for _, g in two.groupby(["patient", "config"])]].copy()
     best["arm"] = "best"
     # best of two is independent only where neither atlas is the patient's base bone
     both = two.groupby(["patient", "config"]).independent.all()

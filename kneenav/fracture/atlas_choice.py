@@ -4,8 +4,9 @@ An atlas's femoral version (and shaft shape) differs from the patient's, and tha
 difference becomes rotation error. With more than one atlas, the one that fits the proximal
 fragment best (lowest proximal 9-DOF RMS; no truth used) is kept. Measured on the 27-case
 study (README, "Femoral shaft fractures"): of the LHDL CT and the MC22 MRI femur, the better
-proximal fit gave 25 of 27 cases within the x, y, leg-length, flexion/extension and
-varus/valgus tolerances, against 19 (LHDL) and 17 of 23 (MC22_r) for either alone.
+result kept by :func:`atlas_rank` gave 25 of 27 cases within the x, y, leg-length,
+flexion/extension and varus/valgus tolerances, against 18 of 27 (LHDL) and 19 of 24 (MC22_r)
+alone; 10 of 12 where neither atlas is the patient's base bone.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 from ..errors import KneenavError
 
-__all__ = ["AtlasTrial", "choose_atlas"]
+__all__ = ["AtlasTrial", "atlas_rank", "choose_atlas"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,12 @@ class AtlasTrial:
     def to_dict(self) -> dict:
         return {"atlas": self.atlas, "proximal_rms_mm": self.proximal_rms_mm,
                 "accepted": self.accepted, "error": self.error}
+
+
+def atlas_rank(accepted: bool, proximal_rms_mm: float) -> tuple:
+    """The order in which several atlases' results are kept (lowest first): an accepted
+    measurement before a rejected one, then the lowest proximal RMS."""
+    return (not accepted, float(proximal_rms_mm))
 
 
 def choose_atlas(measure: Callable, atlases: Sequence, *,
@@ -56,7 +63,7 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
             continue
         ok = bool(getattr(result, "accepted", True))
         trials.append(AtlasTrial(name, float(rms(result)), None, ok))
-        rank = (not ok, float(rms(result)))
+        rank = atlas_rank(ok, rms(result))
         if best_rank is None or rank < best_rank:
             best, best_rank = result, rank
     if best is None:
