@@ -138,3 +138,26 @@ def test_tied_scales_get_a_shortened_point_to_plane_step(atlas_surface):
     np.testing.assert_allclose(shortened(lambda a: np.eye(4), np.eye(4), P), np.eye(4))
     d = apply(shortened(pose, np.eye(4), P), P) - P
     assert 0.5 * MAX_MOVE_MM < np.sqrt(np.mean(np.sum(d * d, axis=1))) <= MAX_MOVE_MM
+
+
+def test_many_pairs_fit_through_their_moments():
+    """Above 12 pairs the fit runs on 12 pairs with the same second moments: the same
+    least-squares answer as the full system (noisy, weighted pairs; free and tied scales)."""
+    from kneenav.registration import scaled as sc
+
+    rng = np.random.default_rng(11)
+    a = rng.normal(scale=[30, 15, 90], size=(2000, 3))
+    T = _T(rng, [1.08, 0.93, 1.02])
+    b = apply(T, a) + rng.normal(scale=0.8, size=a.shape)
+    w = rng.uniform(0.2, 2.0, len(a))
+    for free in ((True, True, True), (True, False, False), (True, True, False)):
+        fast = scaled_rigid_fit(a, b, w, free)
+        old = sc._MOMENT_POINTS
+        try:
+            sc._MOMENT_POINTS = 10**9
+            full = scaled_rigid_fit(a, b, w, free)
+        finally:
+            sc._MOMENT_POINTS = old
+        np.testing.assert_allclose(fast, full, atol=1e-8)
+        cost = [np.sum(w[:, None] * (apply(X, a) - b) ** 2) for X in (fast, full)]
+        assert abs(cost[0] - cost[1]) <= 1e-9 * cost[1]

@@ -43,14 +43,33 @@ def _tie_matrix(free) -> np.ndarray:
     return B
 
 
+#: above this many pairs, the fit runs on 12 pairs with the same second moments
+_MOMENT_POINTS = 12
+
+
+def _moments(A: np.ndarray, B: np.ndarray, w: np.ndarray):
+    """12 centred pairs, equally weighted, with the weighted second moments of the centred
+    pairs (A, B). The cost sum w |s * (R a) - b|^2 and Horn's start depend on the pairs
+    through those moments alone, so the fit is the same, and each damped Gauss-Newton
+    step no longer costs in proportion to the number of points."""
+    Z = np.hstack([A, B])
+    C = (Z * w[:, None]).T @ Z  # 6 x 6 joint second moment
+    lam, V = np.linalg.eigh(C)
+    Y = V * np.sqrt(6.0 * np.maximum(lam, 0.0))  # columns: sqrt(6 lambda_k) v_k
+    Zv = np.vstack([Y.T, -Y.T])  # +-: zero mean, (1/12) sum z z^T = C
+    return Zv[:, :3], Zv[:, 3:], np.full(12, 1.0 / 12)
+
+
 def _solve(a, b, w, R=None, s=None, free=(True, True, True)):
     """(R, s, t) minimising sum w |s * (R a) + t - b|^2 (no input checks); axes not
     ``free`` take the geometric mean of the free scales."""
     Bt = _tie_matrix(free)
     ca, cb = w @ a, w @ b
     A, B = a - ca, b - cb
+    if len(A) > _MOMENT_POINTS:
+        A, B, w = _moments(A, B, w)
     if R is None:
-        H = _horn_unchecked(a, b, w, scale=True)
+        H = _horn_unchecked(A, B, w, scale=True)
         k = np.cbrt(abs(np.linalg.det(H[:3, :3])))
         R, s = H[:3, :3] / k, np.full(3, k)
     s = np.exp(Bt @ np.linalg.lstsq(Bt, np.log(s), rcond=None)[0])
