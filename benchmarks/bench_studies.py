@@ -12,7 +12,8 @@ compare after, e.g. ``--patients 3 --trials 100 --save-trials before.csv`` then
 ``--patients 3 --trials 100 --compare before.csv``; the largest TRE difference per trial
 (deg and mm) and the RMS difference are printed. ``--tracker grid`` runs ICP on the candidate
 grid (kneenav.closest_grid), ``--plane-max-move-mm 8`` with point-to-plane trial steps of up to
-8 mm (fewer iterations, another trajectory).
+8 mm (fewer iterations, another trajectory), ``--normals closest`` with point-to-plane steps
+along the closest-point directions instead of the face normals.
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ def main(argv=None) -> int:
                     help="instead of kneenav.registration.icp.PLANE_MAX_MOVE_MM (and the "
                          "switch PLANE_SWITCH_MM): how far a point-to-plane trial step may "
                          "move the points (issue 12: fewer iterations, another trajectory)")
+    ap.add_argument("--normals", choices=("face", "closest"), default=None,
+                    help="instead of kneenav.registration.icp.DEFAULT_NORMALS: the "
+                         "point-to-plane steps' linearisation (closest: along the "
+                         "closest-point directions)")
     ap.add_argument("--tracker", choices=("list", "grid"), default=None,
                     help="closest-point tracker of ICP (kneenav.closest.TRACKER_KIND)")
     args = ap.parse_args(argv)
@@ -62,6 +67,10 @@ def main(argv=None) -> int:
 
         icp = importlib.import_module("kneenav.registration.icp")
         icp.PLANE_MAX_MOVE_MM = icp.PLANE_SWITCH_MM = args.plane_max_move_mm
+    if args.normals is not None:
+        import importlib
+
+        importlib.import_module("kneenav.registration.icp").DEFAULT_NORMALS = args.normals
     if args.tracker is not None:
         from kneenav import closest
 

@@ -198,6 +198,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
              "accepted": not _unreliable(r),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
+             "truth_x_mm": r["truth"]["x_mm"], "truth_y_mm": r["truth"]["y_mm"],
              **{k: r["error"][k] for k in DOFS},
              **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
@@ -248,6 +249,7 @@ def analyse(records: list[dict], out: Path) -> dict:
                                                              g[k].abs())[0])}
                 for k in DOFS if g[k].abs().std() > 0}
     summary["floor"] = floor(df)
+    summary["rotation_lever"] = rotation_lever(arms)
     summary["repeatability"] = {name: repeatability(df, k)
                                 for name, k in (("samples", 1), ("pose", 2))}
     summary["rotation_vs_version"] = base[base.arm != "own"][
@@ -309,6 +311,18 @@ PAIRS = {"tilt_deg": ("flexion_extension_deg", "varus_valgus_deg"),
          "shift_mm": ("x_mm", "y_mm")}
 
 
+def _turn(d):
+    """Differences of angles (a Series named ``*_deg`` or a DataFrame's ``*_deg`` columns)
+    as the shortest turn, within +-180 deg; millimetres unchanged."""
+    if hasattr(d, "columns"):
+        d = d.copy()
+        for c in d.columns:
+            if str(c).endswith("_deg"):
+                d[c] = (d[c] + 180.0) % 360.0 - 180.0
+        return d
+    return (d + 180.0) % 360.0 - 180.0 if str(d.name).endswith("_deg") else d
+
+
 def floor(df) -> dict:
     """Per arm with undisplaced runs: each case's error against its floor (the same pieces
     undisplaced: the atlas's shape against the patient's, for the contralateral atlas the
@@ -335,8 +349,30 @@ def floor(df) -> dict:
                                                  *PAIRS]].all(axis=1).sum()),
                     **{k: {"within": int(ok[k].sum()),
                            "floor_mean": float(f[k].abs().mean()),
-                           "excess_mean": float((e[k] - f[k]).abs().mean()),
-                           "excess_max": float((e[k] - f[k]).abs().max())} for k in keys}}
+                           "excess_mean": float(_turn(e[k] - f[k]).abs().mean()),
+                           "excess_max": float(_turn(e[k] - f[k]).abs().max())}
+                       for k in keys}}
+    return out
+
+
+def rotation_lever(arms) -> dict:
+    """How much of the accepted x/y error the rotation error explains: the estimated shift
+    is, to first order, the true shift turned about the shaft by minus the periaxial error
+    (the frame's x axis is the atlas's condylar line, turned from the patient's by about
+    the same angle), so ``(Rz(-rotation error) - I) (true x, true y)`` is subtracted and the
+    mean |x|, |y| before and after are reported, per arm (accepted runs, not ``own``)."""
+    out = {}
+    for arm, g in arms[(arms.rep == 0) & arms.accepted & (arms.arm != "own")].groupby("arm"):
+        th = -np.radians(g.rotation_deg.to_numpy())
+        tx, ty = g.truth_x_mm.to_numpy(), g.truth_y_mm.to_numpy()
+        px = (np.cos(th) - 1) * tx - np.sin(th) * ty
+        py = np.sin(th) * tx + (np.cos(th) - 1) * ty
+        ex, ey = g.x_mm.to_numpy(), g.y_mm.to_numpy()
+        out[arm] = {"n": int(len(g)),
+                    "x_mm": [float(np.abs(ex).mean()), float(np.abs(ex - px).mean())],
+                    "y_mm": [float(np.abs(ey).mean()), float(np.abs(ey - py).mean())],
+                    "corr": [float(np.corrcoef(ex, px)[0, 1]), float(np.corrcoef(ey, py)[0, 1])]
+                    if len(g) > 2 else None}
     return out
 
 
@@ -349,7 +385,7 @@ def repeatability(df, rep: int) -> dict:
     common = r0.index.intersection(r1.index)
     if not len(common):
         return {}
-    diff = (r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
+    diff = _turn(r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
     flagged = r0.loc[common, "flagged"].astype(bool)
     out = {"n": int(len(common)), "n_flagged": int(flagged.sum())}
     for name, sel in (("all", slice(None)), ("flagged", flagged), ("unflagged", ~flagged)):
@@ -416,6 +452,14 @@ def print_summary(s: dict) -> None:
                   f"{k} {f[k]['floor_mean']:.2f} (within {f[k]['within']}, excess "
                   f"{f[k]['excess_mean']:.2f}/{f[k]['excess_max']:.2f})"
                   for k in (*DOFS, *PAIRS)))
+    lever = s.get("rotation_lever", {})
+    if lever:
+        print("x/y error explained by the rotation error turning the true shift (accepted; "
+              "mean |error| before -> after subtracting it, correlation): " + "; ".join(
+                  f"{arm} ({v['n']}) x {v['x_mm'][0]:.2f} -> {v['x_mm'][1]:.2f}, y "
+                  f"{v['y_mm'][0]:.2f} -> {v['y_mm'][1]:.2f}"
+                  + (f" (r = {v['corr'][0]:.2f} / {v['corr'][1]:.2f})" if v["corr"] else "")
+                  for arm, v in lever.items()))
     for name, rep in s["repeatability"].items():
         if not rep:
             continue

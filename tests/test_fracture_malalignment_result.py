@@ -80,3 +80,16 @@ def test_score_names_what_is_missing():
 
     with pytest.raises(KneenavError, match="leg_length_mm"):
         score({k: 0.0 for k in DOF}, {k: 0.0 for k in KEYS})
+
+
+def test_an_angle_error_is_the_shortest_turn():
+    """Regression: -175 deg against 170 deg was scored 345 deg off (the study printed
+    rotation errors of 201-227 deg); it is 15 deg. Millimetres are not wrapped."""
+    truth = {k: 0.0 for k in KEYS} | {"rotation_deg": 170.0, "x_mm": 200.0}
+    est = {k: 0.0 for k in KEYS} | {"rotation_deg": -175.0, "x_mm": -200.0,
+                                    "varus_valgus_deg": 359.0}
+    err = score(est, truth)["error"]
+    assert err["rotation_deg"] == pytest.approx(15.0)
+    assert err["varus_valgus_deg"] == pytest.approx(-1.0)
+    assert err["x_mm"] == pytest.approx(-400.0)
+    assert score(est, truth)["within_tolerance"]["rotation_deg"]

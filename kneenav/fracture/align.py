@@ -23,10 +23,14 @@ from ..transforms import apply
 from .frame import MIN_CAP_AREA_MM2
 
 __all__ = ["Start", "principal_axes", "starts", "multistart", "crop", "sample", "reaches_end",
-           "coarse", "far_end_cut", "settled"]
+           "coarse", "far_end_cut", "settled", "face_samples"]
 
 #: trimmed fraction kept while the fracture surfaces are not yet known
 SCREEN_TRIM = 0.8
+#: the fits' point-to-plane steps follow the closest-point directions
+#: (:func:`kneenav.registration.icp.closest_normals`): on a faceted atlas the face normals'
+#: steps raise the RMS near the optimum and the fit creeps to its cap
+FIT_NORMALS = "closest"
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,17 @@ def sample(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator, faces=None) 
     pts = np.ascontiguousarray(pts, dtype=float)
     idx = fpsample.fps_sampling(pts, n, start_idx=0)
     return pts[np.asarray(idx, dtype=np.intp)]
+
+
+def face_samples(mesh: trimesh.Trimesh, faces=None) -> tuple[np.ndarray, np.ndarray]:
+    """Every face centre of a piece (optionally only the faces in the mask) and its area:
+    weighted by area, a fit to them is a fit to the whole surface (midpoint rule), the
+    same for every run, instead of to one draw of samples."""
+    keep = np.ones(len(mesh.faces), bool) if faces is None else np.asarray(faces, bool)
+    area = np.asarray(mesh.area_faces)[keep]
+    if len(area) < 4 or area.sum() <= 0:
+        raise KneenavError("the fragment has no bone surface left to register")
+    return np.ascontiguousarray(mesh.triangles_center[keep], dtype=float), area
 
 
 def principal_axes(points: np.ndarray, away_from) -> tuple[np.ndarray, np.ndarray]:
@@ -200,15 +215,17 @@ SETTLE_ITERATIONS = 50
 SETTLE_MM = 0.02
 
 
-def settled(res, points, surface, model):
+def settled(res, points, surface, model, weights=None):
     """A fit stopped at its cap, continued ``SETTLE_ITERATIONS``: converged when the pose
     then moves the points by less than ``SETTLE_MM`` (the RMS still falls by ~1e-6 mm a
     step, above a 1e-9 relative tolerance); else still creeping along a valley, and
     returned as not converged. The continuation composes with the pose, so this is only
-    for rigid fits and fits with one isotropic scale."""
+    for rigid fits, fits with one isotropic scale and scaled fits composed ``about`` a
+    fixed pose (:class:`~kneenav.registration.scaled.ScaledRigidModel`)."""
     if res.converged:
         return res
-    more = icp(points, surface, init=res.transform, model=model,
+    more = icp(points, surface, init=res.transform, model=model, weights=weights,
+               normals=FIT_NORMALS,
                max_iterations=SETTLE_ITERATIONS, tolerance=1e-9)
     d = apply(more.transform, points) - apply(res.transform, points)
     moved = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))

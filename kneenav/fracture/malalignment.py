@@ -15,7 +15,10 @@ Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
    the proximal fragment's most distal full cross-section;
 3. the distal fragment is registered rigidly to the atlas's part below the fracture, with
    its own multi-start (anchored at the condyles and at the gap the comminution implies);
-4. that registration's inverse is the displacement of the distal fragment, decomposed into
+4. the chosen proximal and distal fits are repeated on every face of the two bone
+   surfaces, weighted by area (:mod:`kneenav.fracture.refine`): the answer is the
+   meshes', not one draw of samples';
+5. that registration's inverse is the displacement of the distal fragment, decomposed into
    the six signed clinical DOF (:mod:`kneenav.fracture.decompose`); leg length is the
    comminution volume over the mean gap-bordering section area; after reduction the
    fragments are checked for interpenetration (python-fcl).
@@ -40,6 +43,7 @@ from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface, kernel_ties
 from ..transforms import apply, invert
 from .align import (
+    FIT_NORMALS,
     SCREEN_TRIM,
     coarse,
     crop,
@@ -58,22 +62,23 @@ from .frame import (
     fracture_frame,
     full_section_level,
     section_area,
-    section_centroid,
 )
 from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
 from .malalignment_result import MalalignmentResult, score, verdict
+from .refine import DISTAL_MARGIN_MM, SCALE_RANGE, into_frame, refine
+from .refine import moved as _moved
+from .refine import scale_matrix as _scale
 from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["MalalignmentResult", "malalignment", "MIN_FRAGMENT_MM", "score"]
 
-#: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
-SCALE_RANGE = (0.8, 1.25)
-#: the distal fragment may use this much atlas above the proximal fracture (mm)
-DISTAL_MARGIN_MM = 50.0
 #: a fit reaching this close to the atlas's top (mm) has the femoral head in view
 FLUSH_MM = 10.0
 #: a fragment showing less than this along its long axis cannot be registered reliably
 MIN_FRAGMENT_MM = 30.0
+#: the candidates' sampled fits stop at this relative RMS change when the chosen one is
+#: refined on the whole surface afterwards (which decides convergence)
+SAMPLED_TOLERANCE = 1e-6
 #: a fit whose fracture surfaces lie this much more or less than the gap apart costs as
 #: much as 1 mm^2 of closest-point RMS^2 (mm)
 AXIAL_SIGMA_MM = 10.0
@@ -94,12 +99,6 @@ def _mesh(piece, name: str) -> trimesh.Trimesh:
         piece = piece.copy()
         trimesh.repair.fix_normals(piece)
     return piece
-
-
-def _moved(mesh: trimesh.Trimesh, T) -> trimesh.Trimesh:
-    m = mesh.copy()
-    m.apply_transform(T)  # trimesh flips the winding of a reflection
-    return m
 
 
 _ATLAS_CACHE: dict = {}
@@ -142,12 +141,6 @@ def _translation(t) -> np.ndarray:
     return T
 
 
-def _scale(s) -> np.ndarray:
-    S = np.eye(4)
-    S[:3, :3] = np.diag(s)
-    return S
-
-
 @kernel_ties()  # its many cropped, scaled atlas parts need no parity with libigl's ties
 def malalignment(
     proximal,
@@ -160,6 +153,7 @@ def malalignment(
     n_points: int = 600,
     n_angles: int = 8,
     near_planar: bool | float = False,
+    refined: bool = True,
 ) -> MalalignmentResult:
     """Measure the distal fragment's malalignment from the three pieces of one scan.
 
@@ -171,6 +165,8 @@ def malalignment(
     are marching-cubes surfaces of voxel labels, whose fracture faces are near-planar
     staircases, not planar caps (:func:`kneenav.fracture.frame.near_planar_faces`; a
     number: the patches' plane tolerance in mm, for rough fracture surfaces).
+    ``refined``: the chosen fits repeated on every face of the bone surfaces, weighted by
+    area (:mod:`kneenav.fracture.refine`), so the answer does not move with ``rng``'s draw.
     """
     t_start = time.perf_counter()
     timings = {}
@@ -229,7 +225,7 @@ def malalignment(
     for rigid, _ in proximal_candidates:
         try:
             out = _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
-                       rng, timings, hint, near_planar)
+                       rng, timings, hint, near_planar, refined)
         except KneenavError as exc:
             failure = exc
             continue
@@ -240,10 +236,18 @@ def malalignment(
     if best is None:
         raise failure
     t = time.perf_counter()
+    refit_ok = True
+    if refined:
+        try:
+            best = refine(best, prox, dist, A, near_planar)
+        except KneenavError as exc:  # the whole surface disagrees with the samples' fit
+            refit_ok, timings["refine_failed"] = False, str(exc)
+    timings["refine_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
     ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
-    converged = bool(b["res9"].converged and b["res_d"].converged)
+    converged = bool(b["res9"].converged and b["res_d"].converged and refit_ok)
     unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
                                   (b["res9"].rms, b["res_d"].rms))
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
@@ -298,11 +302,13 @@ def _ambiguous(candidates) -> bool:
 
 
 def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
-         timings, hint, near_planar=False) -> dict:
+         timings, hint, near_planar=False, refined=False) -> dict:
     """Steps 1 (9 DOF) to 3 from one rigid proximal alignment; its cost decides between
     proximal candidates. ``hint`` carries the first candidate's distal fit (in input
-    coordinates) to start the next candidates' distal fits from."""
+    coordinates) to start the next candidates' distal fits from. With ``refined`` the
+    fits stop sooner: the refit on the whole surface finishes the chosen one."""
     t = time.perf_counter()
+    tol = SAMPLED_TOLERANCE if refined else 1e-9
     Xp = apply(rigid.transform, Pp)
     A_prox = crop(A, Xp[:, 2].min() - 10.0, Xp[:, 2].max() + 10.0, "atlas (proximal part)")
     # a piece of shaft alone fixes neither the length scale nor, with another person's
@@ -317,7 +323,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     for m_try in (model, ScaledRigidModel((True, False, False))):
         try:
             res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
-                       tolerance=1e-9)
+                       tolerance=tol, normals=FIT_NORMALS)
         except KneenavError:
             continue
         sc = axis_scales(res9.transform, start)
@@ -335,25 +341,20 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         start = _scale(1.0 / axis_scales(res9.transform, start)) @ res9.transform
         try:
             res9b = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
-                        tolerance=1e-9)
+                        tolerance=tol, normals=FIT_NORMALS)
             res9 = res9b
         except KneenavError:  # degenerate refit: keep the first fit and its start
             start = first_start
-    if m_try.free_axes == (True, False, False):  # one isotropic scale: composable
+    if m_try.free_axes == (True, False, False) and not refined:  # composable: settle
         res9 = settled(res9, Pp_bone, A_prox, m_try)
     T9 = res9.transform
     s = axis_scales(T9, start)
     timings["proximal_s"] = timings.get("proximal_s", 0.0) + time.perf_counter() - t
 
     # 2. pieces rigidly into the atlas frame, the atlas scaled to the patient
-    to_w = _scale(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
-    A_w = A.transformed(_scale(1.0 / s))
-    prox_w, dist_w = _moved(prox, to_w), _moved(dist, to_w)
-    mask_p = end_fracture_faces(prox_w, A_w, "distal", near_planar=near_planar)
-    h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
-    level_p = h_p + FULL_SECTION_OFFSET_MM
-    origin = section_centroid(prox_w, [0, 0, level_p], [0, 0, 1])
-    area_p = section_area(prox_w, [0, 0, level_p], [0, 0, 1])
+    f = into_frame(prox, dist, A, T9, s, near_planar)
+    to_w, A_w, prox_w, dist_w = f["to_w"], f["A_w"], f["prox_w"], f["dist_w"]
+    mask_p, h_p, area_p = f["mask_p"], f["h_p"], f["area_p"]
     volume = mesh_volume_mm3(comm) if comm else 0.0
     gap_guess = volume / area_p
 
@@ -403,8 +404,10 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                                  near_planar=near_planar)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
     # point-to-plane steps shortened, not dropped: a shaft piece does not creep to the cap
-    res_d = settled(icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
-                         max_iterations=200, tolerance=1e-9), Pd_bone, A_dist, DAMPED_RIGID)
+    res_d = icp(Pd_bone, A_dist, init=rigid_d.transform, model=DAMPED_RIGID,
+                normals=FIT_NORMALS, max_iterations=200, tolerance=tol)
+    if not refined:
+        res_d = settled(res_d, Pd_bone, A_dist, DAMPED_RIGID)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
     # the bow of a proximal piece of shaft against the atlas's, after the fit (None: not
@@ -425,10 +428,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "distal_ambiguous": bool(hint.get("distal_ambiguous", False)),
             "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
-            "res_d": res_d, "s": s,
-            "to_w": to_w, "T9": T9, "Td": Td, "A_w": A_w, "prox_w": prox_w,
-            "dist_w": dist_w, "mask_p": mask_p, "level_p": level_p, "origin": origin,
-            "area_p": area_p, "volume": volume}
+            "res_d": res_d, "s": s, **f, "T9": T9, "Td": Td, "volume": volume,
+            "model": m_try, "A_prox": A_prox}
 
 
 def _measure(b: dict, atlas_side: str, near_planar: bool = False) -> dict:

@@ -174,9 +174,14 @@ class MalalignmentResult:
 
 
 def score(estimate: dict, truth: dict) -> dict:
-    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance."""
+    """Per-DOF error (estimate - truth) and whether it lies within the clinical tolerance.
+    An angle's error is the shortest turn between the two, within +-180 deg (an estimate of
+    -175 deg against 170 deg is 15 deg off, not 345)."""
     missing = [k for k in KEYS if k not in estimate or k not in truth]
     if missing:
         raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
     err = {k: float(estimate[k]) - float(truth[k]) for k in KEYS}
+    for k in err:
+        if k.endswith("_deg"):
+            err[k] = (err[k] + 180.0) % 360.0 - 180.0
     return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}

@@ -46,7 +46,7 @@ def shortened(pose: Callable[[float], np.ndarray], T: np.ndarray, P: np.ndarray,
 
 class _DampedRigidFitter(_RigidFitter):
     def plane_step(self, T, P, C, N):
-        solved = rigid_plane_solve(apply(T, P), C, N)
+        solved = rigid_plane_solve(apply(T, P), C, N, self.w if self.weighted else None)
         if solved is None:
             return None
         return shortened(lambda a: rigid_plane_pose(*solved, a) @ T, T, P)

@@ -59,6 +59,11 @@ class Fitter(ABC):
         extrapolation), or None when the model has no such projection."""
         return None
 
+    def weigh(self, w: np.ndarray, name: str) -> None:
+        """Weight the points (``w`` sums to 1) in every later fit and plane step."""
+        raise KneenavError(f"the {name} model takes no point weights; use rigid, "
+                           "rigid-damped or scaled, or leave weights out")
+
 
 class RegistrationModel:
     """A family of transforms the ICP searches; instances are immutable strategies.
@@ -111,12 +116,19 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def rigid_plane_solve(X: np.ndarray, C: np.ndarray, N: np.ndarray):
+def rigid_plane_solve(X: np.ndarray, C: np.ndarray, N: np.ndarray, w: np.ndarray | None = None):
     """The 6-parameter linearised point-to-plane least squares carrying points X towards the
-    tangent planes (C, N): (centroid of X, [rotation vector, translation]), or None."""
-    c0 = X.mean(axis=0)
-    J = np.hstack([_cross(X - c0, N), N])
-    sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N))
+    tangent planes (C, N): (centroid of X, [rotation vector, translation]), or None;
+    ``w``: per-point weights (summing to 1), the weighted centroid then."""
+    if w is None:
+        c0 = X.mean(axis=0)
+        J = np.hstack([_cross(X - c0, N), N])
+        sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N))
+    else:
+        c0 = w @ X
+        sw = np.sqrt(w)[:, None]
+        J = np.hstack([_cross(X - c0, N), N]) * sw
+        sol = _normal_solve(J, np.einsum("ij,ij->i", C - X, N) * sw[:, 0])
     if sol is None or not np.isfinite(sol).all():
         return None
     return c0, sol
@@ -132,10 +144,11 @@ def rigid_plane_pose(c0: np.ndarray, sol: np.ndarray, fraction: float = 1.0) -> 
     return D
 
 
-def rigid_plane_update(X: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.ndarray | None:
+def rigid_plane_update(X: np.ndarray, C: np.ndarray, N: np.ndarray,
+                       w: np.ndarray | None = None) -> np.ndarray | None:
     """Linearised point-to-plane rigid update D (small angles) carrying points X towards the
     tangent planes (C, N): the 6-parameter least squares, re-orthonormalised."""
-    solved = rigid_plane_solve(X, C, N)
+    solved = rigid_plane_solve(X, C, N, w)
     return None if solved is None else rigid_plane_pose(*solved)
 
 
@@ -144,7 +157,11 @@ class _RigidFitter(Fitter):
         self.T0 = T0
         self.X0 = apply(T0, P)  # points in the start pose: T = D @ T0
         self.w = np.full(len(P), 1.0 / len(P))
+        self.weighted = False
         self.ref0 = None
+
+    def weigh(self, w, name):
+        self.w, self.weighted = w, True
 
     def fit(self, C, N, sel):
         if sel is None:
@@ -154,7 +171,7 @@ class _RigidFitter(Fitter):
         return D @ self.T0
 
     def plane_step(self, T, P, C, N):
-        D = rigid_plane_update(apply(T, P), C, N)
+        D = rigid_plane_update(apply(T, P), C, N, self.w if self.weighted else None)
         return None if D is None else D @ T
 
     def from_reference(self, ref, Q):

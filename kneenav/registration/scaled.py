@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
-from ..transforms import apply, as_points, invert
+from ..transforms import apply, as_points, as_transform, invert
 from .affine import AffineSolver
 from .damped import shortened
 from .horn import _horn_unchecked, _weights
@@ -156,7 +156,11 @@ class _ScaledFitter(Fitter):
         self.T0 = T0
         self.X0 = apply(T0, P)
         self.w = np.full(len(P), 1.0 / len(P))
+        self.weighted = False
         self.Rs = None  # warm start: the previous step's rotation and scales
+
+    def weigh(self, w, name):
+        self.w, self.weighted = w, True
 
     def fit(self, C, N, sel):
         X, w = (self.X0, self.w) if sel is None else (
@@ -178,6 +182,9 @@ class _ScaledFitter(Fitter):
         Bt = _tie_matrix(self.free)
         J = np.hstack([np.cross(Q, N * s), (N * (Q * s)) @ Bt, N])
         r = np.einsum("ij,ij->i", C - X, N)
+        if self.weighted:
+            sw = np.sqrt(self.w)
+            J, r = J * sw[:, None], r * sw
         JtJ = J.T @ J
         JtJ[np.diag_indices_from(JtJ)] += 1e-12 * np.trace(JtJ)
         try:
@@ -201,15 +208,20 @@ class ScaledRigidModel(RegistrationModel):
     """Rotation, translation and one scale per model axis, no shear (9 DOF).
 
     ``free_axes`` (x, y, z of the model): an axis set False takes the geometric mean of
-    the others' scales (7 or 8 DOF), for pieces that cannot constrain it.
+    the others' scales (7 or 8 DOF), for pieces that cannot constrain it. ``about``: the
+    rigid pose the fit is composed with, ``T = [diag(s) R | t] @ about``, when the ICP is
+    started elsewhere (a refit started at an earlier fit's scaled pose); default: the
+    start pose.
     """
 
     name = "scaled"
     min_points = 4
     rigid = False
 
-    def __init__(self, free_axes=(True, True, True)) -> None:
+    def __init__(self, free_axes=(True, True, True), about=None) -> None:
         object.__setattr__(self, "free_axes", _free(free_axes))
+        object.__setattr__(self, "about", None if about is None else as_transform(
+            about, name="the pose a scaled fit is composed with"))
 
     def __setattr__(self, name, value):
         raise AttributeError("ScaledRigidModel is immutable")
@@ -221,10 +233,10 @@ class ScaledRigidModel(RegistrationModel):
         AffineSolver(P)  # refuses fewer than 4 or coplanar points
 
     def fitter(self, P, T0):
-        return _ScaledFitter(P, T0, self.free_axes)
+        return _ScaledFitter(P, T0 if self.about is None else self.about, self.free_axes)
 
     def check_result(self, T, T0):
-        s = axis_scales(T, T0)
+        s = axis_scales(T, T0 if self.about is None else self.about)
         if s.min() < AFFINE_SCALE_RANGE[0] or s.max() > AFFINE_SCALE_RANGE[1]:
             raise KneenavError(
                 f"scaled-rigid ICP degenerated: it scaled the model axes by "

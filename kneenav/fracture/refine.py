@@ -1,0 +1,105 @@
+"""The chosen fit refined on the whole bone surface, so the answer is the mesh's, not a draw's.
+
+The multi-start and the candidates' fits work on a few hundred spread samples per piece:
+enough to find the basin, but against another person's atlas the fit is a balance of
+systematic residuals, and another draw of samples moved it by up to 0.6 mm / 0.3 deg. Here
+the chosen proximal 9-DOF fit and the distal rigid fit are repeated, from where they ended,
+on every face centre of each piece's bone surface weighted by its area (the surface
+integral of the squared closest-point distance, midpoint rule): a function of the meshes
+alone, the same whatever samples found the basin. Their point-to-plane steps follow the
+closest-point directions (``normals="closest"``): with face normals such a refit of
+~29,000 face centres to an MRI atlas crept for 269 iterations (each plane step raised the
+RMS), and 23 study runs stopped at a 100-step cap; with them it converges in ~10.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from ..errors import KneenavError
+from ..registration import icp
+from ..registration.damped import DAMPED_RIGID
+from ..registration.scaled import ScaledRigidModel, axis_scales
+from ..surface import Surface
+from ..transforms import invert
+from .align import FIT_NORMALS, crop, face_samples, settled
+from .frame import end_fracture_faces, full_section_level, section_area, section_centroid
+from .simulate import FULL_SECTION_OFFSET_MM
+
+__all__ = ["into_frame", "refine", "moved", "scale_matrix", "DISTAL_MARGIN_MM",
+           "SCALE_RANGE"]
+
+#: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
+SCALE_RANGE = (0.8, 1.25)
+#: the distal fragment may use this much atlas above the proximal fracture (mm)
+DISTAL_MARGIN_MM = 50.0
+
+
+#: the refits stop when the area-weighted RMS falls by less than this fraction in a step
+TOLERANCE = 1e-9
+#: ... or after this many steps (a fit still creeping then is reported as not converged,
+#: after ``align.settled``'s extra steps for a composable fit)
+MAX_ITERATIONS = 100
+
+
+def moved(mesh: trimesh.Trimesh, T) -> trimesh.Trimesh:
+    m = mesh.copy()
+    m.apply_transform(T)  # trimesh flips the winding of a reflection
+    return m
+
+
+def scale_matrix(s) -> np.ndarray:
+    S = np.eye(4)
+    S[:3, :3] = np.diag(s)
+    return S
+
+
+def into_frame(prox, dist, A: Surface, T9: np.ndarray, s: np.ndarray,
+               near_planar) -> dict:
+    """Step 2: the pieces rigidly into the atlas frame (patient mm), the atlas scaled to the
+    patient, and the proximal fragment's fracture faces, full section and origin there."""
+    to_w = scale_matrix(1.0 / s) @ T9  # rigid: input (mirrored) -> frame, patient mm
+    A_w = A.transformed(scale_matrix(1.0 / s))
+    prox_w, dist_w = moved(prox, to_w), moved(dist, to_w)
+    mask_p = end_fracture_faces(prox_w, A_w, "distal", near_planar=near_planar)
+    h_p = full_section_level(prox_w.vertices[:, 2], prox_w.faces, mask_p, "distal")
+    level_p = h_p + FULL_SECTION_OFFSET_MM
+    return {"to_w": to_w, "A_w": A_w, "prox_w": prox_w, "dist_w": dist_w, "mask_p": mask_p,
+            "h_p": h_p, "level_p": level_p,
+            "origin": section_centroid(prox_w, [0, 0, level_p], [0, 0, 1]),
+            "area_p": section_area(prox_w, [0, 0, level_p], [0, 0, 1])}
+
+
+def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
+    """The chosen candidate ``b`` (see ``malalignment._fit``) with both fits repeated on
+    the area-weighted face centres of the bone surfaces, and step 2 redone from them.
+    Each fit starts where the sampled one ended; its convergence replaces the sampled
+    one's in the verdict. A refit whose scales leave :data:`SCALE_RANGE` raises."""
+    model, A_prox = b["model"], b["A_prox"]
+    bone = ~end_fracture_faces(prox, A, "distal", b["T9"], near_planar=near_planar)
+    X, w = face_samples(prox, bone)
+    start = scale_matrix(1.0 / b["s"]) @ b["T9"]  # the sampled fit's rigid part
+    # started at the sampled fit itself, composed with its rigid part as before
+    model = ScaledRigidModel(model.free_axes, about=start)
+    res9 = icp(X, A_prox, init=b["T9"], model=model, weights=w,
+               max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
+    s = axis_scales(res9.transform, start)
+    if s.min() < SCALE_RANGE[0] or s.max() > SCALE_RANGE[1]:
+        raise KneenavError("the atlas could not be scaled to the proximal fragment's whole "
+                           f"surface within {SCALE_RANGE}")
+    # composed about ``start`` whatever it starts from, so a continuation is the same fit
+    res9 = settled(res9, X, A_prox, model, weights=w)
+    s = axis_scales(res9.transform, start)
+    f = into_frame(prox, dist, A, res9.transform, s, near_planar)
+    # the sampled distal fit, carried into the refined frame (input -> atlas frame)
+    init = b["Td"] @ b["to_w"] @ invert(f["to_w"])
+    A_dist = crop(f["A_w"], -np.inf, f["h_p"] + DISTAL_MARGIN_MM, "atlas (distal part)")
+    bone_d = ~end_fracture_faces(f["dist_w"], f["A_w"], "proximal", init,
+                                 near_planar=near_planar)
+    Xd, wd = face_samples(f["dist_w"], bone_d)
+    res_d = settled(icp(Xd, A_dist, init=init, model=DAMPED_RIGID, weights=wd,
+                        max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE,
+                        normals=FIT_NORMALS), Xd, A_dist, DAMPED_RIGID, weights=wd)
+    return {**b, **f, "res9": res9, "res_d": res_d, "s": s, "T9": res9.transform,
+            "Td": res_d.transform}
