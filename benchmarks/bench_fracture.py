@@ -6,7 +6,8 @@ and with the patient's own femur (the oracle), in this process. The peer measure
 same process is one rigid ICP of the proximal fragment's 600 points to the atlas from a
 good start (the building block the pipeline runs ~20-40 of); the paper took 6 min 24 s
 per case, 3 min of it manual. Prints medians, the ratio to the peer and the CPU time
-(wall time depends on what else the machine runs). Not a test.
+(wall time depends on what else the machine runs), and the default atlas again without the
+whole-surface refit (``refined=False``). Not a test.
 
     python benchmarks/bench_fracture.py [--cases 6] [--seed 0]
 """
@@ -44,22 +45,27 @@ def main(argv=None) -> int:
         gap, obl, pieces, fov = CONFIGS[i % 3]
         cases.append(simulate_fracture(s, lm, rng, gap_mm=gap, oblique_deg=obl,
                                        comminution_pieces=pieces, fov_mm=fov))
-    atlases = {"LHDL (default)": load_default_atlas(), "own (oracle)": Atlas(s, lm, "own")}
+    lhdl = load_default_atlas()
+    # name -> (atlas, refined): the default, the oracle, and the default without the
+    # whole-surface refit (what it costs, in the same run)
+    atlases = {"LHDL (default)": (lhdl, True), "own (oracle)": (Atlas(s, lm, "own"), True),
+               "LHDL, no refit": (lhdl, False)}
     from tqdm.auto import tqdm
 
     times = {name: [] for name in atlases}
     cpu = {name: [] for name in atlases}
     peer = []
-    A = atlases["LHDL (default)"]
-    for name, atlas in atlases.items():
+    A = lhdl
+    for name, (atlas, refined) in atlases.items():
         malalignment(cases[0].proximal, cases[0].distal, list(cases[0].comminution), "right",
-                     atlas)  # warm caches (atlas frame, coarse copy)
+                     atlas, refined=refined)  # warm caches (atlas frame, coarse copy)
         for c in tqdm(cases, desc=name):
             t, tc = time.perf_counter(), time.process_time()
-            r = malalignment(c.proximal, c.distal, list(c.comminution), "right", atlas)
+            r = malalignment(c.proximal, c.distal, list(c.comminution), "right", atlas,
+                             refined=refined)
             times[name].append(time.perf_counter() - t)
             cpu[name].append(time.process_time() - tc)
-            if name.startswith("LHDL"):
+            if name == "LHDL (default)":
                 P = np.asarray(c.proximal.sample(600))
                 T = r.proximal_to_atlas
                 T = np.diag(np.r_[1.0 / np.asarray(r.scales), 1.0]) @ T  # rigid part

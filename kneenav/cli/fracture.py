@@ -208,8 +208,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
         for why in r.reasons:
             print(f"  - {why}")
     print("caution: research use only. With another person's atlas, accepted results measured "
-          "mean errors of 0.15-6.8 mm/deg per DOF on simulated cases, some outside a tolerance (up "
-          "to 5.7 deg varus/valgus, 14.4 mm; README, 'Femoral shaft fractures'); the pass/fail "
+          "mean errors of 0.4-6.5 mm/deg per DOF on simulated cases, some outside a tolerance (up "
+          "to 6.0 deg varus/valgus, 15.4 mm; README, 'Femoral shaft fractures'); the pass/fail "
           "column compares the estimate, not the truth, with the tolerances")
     if args.out:
         out = Path(args.out)
