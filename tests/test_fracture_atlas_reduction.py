@@ -58,7 +58,7 @@ def _measured(reasons=(), ambiguous=False, converged=True, rotation_deg=2.0):
 
     r = SimpleNamespace(reasons=tuple(reasons), rotation_ambiguous=ambiguous,
                         fits_converged=converged, proximal_rms_mm=0.5, distal_rms_mm=0.5,
-                        scales=(1.0, 1.0, 1.0),
+                        scales=(1.0, 1.0, 1.0), timings={},
                         malalignment=SimpleNamespace(rotation_deg=rotation_deg))
     return SimpleNamespace(result=r)
 

@@ -93,3 +93,10 @@ def test_an_angle_error_is_the_shortest_turn():
     assert err["varus_valgus_deg"] == pytest.approx(-1.0)
     assert err["x_mm"] == pytest.approx(-400.0)
     assert score(est, truth)["within_tolerance"]["rotation_deg"]
+
+
+def test_a_failed_refit_names_itself_not_the_iteration_cap():
+    bad, why = verdict(False, False, APART, 0.0, (1.0, 1.0), refit_failure="degenerate")
+    assert set(bad) == set(KEYS)
+    assert any("refit on the whole bone surface failed (degenerate)" in w for w in why)
+    assert not any("iteration cap" in w for w in why)

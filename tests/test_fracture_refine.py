@@ -45,3 +45,20 @@ def test_face_samples_are_the_face_centres_weighted_by_area():
     assert np.allclose(X[:, 2], 20.0) and abs(w.sum() - 200.0) < 1e-9
     with pytest.raises(KneenavError, match="no bone surface"):
         face_samples(box, np.zeros(len(box.faces), bool))
+
+
+def test_a_failed_refit_rejects_with_its_own_reason(case, monkeypatch):
+    """Regression (review): a refit that raised was reported as 'a registration stopped at
+    its iteration cap'; it now says what failed, and every DOF is unmeasured."""
+    import kneenav.fracture.malalignment as mal
+
+    def fails(*args, **kwargs):
+        raise KneenavError("scales [0.7, 1.0, 1.0] outside (0.8, 1.25)")
+
+    monkeypatch.setattr(mal, "refine", fails)
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "right")
+    assert not r.accepted and not r.fits_converged
+    assert set(r.unreliable) == set(DOF) | {"leg_length_mm"}
+    assert any("refit on the whole bone surface failed (scales" in w for w in r.reasons)
+    assert not any("iteration cap" in w for w in r.reasons)
+    assert "scales" in r.timings["refine_failed"]

@@ -161,3 +161,14 @@ def test_many_pairs_fit_through_their_moments():
         np.testing.assert_allclose(fast, full, atol=1e-8)
         cost = [np.sum(w[:, None] * (apply(X, a) - b) ** 2) for X in (fast, full)]
         assert abs(cost[0] - cost[1]) <= 1e-9 * cost[1]
+
+
+def test_pairs_no_positive_scale_fits_are_refused():
+    """Regression (review): all targets at one point gave log(0) and a crash (numpy's
+    LinAlgError) instead of a KneenavError the fracture pipeline can fall back from."""
+    rng = np.random.default_rng(12)
+    a = rng.normal(scale=20, size=(50, 3))
+    with pytest.raises(KneenavError, match="degenerated|diverged"):
+        scaled_rigid_fit(a, np.zeros_like(a))
+    with pytest.raises(KneenavError, match="diverged"):
+        scaled_rigid_fit(a, np.full_like(a, 1e200) * a)

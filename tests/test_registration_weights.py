@@ -11,7 +11,7 @@ from kneenav import Surface, load_default_atlas
 from kneenav.errors import KneenavError
 from kneenav.registration import AFFINE, RIGID, icp
 from kneenav.registration.damped import DAMPED_RIGID
-from kneenav.registration.scaled import ScaledRigidModel, axis_scales, scaled_rigid_fit
+from kneenav.registration.scaled import ScaledRigidModel, axis_scales
 from kneenav.transforms import apply, invert
 
 MODELS = [RIGID, DAMPED_RIGID, ScaledRigidModel(), ScaledRigidModel((True, False, False))]
@@ -105,40 +105,66 @@ def test_weight_errors(knee):
             icp(P, S, model=model, weights=area[:200])
 
 
-def test_many_pairs_fit_through_their_moments():
-    """Above 12 pairs the scaled fit runs on 12 pairs with the same second moments: the
-    same least-squares answer as the full system (noisy pairs, free and tied scales)."""
-    from kneenav.registration import scaled as sc
-
-    rng = np.random.default_rng(11)
-    a = rng.normal(scale=[30, 15, 90], size=(2000, 3))
-    T = _pose([0.3, -0.2, 0.5], [5, -3, 20], (1.08, 0.93, 1.02))
-    b = apply(T, a) + rng.normal(scale=0.8, size=a.shape)
-    w = rng.uniform(0.2, 2.0, len(a))
-    for free in ((True, True, True), (True, False, False), (True, True, False)):
-        fast = scaled_rigid_fit(a, b, w, free)
-        old = sc._MOMENT_POINTS
-        try:
-            sc._MOMENT_POINTS = 10**9
-            full = scaled_rigid_fit(a, b, w, free)
-        finally:
-            sc._MOMENT_POINTS = old
-        np.testing.assert_allclose(fast, full, atol=1e-8)
-
-
 def test_a_scaled_fit_composed_about_an_earlier_rigid_pose(femur):
-    """``about``: started at a scaled pose, composed with the rigid one, the fit reaches
-    the same pose as from the rigid start and reports the same scales."""
+    """``about``: started at another scaled and turned pose, the fit is still
+    ``[diag(s) R | t] @ about`` and reaches the exact pose (RMS ~0). Composed about its own
+    start instead, the same start cannot reach it: diag(s) R diag(c) Rz is no such pose."""
     S, C, _ = femur
     T = _pose([0.02, -0.01, 0.01], [1.0, -1.0, 0.5], (1.04, 0.97, 1.02))
     P = apply(invert(T), C[::3])
     rigid = _pose([0.02, -0.01, 0.01], [1.0, -1.0, 0.5])
-    from_rigid = icp(P, S, init=rigid, model=ScaledRigidModel(), max_iterations=300,
-                     tolerance=1e-12)
-    again = icp(P, S, init=from_rigid.transform, max_iterations=300, tolerance=1e-12,
-                model=ScaledRigidModel(about=rigid))
-    assert again.iterations <= 3
-    np.testing.assert_allclose(axis_scales(again.transform, rigid),
-                               axis_scales(from_rigid.transform, rigid), atol=1e-6)
-    np.testing.assert_allclose(axis_scales(again.transform, rigid), (1.04, 0.97, 1.02),
-                               atol=1e-3)
+    start = _pose([0, 0, np.radians(6.0)], [0.5, 0.0, 0.0], (1.10, 0.90, 1.0)) @ rigid
+    res = icp(P, S, init=start, max_iterations=400, tolerance=1e-12,
+              model=ScaledRigidModel(about=rigid))
+    assert res.rms < 1e-3
+    L = res.transform @ invert(rigid)
+    s = np.linalg.norm(L[:3, :3], axis=1)
+    R = L[:3, :3] / s[:, None]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)  # diag(s) R: no shear
+    np.testing.assert_allclose(axis_scales(res.transform, rigid), (1.04, 0.97, 1.02), atol=1e-3)
+    plain = icp(P, S, init=start, max_iterations=400, tolerance=1e-12,
+                model=ScaledRigidModel())
+    assert plain.rms > 10 * res.rms + 0.05
+
+
+def test_about_must_be_rigid_and_shows_in_the_repr():
+    with pytest.raises(KneenavError, match="rigid pose"):
+        ScaledRigidModel(about=np.diag([1.1, 1.0, 1.0, 1.0]))
+    assert "about=" in repr(ScaledRigidModel(about=np.eye(4)))
+
+
+def test_weighted_plane_steps_are_the_weighted_least_squares(knee):
+    """A plane step with integer weights equals the step of the points repeated (rigid,
+    damped rigid, scaled), so no fitter drops its weights from the point-to-plane solve."""
+    from kneenav.registration.icp import closest_normals
+
+    S, C, _ = knee
+    rng = np.random.default_rng(8)
+    idx = rng.choice(len(C), 200, replace=False)
+    X = C[idx] + rng.normal(scale=0.5, size=(200, 3))
+    k = rng.integers(1, 6, 200)
+    # near the optimum, so no step is shortened (the shortening measures unweighted moves)
+    T = _pose([0.002, -0.003, 0.001], [0.05, -0.04, 0.02])
+    sq, tri, Q = S.closest_raw(np.ascontiguousarray(apply(T, X)))
+    N = closest_normals(apply(T, X), Q, S.face_normals[tri])
+    rep = np.repeat(np.arange(200), k)
+    for model in (RIGID, DAMPED_RIGID, ScaledRigidModel((True, False, False))):
+        fw = model.fitter(X, np.eye(4))
+        fw.weigh(k / k.sum(), model.name)
+        fr = model.fitter(X[rep], np.eye(4))
+        a = fw.plane_step(T, X, Q, N)
+        b = fr.plane_step(T, X[rep], Q[rep], N[rep])
+        np.testing.assert_allclose(a, b, atol=1e-9, err_msg=repr(model))
+        u = model.fitter(X, np.eye(4)).plane_step(T, X, Q, N)  # unweighted: another step
+        assert np.abs(u - a).max() > 1e-6, repr(model)
+
+
+def test_weight_on_a_degenerate_subset_is_refused(knee):
+    """Regression (review): weights concentrated on collinear points fitted anything."""
+    S, C, _ = knee
+    P = C[:300].copy()
+    w = np.zeros(len(P))
+    w[:3] = 1.0
+    P[:3] = P[0] + np.outer([0.0, 1.0, 2.0], [1.0, 0.0, 0.0])  # three points on a line
+    with pytest.raises(KneenavError, match="collinear"):
+        icp(P, S, weights=w)

@@ -249,7 +249,8 @@ def malalignment(
     ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
     converged = bool(b["res9"].converged and b["res_d"].converged and refit_ok)
     unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
-                                  (b["res9"].rms, b["res_d"].rms))
+                                  (b["res9"].rms, b["res_d"].rms),
+                                  timings.get("refine_failed"))
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]

@@ -43,9 +43,11 @@ MAX_FIT_RMS_MM = 3.0
 
 
 def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
-            rotation_deg: float = 0.0, fit_rms_mm: tuple = ()) -> tuple:
+            rotation_deg: float = 0.0, fit_rms_mm: tuple = (),
+            refit_failure: str | None = None) -> tuple:
     """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth);
-    ``fit_rms_mm``: the (proximal, distal) fits' RMS."""
+    ``fit_rms_mm``: the (proximal, distal) fits' RMS; ``refit_failure``: why the
+    whole-surface refit (:mod:`kneenav.fracture.refine`) failed, if it did."""
     bad, why = set(), []
     worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
     if not np.isfinite(worst) or worst > MAX_FIT_RMS_MM:
@@ -60,11 +62,15 @@ def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
         bad |= set(ROTATION_DEPENDENT)
         why.append(f"a periaxial rotation of {rotation_deg:.0f} deg is implausible (beyond "
                    f"+-{MAX_ROTATION_DEG:.0f} deg): a fragment's fit is turned about the shaft")
-    if not fits_converged:
+    if refit_failure:
+        bad |= set(KEYS)
+        why.append(f"the refit on the whole bone surface failed ({refit_failure}): what is "
+                   "left are the sampled fits it starts from, which stop early")
+    elif not fits_converged:
         bad |= set(KEYS)
         why.append("a registration stopped at its iteration cap, still creeping along the "
-                   "shaft: every DOF depends on the start and the surface samples (measured: "
-                   "up to 4 mm / 5 deg)")
+                   "shaft: every DOF depends on where it stopped (measured before the "
+                   "whole-surface refit: up to 4 mm / 5 deg)")
     if after.overlap and after.depth_mm > MAX_OVERLAP_MM:
         bad |= set(KEYS)
         why.append(f"the reduced fragments interpenetrate by {after.depth_mm:.1f} mm: the "

@@ -26,14 +26,16 @@ MAX_MOVE_MM = 1.5
 
 
 def shortened(pose: Callable[[float], np.ndarray], T: np.ndarray, P: np.ndarray,
-              max_move_mm: float = MAX_MOVE_MM) -> np.ndarray:
+              max_move_mm: float = MAX_MOVE_MM, w: np.ndarray | None = None) -> np.ndarray:
     """``pose(a)`` (the full step at a = 1) for the largest ``a`` in (0, 1] that moves the
-    points ``P`` (data coordinates; ``T`` the current pose) by at most ``max_move_mm`` RMS."""
+    points ``P`` (data coordinates; ``T`` the current pose) by at most ``max_move_mm`` RMS
+    (weighted by ``w``, summing to 1, when the points are)."""
     X = apply(T, P)
 
     def move(a):
         d = apply(pose(a), P) - X
-        return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+        dd = np.sum(d * d, axis=1)
+        return float(np.sqrt(np.mean(dd) if w is None else w @ dd))
 
     a = 1.0
     for _ in range(4):  # the displacement is nearly linear in a: two rounds suffice
@@ -46,10 +48,11 @@ def shortened(pose: Callable[[float], np.ndarray], T: np.ndarray, P: np.ndarray,
 
 class _DampedRigidFitter(_RigidFitter):
     def plane_step(self, T, P, C, N):
-        solved = rigid_plane_solve(apply(T, P), C, N, self.w if self.weighted else None)
+        w = self.w if self.weighted else None
+        solved = rigid_plane_solve(apply(T, P), C, N, w)
         if solved is None:
             return None
-        return shortened(lambda a: rigid_plane_pose(*solved, a) @ T, T, P)
+        return shortened(lambda a: rigid_plane_pose(*solved, a) @ T, T, P, w=w)
 
 
 class DampedRigidModel(RigidModel):

@@ -309,12 +309,13 @@ def _icp(
     normals = DEFAULT_NORMALS if normals is None else normals
     if normals not in NORMALS:
         raise KneenavError(f"normals must be one of {NORMALS}, got {normals!r}")
+    w = None if weights is None else _weights(weights, n)
+    if w is not None:  # the points that carry weight must constrain the model
+        M.check_points(P[w > 0])
     if not getattr(M, "fitter_checks_points", False) and (start_query is None or not M.rigid):
         M.check_points(P)
     fitter = M.fitter(P, T0)
-    w = None
-    if weights is not None:
-        w = _weights(weights, n)
+    if w is not None:
         fitter.weigh(w, M.name)
         if mode == "besl-mckay" or trim_fraction is not None or max_distance_mm is not None:
             raise KneenavError("point weights work without rejection (trim_fraction, "

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import KneenavError
-from ..transforms import apply, as_points, as_transform, invert
+from ..transforms import apply, as_points, as_transform, invert, is_rigid
 from .affine import AffineSolver
 from .damped import shortened
 from .horn import _horn_unchecked, _weights
@@ -54,6 +54,9 @@ def _moments(A: np.ndarray, B: np.ndarray, w: np.ndarray):
     step no longer costs in proportion to the number of points."""
     Z = np.hstack([A, B])
     C = (Z * w[:, None]).T @ Z  # 6 x 6 joint second moment
+    if not np.isfinite(C).all():
+        raise KneenavError("the scaled-rigid fit diverged (non-finite points): the start is "
+                           "too far off for a scaled fit")
     lam, V = np.linalg.eigh(C)
     Y = V * np.sqrt(6.0 * np.maximum(lam, 0.0))  # columns: sqrt(6 lambda_k) v_k
     Zv = np.vstack([Y.T, -Y.T])  # +-: zero mean, (1/12) sum z z^T = C
@@ -71,6 +74,9 @@ def _solve(a, b, w, R=None, s=None, free=(True, True, True)):
     if R is None:
         H = _horn_unchecked(A, B, w, scale=True)
         k = np.cbrt(abs(np.linalg.det(H[:3, :3])))
+        if not (np.isfinite(k) and k > 0):
+            raise KneenavError("the scaled-rigid fit degenerated (no positive scale fits "
+                               "these pairs): the start is too far off for a scaled fit")
         R, s = H[:3, :3] / k, np.full(3, k)
     s = np.exp(Bt @ np.linalg.lstsq(Bt, np.log(s), rcond=None)[0])
     sw = np.sqrt(w)[:, None]
@@ -201,7 +207,7 @@ class _ScaledFitter(Fitter):
             # the translation absorbs the rotation/scale about the model origin
             return _matrix(R_n, s_n, L[:3, 3] + a * sol[3 + k:]) @ self.T0
 
-        return shortened(pose, T, P)
+        return shortened(pose, T, P, w=self.w if self.weighted else None)
 
 
 class ScaledRigidModel(RegistrationModel):
@@ -220,14 +226,19 @@ class ScaledRigidModel(RegistrationModel):
 
     def __init__(self, free_axes=(True, True, True), about=None) -> None:
         object.__setattr__(self, "free_axes", _free(free_axes))
-        object.__setattr__(self, "about", None if about is None else as_transform(
-            about, name="the pose a scaled fit is composed with"))
+        if about is not None:
+            about = as_transform(about, name="the pose a scaled fit is composed with")
+            if not is_rigid(about):
+                raise KneenavError("about must be a rigid pose (a proper rotation and a "
+                                   "translation): the scales are measured against it")
+        object.__setattr__(self, "about", about)
 
     def __setattr__(self, name, value):
         raise AttributeError("ScaledRigidModel is immutable")
 
     def __repr__(self) -> str:
-        return f"ScaledRigidModel(free_axes={self.free_axes})"
+        about = "" if self.about is None else f", about={np.round(self.about, 4).tolist()}"
+        return f"ScaledRigidModel(free_axes={self.free_axes}{about})"
 
     def check_points(self, P):
         AffineSolver(P)  # refuses fewer than 4 or coplanar points
