@@ -199,7 +199,10 @@ def analyse(records: list[dict], out: Path) -> dict:
              "accepted": not _unreliable(r),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              "truth_x_mm": r["truth"]["x_mm"], "truth_y_mm": r["truth"]["y_mm"],
-             **{k: r["error"][k] for k in DOFS},
+             # angle errors as the shortest turn also in records stored before score()
+             # wrapped them (the results file is resumable)
+             **{k: ((r["error"][k] + 180.0) % 360.0 - 180.0 if k.endswith("_deg")
+                    else r["error"][k]) for k in DOFS},
              **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
     base = df[df.rep == 0]

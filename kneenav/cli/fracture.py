@@ -209,7 +209,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
             print(f"  - {why}")
     print("caution: research use only. With another person's atlas, accepted results measured "
           "mean errors of 0.4-6.5 mm/deg per DOF on simulated cases, some outside a tolerance (up "
-          "to 6.0 deg varus/valgus, 15.4 mm; README, 'Femoral shaft fractures'); the pass/fail "
+          "to 16.6 deg rotation, 6.0 deg varus/valgus, 15.4 mm; README, 'Femoral shaft "
+          "fractures'); the pass/fail "
           "column compares the estimate, not the truth, with the tolerances")
     if args.out:
         out = Path(args.out)

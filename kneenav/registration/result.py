@@ -60,7 +60,8 @@ class RegistrationResult:
 
     ``transform`` maps the input points into surface (atlas) coordinates. ``rms`` is the
     root-mean-square closest-point distance (mm) of the correspondences used at that
-    transform; ``rms_history[k]`` is the same at iteration k (``rms_history[0]`` is the
+    transform (weighted when the ICP was given point weights; the p95 and maximum are not);
+    ``rms_history[k]`` is the same at iteration k (``rms_history[0]`` is the
     start). ``converged`` is False when the iteration cap stopped the run first.
     """
 
