@@ -53,7 +53,8 @@ def _moments(A: np.ndarray, B: np.ndarray, w: np.ndarray):
     through those moments alone, so the fit is the same, and each damped Gauss-Newton
     step no longer costs in proportion to the number of points."""
     Z = np.hstack([A, B])
-    C = (Z * w[:, None]).T @ Z  # 6 x 6 joint second moment
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverged fit: caught below
+        C = (Z * w[:, None]).T @ Z  # 6 x 6 joint second moment
     if not np.isfinite(C).all():
         raise KneenavError("the scaled-rigid fit diverged (non-finite points): the start is "
                            "too far off for a scaled fit")
