@@ -37,7 +37,15 @@ def test_a_burst_is_taken_whole_and_in_order(tmp_path):
                 + _tip([1.0, 2.0, 3.0], "ReferenceToTracker")  # not pivoting: ignored
                 + _cmd("collect medial") + b"".join(_tip(p) for p in M))
         with socket.create_connection(("127.0.0.1", srv.port)) as sock:
-            sock.sendall(data)  # closed at once: what arrived whole still counts
+            sock.sendall(data)
+            # the sending side closed at once: what arrived whole still counts. (A close()
+            # with the server's replies unread makes the kernel answer with a reset, which
+            # may discard bytes the server has not read yet: TCP's rule, not the server's.
+            # The test closed that way and failed once in CI, 617 of 700 points read.)
+            sock.shutdown(socket.SHUT_WR)
+            sock.settimeout(30.0)
+            while sock.recv(65536):  # the replies, until the server ends the connection
+                pass
         t0 = time.time()
         while s.n_points < 1000 and time.time() - t0 < 30:
             time.sleep(0.05)
