@@ -37,6 +37,7 @@ import numpy as np
 
 from kneenav.evaluation.runner import ResultStore, run_jobs
 from kneenav.fracture.atlas_choice import atlas_rank
+from kneenav.fracture.decompose import shortest_turn_deg
 from kneenav.fracture.study import CONFIGURATIONS, DOFS
 
 #: ``rep`` of a run whose distal fragment is moved back to where it broke off: no
@@ -201,7 +202,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "truth_x_mm": r["truth"]["x_mm"], "truth_y_mm": r["truth"]["y_mm"],
              # angle errors as the shortest turn also in records stored before score()
              # wrapped them (the results file is resumable)
-             **{k: ((r["error"][k] + 180.0) % 360.0 - 180.0 if k.endswith("_deg")
+             **{k: (shortest_turn_deg(r["error"][k]) if k.endswith("_deg")
                     else r["error"][k]) for k in DOFS},
              **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
@@ -321,9 +322,9 @@ def _turn(d):
         d = d.copy()
         for c in d.columns:
             if str(c).endswith("_deg"):
-                d[c] = (d[c] + 180.0) % 360.0 - 180.0
+                d[c] = shortest_turn_deg(d[c])
         return d
-    return (d + 180.0) % 360.0 - 180.0 if str(d.name).endswith("_deg") else d
+    return shortest_turn_deg(d) if str(d.name).endswith("_deg") else d
 
 
 def floor(df) -> dict:

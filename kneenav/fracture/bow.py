@@ -21,6 +21,7 @@ from ..registration import RIGID, icp
 from ..surface import Surface
 from ..transforms import apply
 from .align import SCREEN_TRIM
+from .decompose import shortest_turn_deg
 from .frame import MIN_CAP_AREA_MM2, section_centroids
 
 __all__ = ["bow_deg", "bow_turn_deg", "bow_checked", "cap_free_window", "diaphysis",
@@ -78,7 +79,7 @@ def bow_turn_deg(piece: trimesh.Trimesh, T: np.ndarray, atlas_mesh,
         return None
     if b_piece is None or b_atlas is None:
         return None
-    return float((b_piece - b_atlas + 180.0) % 360.0 - 180.0)
+    return float(shortest_turn_deg(b_piece - b_atlas))
 
 
 def diaphysis(surface: Surface) -> tuple[float, float]:

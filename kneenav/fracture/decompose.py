@@ -29,7 +29,7 @@ from ..errors import KneenavError
 from ..transforms import as_transform, is_rigid
 
 __all__ = ["DOF", "LABELS", "TOLERANCES", "Malalignment", "decompose", "displacement",
-           "side_sign", "recentre"]
+           "side_sign", "recentre", "shortest_turn_deg"]
 
 DOF = ("x_mm", "y_mm", "z_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg")
 
@@ -53,6 +53,12 @@ TOLERANCES = {
     "rotation_deg": 15.0,
     "leg_length_mm": 10.0,
 }
+
+
+def shortest_turn_deg(d):
+    """An angle difference (deg; a number, array or pandas Series) as the shortest turn,
+    within [-180, 180): -175 against 170 is 15 deg off, not -345."""
+    return (d + 180.0) % 360.0 - 180.0
 
 
 def side_sign(side: str) -> float:

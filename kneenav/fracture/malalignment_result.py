@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import KneenavError
 from .collision import Contact
-from .decompose import DOF, TOLERANCES, Malalignment
+from .decompose import DOF, TOLERANCES, Malalignment, shortest_turn_deg
 
 __all__ = ["MalalignmentResult", "score", "verdict", "KEYS"]
 
@@ -187,7 +187,5 @@ def score(estimate: dict, truth: dict) -> dict:
     if missing:
         raise KneenavError(f"cannot score: {missing} missing from the estimate or the truth")
     err = {k: float(estimate[k]) - float(truth[k]) for k in KEYS}
-    for k in err:
-        if k.endswith("_deg"):
-            err[k] = (err[k] + 180.0) % 360.0 - 180.0
+    err = {k: shortest_turn_deg(v) if k.endswith("_deg") else v for k, v in err.items()}
     return {"error": err, "within_tolerance": {k: abs(v) <= TOLERANCES[k] for k, v in err.items()}}
