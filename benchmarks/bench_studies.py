@@ -62,15 +62,13 @@ def main(argv=None) -> int:
     ap.add_argument("--tracker", choices=("list", "grid"), default=None,
                     help="closest-point tracker of ICP (kneenav.closest.TRACKER_KIND)")
     args = ap.parse_args(argv)
-    if args.plane_max_move_mm is not None:  # module settings: forked workers inherit them
-        import importlib
+    import importlib
 
-        icp = importlib.import_module("kneenav.registration.icp")
+    icp = importlib.import_module("kneenav.registration.icp")
+    if args.plane_max_move_mm is not None:  # module settings: forked workers inherit them
         icp.PLANE_MAX_MOVE_MM = icp.PLANE_SWITCH_MM = args.plane_max_move_mm
     if args.normals is not None:
-        import importlib
-
-        importlib.import_module("kneenav.registration.icp").DEFAULT_NORMALS = args.normals
+        icp.DEFAULT_NORMALS = args.normals
     if args.tracker is not None:
         from kneenav import closest
 

@@ -253,13 +253,11 @@ def _step_mm(T_a: np.ndarray, T_b: np.ndarray, ref: np.ndarray) -> float:
 
 
 def _rms(sq: np.ndarray, sel: np.ndarray | None, w: np.ndarray | None) -> float:
-    """RMS closest-point distance of the kept pairs (weighted when ``w`` is given)."""
-    if w is None:
-        return float(np.sqrt(np.mean(sq if sel is None else sq[sel])))
-    if sel is None:
+    """RMS closest-point distance of the kept pairs, weighted when ``w`` is given (weights
+    come without rejection: ``_icp`` refuses the two together, so then ``sel`` is None)."""
+    if w is not None:
         return float(np.sqrt(max(w @ sq, 0.0)))
-    ws = w[sel]
-    return float(np.sqrt(max(ws @ sq[sel], 0.0) / ws.sum())) if ws.sum() > 0 else float("inf")
+    return float(np.sqrt(np.mean(sq if sel is None else sq[sel])))
 
 
 def _check_kept(model: RegistrationModel, P: np.ndarray, sel: np.ndarray, n: int) -> None:
@@ -310,16 +308,17 @@ def _icp(
     if normals not in NORMALS:
         raise KneenavError(f"normals must be one of {NORMALS}, got {normals!r}")
     w = None if weights is None else _weights(weights, n)
-    if w is not None:  # the points that carry weight must constrain the model
-        M.check_points(P[w > 0])
-    if not getattr(M, "fitter_checks_points", False) and (start_query is None or not M.rigid):
+    if w is not None:
+        if mode == "besl-mckay" or trim_fraction is not None or max_distance_mm is not None:
+            raise KneenavError("point weights work without rejection (trim_fraction, "
+                               "max_distance_mm) and with accelerate='plane' or None")
+        M.check_points(P[w > 0])  # the points that carry weight must constrain the model
+    elif not getattr(M, "fitter_checks_points", False) and (start_query is None
+                                                             or not M.rigid):
         M.check_points(P)
     fitter = M.fitter(P, T0)
     if w is not None:
         fitter.weigh(w, M.name)
-        if mode == "besl-mckay" or trim_fraction is not None or max_distance_mm is not None:
-            raise KneenavError("point weights work without rejection (trim_fraction, "
-                               "max_distance_mm) and with accelerate='plane' or None")
     acc = _Accelerator(P, fitter) if mode == "besl-mckay" else None
     acc_ref = _reference_points(P)
     T = T0

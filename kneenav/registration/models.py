@@ -65,6 +65,16 @@ class Fitter(ABC):
                            "rigid-damped or scaled, or leave weights out")
 
 
+class WeightedFitter(Fitter):
+    """A fitter that takes point weights: ``self.w`` (summing to 1; uniform until
+    :meth:`weigh`) and ``self.weighted``, which keeps the unweighted path as it was."""
+
+    weighted = False
+
+    def weigh(self, w, name):
+        self.w, self.weighted = w, True
+
+
 class RegistrationModel:
     """A family of transforms the ICP searches; instances are immutable strategies.
 
@@ -152,16 +162,12 @@ def rigid_plane_update(X: np.ndarray, C: np.ndarray, N: np.ndarray,
     return None if solved is None else rigid_plane_pose(*solved)
 
 
-class _RigidFitter(Fitter):
+class _RigidFitter(WeightedFitter):
     def __init__(self, P: np.ndarray, T0: np.ndarray) -> None:
         self.T0 = T0
         self.X0 = apply(T0, P)  # points in the start pose: T = D @ T0
         self.w = np.full(len(P), 1.0 / len(P))
-        self.weighted = False
         self.ref0 = None
-
-    def weigh(self, w, name):
-        self.w, self.weighted = w, True
 
     def fit(self, C, N, sel):
         if sel is None:

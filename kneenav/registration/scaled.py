@@ -18,7 +18,7 @@ from ..transforms import apply, as_points, as_transform, invert, is_rigid
 from .affine import AffineSolver
 from .damped import shortened
 from .horn import _horn_unchecked, _weights
-from .models import AFFINE_SCALE_RANGE, MODELS, Fitter, RegistrationModel
+from .models import AFFINE_SCALE_RANGE, MODELS, RegistrationModel, WeightedFitter
 
 __all__ = ["scaled_rigid_fit", "axis_scales", "ScaledRigidModel", "SCALED"]
 
@@ -157,17 +157,13 @@ def axis_scales(T, T0=None) -> np.ndarray:
     return np.linalg.norm(step[:3, :3], axis=1)
 
 
-class _ScaledFitter(Fitter):
+class _ScaledFitter(WeightedFitter):
     def __init__(self, P: np.ndarray, T0: np.ndarray, free: tuple) -> None:
         self.free = free
         self.T0 = T0
         self.X0 = apply(T0, P)
         self.w = np.full(len(P), 1.0 / len(P))
-        self.weighted = False
         self.Rs = None  # warm start: the previous step's rotation and scales
-
-    def weigh(self, w, name):
-        self.w, self.weighted = w, True
 
     def fit(self, C, N, sel):
         X, w = (self.X0, self.w) if sel is None else (
