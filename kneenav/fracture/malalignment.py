@@ -65,7 +65,7 @@ from .frame import (
 )
 from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
 from .malalignment_result import MalalignmentResult, score, verdict
-from .refine import DISTAL_MARGIN_MM, SCALE_RANGE, into_frame, refine
+from .refine import DISTAL_MARGIN_MM, SCALE_RANGE, into_frame, refine, within_scale_range
 from .refine import moved as _moved
 from .refine import scale_matrix as _scale
 from .simulate import FULL_SECTION_OFFSET_MM
@@ -236,18 +236,18 @@ def malalignment(
     if best is None:
         raise failure
     t = time.perf_counter()
-    refit_ok = True
     if refined:
         try:
             best = refine(best, prox, dist, A, near_planar)
         except KneenavError as exc:  # the whole surface disagrees with the samples' fit
-            refit_ok, timings["refine_failed"] = False, str(exc)
+            timings["refine_failed"] = str(exc)
     timings["refine_s"] = time.perf_counter() - t
     t = time.perf_counter()
     b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
     ambiguous = bool(ambiguous or not best["bow_ok"] or best["distal_ambiguous"])
-    converged = bool(b["res9"].converged and b["res_d"].converged and refit_ok)
+    converged = bool(b["res9"].converged and b["res_d"].converged
+                     and "refine_failed" not in timings)
     unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
                                   (b["res9"].rms, b["res_d"].rms),
                                   timings.get("refine_failed"))
@@ -327,8 +327,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                        tolerance=tol, normals=FIT_NORMALS)
         except KneenavError:
             continue
-        sc = axis_scales(res9.transform, start)
-        if SCALE_RANGE[0] <= sc.min() and sc.max() <= SCALE_RANGE[1]:
+        if within_scale_range(axis_scales(res9.transform, start)):
             break
         res9 = None
     if res9 is None:

@@ -27,8 +27,8 @@ from .align import FIT_NORMALS, crop, face_samples, settled
 from .frame import end_fracture_faces, full_section_level, section_area, section_centroid
 from .simulate import FULL_SECTION_OFFSET_MM
 
-__all__ = ["into_frame", "refine", "moved", "scale_matrix", "DISTAL_MARGIN_MM",
-           "SCALE_RANGE"]
+__all__ = ["into_frame", "refine", "moved", "scale_matrix", "within_scale_range",
+           "DISTAL_MARGIN_MM", "SCALE_RANGE"]
 
 #: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
 SCALE_RANGE = (0.8, 1.25)
@@ -41,6 +41,11 @@ TOLERANCE = 1e-9
 #: ... or after this many steps (a fit still creeping then is reported as not converged,
 #: after ``align.settled``'s extra steps for a composable fit)
 MAX_ITERATIONS = 100
+
+
+def within_scale_range(s) -> bool:
+    """Whether an atlas fit's three scales are plausible for another adult femur."""
+    return bool(SCALE_RANGE[0] <= np.min(s) and np.max(s) <= SCALE_RANGE[1])
 
 
 def moved(mesh: trimesh.Trimesh, T) -> trimesh.Trimesh:
@@ -84,13 +89,12 @@ def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
     model = ScaledRigidModel(model.free_axes, about=start)
     res9 = icp(X, A_prox, init=b["T9"], model=model, weights=w,
                max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
-    s = axis_scales(res9.transform, start)
-    if s.min() < SCALE_RANGE[0] or s.max() > SCALE_RANGE[1]:
-        raise KneenavError("the atlas could not be scaled to the proximal fragment's whole "
-                           f"surface within {SCALE_RANGE}")
     # composed about ``start`` whatever it starts from, so a continuation is the same fit
     res9 = settled(res9, X, A_prox, model, weights=w)
     s = axis_scales(res9.transform, start)
+    if not within_scale_range(s):  # checked on the pose that is kept
+        raise KneenavError("the atlas could not be scaled to the proximal fragment's whole "
+                           f"surface within {SCALE_RANGE}")
     f = into_frame(prox, dist, A, res9.transform, s, near_planar)
     # the sampled distal fit, carried into the refined frame (input -> atlas frame)
     init = b["Td"] @ b["to_w"] @ invert(f["to_w"])
