@@ -149,7 +149,13 @@ class CaseJob:
                    overlap_after=r.after_reduction.overlap,
                    rotation_ambiguous=r.rotation_ambiguous,
                    fits_converged=r.fits_converged, accepted=r.accepted,
-                   unreliable=list(r.unreliable))
+                   unreliable=list(r.unreliable),
+                   # what propagated_floor() needs: the measured frame and displacement,
+                   # the true motion of the distal piece in scan coordinates
+                   input_to_frame=d["input_to_frame"], displacement=d["displacement"],
+                   atlas_side=atlas.landmarks.side,
+                   true_motion=(np.eye(4).tolist() if self.rep == UNDISPLACED
+                                else case.truth["distal_displacement_mesh"]))
         return [rec]
 
 
@@ -253,6 +259,7 @@ def analyse(records: list[dict], out: Path) -> dict:
                                                              g[k].abs())[0])}
                 for k in DOFS if g[k].abs().std() > 0}
     summary["floor"] = floor(df)
+    summary["propagated_floor"] = propagated_floor(records)
     summary["rotation_lever"] = rotation_lever(arms)
     summary["repeatability"] = {name: repeatability(df, k)
                                 for name, k in (("samples", 1), ("pose", 2))}
@@ -359,6 +366,57 @@ def floor(df) -> dict:
     return out
 
 
+def propagated_floor(records: list[dict]) -> dict:
+    """Each displaced case's error predicted from its undisplaced run (the floor), exactly:
+    the same pieces give the same fits, so the measured displacement should be the true
+    motion of the distal piece, written in the measured frame, after the floor's own
+    displacement ``E`` (``M_frame @ E``). ``residual``: measured minus predicted, what the
+    displacement itself changed in the software's answer; ``within``: cases whose residual
+    is <= 0.5 mm / 0.5 deg in every DOF and leg length, i.e. whose error lies within the
+    anatomy's floor (for the contralateral atlas, the person's left-right asymmetry)
+    carried through that case's displacement, plus 0.5 (the issue's contralateral target);
+    ``predicted_error``: |predicted - truth|, the error the anatomy alone explains;
+    ``frame_mm_deg``: how far the two runs' case frames differ (the same proximal fit)."""
+    from scipy.spatial.transform import Rotation
+
+    from kneenav.fracture.decompose import decompose
+
+    keyed = {(r["arm"], r["patient"], r["config"], r["rep"]): r for r in records
+             if r.get("ok") and "displacement" in r}
+    out: dict = {}
+    for (arm, pid, config, rep), r0 in sorted(keyed.items()):
+        rf = keyed.get((arm, pid, config, UNDISPLACED))
+        if rep != 0 or rf is None:
+            continue
+        F0, Ff = np.asarray(r0["input_to_frame"]), np.asarray(rf["input_to_frame"])
+        M = Ff @ np.asarray(r0["true_motion"]) @ np.linalg.inv(Ff)
+        pred = decompose(M @ np.asarray(rf["displacement"]), r0["atlas_side"]).as_dict()
+        pred["leg_length_mm"] = rf["estimate"]["leg_length_mm"]
+        keys = [*DOFS]
+        res = {k: r0["estimate"][k] - pred[k] for k in keys}
+        res = {k: shortest_turn_deg(v) if k.endswith("_deg") else v for k, v in res.items()}
+        perr = {k: pred[k] - r0["truth"][k] for k in keys}
+        perr = {k: shortest_turn_deg(v) if k.endswith("_deg") else v for k, v in perr.items()}
+        dF = F0 @ np.linalg.inv(Ff)
+        a = out.setdefault(arm, {"cases": []})
+        a["cases"].append({"patient": pid, "config": config, "accepted": r0["accepted"],
+                           "residual": res, "predicted_error": perr,
+                           "frame_mm_deg": [float(np.linalg.norm(dF[:3, 3])), float(
+                               np.degrees(Rotation.from_matrix(dF[:3, :3]).magnitude()))]})
+    for a in out.values():
+        c = a["cases"]
+        a["n"] = len(c)
+        a["within"] = int(sum(all(abs(v) <= 0.5 for v in x["residual"].values()) for x in c))
+        a["residual_max"] = {k: float(max(abs(x["residual"][k]) for x in c)) for k in DOFS}
+        a["residual_median"] = {k: float(np.median([abs(x["residual"][k]) for x in c]))
+                                for k in DOFS}
+        a["predicted_error_mean"] = {k: float(np.mean([abs(x["predicted_error"][k])
+                                                       for x in c])) for k in DOFS}
+        a["same_frame"] = int(sum(x["frame_mm_deg"][0] <= 0.01 and x["frame_mm_deg"][1] <= 0.01
+                                  for x in c))
+    return out
+
+
 def rotation_lever(arms) -> dict:
     """How much of the accepted x/y error the rotation error explains: the estimated shift
     is, to first order, the true shift turned about the shaft by minus the periaxial error
@@ -456,6 +514,12 @@ def print_summary(s: dict) -> None:
                   f"{k} {f[k]['floor_mean']:.2f} (within {f[k]['within']}, excess "
                   f"{f[k]['excess_mean']:.2f}/{f[k]['excess_max']:.2f})"
                   for k in (*DOFS, *PAIRS)))
+    for arm, f in s.get("propagated_floor", {}).items():
+        print(f"floor carried through each case's displacement, {arm} ({f['n']} cases, "
+              f"{f['same_frame']} in the floor run's frame; measured - predicted <= 0.5 in "
+              f"every DOF: {f['within']}): " + ", ".join(
+                  f"{k} {f['residual_median'][k]:.2f}/{f['residual_max'][k]:.2f} (anatomy "
+                  f"{f['predicted_error_mean'][k]:.2f})" for k in DOFS))
     lever = s.get("rotation_lever", {})
     if lever:
         print("x/y error explained by the rotation error turning the true shift (accepted; "

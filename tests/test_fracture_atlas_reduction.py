@@ -53,11 +53,13 @@ def test_to_atlas_user_errors(tmp_path, capsys, argv, message):
     assert err.startswith("error:") and message in err
 
 
-def _measured(reasons=(), ambiguous=False, converged=True, rotation_deg=2.0):
+def _measured(reasons=(), ambiguous=False, converged=True, rotation_deg=2.0, head=True,
+              proximal_rms_mm=0.5):
     from types import SimpleNamespace
 
     r = SimpleNamespace(reasons=tuple(reasons), rotation_ambiguous=ambiguous,
-                        fits_converged=converged, proximal_rms_mm=0.5, distal_rms_mm=0.5,
+                        fits_converged=converged, proximal_rms_mm=proximal_rms_mm,
+                        distal_rms_mm=0.5, femoral_head_in_view=head,
                         scales=(1.0, 1.0, 1.0), timings={},
                         malalignment=SimpleNamespace(rotation_deg=rotation_deg))
     return SimpleNamespace(result=r)
@@ -83,3 +85,7 @@ def test_without_comminution_the_plan_judges_its_own_pose_not_the_leg_length_one
                  comminuted=False)
     assert len(v.reasons) == 3 and not v.accepted
     assert "150 deg is implausible" in v.reasons[0]
+    # a proximal piece of shaft loosely fitted has no periaxial angle here either
+    assert _verdict(_measured(head=False), touching, comminuted=False).accepted
+    v = _verdict(_measured(head=False, proximal_rms_mm=1.2), touching, comminuted=False)
+    assert not v.accepted and "piece of shaft" in v.reasons[0]

@@ -33,6 +33,7 @@ def _check_oracle(case, result):
     np.testing.assert_allclose(result.scales, 1.0, atol=2e-3)
     assert result.proximal_rms_mm < 0.1 and result.distal_rms_mm < 0.1
     assert result.fits_converged and not result.rotation_ambiguous
+    assert result.accepted, result.reasons
 
 
 @pytest.mark.parametrize("seed, pieces, fov", [(1, 2, 305.0), (4, 3, None)])
@@ -166,3 +167,34 @@ def test_the_wrong_side_is_rejected_not_measured():
     assert not r.accepted and set(r.unreliable) == {*DOF, "leg_length_mm"}
     assert any("--side" in why for why in r.reasons), r.reasons
     assert all(v is None for v in r.within_tolerance.values())
+
+
+def test_a_piece_of_shaft_on_another_persons_atlas_leaves_its_rotation_unmeasured():
+    # regression (fracture study, seed 0, S02 configuration 1, the LHDL atlas): the proximal
+    # fragment, a piece of shaft, fitted the atlas at 1.26 mm RMS and was accepted with its
+    # rotation 16.6 deg off and x / y off by 11.3 / 11.0 mm
+    from kneenav.atlas import load_default_atlas
+    from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+    from kneenav.fracture.malalignment_result import MAX_SHAFT_RMS_MM, ROTATION_DEPENDENT
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    femur_path("MC22_femur_l.ply")
+    s02 = synthetic_cohort(2, 0, bases=base_femurs(), prefix="S")[1]
+    assert s02.id == "S02" and s02.base == "MC22_femur_l"
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
+    rng = np.random.default_rng([0, 1, sum(map(ord, "S02"))])
+    case = simulate_fracture(s02.surface, s02.landmarks, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    r = malalignment(case.proximal, case.distal, list(case.comminution),
+                     s02.landmarks.side, load_default_atlas())
+    assert not r.femoral_head_in_view and r.proximal_rms_mm > MAX_SHAFT_RMS_MM
+    assert set(ROTATION_DEPENDENT) <= set(r.unreliable) and not r.accepted
+    assert any("piece of shaft" in why for why in r.reasons)
+    assert all(r.within_tolerance[k] is None for k in ROTATION_DEPENDENT)
+    # what does not depend on the periaxial angle is still measured, within tolerance
+    # (measured: leg length 4.2 mm off, z 4.7, another person's atlas)
+    sc = score(r.as_dict(), case.truth)
+    assert "leg_length_mm" not in r.unreliable and r.within_tolerance["z_mm"] is not None
+    for k in ("z_mm", "leg_length_mm"):
+        assert abs(sc["error"][k]) <= TOLERANCES[k], (k, sc["error"][k])

@@ -129,7 +129,8 @@ def _verdict(m: LabelMalalignment, after: Contact, comminuted: bool) -> Verdict:
                                Contact(False, 0.0, after.gap_mm),
                                r.malalignment.rotation_deg,
                                (r.proximal_rms_mm, r.distal_rms_mm),
-                               r.timings.get("refine_failed"))[1])
+                               r.timings.get("refine_failed"),
+                               None if r.femoral_head_in_view else r.proximal_rms_mm)[1])
     rms = max(r.proximal_rms_mm, r.distal_rms_mm)
     if rms > MAX_ATLAS_RMS_MM:
         reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")

@@ -250,7 +250,8 @@ def malalignment(
                      and "refine_failed" not in timings)
     unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
                                   (b["res9"].rms, b["res_d"].rms),
-                                  timings.get("refine_failed"))
+                                  timings.get("refine_failed"),
+                                  None if head else b["res9"].rms)
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]
@@ -282,6 +283,7 @@ def malalignment(
         axial_correction_mm=b["axial"],
         unreliable=unreliable,
         reasons=reasons,
+        femoral_head_in_view=bool(head),
     )
 
 

@@ -42,13 +42,33 @@ MAX_ROTATION_DEG = 90.0
 MAX_FIT_RMS_MM = 3.0
 
 
+#: a proximal piece of shaft (no femoral head in view) has its periaxial angle fixed only
+#: by its cross-section (the linea aspera, the bow); an atlas whose shaft fits it worse
+#: than this (mm RMS, after the isotropic scale) has another cross-section, which turns the
+#: fit (measured on 61 simulated shaft-only cases, study seeds 0 and 1: all 28 fits below
+#: 0.70 mm within 14.4 deg of the true rotation; of 33 fits at 0.82 mm or more, 19 off by
+#: 16-174 deg, 7 of them accepted before this check)
+MAX_SHAFT_RMS_MM = 0.75
+
+
 def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
             rotation_deg: float = 0.0, fit_rms_mm: tuple = (),
-            refit_failure: str | None = None) -> tuple:
+            refit_failure: str | None = None, shaft_rms_mm: float | None = None) -> tuple:
     """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth);
     ``fit_rms_mm``: the (proximal, distal) fits' RMS; ``refit_failure``: why the
-    whole-surface refit (:mod:`kneenav.fracture.refine`) failed, if it did."""
+    whole-surface refit (:mod:`kneenav.fracture.refine`) failed, if it did;
+    ``shaft_rms_mm``: the proximal fit's RMS when that fragment is a piece of shaft (no
+    femoral head in view), None when the head is seen."""
     bad, why = set(), []
+    if shaft_rms_mm is not None and not shaft_rms_mm <= MAX_SHAFT_RMS_MM:  # NaN too
+        bad |= set(ROTATION_DEPENDENT)
+        why.append(f"the proximal fragment is a piece of shaft (no femoral head in view) "
+                   f"that fits the atlas's shaft at {shaft_rms_mm:.2f} mm RMS (> "
+                   f"{MAX_SHAFT_RMS_MM:g} mm): its cross-section is not the atlas's, so its "
+                   "periaxial angle is not determined (measured: 19 of 33 such fits off by "
+                   "16-174 deg); rotation, x, y, flexion/extension and varus/valgus are not "
+                   "measured; a scan showing the femoral head, the contralateral femur as the "
+                   "atlas, or several atlases (--atlas A --atlas B) may settle it")
     worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
     if not np.isfinite(worst) or worst > MAX_FIT_RMS_MM:
         bad |= set(KEYS)
@@ -137,6 +157,9 @@ class MalalignmentResult:
     #: why (:func:`verdict`); their ``within_tolerance`` is None
     unreliable: tuple = ()
     reasons: tuple = ()
+    #: False when the proximal fragment is a piece of shaft: its periaxial angle then rests
+    #: on its cross-section alone (see ``MAX_SHAFT_RMS_MM``)
+    femoral_head_in_view: bool = True
 
     @property
     def accepted(self) -> bool:
@@ -173,6 +196,7 @@ class MalalignmentResult:
             "unreliable": list(self.unreliable),
             "reasons": list(self.reasons),
             "rotation_ambiguous": self.rotation_ambiguous,
+            "femoral_head_in_view": self.femoral_head_in_view,
             "fits_converged": self.fits_converged,
             "time_s": self.time_s,
             "timings": dict(self.timings),

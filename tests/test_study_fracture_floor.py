@@ -1,0 +1,67 @@
+"""The fracture study's floor carried through each displacement: a measurement that is
+exactly the floor run's fit moved by the true motion leaves no residual (also through a
+mirrored frame); one moved otherwise does."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from kneenav.fracture.decompose import decompose
+
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_malalignment.py"
+
+
+def _study():
+    spec = importlib.util.spec_from_file_location("fracture_malalignment_floor", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rigid(rng, deg, mm):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.radians(deg) / 1.7).as_matrix()
+    T[:3, 3] = rng.normal(scale=mm, size=3)
+    return T
+
+
+def _pair(rng, pid, mirrored, shift_x=0.0):
+    F = _rigid(rng, 40, 80)  # scan -> case frame, the same in both runs
+    if mirrored:
+        F = F @ np.diag([-1.0, 1.0, 1.0, 1.0])
+    E = _rigid(rng, 5, 3)  # the floor: the atlas's shape against the patient's
+    motion = _rigid(rng, 30, 30)  # the distal piece's true motion, scan coordinates
+    leg = 30.0
+    floor_est = decompose(E, "right").as_dict() | {"leg_length_mm": leg}
+    est = decompose(F @ motion @ np.linalg.inv(F) @ E, "right").as_dict()
+    est = est | {"leg_length_mm": leg, "x_mm": est["x_mm"] + shift_x}
+    truth = {k: 0.0 for k in est}
+    common = {"arm": "contralateral", "patient": pid, "config": 0, "ok": True,
+              "atlas_side": "right", "input_to_frame": F.tolist(), "accepted": True}
+    return [common | {"rep": 0, "estimate": est, "truth": truth,
+                      "displacement": (F @ motion @ np.linalg.inv(F) @ E).tolist(),
+                      "true_motion": motion.tolist()},
+            common | {"rep": 3, "estimate": floor_est, "truth": truth,
+                      "displacement": E.tolist(), "true_motion": np.eye(4).tolist()}]
+
+
+def test_an_error_made_by_the_floor_alone_leaves_no_residual():
+    study = _study()
+    rng = np.random.default_rng(5)
+    records = _pair(rng, "A", False) + _pair(rng, "B", True)
+    f = study.propagated_floor(records)["contralateral"]
+    assert f["n"] == 2 and f["within"] == 2 and f["same_frame"] == 2
+    assert max(f["residual_max"].values()) < 1e-9
+    # the floor's error itself is not zero: it is carried, not removed
+    assert max(f["predicted_error_mean"].values()) > 0.5
+
+
+def test_an_error_the_displacement_added_is_the_residual():
+    study = _study()
+    rng = np.random.default_rng(6)
+    f = study.propagated_floor(_pair(rng, "A", False, shift_x=2.0))["contralateral"]
+    assert f["within"] == 0
+    assert abs(f["residual_max"]["x_mm"] - 2.0) < 1e-9
+    assert max(v for k, v in f["residual_max"].items() if k != "x_mm") < 1e-9
