@@ -87,3 +87,20 @@ def test_errors(femur):
                           malalignment=Malalignment(0, 0, 30.0, 0, 0, 10.0))
     with pytest.raises(KneenavError, match="no .*proximal"):
         load_case(s.name)
+
+
+def test_a_field_of_view_edge_trimesh_cannot_cap_moves_a_little(femur):
+    # regression (fracture study, seed 1, MC22 right configuration 2): the scan's upper
+    # edge cut the proximal fragment where trimesh's cap left it open, and the study stopped
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    s, lm = femur
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[2]
+    rng = np.random.default_rng([1, 2, sum(map(ord, "MC22_femur_r"))])
+    case = simulate_fracture(s, lm, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    assert case.proximal.is_watertight and case.distal.is_watertight
+    vis = case.truth["visible_length_mm"]
+    assert min(vis.values()) >= MIN_VISIBLE_MM
+    assert vis["proximal"] + vis["distal"] + case.truth["gap_mm"] <= fov + 30.0

@@ -56,6 +56,22 @@ def cut(mesh: trimesh.Trimesh, point, normal) -> trimesh.Trimesh:
     return out
 
 
+#: where a field-of-view edge cuts a section trimesh cannot cap closed (measured: the
+#: femoral neck and greater trochanter of MC22 right, at 0.05-0.2 mm but not 0.5 mm away),
+#: the edge moves by up to this (mm); the visible lengths are measured after the cut
+FOV_NUDGE_MM = (0.5, -0.5, 1.0, -1.0)
+
+
+def _fov_cut(mesh: trimesh.Trimesh, z: float, keep: float) -> trimesh.Trimesh:
+    """The part of a fragment a scan edge at height ``z`` keeps (``keep`` +1: above)."""
+    for dz in (0.0, *FOV_NUDGE_MM):
+        try:
+            return cut(mesh, [0.0, 0.0, z + dz], [0.0, 0.0, keep])
+        except KneenavError as exc:
+            failure = exc
+    raise failure
+
+
 @dataclass(frozen=True, eq=False)
 class FractureCase:
     """A simulated fracture: the pieces (in the femur's mesh coordinates) and the truth."""
@@ -250,9 +266,9 @@ def simulate_fracture(
         slack = half - MIN_VISIBLE_MM - g / 2 - 15.0
         centre += rng.uniform(-max(slack, 0.0), max(slack, 0.0))
         fov_window = (centre - half, centre + half)
-        proximal = cut(proximal, [0, 0, fov_window[1]], [0, 0, -1]) \
+        proximal = _fov_cut(proximal, fov_window[1], -1.0) \
             if proximal.vertices[:, 2].max() > fov_window[1] else proximal
-        distal = cut(distal, [0, 0, fov_window[0]], [0, 0, 1]) \
+        distal = _fov_cut(distal, fov_window[0], 1.0) \
             if distal.vertices[:, 2].min() < fov_window[0] else distal
     for name, piece in zip(NAMES, (proximal, distal), strict=True):
         visible[name] = float(np.ptp(piece.vertices[:, 2]))
