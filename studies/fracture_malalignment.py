@@ -440,17 +440,17 @@ def rotation_lever(arms) -> dict:
 
 def repeatability(df, rep: int) -> dict:
     """Mean and max |difference| per DOF between the LHDL runs rep 0 and ``rep``: all
-    cases, and split by whether rep 0 was flagged (rotation ambiguous or a fit that did
-    not converge)."""
+    cases, and split by rep 0's verdict (accepted: every DOF vouched for; rejected: some
+    DOF not, for its periaxial angle, the shaft's fit, a creeping fit, ...)."""
     r0 = df[(df.arm == "LHDL") & (df.rep == 0)].set_index(["patient", "config"])
     r1 = df[(df.arm == "LHDL") & (df.rep == rep)].set_index(["patient", "config"])
     common = r0.index.intersection(r1.index)
     if not len(common):
         return {}
     diff = _turn(r0.loc[common, list(DOFS)] - r1.loc[common, list(DOFS)]).abs()
-    flagged = r0.loc[common, "flagged"].astype(bool)
-    out = {"n": int(len(common)), "n_flagged": int(flagged.sum())}
-    for name, sel in (("all", slice(None)), ("flagged", flagged), ("unflagged", ~flagged)):
+    accepted = r0.loc[common, "accepted"].astype(bool)
+    out = {"n": int(len(common)), "n_rejected": int((~accepted).sum())}
+    for name, sel in (("all", slice(None)), ("rejected", ~accepted), ("accepted", accepted)):
         d = diff[sel]
         out[name] = {k: {"mean": float(d[k].mean()), "max": float(d[k].max())}
                      for k in DOFS} if len(d) else {}
@@ -531,9 +531,9 @@ def print_summary(s: dict) -> None:
     for name, rep in s["repeatability"].items():
         if not rep:
             continue
-        print(f"repeatability, {name} (LHDL, {rep['n']} cases, {rep['n_flagged']} flagged; "
+        print(f"repeatability, {name} (LHDL, {rep['n']} cases, {rep['n_rejected']} rejected; "
               "mean / max |difference|):")
-        for part in ("all", "flagged", "unflagged"):
+        for part in ("all", "rejected", "accepted"):
             if rep[part]:
                 print(f"  {part:9s} " + ", ".join(f"{k} {v['mean']:.3f}/{v['max']:.3f}"
                                                 for k, v in rep[part].items()))

@@ -198,3 +198,24 @@ def test_a_piece_of_shaft_on_another_persons_atlas_leaves_its_rotation_unmeasure
     assert "leg_length_mm" not in r.unreliable and r.within_tolerance["z_mm"] is not None
     for k in ("z_mm", "leg_length_mm"):
         assert abs(sc["error"][k]) <= TOLERANCES[k], (k, sc["error"][k])
+
+
+def test_oracle_distal_piece_of_shaft_is_judged_on_full_fits():
+    # regression (fracture study, seed 1, S04 configuration 2, its own femur as the atlas):
+    # exact to 1e-14 mm RMS, yet rejected as ambiguous: a distal piece of shaft's screening
+    # fits (0.37 mm and 4.5 % more, turned 10.7 deg apart) stop early; fitted fully, the
+    # rival does not hold
+    from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    femur_path("LHDL_CT_femur_r.ply")
+    s04 = synthetic_cohort(4, 1, bases=base_femurs(), prefix="S")[3]
+    assert s04.id == "S04" and s04.base == "LHDL_CT_femur_r"
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[2]
+    rng = np.random.default_rng([1, 2, sum(map(ord, "S04"))])
+    case = simulate_fracture(s04.surface, s04.landmarks, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    r = malalignment(case.proximal, case.distal, list(case.comminution),
+                     s04.landmarks.side, Atlas(s04.surface, s04.landmarks, "S04 (oracle)"))
+    _check_oracle(case, r)

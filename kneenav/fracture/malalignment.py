@@ -293,15 +293,21 @@ AMBIGUOUS_RMS_RATIO = 1.15
 AMBIGUOUS_TURN_DEG = 10.0
 
 
-def _ambiguous(candidates) -> bool:
+def _rivals(candidates) -> list:
+    """The fits after the first that fit about as well but are turned apart about the shaft."""
     best = candidates[0][0]
-    for r, _ in candidates[1:]:
-        if r.rms <= AMBIGUOUS_RMS_RATIO * best.rms:
-            Rrel = r.transform[:3, :3] @ best.transform[:3, :3].T
-            turn = np.degrees(np.arctan2(Rrel[1, 0], Rrel[0, 0]))
-            if abs(turn) > AMBIGUOUS_TURN_DEG:
-                return True
-    return False
+    return [r for r, _ in candidates[1:] if r.rms <= AMBIGUOUS_RMS_RATIO * best.rms
+            and abs(_turn_deg(r.transform, best.transform)) > AMBIGUOUS_TURN_DEG]
+
+
+def _ambiguous(candidates) -> bool:
+    return bool(_rivals(candidates))
+
+
+def _turn_deg(Ta, Tb) -> float:
+    """How far the pose Ta is turned from Tb about the frame's z (the shaft), deg."""
+    Rrel = Ta[:3, :3] @ Tb[:3, :3].T
+    return float(np.degrees(np.arctan2(Rrel[1, 0], Rrel[0, 0])))
 
 
 def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
@@ -398,7 +404,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         if unsure:
             anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
-        hint["distal_ambiguous"] = not anchored and _ambiguous(found)
+        # when screening fits turned apart fit about equally well; judged below on their
+        # full fits (screening fits stop early: an oracle's right one was 0.37 mm RMS)
+        rivals = [] if anchored else _rivals(found)
         hint["distal_anchored"] = anchored
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
@@ -410,6 +418,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                 normals=FIT_NORMALS, max_iterations=200, tolerance=tol)
     if not refined:
         res_d = settled(res_d, Pd_bone, A_dist, DAMPED_RIGID)
+    if "distal_in_input" not in hint:  # this candidate ran the distal multistart
+        hint["distal_ambiguous"] = _rival_holds(rivals, res_d, Pd_bone, A_dist, tol)
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
     # the bow of a proximal piece of shaft against the atlas's, after the fit (None: not
@@ -432,6 +442,21 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
             "res_d": res_d, "s": s, **f, "T9": T9, "Td": Td, "volume": volume,
             "model": m_try, "A_prox": A_prox}
+
+
+def _rival_holds(rivals, res_d, points, surface, tol) -> bool:
+    """True when a rival screening fit of a distal piece of shaft, fitted like the chosen
+    one, still fits about as well while turned apart from it about the shaft."""
+    for r in rivals:
+        try:
+            full = icp(points, surface, init=r.transform, model=DAMPED_RIGID,
+                       normals=FIT_NORMALS, max_iterations=200, tolerance=tol)
+        except KneenavError:
+            continue
+        if full.rms <= AMBIGUOUS_RMS_RATIO * res_d.rms and \
+                abs(_turn_deg(full.transform, res_d.transform)) > AMBIGUOUS_TURN_DEG:
+            return True
+    return False
 
 
 def _measure(b: dict, atlas_side: str, near_planar: bool = False) -> dict:
