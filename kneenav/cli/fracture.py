@@ -207,11 +207,12 @@ def run_malalignment(args: argparse.Namespace) -> int:
         print(f"verdict: REJECTED for {', '.join(r.unreliable)}:")
         for why in r.reasons:
             print(f"  - {why}")
-    print("caution: research use only. With another person's atlas, accepted results measured "
-          "mean errors of 0.4-6.5 mm/deg per DOF on simulated cases, some outside a tolerance (up "
-          "to 16.6 deg rotation, 6.0 deg varus/valgus, 15.4 mm; README, 'Femoral shaft "
-          "fractures'); the pass/fail "
-          "column compares the estimate, not the truth, with the tolerances")
+    print("caution: research use only. With another person's atlas (or the contralateral "
+          "femur), the measured DOFs had mean errors of 0.4-10.1 mm/deg per DOF on simulated "
+          "cases (two study seeds), some outside a tolerance (up to 17.3 deg rotation, 6.4 deg "
+          "varus/valgus, 15.0 mm in x/y, 16.3 mm in z; README, 'Femoral shaft fractures'): "
+          "the atlas's shape, which no verdict sees; the pass/fail column compares the "
+          "estimate, not the truth, with the tolerances")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
