@@ -16,7 +16,8 @@ to where it broke off, so what is measured is the atlas's shape against the pati
 repeatability (9 LHDL cases re-run: ``rep 1`` with other surface samples, ``rep 2`` with
 the pipeline's own deterministic samples but every piece moved by a random rigid motion, a
 different scan pose and so a different automatic start; mean and max absolute difference,
-also split by the flags: ``rotation_ambiguous`` or not ``fits_converged``), femoral
+also split by rep 0's verdict: accepted or rejected), each displaced case's error predicted
+from its floor carried through its displacement (``propagated_floor``), femoral
 version (proxy) of patient and atlas beside the rotation error, time per case, and a
 figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
 OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
@@ -127,6 +128,9 @@ class CaseJob:
             back = np.linalg.inv(np.asarray(case.truth["distal_displacement_mesh"]))
             pieces[1] = _moved(case.distal, back)
             rec["truth"] = {k: 0.0 for k in DOFS} | {"leg_length_mm": case.truth["gap_mm"]}
+        motion = np.asarray(case.truth["distal_displacement_mesh"])
+        if self.rep == UNDISPLACED:
+            motion = np.eye(4)
         if self.rep == 2:  # the same scan in another pose: every piece moved rigidly
             from scipy.spatial.transform import Rotation
 
@@ -135,6 +139,7 @@ class CaseJob:
             T[:3, 3] = [120.0, -80.0, 250.0]
             pieces = [_moved(pieces[0], T), _moved(pieces[1], T),
                       [_moved(c, T) for c in pieces[2]]]
+            motion = T @ motion @ np.linalg.inv(T)
         t = time.perf_counter()
         try:
             r = malalignment(*pieces, lm.side, atlas,
@@ -149,13 +154,12 @@ class CaseJob:
                    overlap_after=r.after_reduction.overlap,
                    rotation_ambiguous=r.rotation_ambiguous,
                    fits_converged=r.fits_converged, accepted=r.accepted,
-                   unreliable=list(r.unreliable),
+                   unreliable=list(r.unreliable), reasons=list(r.reasons),
+                   femoral_head_in_view=r.femoral_head_in_view,
                    # what propagated_floor() needs: the measured frame and displacement,
-                   # the true motion of the distal piece in scan coordinates
+                   # the true motion of the distal piece in this run's scan coordinates
                    input_to_frame=d["input_to_frame"], displacement=d["displacement"],
-                   atlas_side=atlas.landmarks.side,
-                   true_motion=(np.eye(4).tolist() if self.rep == UNDISPLACED
-                                else case.truth["distal_displacement_mesh"]))
+                   atlas_side=atlas.landmarks.side, true_motion=motion.tolist())
         return [rec]
 
 
@@ -369,7 +373,7 @@ def floor(df) -> dict:
 def propagated_floor(records: list[dict]) -> dict:
     """Each displaced case's error predicted from its undisplaced run (the floor), exactly:
     the same pieces give the same fits, so the measured displacement should be the true
-    motion of the distal piece, written in the measured frame, after the floor's own
+    motion of the distal piece, written in the floor run's case frame, after the floor's own
     displacement ``E`` (``M_frame @ E``). ``residual``: measured minus predicted, what the
     displacement itself changed in the software's answer; ``within``: cases whose residual
     is <= 0.5 mm / 0.5 deg in every DOF and leg length, i.e. whose error lies within the
@@ -405,13 +409,16 @@ def propagated_floor(records: list[dict]) -> dict:
                                np.degrees(Rotation.from_matrix(dF[:3, :3]).magnitude()))]})
     for a in out.values():
         c = a["cases"]
+        res = {k: np.abs([x["residual"][k] for x in c]) for k in DOFS}
         a["n"] = len(c)
+        # a NaN residual is no match (the comparison is False)
         a["within"] = int(sum(all(abs(v) <= 0.5 for v in x["residual"].values()) for x in c))
-        a["residual_max"] = {k: float(max(abs(x["residual"][k]) for x in c)) for k in DOFS}
-        a["residual_median"] = {k: float(np.median([abs(x["residual"][k]) for x in c]))
-                                for k in DOFS}
-        a["predicted_error_mean"] = {k: float(np.mean([abs(x["predicted_error"][k])
-                                                       for x in c])) for k in DOFS}
+        a["not_finite"] = int(sum(not np.all(np.isfinite(list(x["residual"].values())))
+                                  for x in c))
+        a["residual_max"] = {k: float(np.nanmax(res[k])) for k in DOFS}
+        a["residual_median"] = {k: float(np.nanmedian(res[k])) for k in DOFS}
+        a["predicted_error_mean"] = {k: float(np.nanmean([abs(x["predicted_error"][k])
+                                                          for x in c])) for k in DOFS}
         a["same_frame"] = int(sum(x["frame_mm_deg"][0] <= 0.01 and x["frame_mm_deg"][1] <= 0.01
                                   for x in c))
     return out

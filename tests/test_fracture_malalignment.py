@@ -43,6 +43,8 @@ def test_oracle_right(right, seed, pieces, fov):
                              fov_mm=fov)
     r = malalignment(case.proximal, case.distal, list(case.comminution), "right", atlas)
     _check_oracle(case, r)
+    # the whole femur in view shows the head; a 30.5 cm scan of this case cuts it off
+    assert r.femoral_head_in_view == (fov is None)
     d = r.as_dict()
     assert set(DOF) <= set(d) and d["side"] == "right" and not d["mirrored"]
     for k in DOF:
@@ -219,3 +221,28 @@ def test_oracle_distal_piece_of_shaft_is_judged_on_full_fits():
     r = malalignment(case.proximal, case.distal, list(case.comminution),
                      s04.landmarks.side, Atlas(s04.surface, s04.landmarks, "S04 (oracle)"))
     _check_oracle(case, r)
+
+
+def test_a_rival_that_still_fits_turned_apart_keeps_the_distal_piece_ambiguous():
+    # a cylinder fits equally well turned about its axis: the rival's full fit holds, so the
+    # ambiguity stands; a rival whose fit cannot run is no rival
+    from types import SimpleNamespace
+
+    from kneenav.fracture.malalignment import _rival_holds
+    from kneenav.registration import icp
+    from kneenav.registration.damped import DAMPED_RIGID
+
+    cyl = trimesh.creation.cylinder(radius=12.0, height=80.0, sections=96)
+    surface = Surface.from_mesh(cyl, check_units=False)
+    rng = np.random.default_rng(3)
+    lateral = np.abs(cyl.face_normals[:, 2]) < 0.5
+    P = surface.sample(300, rng, lateral) + rng.normal(scale=0.05, size=(300, 3))
+    chosen = icp(P, surface, init=np.eye(4), model=DAMPED_RIGID, tolerance=1e-9)
+    a = np.radians(11 * 360.0 / 96)  # the 96-gon onto itself, 41.25 deg about its axis
+    turned = np.eye(4)
+    turned[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    rival = SimpleNamespace(transform=turned, rms=chosen.rms)
+    assert _rival_holds([rival], chosen, P, surface, 1e-9)
+    broken = SimpleNamespace(transform=np.full((4, 4), np.nan), rms=chosen.rms)
+    assert not _rival_holds([broken], chosen, P, surface, 1e-9)
+    assert not _rival_holds([], chosen, P, surface, 1e-9)

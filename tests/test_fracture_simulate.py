@@ -104,3 +104,15 @@ def test_a_field_of_view_edge_trimesh_cannot_cap_moves_a_little(femur):
     vis = case.truth["visible_length_mm"]
     assert min(vis.values()) >= MIN_VISIBLE_MM
     assert vis["proximal"] + vis["distal"] + case.truth["gap_mm"] <= fov + 30.0
+
+
+def test_a_field_of_view_edge_that_misses_the_bone_is_still_an_error():
+    import trimesh
+
+    from kneenav.fracture.simulate import FOV_NUDGE_MM, _fov_cut
+
+    box = trimesh.creation.box(extents=(10.0, 10.0, 50.0))
+    kept = _fov_cut(box, 10.0, 1.0)  # the part above z = 10 (or within the nudges of it)
+    assert kept.is_watertight and abs(kept.bounds[0, 2] - 10.0) <= max(FOV_NUDGE_MM)
+    with pytest.raises(KneenavError, match="no closed piece"):
+        _fov_cut(box, 40.0, 1.0)  # nothing above: every nudge misses too

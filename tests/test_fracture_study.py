@@ -24,6 +24,9 @@ def test_study_fracture_runs_and_resumes(tmp_path, capsys):
     # the error is the estimate minus the simulator's truth
     for k in DOFS:
         assert abs(rec["estimate"][k] - rec["truth"][k] - rec["error"][k]) < 1e-9
+    # the verdict travels with the record, and the summary counts its rejections
+    assert rec["accepted"] == (not rec["unreliable"]) and "femoral_head_in_view" in rec
+    assert f"rejected by the verdict: {int(not rec['accepted'])}" in text
     assert main(args) == 0  # resumed: nothing re-run
     assert len((out / "results.jsonl").read_text().splitlines()) == 1
     assert "1 of 1 cases measured" in capsys.readouterr().out

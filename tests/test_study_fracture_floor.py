@@ -65,3 +65,39 @@ def test_an_error_the_displacement_added_is_the_residual():
     assert f["within"] == 0
     assert abs(f["residual_max"]["x_mm"] - 2.0) < 1e-9
     assert max(v for k, v in f["residual_max"].items() if k != "x_mm") < 1e-9
+
+
+def test_the_floor_is_carried_in_the_simulators_own_convention():
+    # independent of propagated_floor's formula: with the patient's own frame as the case
+    # frame and no floor (the oracle), the prediction must be the simulator's truth, for a
+    # left femur too (the reversed composition is degrees off)
+    from conftest import femur_path
+
+    from kneenav import Surface
+    from kneenav.anatomy.detection import detect_landmarks
+    from kneenav.fracture.simulate import simulate_fracture
+
+    study = _study()
+    s = Surface.load(femur_path("MC22_femur_l.ply"))
+    lm = detect_landmarks(s)
+    case = simulate_fracture(s, lm, np.random.default_rng(4), gap_mm=30.0)
+    t = case.truth
+    F = np.linalg.inv(np.asarray(t["frame_to_mesh"]))
+    truth = {k: t[k] for k in (*study.DOFS[:-1], "leg_length_mm")}
+    common = {"arm": "own", "patient": "MC22_l", "config": 0, "ok": True, "accepted": True,
+              "atlas_side": "left", "input_to_frame": F.tolist(), "truth": truth}
+    records = [common | {"rep": 0, "estimate": truth, "displacement": np.eye(4).tolist(),
+                         "true_motion": t["distal_displacement_mesh"]},
+               common | {"rep": 3, "estimate": truth, "displacement": np.eye(4).tolist(),
+                         "true_motion": np.eye(4).tolist()}]
+    f = study.propagated_floor(records)["own"]
+    assert f["within"] == 1 and max(f["residual_max"].values()) < 1e-6
+    assert max(abs(v) for v in f["cases"][0]["predicted_error"].values()) < 1e-6
+
+
+def test_a_case_without_its_floor_run_is_left_out():
+    study = _study()
+    records = _pair(np.random.default_rng(7), "A", False)
+    assert study.propagated_floor(records[:1]) == {}
+    failed = [records[0], records[1] | {"ok": False}]
+    assert study.propagated_floor(failed) == {}

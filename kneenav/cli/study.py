@@ -217,7 +217,8 @@ def _fracture(args, atlas, entries, kw) -> int:
         print(f"  FAILED {r['reason']}")
     if not t.empty:
         print(t.to_string())
-        print(f"rotation_ambiguous: {t.attrs['ambiguous']}; fits not converged: "
+        print(f"rejected by the verdict: {t.attrs['rejected']} (their errors are in the "
+              f"table); rotation_ambiguous: {t.attrs['ambiguous']}; fits not converged: "
               f"{t.attrs['not_converged']}; median time per case "
               f"{t.attrs['time_s_median']:.1f} s")
         t.to_csv(args.out / "fracture_summary.csv")

@@ -30,7 +30,7 @@ from ..transforms import apply, invert
 from ..volume import Volume
 from .collision import Contact, contact
 from .labels import LabelMalalignment, label_malalignment
-from .malalignment_result import verdict
+from .malalignment_result import verdict_with_contact
 from .reduction import REDUCTION_THRESHOLD_HU
 from .robot import RobotFrame, RobotParameters, anatomical_frame, patient_frame, robot_parameters
 
@@ -125,12 +125,7 @@ def _verdict(m: LabelMalalignment, after: Contact, comminuted: bool) -> Verdict:
         # the plan moves the distal fragment along the shaft from the measurement's
         # leg-length pose (meaningless without comminution): the measurement's own verdict
         # but with its contact check left to the planned pose's, below (stricter)
-        reasons.extend(verdict(r.rotation_ambiguous, r.fits_converged,
-                               Contact(False, 0.0, after.gap_mm),
-                               r.malalignment.rotation_deg,
-                               (r.proximal_rms_mm, r.distal_rms_mm),
-                               r.timings.get("refine_failed"),
-                               None if r.femoral_head_in_view else r.proximal_rms_mm)[1])
+        reasons.extend(verdict_with_contact(r, Contact(False, 0.0, after.gap_mm))[1])
     rms = max(r.proximal_rms_mm, r.distal_rms_mm)
     if rms > MAX_ATLAS_RMS_MM:
         reasons.append(f"atlas fit RMS {rms:.2f} mm > {MAX_ATLAS_RMS_MM:g} mm")

@@ -64,7 +64,7 @@ from .frame import (
     section_area,
 )
 from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
-from .malalignment_result import MalalignmentResult, score, verdict
+from .malalignment_result import MAX_SHAFT_RMS_MM, MalalignmentResult, score, verdict
 from .refine import DISTAL_MARGIN_MM, SCALE_RANGE, into_frame, refine, within_scale_range
 from .refine import moved as _moved
 from .refine import scale_matrix as _scale
@@ -251,6 +251,8 @@ def malalignment(
     unreliable, reasons = verdict(ambiguous, converged, b["after"], b["m"].rotation_deg,
                                   (b["res9"].rms, b["res_d"].rms),
                                   timings.get("refine_failed"),
+                                  # calibrated on the refit's area-weighted RMS; with
+                                  # refined=False it is the sampled fit's
                                   None if head else b["res9"].rms)
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
@@ -296,8 +298,13 @@ AMBIGUOUS_TURN_DEG = 10.0
 def _rivals(candidates) -> list:
     """The fits after the first that fit about as well but are turned apart about the shaft."""
     best = candidates[0][0]
-    return [r for r, _ in candidates[1:] if r.rms <= AMBIGUOUS_RMS_RATIO * best.rms
-            and abs(_turn_deg(r.transform, best.transform)) > AMBIGUOUS_TURN_DEG]
+    return [r for r, _ in candidates[1:] if _rival(r, best)]
+
+
+def _rival(r, best) -> bool:
+    """Whether fit ``r`` fits about as well as ``best`` but is turned apart about the shaft."""
+    return bool(r.rms <= AMBIGUOUS_RMS_RATIO * best.rms
+                and abs(_turn_deg(r.transform, best.transform)) > AMBIGUOUS_TURN_DEG)
 
 
 def _ambiguous(candidates) -> bool:
@@ -404,8 +411,11 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         if unsure:
             anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
-        # when screening fits turned apart fit about equally well; judged below on their
-        # full fits (screening fits stop early: an oracle's right one was 0.37 mm RMS)
+        # when screening fits turned apart fit about equally well; for a close fit judged
+        # below on their full fits (screening fits stop early: an oracle's right one was
+        # 0.37 mm RMS); a loose one keeps the screening's flag (measured: a 76 mm piece of
+        # shaft fitted at 0.98 mm, cleared by its rival's full fit, was accepted 6.4 deg off
+        # in varus/valgus)
         rivals = [] if anchored else _rivals(found)
         hint["distal_anchored"] = anchored
         rigid_d, _ = found[0]
@@ -419,7 +429,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     if not refined:
         res_d = settled(res_d, Pd_bone, A_dist, DAMPED_RIGID)
     if "distal_in_input" not in hint:  # this candidate ran the distal multistart
-        hint["distal_ambiguous"] = _rival_holds(rivals, res_d, Pd_bone, A_dist, tol)
+        hint["distal_ambiguous"] = bool(rivals) and (
+            not res_d.rms <= MAX_SHAFT_RMS_MM
+            or _rival_holds(rivals, res_d, Pd_bone, A_dist, tol))
     Td = res_d.transform
     hint.setdefault("distal_in_input", Td @ to_w)
     # the bow of a proximal piece of shaft against the atlas's, after the fit (None: not
@@ -453,8 +465,7 @@ def _rival_holds(rivals, res_d, points, surface, tol) -> bool:
                        normals=FIT_NORMALS, max_iterations=200, tolerance=tol)
         except KneenavError:
             continue
-        if full.rms <= AMBIGUOUS_RMS_RATIO * res_d.rms and \
-                abs(_turn_deg(full.transform, res_d.transform)) > AMBIGUOUS_TURN_DEG:
+        if _rival(full, res_d):
             return True
     return False
 

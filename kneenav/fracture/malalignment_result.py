@@ -15,7 +15,7 @@ from ..errors import KneenavError
 from .collision import Contact
 from .decompose import DOF, TOLERANCES, Malalignment, shortest_turn_deg
 
-__all__ = ["MalalignmentResult", "score", "verdict", "KEYS"]
+__all__ = ["MalalignmentResult", "score", "verdict", "verdict_with_contact", "KEYS"]
 
 #: every measured value: the six DOFs and leg length
 KEYS = (*DOF, "leg_length_mm")
@@ -42,12 +42,14 @@ MAX_ROTATION_DEG = 90.0
 MAX_FIT_RMS_MM = 3.0
 
 
-#: a proximal piece of shaft (no femoral head in view) has its periaxial angle fixed only
-#: by its cross-section (the linea aspera, the bow); an atlas whose shaft fits it worse
-#: than this (mm RMS, after the isotropic scale) has another cross-section, which turns the
-#: fit (measured on 61 simulated shaft-only cases, study seeds 0 and 1: all 28 fits below
-#: 0.70 mm within 14.4 deg of the true rotation; of 33 fits at 0.82 mm or more, 19 off by
-#: 16-174 deg, 7 of them accepted before this check)
+#: a proximal fragment without the femoral head in view (a piece of shaft, or one whose top
+#: the field of view cuts through the neck or trochanters) has its periaxial angle fixed
+#: only by its cross-sections (the linea aspera, the bow, what is left of the trochanters);
+#: an atlas that fits it worse than this (mm RMS, after the isotropic scale) has other
+#: cross-sections, which turn the fit (measured on 61 such runs of the study's LHDL and
+#: MC22_r arms, seeds 0 and 1: all 28 fits below 0.70 mm within 14.4 deg of the true
+#: rotation; of 33 fits at 0.82 mm or more, 19 off by 16-174 deg, 7 of them accepted
+#: before this check)
 MAX_SHAFT_RMS_MM = 0.75
 
 
@@ -57,18 +59,19 @@ def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
     """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth);
     ``fit_rms_mm``: the (proximal, distal) fits' RMS; ``refit_failure``: why the
     whole-surface refit (:mod:`kneenav.fracture.refine`) failed, if it did;
-    ``shaft_rms_mm``: the proximal fit's RMS when that fragment is a piece of shaft (no
-    femoral head in view), None when the head is seen."""
+    ``shaft_rms_mm``: the proximal fit's RMS when that fragment shows no femoral head
+    (see ``MAX_SHAFT_RMS_MM``), None when the head is seen."""
     bad, why = set(), []
     if shaft_rms_mm is not None and not shaft_rms_mm <= MAX_SHAFT_RMS_MM:  # NaN too
         bad |= set(ROTATION_DEPENDENT)
-        why.append(f"the proximal fragment is a piece of shaft (no femoral head in view) "
-                   f"that fits the atlas's shaft at {shaft_rms_mm:.2f} mm RMS (> "
-                   f"{MAX_SHAFT_RMS_MM:g} mm): its cross-section is not the atlas's, so its "
-                   "periaxial angle is not determined (measured: 19 of 33 such fits off by "
-                   "16-174 deg); rotation, x, y, flexion/extension and varus/valgus are not "
-                   "measured; a scan showing the femoral head, the contralateral femur as the "
-                   "atlas, or several atlases (--atlas A --atlas B) may settle it")
+        why.append(f"the proximal fragment shows no femoral head (a piece of shaft, or its "
+                   f"top cut by the field of view) and fits the atlas at {shaft_rms_mm:.2f} "
+                   f"mm RMS (> {MAX_SHAFT_RMS_MM:g} mm): its cross-sections are not the "
+                   "atlas's, so its periaxial angle is not determined (measured: 19 of 33 "
+                   "such fits off by 16-174 deg); rotation, x, y, flexion/extension and "
+                   "varus/valgus are not measured; a scan showing the femoral head, the "
+                   "contralateral femur as the atlas, or several atlases (--atlas A --atlas "
+                   "B) may settle it")
     worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
     if not np.isfinite(worst) or worst > MAX_FIT_RMS_MM:
         bad |= set(KEYS)
@@ -157,8 +160,9 @@ class MalalignmentResult:
     #: why (:func:`verdict`); their ``within_tolerance`` is None
     unreliable: tuple = ()
     reasons: tuple = ()
-    #: False when the proximal fragment is a piece of shaft: its periaxial angle then rests
-    #: on its cross-section alone (see ``MAX_SHAFT_RMS_MM``)
+    #: False when the proximal fragment does not show the femoral head (a piece of shaft, or
+    #: its top cut by the field of view): its periaxial angle then rests on its
+    #: cross-sections alone (see ``MAX_SHAFT_RMS_MM``)
     femoral_head_in_view: bool = True
 
     @property
@@ -201,6 +205,14 @@ class MalalignmentResult:
             "time_s": self.time_s,
             "timings": dict(self.timings),
         }
+
+
+def verdict_with_contact(r: MalalignmentResult, after: Contact) -> tuple:
+    """:func:`verdict` of a measurement's own signals, with ``after`` as the contact of the
+    reduced fragments (a plan's pose instead of the measurement's)."""
+    return verdict(r.rotation_ambiguous, r.fits_converged, after, r.malalignment.rotation_deg,
+                   (r.proximal_rms_mm, r.distal_rms_mm), r.timings.get("refine_failed"),
+                   None if r.femoral_head_in_view else r.proximal_rms_mm)
 
 
 def score(estimate: dict, truth: dict) -> dict:

@@ -89,7 +89,9 @@ class FractureJob:
                    error=score(d, case.truth)["error"], proximal_rms_mm=r.proximal_rms_mm,
                    distal_rms_mm=r.distal_rms_mm, rotation_ambiguous=r.rotation_ambiguous,
                    fits_converged=r.fits_converged,
-                   overlap_after=r.after_reduction.overlap, time_s=r.time_s)
+                   overlap_after=r.after_reduction.overlap, time_s=r.time_s,
+                   accepted=r.accepted, unreliable=list(r.unreliable),
+                   reasons=list(r.reasons), femoral_head_in_view=r.femoral_head_in_view)
         return [rec]
 
 
@@ -123,7 +125,8 @@ def fracture_study(entries: list[ManifestEntry], atlas: Atlas, *, configurations
 
 def summary(records: list[dict]) -> pd.DataFrame:
     """Per DOF: mean, SD and max of |error| over the completed cases, and how many cases
-    were completed and within tolerance (``attrs``: how many were flagged
+    were completed and within tolerance (``attrs``: how many the verdict rejected (some DOF
+    not vouched for; records without a verdict count as accepted), how many were flagged
     ``rotation_ambiguous`` or not ``fits_converged``, the median time per case)."""
     from .decompose import TOLERANCES
 
@@ -135,6 +138,7 @@ def summary(records: list[dict]) -> pd.DataFrame:
                         "max": err.max(),
                         "within_tolerance": [int((err[k] <= TOLERANCES[k]).sum()) for k in DOFS],
                         "n": len(err)})
+    out.attrs["rejected"] = sum(not r.get("accepted", True) for r in ok)
     out.attrs["ambiguous"] = sum(bool(r["rotation_ambiguous"]) for r in ok)
     out.attrs["not_converged"] = sum(not r["fits_converged"] for r in ok)
     out.attrs["time_s_median"] = float(np.median([r["time_s"] for r in ok]))
