@@ -49,7 +49,8 @@ MAX_FIT_RMS_MM = 3.0
 #: cross-sections, which turn the fit (measured on 61 such runs of the study's LHDL and
 #: MC22_r arms, seeds 0 and 1: all 28 fits below 0.70 mm within 14.4 deg of the true
 #: rotation; of 33 fits at 0.82 mm or more, 19 off by 16-174 deg, 7 of them accepted
-#: before this check)
+#: before this check; on the hold-out seed 2, all 13 below 0.66 mm within 9.7 deg, 10 of
+#: 19 at 0.89 mm or more off by 19-176 deg, every one of them also flagged ambiguous)
 MAX_SHAFT_RMS_MM = 0.75
 
 
@@ -67,9 +68,10 @@ def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
         why.append(f"the proximal fragment shows no femoral head (a piece of shaft, or its "
                    f"top cut by the field of view) and fits the atlas at {shaft_rms_mm:.2f} "
                    f"mm RMS (> {MAX_SHAFT_RMS_MM:g} mm): its cross-sections are not the "
-                   "atlas's, so its periaxial angle is not determined (measured: 19 of 33 "
-                   "such fits off by 16-174 deg); rotation, x, y, flexion/extension and "
-                   "varus/valgus are not measured; a scan showing the femoral head, the "
+                   "atlas's, so its periaxial angle is not determined (measured: 29 of 52 "
+                   "such fits off by 16-176 deg in three study seeds); rotation, x, y, "
+                   "flexion/extension and varus/valgus are not measured; a scan showing "
+                   "the femoral head, the "
                    "contralateral femur as the atlas, or several atlases (--atlas A --atlas "
                    "B) may settle it")
     worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
