@@ -194,12 +194,40 @@ def test_a_piece_of_shaft_on_another_persons_atlas_leaves_its_rotation_unmeasure
     assert set(ROTATION_DEPENDENT) <= set(r.unreliable) and not r.accepted
     assert any("piece of shaft" in why for why in r.reasons)
     assert all(r.within_tolerance[k] is None for k in ROTATION_DEPENDENT)
-    # what does not depend on the periaxial angle is still measured, within tolerance
-    # (measured: leg length 4.2 mm off, z 4.7, another person's atlas)
-    sc = score(r.as_dict(), case.truth)
-    assert "leg_length_mm" not in r.unreliable and r.within_tolerance["z_mm"] is not None
-    for k in ("z_mm", "leg_length_mm"):
-        assert abs(sc["error"][k]) <= TOLERANCES[k], (k, sc["error"][k])
+    # its whole-surface refit, no longer held by the sampled fits' crop, slides along the
+    # shaft to the edge of the atlas region: its place along the shaft is not determined
+    # either, so nothing is measured (before 2026-12-24 the crop's edge held it, and leg
+    # length and z were reported, 4.2 / 4.7 mm off)
+    assert "slid to the edge" in (r.timings.get("refine_failed") or "")
+    assert set(r.unreliable) == {*DOF, "leg_length_mm"} and not r.fits_converged
+    assert all(v is None for v in r.within_tolerance.values())
+
+
+def test_the_refit_of_a_piece_of_shaft_does_not_depend_on_the_samples():
+    # regression (fracture study, hold-out seed 2, S01 configuration 1, the LHDL atlas): the
+    # refit was cropped 10 mm around the screening pose, whose edge held it, so two sample
+    # draws gave answers 0.18 mm / 0.18 deg apart (0.430 / 0.418 mm RMS); around the sampled
+    # fit with a 30 mm margin both reach the same minimum (0.391 mm)
+    from kneenav.atlas import load_default_atlas
+    from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    femur_path("LHDL_CT_femur_r.ply")
+    s01 = synthetic_cohort(1, 2, bases=base_femurs(), prefix="S")[0]
+    assert s01.id == "S01" and s01.base == "LHDL_CT_femur_r"
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
+    rng = np.random.default_rng([2, 1, sum(map(ord, "S01"))])
+    case = simulate_fracture(s01.surface, s01.landmarks, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    a, b = (malalignment(case.proximal, case.distal, list(case.comminution),
+                         s01.landmarks.side, load_default_atlas(),
+                         rng=np.random.default_rng(seed)) for seed in (0, 1))
+    assert not a.femoral_head_in_view and a.accepted and b.accepted
+    assert abs(a.proximal_rms_mm - b.proximal_rms_mm) < 1e-4
+    for k in DOF:
+        assert abs(getattr(a.malalignment, k) - getattr(b.malalignment, k)) < 0.01, k
+    assert abs(a.leg_length_mm - b.leg_length_mm) < 0.01
 
 
 def test_oracle_distal_piece_of_shaft_is_judged_on_full_fits():

@@ -6,7 +6,9 @@ systematic residuals, and another draw of samples moved it by up to 0.6 mm / 0.3
 the chosen proximal 9-DOF fit and the distal rigid fit are repeated, from where they ended,
 on every face centre of each piece's bone surface weighted by its area (the surface
 integral of the squared closest-point distance, midpoint rule): a function of the meshes
-alone, the same whatever samples found the basin. Their point-to-plane steps follow the
+alone, the same whatever samples found the basin, provided the atlas region it is fitted to
+does not hold it (30 mm around the sampled fit; a refit that slides to within 10 mm of that
+region's edge, a piece of shaft whose place along the shaft nothing fixes, raises). Their point-to-plane steps follow the
 closest-point directions (``normals="closest"``): with face normals such a refit of
 ~29,000 face centres to an MRI atlas crept for 269 iterations (each plane step raised the
 RMS), and 23 study runs stopped at a 100-step cap; with them it converges in ~10.
@@ -22,7 +24,7 @@ from ..registration import icp
 from ..registration.damped import DAMPED_RIGID
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
-from ..transforms import invert
+from ..transforms import apply, invert
 from .align import FIT_NORMALS, crop, face_samples, settled
 from .frame import end_fracture_faces, full_section_level, section_area, section_centroid
 from .simulate import FULL_SECTION_OFFSET_MM
@@ -41,6 +43,13 @@ TOLERANCE = 1e-9
 #: ... or after this many steps (a fit still creeping then is reported as not converged,
 #: after ``align.settled``'s extra steps for a composable fit)
 MAX_ITERATIONS = 100
+
+
+#: the proximal refit uses the atlas this far (mm) above and below the fragment's bone
+#: surface in the sampled fit's pose ...
+REFIT_MARGIN_MM = 30.0
+#: ... and is not trusted when it ends closer than this to that region's edge (mm)
+EDGE_MM = 10.0
 
 
 def within_scale_range(s) -> bool:
@@ -81,9 +90,15 @@ def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
     the area-weighted face centres of the bone surfaces, and step 2 redone from them.
     Each fit starts where the sampled one ended; its convergence replaces the sampled
     one's in the verdict. A refit whose scales leave :data:`SCALE_RANGE` raises."""
-    model, A_prox = b["model"], b["A_prox"]
+    model = b["model"]
     bone = ~end_fracture_faces(prox, A, "distal", b["T9"], near_planar=near_planar)
     X, w = face_samples(prox, bone)
+    # the atlas around the sampled fit's pose of the whole bone surface, wider than the
+    # sampled fits' crop (10 mm around the screening pose): that crop's edge held the
+    # refit, and moved with the samples (0.18 mm / 0.18 deg between two draws)
+    z0 = apply(b["T9"], X)[:, 2]
+    lo, hi = z0.min() - REFIT_MARGIN_MM, z0.max() + REFIT_MARGIN_MM
+    A_prox = crop(A, lo, hi, "atlas (proximal part)")
     start = scale_matrix(1.0 / b["s"]) @ b["T9"]  # the sampled fit's rigid part
     # started at the sampled fit itself, composed with its rigid part as before
     model = ScaledRigidModel(model.free_axes, about=start)
@@ -91,6 +106,12 @@ def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
                max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
     # composed about ``start`` whatever it starts from, so a continuation is the same fit
     res9 = settled(res9, X, A_prox, model, weights=w)
+    z = apply(res9.transform, X)[:, 2]
+    a_lo, a_hi = A.bounds[0, 2], A.bounds[1, 2]  # the atlas's own ends are no crop edge
+    if (lo > a_lo and z.min() < lo + EDGE_MM) or (hi < a_hi and z.max() > hi - EDGE_MM):
+        raise KneenavError("the proximal fragment's refit slid to the edge of the atlas region "
+                           f"around its sampled fit (within {EDGE_MM:g} mm): its place along "
+                           "the shaft is not determined")
     s = axis_scales(res9.transform, start)
     if not within_scale_range(s):  # checked on the pose that is kept
         raise KneenavError("the atlas could not be scaled to the proximal fragment's whole "
