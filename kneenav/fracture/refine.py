@@ -10,8 +10,9 @@ alone, the same whatever samples found the basin, provided the atlas region it i
 does not hold it (30 mm around the sampled fit; a refit that slides to within 10 mm of that
 region's edge, a piece of shaft whose place along the shaft nothing fixes, raises).
 Their point-to-plane steps follow the closest-point directions (``normals="closest"``):
-with face normals such a refit of ~29,000 face centres to an MRI atlas crept for 269 iterations (each plane step raised the
-RMS), and 23 study runs stopped at a 100-step cap; with them it converges in ~10.
+with face normals such a refit of ~29,000 face centres to an MRI atlas crept for 269
+iterations (each plane step raised the RMS), and 23 study runs stopped at a 100-step cap;
+with them it converges in ~10.
 """
 
 from __future__ import annotations
