@@ -116,3 +116,42 @@ def test_a_field_of_view_edge_that_misses_the_bone_is_still_an_error():
     assert kept.is_watertight and abs(kept.bounds[0, 2] - 10.0) <= max(FOV_NUDGE_MM)
     with pytest.raises(KneenavError, match="no closed piece"):
         _fov_cut(box, 40.0, 1.0)  # nothing above: every nudge misses too
+
+
+def test_a_comminution_split_trimesh_cannot_cap_is_drawn_again(monkeypatch):
+    # regression (fracture study, seed 1, S03 configuration 2, on a fresh install): a split
+    # plane through the comminution left a non-manifold cap and the study stopped
+    import trimesh
+
+    import kneenav.fracture.simulate as sim
+
+    segment = trimesh.creation.cylinder(radius=12.0, height=30.0, sections=48)
+    real, calls = sim.cut, []
+
+    def first_cap_fails(mesh, point, normal):
+        calls.append(point)
+        if len(calls) == 1:
+            raise KneenavError("cutting the bone left no closed piece: the cut plane misses "
+                               "the bone or the mesh is not closed")
+        return real(mesh, point, normal)
+
+    monkeypatch.setattr(sim, "cut", first_cap_fails)
+    pieces = sim._split(segment, 3, np.random.default_rng(0))
+    assert len(pieces) == 3 and all(p.is_watertight for p in pieces)
+    assert sum(p.volume for p in pieces) == pytest.approx(segment.volume, rel=1e-6)
+    assert len(calls) == 5  # the failed plane, then two cuts for each of the two splits
+    assert not np.allclose(calls[0], calls[1])  # another plane, not the same one again
+
+
+def test_a_comminution_that_no_plane_splits_closed_is_an_error(monkeypatch):
+    import trimesh
+
+    import kneenav.fracture.simulate as sim
+
+    def never(mesh, point, normal):
+        raise KneenavError("cutting the bone left no closed piece")
+
+    monkeypatch.setattr(sim, "cut", never)
+    with pytest.raises(KneenavError, match="no closed piece"):
+        sim._split(trimesh.creation.box(extents=(20.0, 20.0, 30.0)), 2,
+                   np.random.default_rng(0))

@@ -149,16 +149,30 @@ def _translation(t) -> np.ndarray:
     return T
 
 
+#: split planes drawn per comminution split before giving up
+SPLIT_TRIES = 10
+
+
 def _split(piece: trimesh.Trimesh, n: int, rng) -> list:
-    """Split a closed piece into n closed pieces by planes through its interior."""
+    """Split a closed piece into n closed pieces by planes through its interior; a plane
+    whose cut trimesh cannot cap closed is drawn again (measured: study seed 1, S03
+    configuration 2, a non-manifold cap with one install's triangulation libraries)."""
     pieces = [piece]
     for _ in range(n - 1):
         big = max(range(len(pieces)), key=lambda i: pieces[i].volume)
         p = pieces.pop(big)
-        c = p.center_mass + rng.normal(scale=1.0, size=3)
-        nrm = rng.normal(size=3)
-        nrm /= np.linalg.norm(nrm)
-        pieces += [cut(p, c, nrm), cut(p, c, -nrm)]
+        for _ in range(SPLIT_TRIES):
+            c = p.center_mass + rng.normal(scale=1.0, size=3)
+            nrm = rng.normal(size=3)
+            nrm /= np.linalg.norm(nrm)
+            try:
+                halves = [cut(p, c, nrm), cut(p, c, -nrm)]
+                break
+            except KneenavError as exc:
+                failure = exc
+        else:
+            raise failure
+        pieces += halves
     return pieces
 
 
