@@ -45,19 +45,22 @@ def test_a_fragment_turned_about_the_shaft_is_implausible():
 
 def test_a_piece_of_shaft_that_fits_the_atlas_loosely_has_no_periaxial_angle():
     # regression (study seeds 0 and 1: proximal pieces of shaft fitted at 1.08-1.37 mm RMS
-    # were accepted with rotations 14.5-135 deg off and x/y off by up to 24 mm)
+    # were accepted with rotations 14.5-135 deg off and x/y off by up to 24 mm; seeds 0 and
+    # 3: with their angle rejected, the leg lengths kept were up to 8.6 / 11.9 mm off)
     bad, why = verdict(False, True, APART, 10.0, (1.26, 1.5), None, 1.26)
-    assert bad == ROTATION_DEPENDENT and len(why) == 1
+    assert bad == KEYS and len(why) == 1
     assert "piece of shaft" in why[0] and "1.26 mm RMS" in why[0] and "--atlas" in why[0]
-    assert "z_mm" not in bad and "leg_length_mm" not in bad
+    assert "leg length" in why[0]
     # a close fit (own, contralateral) keeps every DOF; with the head in view: not asked
     assert verdict(False, True, APART, 10.0, (0.7, 1.5), None, MAX_SHAFT_RMS_MM) == ((), ())
     assert verdict(False, True, APART, 10.0, (2.0, 1.5), None, None) == ((), ())
-    assert verdict(False, True, APART, 10.0, (1.0, 1.5), None, float("nan"))[0] == \
-        ROTATION_DEPENDENT
+    assert verdict(False, True, APART, 10.0, (1.0, 1.5), None, float("nan"))[0] == KEYS
     # with the ambiguity flag as well: both reasons, the DOFs once
     bad, why = verdict(True, True, APART, 10.0, (1.26, 1.5), None, 1.26)
-    assert bad == ROTATION_DEPENDENT and len(why) == 2
+    assert bad == KEYS and len(why) == 2
+    # the ambiguity flag alone (a close fit turned apart) keeps z and leg length
+    bad, why = verdict(True, True, APART, 10.0, (0.6, 1.5), None, 0.6)
+    assert bad == ROTATION_DEPENDENT and len(why) == 1
 
 
 @pytest.mark.parametrize("converged, contact, word", [

@@ -46,11 +46,12 @@ MAX_FIT_RMS_MM = 3.0
 #: the field of view cuts through the neck or trochanters) has its periaxial angle fixed
 #: only by its cross-sections (the linea aspera, the bow, what is left of the trochanters);
 #: an atlas that fits it worse than this (mm RMS, after the isotropic scale) has other
-#: cross-sections, which turn the fit (measured on 61 such runs of the study's LHDL and
-#: MC22_r arms, seeds 0 and 1: all 28 fits below 0.70 mm within 14.4 deg of the true
-#: rotation; of 33 fits at 0.82 mm or more, 19 off by 16-174 deg, 7 of them accepted
-#: before this check; on the hold-out seed 2, all 13 below 0.66 mm within 9.7 deg, 10 of
-#: 19 at 0.89 mm or more off by 19-176 deg, every one of them also flagged ambiguous)
+#: cross-sections, which turn the fit (measured on the study's LHDL and MC22_r arms, seeds
+#: 0-2, 99 such runs: all 42 fits below 0.70 mm within 14.4 deg of the true rotation; of 57
+#: at 0.81 mm or more, 30 off by 15-176 deg) and misplace its leg length, read from the
+#: atlas's bone below the fracture (those 57: up to 11.1 mm off, 8 by more than 5 mm; every
+#: other run within 2.0 mm); the hold-out seed 3 agrees (14 / 17 runs, 10 off by 18-177
+#: deg, leg length up to 11.9 mm off)
 MAX_SHAFT_RMS_MM = 0.75
 
 
@@ -64,16 +65,15 @@ def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
     (see ``MAX_SHAFT_RMS_MM``), None when the head is seen."""
     bad, why = set(), []
     if shaft_rms_mm is not None and not shaft_rms_mm <= MAX_SHAFT_RMS_MM:  # NaN too
-        bad |= set(ROTATION_DEPENDENT)
+        bad |= set(KEYS)
         why.append(f"the proximal fragment shows no femoral head (a piece of shaft, or its "
                    f"top cut by the field of view) and fits the atlas at {shaft_rms_mm:.2f} "
                    f"mm RMS (> {MAX_SHAFT_RMS_MM:g} mm): its cross-sections are not the "
-                   "atlas's, so its periaxial angle is not determined (measured: 29 of 52 "
-                   "such fits off by 16-176 deg in three study seeds); rotation, x, y, "
-                   "flexion/extension and varus/valgus are not measured; a scan showing "
-                   "the femoral head, the "
-                   "contralateral femur as the atlas, or several atlases (--atlas A --atlas "
-                   "B) may settle it")
+                   "atlas's, so neither its periaxial angle nor the atlas bone its leg "
+                   "length is read from is determined (measured: 40 of 74 such fits off by "
+                   "15-177 deg, leg length up to 11.9 mm off, in four study seeds); no DOF "
+                   "is measured; a scan showing the femoral head, the contralateral femur "
+                   "as the atlas, or several atlases (--atlas A --atlas B) may settle it")
     worst = float(np.max(fit_rms_mm)) if len(fit_rms_mm) else 0.0  # NaN propagates
     if not np.isfinite(worst) or worst > MAX_FIT_RMS_MM:
         bad |= set(KEYS)
