@@ -208,9 +208,9 @@ def run_malalignment(args: argparse.Namespace) -> int:
         for why in r.reasons:
             print(f"  - {why}")
     print("caution: research use only. With another person's atlas (or the contralateral "
-          "femur), the measured DOFs had mean errors of 0.4-10.1 mm/deg per DOF on simulated "
-          "cases (three study seeds), some outside a tolerance (up to 17.3 deg rotation, 14.8 "
-          "deg varus/valgus, 10.0 deg flexion/extension, 16.3 mm in x/y, 18.6 mm in z; README, "
+          "femur), the measured DOFs had mean errors of 0.1-10.6 mm/deg per DOF on simulated "
+          "cases (five study seeds), some outside a tolerance (up to 16.7 deg rotation, 14.8 "
+          "deg varus/valgus, 10.0 deg flexion/extension, 18.2 mm in x/y, 12.4 mm in z; README, "
           "'Femoral shaft fractures'): "
           "the atlas's shape, which no verdict sees; the pass/fail column compares the "
           "estimate, not the truth, with the tolerances")

@@ -50,8 +50,9 @@ MAX_FIT_RMS_MM = 3.0
 #: 0-2, 99 such runs: all 42 fits below 0.70 mm within 14.4 deg of the true rotation; of 57
 #: at 0.81 mm or more, 30 off by 15-176 deg) and misplace its leg length, read from the
 #: atlas's bone below the fracture (those 57: up to 11.1 mm off, 8 by more than 5 mm; every
-#: other run within 2.0 mm); the hold-out seed 3 agrees (14 / 17 runs, 10 off by 18-177
-#: deg, leg length up to 11.9 mm off)
+#: other run within 2.0 mm); seed 3 agrees (14 / 17 runs, 10 off by 18-177 deg, leg length
+#: up to 11.9 mm off), and so does the hold-out seed 4 (14 / 16, 6 off by 18-158 deg, leg
+#: length up to 7.7 mm off)
 MAX_SHAFT_RMS_MM = 0.75
 
 
