@@ -131,7 +131,7 @@ def test_sigkill_at_random_points_loses_nothing_acknowledged(tmp_path):
         expected[rev] = _digests(ref)[1]
     f = tmp_path / "session.json"
     rng = np.random.default_rng(int(os.environ.get("KNEENAV_CRASH_SEED", 0)))
-    kills, unacked, tmp_left, last = 0, 0, 0, None
+    kills, unacked, tmp_left, last, completed = 0, 0, 0, None, 0
     for _ in range(4 * KILLS):
         r, w = os.pipe()
         pid = os.fork()
@@ -175,9 +175,17 @@ def test_sigkill_at_random_points_loses_nothing_acknowledged(tmp_path):
             assert canon == expected[s.revision]
         assert not list(tmp_path.glob("session.json.*.tmp"))  # removed on open
         kills += killed
-        if not killed or kills == KILLS:
+        if not killed:  # the child finished the whole plan: start a new session
+            assert last[0] == len(ops) - 1, (last[0], len(ops) - 1)
+            completed += 1
+            f.unlink()
+            f.with_name(f.name + ".journal").unlink()
+            last = None
+        if kills == KILLS:
             break
-    assert kills == KILLS, (kills, last[0], len(ops) - 1)
+    # on a fast machine the plan can end before the 24th kill (17 on 2026-12-24): the
+    # kills go on in a new session rather than stopping short
+    assert kills == KILLS, (kills, completed, len(ops) - 1)
     with NavigationSession.open(f, atlas) as s:
         assert _digests(s)[1] == expected[s.revision]
     print(f"{kills} kills, {unacked} durable-but-unacknowledged changes, final revision "
