@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from kneenav.evaluation.runner import ResultStore, run_jobs
+from kneenav.fracture.atlas_agreement import disagreement
 from kneenav.fracture.atlas_choice import atlas_rank
 from kneenav.fracture.decompose import shortest_turn_deg
 from kneenav.fracture.study import CONFIGURATIONS, DOFS
@@ -214,7 +215,8 @@ def analyse(records: list[dict], out: Path) -> dict:
              # wrapped them (the results file is resumable)
              **{k: (shortest_turn_deg(r["error"][k]) if k.endswith("_deg")
                     else r["error"][k]) for k in DOFS},
-             **{f"{k}_measured": k not in _unreliable(r) for k in DOFS}} for r in ok]
+             **{f"{k}_measured": k not in _unreliable(r) for k in DOFS},
+             **{f"est_{k}": r["estimate"][k] for k in DOFS}} for r in ok]
     df = pd.DataFrame(rows)
     base = df[df.rep == 0]
     # best of LHDL / MC22_r: an accepted measurement first, then the proximal fit (no truth
@@ -224,6 +226,17 @@ def analyse(records: list[dict], out: Path) -> dict:
                                                           two.proximal_rms_mm[i]))
                     for _, g in two.groupby(["patient", "config"])]].copy()
     best["arm"] = "best"
+    # as the CLI's --atlas A --atlas B: where both accepted and disagree beyond a tolerance,
+    # those DOFs are not measured (kneenav.fracture.atlas_agreement)
+    for i in best.index:
+        g = two[(two.patient == best.patient[i]) & (two.config == best.config[i])
+                & two.accepted]
+        bad, _ = disagreement([(arm, {k: g.loc[j, f"est_{k}"] for k in DOFS})
+                               for j, arm in zip(g.index, g.arm, strict=True)])
+        for k in bad:
+            best.loc[i, f"{k}_measured"] = False
+        if bad:
+            best.loc[i, "accepted"] = False
     # best of two is independent only where neither atlas is the patient's base bone
     both = two.groupby(["patient", "config"]).independent.all()
     best["independent"] = [bool(both.get((p, c), False))

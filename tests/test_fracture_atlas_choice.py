@@ -53,3 +53,21 @@ def test_every_atlas_failing_or_none_given_is_an_error():
         choose_atlas(fail, _atlases("A"))
     with pytest.raises(KneenavError, match="at least one atlas"):
         choose_atlas(fail, [])
+
+
+def test_accepted_atlases_that_disagree_are_judged_against_each_other():
+    calls = []
+
+    def measure(atlas):
+        return SimpleNamespace(proximal_rms_mm={"A": 1.2, "B": 0.9, "C": 1.0}[atlas.name],
+                               accepted=atlas.name != "C", atlas=atlas.name)
+
+    def agree(kept, accepted):
+        calls.append((kept.atlas, [r.atlas for r in accepted]))
+        return SimpleNamespace(**{**vars(kept), "accepted": False})
+
+    best, _ = choose_atlas(measure, _atlases("A", "B", "C"), agree=agree)
+    assert calls == [("B", ["A", "B"])] and not best.accepted  # C (rejected) not asked
+    calls.clear()
+    best, _ = choose_atlas(measure, _atlases("B", "C"), agree=agree)  # one accepted
+    assert calls == [] and best.accepted

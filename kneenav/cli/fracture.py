@@ -137,7 +137,10 @@ def _check_truth(truth, path: str) -> None:
 
 
 def run_malalignment(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from ..atlas import load_atlas, load_default_atlas
+    from ..fracture.atlas_agreement import with_agreement
     from ..fracture.atlas_choice import choose_atlas
     from ..fracture.malalignment import malalignment
     from ..fracture.plot import plot_reduction
@@ -170,7 +173,9 @@ def run_malalignment(args: argparse.Namespace) -> int:
                                              proximal=args.label_proximal,
                                              distal=args.label_distal,
                                              comminution=args.label_comminution),
-            atlases, rms=lambda lr: lr.result.proximal_rms_mm)
+            atlases, rms=lambda lr: lr.result.proximal_rms_mm,
+            agree=lambda kept, acc: replace(kept, result=with_agreement(
+                kept.result, [a.result for a in acc])))
         r, d = lr.result, lr.as_dict()
         prox, dist, comm = lr.pieces.proximal, lr.pieces.distal, list(lr.pieces.comminution)
         print(f"labels {lr.pieces.labels}: {len(comm)} comminution piece(s), voxels "
@@ -179,7 +184,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
         prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
         comm = [read_mesh(c) for c in args.comminution or []]
         r, trials = choose_atlas(lambda atlas: malalignment(prox, dist, comm, args.side, atlas),
-                                 atlases)
+                                 atlases, agree=with_agreement)
         d = r.as_dict()
     if len(atlases) > 1:
         d["atlas_choice"] = [t.to_dict() for t in trials]

@@ -6,7 +6,8 @@ fragment best (lowest proximal 9-DOF RMS; no truth used) is kept. Measured on th
 study (README, "Femoral shaft fractures"): of the LHDL CT and the MC22 MRI femur, the better
 result kept by :func:`atlas_rank` gave 25 of 27 cases within the x, y, leg-length,
 flexion/extension and varus/valgus tolerances, against 17 of 27 (LHDL) and 19 of 24 (MC22_r)
-alone; 10 of 12 where neither atlas is the patient's base bone.
+alone; 10 of 12 where neither atlas is the patient's base bone. Accepted results that
+disagree beyond a tolerance are judged by :mod:`kneenav.fracture.atlas_agreement`.
 """
 
 from __future__ import annotations
@@ -40,12 +41,15 @@ def atlas_rank(accepted: bool, proximal_rms_mm: float) -> tuple:
 
 
 def choose_atlas(measure: Callable, atlases: Sequence, *,
-                 rms: Callable = lambda r: r.proximal_rms_mm) -> tuple[object, tuple]:
+                 rms: Callable = lambda r: r.proximal_rms_mm,
+                 agree: Callable | None = None) -> tuple[object, tuple]:
     """Run ``measure(atlas)`` for each atlas; return (the accepted result with the lowest
     proximal RMS, else the rejected one with the lowest; the :class:`AtlasTrial` of every
     atlas in the order given). A result's ``accepted`` attribute is its verdict (none:
     accepted). An atlas whose run raises a :class:`KneenavError` is recorded and skipped; if
-    every one fails, the first failure is raised with all the reasons."""
+    every one fails, the first failure is raised with all the reasons. ``agree(kept,
+    accepted results)``, called when two or more were accepted, returns the kept result
+    judged against the others (:func:`kneenav.fracture.atlas_agreement.with_agreement`)."""
     if not atlases:
         raise KneenavError("give at least one atlas")
     if len(atlases) == 1:  # nothing to choose: its own errors, unchanged
@@ -53,7 +57,7 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
         return result, (AtlasTrial(str(getattr(atlases[0], "name", "atlas")),
                                    float(rms(result)), None,
                                    bool(getattr(result, "accepted", True))),)
-    best, best_rank, trials = None, None, []
+    best, best_rank, trials, accepted = None, None, [], []
     for atlas in atlases:
         name = str(getattr(atlas, "name", "atlas"))
         try:
@@ -63,10 +67,14 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
             continue
         ok = bool(getattr(result, "accepted", True))
         trials.append(AtlasTrial(name, float(rms(result)), None, ok))
+        if ok:
+            accepted.append(result)
         rank = atlas_rank(ok, rms(result))
         if best_rank is None or rank < best_rank:
             best, best_rank = result, rank
     if best is None:
         raise KneenavError("no atlas could measure this case: "
                            + "; ".join(f"{t.atlas}: {t.error}" for t in trials))
+    if agree is not None and len(accepted) > 1:
+        best = agree(best, accepted)
     return best, tuple(trials)
