@@ -38,6 +38,22 @@ def test_simulate_labels_then_measure(tmp_path, capsys):
     assert (out / "malalignment.png").stat().st_size > 10_000
 
 
+def test_labels_with_two_atlases_are_judged_against_each_other(tmp_path, capsys):
+    femur = femur_path("MC22_femur_r.ply")
+    case = tmp_path / "case"
+    assert main(["fracture", "simulate", str(femur), "--gap", "30", "--seed", "1", "--labels",
+                 "--voxel-size", "1.0", "--out", str(case)]) == 0
+    out = tmp_path / "m"
+    rc = main(["fracture", "malalignment", "--labels", str(case / "labels.nii.gz"),
+               "--side", "right", "--atlas", str(femur), "--atlas", str(femur),
+               "--out", str(out)])
+    text = capsys.readouterr().out
+    est = json.loads((out / "malalignment.json").read_text())
+    # the same atlas twice: both accepted, no disagreement, the label result kept whole
+    assert rc == 0 and [c["accepted"] for c in est["atlas_choice"]] == [True, True]
+    assert est["input"] == "labels" and est["unreliable"] == [] and "disagree" not in text
+
+
 @pytest.fixture()
 def small_labels(tmp_path):
     a = np.zeros((30, 20, 20), np.uint8)
