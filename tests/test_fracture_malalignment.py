@@ -274,3 +274,31 @@ def test_a_rival_that_still_fits_turned_apart_keeps_the_distal_piece_ambiguous()
     broken = SimpleNamespace(transform=np.full((4, 4), np.nan), rms=chosen.rms)
     assert not _rival_holds([broken], chosen, P, surface, 1e-9)
     assert not _rival_holds([], chosen, P, surface, 1e-9)
+
+
+def test_an_atlas_too_small_for_the_fragment_says_so_and_another_atlas_measures_it():
+    # regression (fracture study, hold-out seed 3, S01 configuration 2, the MC22_r atlas): a
+    # piece of shaft of a long, thick femur (derived from LHDL's, 498 mm) needs MC22 scaled
+    # by 1 / 0.798; the error said only that the atlas could not be scaled
+    from kneenav.atlas import load_atlas, load_default_atlas
+    from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
+    from kneenav.fracture.atlas_choice import choose_atlas
+    from kneenav.fracture.study import CONFIGURATIONS
+
+    mc22 = load_atlas(femur_path("MC22_femur_r.ply"), side="right")
+    femur_path("LHDL_CT_femur_r.ply")
+    s01 = synthetic_cohort(1, 3, bases=base_femurs(), prefix="S")[0]
+    assert s01.id == "S01" and s01.base == "LHDL_CT_femur_r"
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[2]
+    rng = np.random.default_rng([3, 2, sum(map(ord, "S01"))])
+    case = simulate_fracture(s01.surface, s01.landmarks, rng, gap_mm=rng.uniform(g0, g1),
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
+    args = (case.proximal, case.distal, list(case.comminution), "right")
+    with pytest.raises(KneenavError, match=r"within \(0.8, 1.25\) \(its fit needed 0\.79"
+                                           r".*give another atlas"):
+        malalignment(*args, mc22)
+    r, trials = choose_atlas(lambda atlas: malalignment(*args, atlas),
+                             [mc22, load_default_atlas()])
+    assert "its fit needed" in trials[0].error and trials[1].error is None
+    assert r.atlas == trials[1].atlas

@@ -335,19 +335,25 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
     bone_p = ~end_fracture_faces(prox, A, "distal", rigid.transform, near_planar=near_planar)
     Pp_bone = sample(prox, n_points, rng, bone_p)
     start = rigid.transform
-    res9 = None
+    res9, needed = None, []
     for m_try in (model, ScaledRigidModel((True, False, False))):
         try:
             res9 = icp(Pp_bone, A_prox, init=start, model=m_try, max_iterations=200,
                        tolerance=tol, normals=FIT_NORMALS)
         except KneenavError:
             continue
-        if within_scale_range(axis_scales(res9.transform, start)):
+        s_try = axis_scales(res9.transform, start)
+        if within_scale_range(s_try):
             break
+        needed.append(" / ".join(dict.fromkeys(f"{v:.3f}" for v in s_try)))
         res9 = None
     if res9 is None:
-        raise KneenavError("the atlas could not be scaled to the proximal fragment within "
-                           f"{SCALE_RANGE}: the fragment does not look like this atlas's femur")
+        fits = (f" (its fit needed {' or '.join(dict.fromkeys(needed))})" if needed else "")
+        raise KneenavError(
+            f"the atlas could not be scaled to the proximal fragment within {SCALE_RANGE}"
+            f"{fits}: the fragment does not look like this atlas's femur (a much larger or "
+            "smaller bone, or another side); give another atlas (--atlas, several allowed: "
+            "each is tried)")
     bone2 = ~end_fracture_faces(prox, A, "distal", res9.transform, near_planar=near_planar)
     first_start = start
     if (bone2 != bone_p).any():  # the scaled pose sees the cut faces differently: refit
