@@ -227,15 +227,13 @@ def analyse(records: list[dict], out: Path) -> dict:
                     for _, g in two.groupby(["patient", "config"])]].copy()
     best["arm"] = "best"
     # as the CLI's --atlas A --atlas B: where both accepted and disagree beyond a tolerance,
-    # those DOFs are not measured (kneenav.fracture.atlas_agreement)
+    # nothing is measured (kneenav.fracture.atlas_agreement)
     for i in best.index:
         g = two[(two.patient == best.patient[i]) & (two.config == best.config[i])
                 & two.accepted]
-        bad, _ = disagreement([(arm, {k: g.loc[j, f"est_{k}"] for k in DOFS})
-                               for j, arm in zip(g.index, g.arm, strict=True)])
-        for k in bad:
-            best.loc[i, f"{k}_measured"] = False
-        if bad:
+        if disagreement([(arm, {k: g.loc[j, f"est_{k}"] for k in DOFS})
+                         for j, arm in zip(g.index, g.arm, strict=True)]):
+            best.loc[i, [f"{k}_measured" for k in DOFS]] = False
             best.loc[i, "accepted"] = False
     # best of two is independent only where neither atlas is the patient's base bone
     both = two.groupby(["patient", "config"]).independent.all()

@@ -3,7 +3,7 @@
 from kneenav.fracture.atlas_agreement import disagreement, with_agreement
 from kneenav.fracture.collision import Contact
 from kneenav.fracture.decompose import DOF, TOLERANCES, Malalignment
-from kneenav.fracture.malalignment_result import KEYS, ROTATION_DEPENDENT
+from kneenav.fracture.malalignment_result import KEYS
 
 
 def _values(**kw):
@@ -12,32 +12,29 @@ def _values(**kw):
 
 def test_measurements_within_their_tolerances_of_each_other_agree():
     near = {k: 0.999 * t for k, t in TOLERANCES.items()}
-    assert disagreement([("A", _values()), ("B", _values(**near))]) == ((), ())
-    assert disagreement([("A", _values(varus_valgus_deg=9.0))]) == ((), ())  # one: nothing
-    assert disagreement([]) == ((), ())
+    assert disagreement([("A", _values()), ("B", _values(**near))]) == ()
+    assert disagreement([("A", _values(varus_valgus_deg=9.0))]) == ()  # one: nothing
+    assert disagreement([]) == ()
     # the periaxial angle as the shortest turn: 179 and -179 deg are 2 deg apart
     assert disagreement([("A", _values(rotation_deg=179.0)),
-                         ("B", _values(rotation_deg=-179.0))]) == ((), ())
+                         ("B", _values(rotation_deg=-179.0))]) == ()
 
 
-def test_a_dof_beyond_its_tolerance_apart_is_not_measured():
+def test_a_dof_beyond_its_tolerance_apart_is_a_reason():
     # regression (fracture study, seed 2, S04 configuration 2): LHDL and MC22_r were both
-    # accepted, 8.6 deg apart in varus/valgus; the one kept was 14.8 deg off
-    bad, why = disagreement([("LHDL", _values(varus_valgus_deg=-6.2)),
-                             ("MC22_r", _values(varus_valgus_deg=2.4))])
-    assert bad == ("varus_valgus_deg",) and len(why) == 1
-    assert "LHDL and MC22_r" in why[0] and "8.6 apart" in why[0] and "5 tolerance" in why[0]
-    # the largest pair is named; every DOF apart is listed once
-    bad, why = disagreement([("A", _values(y_mm=0.0, leg_length_mm=0.0)),
-                             ("B", _values(y_mm=10.5, leg_length_mm=12.0)),
-                             ("C", _values(y_mm=-4.0, leg_length_mm=1.0))])
-    assert bad == ("y_mm", "leg_length_mm") and "B and C" in why[0] and "14.5 apart" in why[0]
-
-
-def test_a_periaxial_rotation_apart_takes_the_axes_turned_by_it():
-    bad, _ = disagreement([("A", _values(rotation_deg=-8.0)), ("B", _values(rotation_deg=9.0))])
-    assert bad == ROTATION_DEPENDENT
-    assert "z_mm" not in bad and "leg_length_mm" not in bad
+    # accepted, 8.6 deg apart in varus/valgus (-14.0 / -22.6; truth -7.8)
+    why = disagreement([("LHDL", _values(varus_valgus_deg=-14.0)),
+                        ("MC22_r", _values(varus_valgus_deg=-22.6))])
+    assert len(why) == 1 and "LHDL and MC22_r disagree on varus/valgus" in why[0]
+    assert "8.6 deg apart; tolerance 5 deg" in why[0] and "no DOF is measured" in why[0]
+    # the pair furthest apart is named; every DOF apart gives one reason
+    why = disagreement([("A", _values(y_mm=0.0, leg_length_mm=0.0)),
+                        ("B", _values(y_mm=10.5, leg_length_mm=12.0)),
+                        ("C", _values(y_mm=-4.0, leg_length_mm=1.0))])
+    assert len(why) == 2 and "B and C disagree on AP translation" in why[0]
+    assert "14.5 mm apart" in why[0] and "leg length" in why[1]
+    # a value that is not a number cannot be shown to agree
+    assert len(disagreement([("A", _values(x_mm=float("nan"))), ("B", _values())])) == 1
 
 
 def _result(atlas, unreliable=(), **values):
@@ -60,17 +57,31 @@ def _result(atlas, unreliable=(), **values):
         unreliable=tuple(unreliable), reasons=("an earlier reason",) if unreliable else ())
 
 
-def test_the_kept_result_loses_the_dofs_the_atlases_disagree_on():
+def test_the_kept_result_is_rejected_whole_when_the_atlases_disagree():
     a = _result("LHDL", varus_valgus_deg=-6.2, x_mm=3.0)
     b = _result("MC22_r", varus_valgus_deg=2.4, x_mm=4.0)
     kept = with_agreement(b, [a, b])
-    assert not kept.accepted and kept.unreliable == ("varus_valgus_deg",)
-    assert kept.within_tolerance["varus_valgus_deg"] is None
-    assert kept.within_tolerance["x_mm"] is True and "disagree" in kept.reasons[0]
+    assert not kept.accepted and kept.unreliable == KEYS
+    assert all(v is None for v in kept.within_tolerance.values())
+    assert "disagree on varus/valgus" in kept.reasons[0] and len(kept.reasons) == 1
     assert kept.malalignment == b.malalignment and kept.atlas == "MC22_r"
     assert with_agreement(a, [a, _result("B", varus_valgus_deg=-5.0)]) is a  # they agree
-    # the kept result's own unreliable DOFs and reasons stay
+    # the kept result's own reasons stay first
     c = _result("C", unreliable=("rotation_deg",), varus_valgus_deg=-6.2)
     kept = with_agreement(c, [c, b])
-    assert kept.unreliable == ("varus_valgus_deg", "rotation_deg")
     assert kept.reasons[0] == "an earlier reason" and len(kept.reasons) == 2
+
+
+def test_a_label_result_is_judged_by_the_mesh_result_it_holds():
+    from kneenav.fracture.labels import LabelMalalignment
+
+    def label(r):
+        return LabelMalalignment(result=r, pieces=None, leg_length_voxels_mm=20.0,
+                                 section_areas_voxels_mm2=(500.0, 500.0),
+                                 comminution_volume_voxels_mm3=1e4)
+
+    a, b = label(_result("LHDL", varus_valgus_deg=-6.2)), label(_result("MC22_r"))
+    kept = with_agreement(b, [a, b])
+    assert isinstance(kept, LabelMalalignment) and not kept.accepted
+    assert kept.result.unreliable == KEYS and kept.leg_length_voxels_mm == 20.0
+    assert with_agreement(b, [b, label(_result("X", varus_valgus_deg=1.0))]) is b

@@ -27,10 +27,11 @@ def test_simulate_then_measure(tmp_path, capsys):
     est = json.loads((out / "malalignment.json").read_text())
     # both atlases are accepted, but LHDL's varus/valgus is 5.4 deg off the truth and 5.3
     # from the patient's own femur's: where accepted atlases disagree beyond a tolerance,
-    # nothing says which is right, so that DOF is not measured and the run exits 1
-    assert rc == 1 and est["unreliable"] == ["varus_valgus_deg"]
-    assert "disagree on varus_valgus_deg" in text and "verdict: REJECTED" in text
-    assert est["within_tolerance"]["varus_valgus_deg"] is None
+    # nothing says which is right, so nothing is measured and the run exits 1
+    assert rc == 1 and est["unreliable"] == [*DOF, "leg_length_mm"]
+    assert "disagree on varus/valgus" in text and "verdict: REJECTED" in text
+    assert "accepted on its own" in text and not est["accepted"]
+    assert all(v is None for v in est["within_tolerance"].values())
     # of two atlases the one with the better proximal fit is kept: the patient's own femur
     choice = est["atlas_choice"]
     assert [c["error"] for c in choice] == [None, None]

@@ -137,8 +137,6 @@ def _check_truth(truth, path: str) -> None:
 
 
 def run_malalignment(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from ..atlas import load_atlas, load_default_atlas
     from ..fracture.atlas_agreement import with_agreement
     from ..fracture.atlas_choice import choose_atlas
@@ -173,9 +171,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
                                              proximal=args.label_proximal,
                                              distal=args.label_distal,
                                              comminution=args.label_comminution),
-            atlases, rms=lambda lr: lr.result.proximal_rms_mm,
-            agree=lambda kept, acc: replace(kept, result=with_agreement(
-                kept.result, [a.result for a in acc])))
+            atlases, rms=lambda lr: lr.result.proximal_rms_mm, agree=with_agreement)
         r, d = lr.result, lr.as_dict()
         prox, dist, comm = lr.pieces.proximal, lr.pieces.distal, list(lr.pieces.comminution)
         print(f"labels {lr.pieces.labels}: {len(comm)} comminution piece(s), voxels "
@@ -191,7 +187,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
         for t in trials:
             said = (f"proximal RMS {t.proximal_rms_mm:.3f} mm" if t.error is None
                     else f"failed: {t.error}")
-            said += "" if t.accepted is None else (", accepted" if t.accepted else ", rejected")
+            said += "" if t.accepted is None else (", accepted on its own" if t.accepted
+                                                   else ", rejected")
             print(f"atlas {t.atlas}: {said}{'  <- kept' if t.atlas == r.atlas else ''}")
     print(f"atlas {r.atlas}{' (mirrored case)' if r.mirrored else ''}: proximal RMS "
           f"{r.proximal_rms_mm:.2f} mm (scales {' '.join(f'{v:.3f}' for v in r.scales)}), "
@@ -214,9 +211,10 @@ def run_malalignment(args: argparse.Namespace) -> int:
             print(f"  - {why}")
     print("caution: research use only. With another person's atlas (or the contralateral "
           "femur), the measured DOFs had mean errors of 0.1-10.6 mm/deg per DOF on simulated "
-          "cases (five study seeds), some outside a tolerance (up to 16.7 deg rotation, 14.8 "
-          "deg varus/valgus, 10.0 deg flexion/extension, 18.2 mm in x/y, 12.4 mm in z; README, "
-          "'Femoral shaft fractures'): "
+          "cases (five study seeds, near-oracle synthetic patients included), and accepted "
+          "answers were off by up to 16.7 deg in rotation, 14.8 deg in varus/valgus, 18.2 mm in "
+          "x/y and 12.4 mm in z, outside their tolerances (flexion/extension up to 9.9 deg; "
+          "README, 'Femoral shaft fractures'): "
           "the atlas's shape, which no verdict sees; the pass/fail column compares the "
           "estimate, not the truth, with the tolerances")
     if args.out:

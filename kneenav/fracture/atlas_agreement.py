@@ -4,11 +4,12 @@ One atlas's verdict cannot see that atlas's shape against the patient's (README,
 shaft fractures": accepted answers off by up to 14.8 deg in varus/valgus with nothing in the
 fits to show it). With several atlases, two accepted measurements that differ in a DOF by
 more than its clinical tolerance cannot both be within it: at least one is off by more than
-half of it, and nothing says which. That DOF is then not measured; a periaxial rotation that
-disagrees takes x, y, flexion/extension and varus/valgus with it (they are expressed in axes
-turned by it). Measured on the fracture study's records, five seeds, the 40 cases both LHDL
-and MC22_r accepted: the kept answer was outside the five tolerances in 11; the rule rejects
-2 of them (varus/valgus 8.6 deg apart, y 10.2 mm apart) and no answer within them.
+half of it, and nothing says which. The case then depends on the atlas's shape, and the
+kept result is rejected whole: the other DOFs of the same fits are no better vouched for
+(study seed 2, S04 configuration 2: LHDL and MC22_r 8.6 deg apart in varus/valgus agreed on
+a y 12 mm off). Measured on the fracture study's records, five seeds, the 40 cases both LHDL and
+MC22_r accepted: the kept answer was outside the five tolerances in 11; the rule rejects 2
+of them and no answer within them.
 """
 
 from __future__ import annotations
@@ -17,42 +18,44 @@ from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from itertools import combinations
 
-from .decompose import TOLERANCES, shortest_turn_deg
-from .malalignment_result import KEYS, ROTATION_DEPENDENT, MalalignmentResult
+from .decompose import LABELS, TOLERANCES, shortest_turn_deg
+from .malalignment_result import KEYS, MalalignmentResult
 
 __all__ = ["disagreement", "with_agreement"]
 
 
-def disagreement(estimates: Sequence[tuple[str, Mapping]]) -> tuple[tuple, tuple]:
-    """``(DOFs, reasons)`` on which accepted measurements ``(atlas name, values)`` differ
-    by more than the clinical tolerance (``decompose.TOLERANCES``; angles as the shortest
-    turn); fewer than two measurements: nothing."""
-    bad, why = set(), []
+def disagreement(estimates: Sequence[tuple[str, Mapping]]) -> tuple[str, ...]:
+    """Why accepted measurements ``(atlas name, values)`` cannot all be used: one reason per
+    DOF (``KEYS``) on which two differ by more than its clinical tolerance
+    (``decompose.TOLERANCES``; angles as the shortest turn; a non-finite value disagrees),
+    naming the pair furthest apart; empty when they agree or fewer than two are given."""
+    why = []
     for k in KEYS:
         worst = None
         for (na, a), (nb, b) in combinations(estimates, 2):
             d = float(a[k]) - float(b[k])
             d = abs(float(shortest_turn_deg(d)) if k.endswith("_deg") else d)
-            if d > TOLERANCES[k] and (worst is None or d > worst[0]):
+            if not d <= TOLERANCES[k] and (worst is None or not d <= worst[0]):
                 worst = (d, na, nb, float(a[k]), float(b[k]))
-        if worst is None:
-            continue
-        d, na, nb, va, vb = worst
-        bad |= set(ROTATION_DEPENDENT) if k == "rotation_deg" else {k}
-        why.append(f"the atlases {na} and {nb} disagree on {k} ({va:.1f} against {vb:.1f}, "
-                   f"{d:.1f} apart, more than its {TOLERANCES[k]:g} tolerance): the answer "
-                   "depends on the atlas's shape, so it is not measured")
-    return tuple(k for k in KEYS if k in bad), tuple(why)
+        if worst is not None:
+            d, na, nb, va, vb = worst
+            name, unit = LABELS[k].split(" (")[0], "deg" if k.endswith("_deg") else "mm"
+            why.append(f"the accepted atlases {na} and {nb} disagree on {name} ({va:.1f} "
+                       f"against {vb:.1f} {unit}, {d:.1f} {unit} apart; tolerance "
+                       f"{TOLERANCES[k]:g} {unit}): the answer depends on the atlas's shape, "
+                       "so no DOF is measured")
+    return tuple(why)
 
 
-def with_agreement(kept: MalalignmentResult,
-                   accepted: Sequence[MalalignmentResult]) -> MalalignmentResult:
-    """``kept`` with the DOFs on which the ``accepted`` measurements (kept among them)
-    disagree marked unreliable, with the reasons; unchanged when they agree."""
-    bad, why = disagreement([(r.atlas, r.as_dict()) for r in accepted])
-    if not bad:
+def with_agreement(kept, accepted: Sequence):
+    """``kept`` (a :class:`MalalignmentResult`, or a result holding one as ``.result``, as
+    the label input's) rejected whole, with the reasons, when the ``accepted`` measurements
+    (kept among them) disagree; unchanged when they agree."""
+    if not isinstance(kept, MalalignmentResult):
+        judged = with_agreement(kept.result, [a.result for a in accepted])
+        return kept if judged is kept.result else replace(kept, result=judged)
+    why = disagreement([(r.atlas, r.as_dict()) for r in accepted])
+    if not why:
         return kept
-    unreliable = tuple(k for k in KEYS if k in bad or k in kept.unreliable)
-    within = {k: None if k in unreliable else v for k, v in kept.within_tolerance.items()}
-    return replace(kept, unreliable=unreliable, reasons=tuple(kept.reasons) + why,
-                   within_tolerance=within)
+    return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + why,
+                   within_tolerance={k: None for k in kept.within_tolerance})

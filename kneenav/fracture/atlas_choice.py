@@ -5,7 +5,7 @@ difference becomes rotation error. With more than one atlas, the one that fits t
 fragment best (lowest proximal 9-DOF RMS; no truth used) is kept. Measured on the 27-case
 study (README, "Femoral shaft fractures"): of the LHDL CT and the MC22 MRI femur, the better
 result kept by :func:`atlas_rank` gave 25 of 27 cases within the x, y, leg-length,
-flexion/extension and varus/valgus tolerances, against 17 of 27 (LHDL) and 19 of 24 (MC22_r)
+flexion/extension and varus/valgus tolerances, against 16 of 27 (LHDL) and 19 of 24 (MC22_r)
 alone; 10 of 12 where neither atlas is the patient's base bone. Accepted results that
 disagree beyond a tolerance are judged by :mod:`kneenav.fracture.atlas_agreement`.
 """
