@@ -2,7 +2,7 @@
 
 from kneenav.fracture.atlas_agreement import disagreement, with_agreement
 from kneenav.fracture.collision import Contact
-from kneenav.fracture.decompose import DOF, TOLERANCES, Malalignment
+from kneenav.fracture.decompose import DOF, TOLERANCES, Malalignment, shortest_turn_deg
 from kneenav.fracture.malalignment_result import KEYS
 
 
@@ -85,3 +85,39 @@ def test_a_label_result_is_judged_by_the_mesh_result_it_holds():
     assert isinstance(kept, LabelMalalignment) and not kept.accepted
     assert kept.result.unreliable == KEYS and kept.leg_length_voxels_mm == 20.0
     assert with_agreement(b, [b, label(_result("X", varus_valgus_deg=1.0))]) is b
+
+
+def _dofs_named(why):
+    from kneenav.fracture.decompose import LABELS
+
+    return {k for k in KEYS for w in why if f"disagree on {LABELS[k].split(' (')[0]} " in w}
+
+
+def test_the_disagreement_does_not_depend_on_the_order_or_a_common_shift():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    # sixteenths of a mm / deg and whole shifts: every sum and difference exact, so a pair
+    # exactly one tolerance apart stays exactly that far apart when shifted
+    value = st.integers(-2720, 2720).map(lambda i: i / 16)
+    estimate = st.fixed_dictionaries({k: value for k in KEYS})
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.lists(estimate, min_size=2, max_size=4), st.randoms(), st.integers(-170, 170))
+    def check(values, random, shift):
+        named = [(f"atlas{i}", v) for i, v in enumerate(values)]
+        why = _dofs_named(disagreement(named))
+        shuffled = list(named)
+        random.shuffle(shuffled)
+        assert _dofs_named(disagreement(shuffled)) == why
+        # every value moved by the same amount (angles turned by the same angle): the same
+        moved = [(n, {k: x + shift for k, x in v.items()}) for n, v in named]
+        assert _dofs_named(disagreement(moved)) == why
+        # a DOF is named exactly when some pair is further apart than its tolerance
+        for k in KEYS:
+            xs = [v[k] for v in values]
+            apart = max(abs(float(shortest_turn_deg(a - b)) if k.endswith("_deg") else a - b)
+                        for a in xs for b in xs)
+            assert (k in why) == (apart > TOLERANCES[k])
+
+    check()
