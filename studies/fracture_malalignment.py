@@ -40,7 +40,7 @@ from kneenav.evaluation.runner import ResultStore, run_jobs
 from kneenav.fracture.atlas_agreement import disagreement
 from kneenav.fracture.atlas_choice import atlas_rank
 from kneenav.fracture.decompose import shortest_turn_deg
-from kneenav.fracture.study import CONFIGURATIONS, DOFS
+from kneenav.fracture.study import CONFIGURATIONS, DOFS, simulate_configuration
 
 #: ``rep`` of a run whose distal fragment is moved back to where it broke off: no
 #: malalignment, so what it measures is the atlas's shape against the patient's (the
@@ -53,6 +53,11 @@ PAPER = {"x_mm": 1.71, "y_mm": 2.24, "varus_valgus_deg": 3.45, "flexion_extensio
          "rotation_deg": 3.4, "leg_length_mm": 1.41}
 
 _CACHE: dict = {}
+
+
+def case_rng(seed: int, config: int, pid: str) -> np.random.Generator:
+    """The random draws of one study case (patient ``pid``, configuration ``config``)."""
+    return np.random.default_rng([seed, config, sum(map(ord, pid))])
 
 
 def patients(n_synthetic: int, seed: int) -> dict:
@@ -104,17 +109,13 @@ class CaseJob:
         from kneenav.errors import KneenavError
         from kneenav.fracture.frame import version_deg
         from kneenav.fracture.malalignment import malalignment, score
-        from kneenav.fracture.simulate import simulate_fracture
 
         pat = patients(self.n_synthetic, self.seed)[self.pid]
         surface, lm, base = pat
         ckey = ("case", self.pid, self.config, self.seed)
         if ckey not in _CACHE:
-            (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[self.config]
-            rng = np.random.default_rng([self.seed, self.config, sum(map(ord, self.pid))])
-            _CACHE[ckey] = simulate_fracture(surface, lm, rng, gap_mm=rng.uniform(g0, g1),
-                                             oblique_deg=rng.uniform(o0, o1),
-                                             comminution_pieces=pieces, fov_mm=fov)
+            _CACHE[ckey] = simulate_configuration(surface, lm, self.config,
+                                                  case_rng(self.seed, self.config, self.pid))
         case = _CACHE[ckey]
         atlas = atlas_for(self.atlas_name, pat)
         rec = {"key": self.key, "patient": self.pid, "base": base, "config": self.config,

@@ -51,6 +51,15 @@ def test_oracle_right(right, seed, pieces, fov):
         assert d["within_tolerance"][k] == (abs(d[k]) <= TOLERANCES[k])
 
 
+
+def _study_case(femur, seed: int, config: int):
+    """The fracture study's case of a synthetic femur (studies/fracture_malalignment.py:
+    its ``case_rng`` and :func:`kneenav.fracture.study.simulate_configuration`)."""
+    from kneenav.fracture.study import simulate_configuration
+
+    rng = np.random.default_rng([seed, config, sum(map(ord, femur.id))])
+    return simulate_configuration(femur.surface, femur.landmarks, config, rng)
+
 def test_oracle_left_through_a_mirrored_atlas():
     s = Surface.load(femur_path("MC22_femur_l.ply"))
     lm = detect_landmarks(s)
@@ -118,15 +127,10 @@ def test_oracle_distal_metaphysis_cut_by_the_field_of_view():
     accepted. The starts below the proximal cap minus the gap find it."""
     from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
     from kneenav.fracture.align import far_end_cut, reaches_end
-    from kneenav.fracture.study import CONFIGURATIONS
 
     femurs = femur_path("MC22_femur_r.ply").parent  # skips without the shared femurs
     f = {p.id: p for p in synthetic_cohort(3, 0, bases=base_femurs(femurs), prefix="S")}["S03"]
-    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
-    rng = np.random.default_rng([0, 1, sum(map(ord, "S03"))])
-    case = simulate_fracture(f.surface, f.landmarks, rng, gap_mm=rng.uniform(g0, g1),
-                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
-                             fov_mm=fov)
+    case = _study_case(f, 0, 1)
     V = np.asarray(case.distal.vertices)
     away = np.asarray(case.proximal.vertices).mean(axis=0)
     assert reaches_end(V, away) and far_end_cut(case.distal, away)  # the case's shape
@@ -178,16 +182,11 @@ def test_a_piece_of_shaft_on_another_persons_atlas_leaves_its_rotation_unmeasure
     from kneenav.atlas import load_default_atlas
     from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
     from kneenav.fracture.malalignment_result import MAX_SHAFT_RMS_MM, ROTATION_DEPENDENT
-    from kneenav.fracture.study import CONFIGURATIONS
 
     femur_path("MC22_femur_l.ply")
     s02 = synthetic_cohort(2, 0, bases=base_femurs(), prefix="S")[1]
     assert s02.id == "S02" and s02.base == "MC22_femur_l"
-    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
-    rng = np.random.default_rng([0, 1, sum(map(ord, "S02"))])
-    case = simulate_fracture(s02.surface, s02.landmarks, rng, gap_mm=rng.uniform(g0, g1),
-                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
-                             fov_mm=fov)
+    case = _study_case(s02, 0, 1)
     r = malalignment(case.proximal, case.distal, list(case.comminution),
                      s02.landmarks.side, load_default_atlas())
     assert not r.femoral_head_in_view and r.proximal_rms_mm > MAX_SHAFT_RMS_MM
@@ -210,16 +209,11 @@ def test_the_refit_of_a_piece_of_shaft_does_not_depend_on_the_samples():
     # fit with a 30 mm margin both reach the same minimum (0.391 mm)
     from kneenav.atlas import load_default_atlas
     from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
-    from kneenav.fracture.study import CONFIGURATIONS
 
     femur_path("LHDL_CT_femur_r.ply")
     s01 = synthetic_cohort(1, 2, bases=base_femurs(), prefix="S")[0]
     assert s01.id == "S01" and s01.base == "LHDL_CT_femur_r"
-    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[1]
-    rng = np.random.default_rng([2, 1, sum(map(ord, "S01"))])
-    case = simulate_fracture(s01.surface, s01.landmarks, rng, gap_mm=rng.uniform(g0, g1),
-                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
-                             fov_mm=fov)
+    case = _study_case(s01, 2, 1)
     a, b = (malalignment(case.proximal, case.distal, list(case.comminution),
                          s01.landmarks.side, load_default_atlas(),
                          rng=np.random.default_rng(seed)) for seed in (0, 1))
@@ -236,16 +230,11 @@ def test_oracle_distal_piece_of_shaft_is_judged_on_full_fits():
     # fits (0.37 mm and 4.5 % more, turned 10.7 deg apart) stop early; fitted fully, the
     # rival does not hold
     from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
-    from kneenav.fracture.study import CONFIGURATIONS
 
     femur_path("LHDL_CT_femur_r.ply")
     s04 = synthetic_cohort(4, 1, bases=base_femurs(), prefix="S")[3]
     assert s04.id == "S04" and s04.base == "LHDL_CT_femur_r"
-    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[2]
-    rng = np.random.default_rng([1, 2, sum(map(ord, "S04"))])
-    case = simulate_fracture(s04.surface, s04.landmarks, rng, gap_mm=rng.uniform(g0, g1),
-                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
-                             fov_mm=fov)
+    case = _study_case(s04, 1, 2)
     r = malalignment(case.proximal, case.distal, list(case.comminution),
                      s04.landmarks.side, Atlas(s04.surface, s04.landmarks, "S04 (oracle)"))
     _check_oracle(case, r)
@@ -283,17 +272,12 @@ def test_an_atlas_too_small_for_the_fragment_says_so_and_another_atlas_measures_
     from kneenav.atlas import load_atlas, load_default_atlas
     from kneenav.cohort.synthetic import base_femurs, synthetic_cohort
     from kneenav.fracture.atlas_choice import choose_atlas
-    from kneenav.fracture.study import CONFIGURATIONS
 
     mc22 = load_atlas(femur_path("MC22_femur_r.ply"), side="right")
     femur_path("LHDL_CT_femur_r.ply")
     s01 = synthetic_cohort(1, 3, bases=base_femurs(), prefix="S")[0]
     assert s01.id == "S01" and s01.base == "LHDL_CT_femur_r"
-    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[2]
-    rng = np.random.default_rng([3, 2, sum(map(ord, "S01"))])
-    case = simulate_fracture(s01.surface, s01.landmarks, rng, gap_mm=rng.uniform(g0, g1),
-                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
-                             fov_mm=fov)
+    case = _study_case(s01, 3, 2)
     args = (case.proximal, case.distal, list(case.comminution), "right")
     with pytest.raises(KneenavError, match=r"within \(0.8, 1.25\) \(its fit needed 0\.79"
                                            r".*give another atlas"):

@@ -459,7 +459,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,
             "res_d": res_d, "s": s, **f, "T9": T9, "Td": Td, "volume": volume,
-            "model": m_try, "A_prox": A_prox}
+            "model": m_try}
 
 
 def _rival_holds(rivals, res_d, points, surface, tol) -> bool:

@@ -33,7 +33,8 @@ from ..evaluation.runner import (
     run_jobs,
 )
 
-__all__ = ["CONFIGURATIONS", "DOFS", "FractureJob", "fracture_study", "summary"]
+__all__ = ["CONFIGURATIONS", "DOFS", "FractureJob", "fracture_study", "simulate_configuration",
+           "summary"]
 
 DOFS = ("x_mm", "y_mm", "z_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg",
         "leg_length_mm")
@@ -43,6 +44,19 @@ CONFIGURATIONS = (
     ((25.0, 50.0), (10.0, 30.0), 2, 305.0),
     ((50.0, 76.0), (0.0, 20.0), 3, 305.0),
 )
+
+
+def simulate_configuration(surface, landmarks, config: int, rng: np.random.Generator):
+    """One simulated case of configuration ``config`` (:data:`CONFIGURATIONS`): its gap and
+    obliquity drawn from ``rng`` in that order, then the fracture itself from the same
+    ``rng`` (:func:`kneenav.fracture.simulate.simulate_fracture`)."""
+    from .simulate import simulate_fracture
+
+    (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[config]
+    gap = rng.uniform(g0, g1)
+    return simulate_fracture(surface, landmarks, rng, gap_mm=gap,
+                             oblique_deg=rng.uniform(o0, o1), comminution_pieces=pieces,
+                             fov_mm=fov)
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,17 +78,13 @@ class FractureJob:
 
     def __call__(self) -> list[dict]:
         from .malalignment import malalignment, score
-        from .simulate import simulate_fracture
 
         rec = {"key": self.key, "fingerprint": self.fingerprint, "patient": self.entry.id,
                "config": self.config, "atlas": self.atlas_id}
         try:
             surface, lm = load_entry(self.entry)
-            (g0, g1), (o0, o1), pieces, fov = CONFIGURATIONS[self.config]
             rng = np.random.default_rng(derive_seed(self.seed, self.entry.id, self.config))
-            case = simulate_fracture(surface, lm, rng, gap_mm=rng.uniform(g0, g1),
-                                     oblique_deg=rng.uniform(o0, o1),
-                                     comminution_pieces=pieces, fov_mm=fov)
+            case = simulate_configuration(surface, lm, self.config, rng)
             rec.update(side=lm.side, gap_mm=case.truth["gap_mm"],
                        shortest_visible_mm=case.truth["shortest_visible_mm"],
                        truth={k: case.truth[k] for k in DOFS})
