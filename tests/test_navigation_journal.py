@@ -67,6 +67,49 @@ def test_changes_are_appended_lines_and_reopen_exactly(tmp_path, atlas):
     assert NavigationSession.open(f, atlas).regions["lateral"].shape == (3, 3)
 
 
+def _as_format_1(rec: dict) -> dict:
+    """A region record as kneenav wrote it before format 2: exact reprs in one string."""
+    P = jn.record_points(rec, "test")
+    return {"n": rec["n"], "xyz": " ".join(map(repr, P.ravel().tolist()))}
+
+
+def test_points_are_stored_exactly_and_a_format_1_file_still_opens(tmp_path, atlas):
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(5, 3)) * [1e-300, 1e300, 1.0]  # any float64, bit for bit
+    rec = jn.points_record(P)
+    assert rec["n"] == 5 and np.array_equal(jn.record_points(rec, "r"), P)
+    assert np.array_equal(jn.record_points(_as_format_1(rec), "r"), P)
+    # two records join as they are (24-byte points never pad base64)
+    both = jn._joined(rec, jn.points_record(P[:2]), "r")
+    assert set(both) == {"n", "f64le"} and np.array_equal(jn.record_points(both, "r"),
+                                                          np.vstack([P, P[:2]]))
+    mixed = jn._joined(_as_format_1(rec), jn.points_record(P[:2]), "r")
+    assert np.array_equal(jn.record_points(mixed, "r"), np.vstack([P, P[:2]]))
+    # a session written by format 1: its snapshot and journal lines hold "xyz" text
+    f = tmp_path / "s.json"
+    s = NavigationSession(atlas, "right", f)
+    _fill(s, rng)
+    s.close()
+    lines = _lines(f)
+    for r in lines:
+        for key in ("regions", "append"):
+            for name, v in (r.get(key) or {}).items():
+                r[key][name] = v if v is None else _as_format_1(v)
+    _journal(f).write_text("".join(json.dumps(r) + "\n" for r in lines))
+    snap = json.loads(f.read_text())
+    assert snap["format_version"] == 2
+    snap.update(format_version=1, regions={k: _as_format_1(v) for k, v in snap["regions"].items()})
+    f.write_text(json.dumps(snap))
+    r = NavigationSession.open(f, atlas)
+    assert {k: v.tobytes() for k, v in r.regions.items()} == \
+        {k: v.tobytes() for k, v in s.regions.items()}
+    r.add_points("anterior", P)  # and goes on in format 2
+    r.close()
+    snap = json.loads(f.read_text())
+    assert snap["format_version"] == 2 and "f64le" in snap["regions"]["medial"]
+    assert np.array_equal(NavigationSession.open(f, atlas).regions["anterior"][-5:], P)
+
+
 def test_a_batch_is_one_fsync_and_every_change_outside_one(tmp_path, atlas, monkeypatch):
     s = NavigationSession(atlas, "right", tmp_path / "s.json")
     calls = []
@@ -243,15 +286,19 @@ def _damaged(tmp_path, atlas, edit) -> str:
     (lambda d: d.update(format_version="x"), "format_version 'x' is not a positive integer"),
     (lambda d: d.update(format_version=None), "format_version None"),
     (lambda d: d.update(format_version=True), "format_version True"),
-    (lambda d: d.update(format_version=2), "newer session format"),
+    (lambda d: d.update(format_version=3), "newer session format"),
     (lambda d: d.update(atlas=[1]), "'atlas' is not an object"),
     (lambda d: d.update(landmarks=[1, 2]), "'landmarks' is list, not an object"),
     (lambda d: d.update(regions="x"), "'regions' is str, not an object"),
     (lambda d: d.update(events={}), "'events' is dict, not a list"),
     (lambda d: d["regions"]["anterior"].update(n=float("inf")), "point count"),
     (lambda d: d["regions"]["anterior"].update(n=3), "holds 2 points, not 3"),
-    (lambda d: d["regions"]["anterior"].update(xyz="1 2 x 4 5 6"), "not numbers"),
-    (lambda d: d["regions"]["anterior"].update(xyz="1 2 nan 4 5 6"), "NaN"),
+    (lambda d: d["regions"]["anterior"].update(f64le="AAA*"), "not base64"),
+    (lambda d: d["regions"]["anterior"].update(f64le="A" * 32), "holds 1 points, not 2"),
+    (lambda d: d["regions"]["anterior"].update(f64le=5), "'f64le' (or 'xyz') string"),
+    (lambda d: d["regions"].update(anterior={"n": 2, "xyz": "1 2 x 4 5 6"}), "not numbers"),
+    (lambda d: d["regions"].update(anterior={"n": 2, "xyz": "1 2 nan 4 5 6"}), "NaN"),
+    (lambda d: d["regions"].update(anterior={"n": 3, "xyz": "1 2 3 4 5 6"}), "not 3"),
     (lambda d: d["regions"].update(tibia=d["regions"]["anterior"]), "unknown region 'tibia'"),
     (lambda d: d["landmarks"].update(knee_center=[float("nan"), 0, 0]), "NaN"),
     (lambda d: d["landmarks"].update(nose=[0, 0, 0]), "unknown landmark 'nose'"),

@@ -6,6 +6,11 @@ A session ``FILE`` is stored as
 * ``FILE.journal``  one JSON line per change since that snapshot (``revision``, ``event``,
                     the top-level fields that changed, and new surface points appended to a
                     region), fsync'd before the change is acknowledged;
+
+Surface points are stored per region as ``{"n": N, "f64le": BASE64}``: the N x 3 coordinates
+(mm) as little-endian float64, base64-encoded (exact, and 50x cheaper to write than text while
+a burst of points waits for its reply); files of format 1 held ``"xyz"``, the exact reprs
+separated by spaces, and are still read.
 * ``FILE.lock``     an ``fcntl.flock`` lock naming the process that has the session open.
 
 A change costs one short line and one fsync (a batch of changes shares one), not a rewrite
@@ -22,6 +27,8 @@ it is activated (a session reopened successfully), and the older one refuses to 
 
 from __future__ import annotations
 
+import base64
+import binascii
 import errno
 import fcntl
 import json
@@ -29,13 +36,17 @@ import os
 import re
 import threading
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 from ..errors import KneenavError
 from ..io import fsync_dir as _fsync_dir
 from ..io import write_text_atomic as _write_atomic
 
-__all__ = ["Journal", "load_state", "replay", "COMPACT_BYTES", "MAX_EVENTS"]
+__all__ = ["Journal", "load_state", "replay", "points_record", "record_points", "COMPACT_BYTES",
+           "MAX_EVENTS"]
 
 #: compact (rewrite the snapshot, empty the journal) once the journal is this large
 COMPACT_BYTES = 8 * 2**20
@@ -52,6 +63,49 @@ def _loads(text, where: str):
         return json.loads(text)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError, >4300-digit ints, nesting
         raise KneenavError(f"{where} is not valid JSON: {str(exc)[:200]}") from None
+
+
+def points_record(P: np.ndarray) -> dict:
+    """A region's points as stored: ``{"n": N, "f64le": base64 of the N x 3 float64s}``."""
+    raw = np.ascontiguousarray(P, dtype="<f8").tobytes()
+    return {"n": len(P), "f64le": base64.b64encode(raw).decode("ascii")}
+
+
+def record_points(rec, where: str) -> np.ndarray:
+    """The N x 3 points of a stored region record (``f64le``, or format 1's ``xyz`` text);
+    a :class:`KneenavError` naming ``where`` when the record is damaged."""
+    if not isinstance(rec, dict):
+        raise KneenavError(f"{where} is not an object with a point count 'n' and its points")
+    n = rec.get("n")
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise KneenavError(f"{where} needs a point count 'n' and an 'f64le' (or 'xyz') string")
+    if isinstance(rec.get("f64le"), str):
+        try:
+            raw = base64.b64decode(rec["f64le"], validate=True)
+        except (binascii.Error, ValueError):
+            raise KneenavError(f"{where} holds an 'f64le' string that is not base64") from None
+        if len(raw) != 24 * n:
+            raise KneenavError(f"{where} holds {len(raw) / 24:g} points, not {n}")
+        return np.frombuffer(raw, dtype="<f8").astype(float).reshape(-1, 3)
+    if not isinstance(rec.get("xyz"), str):
+        raise KneenavError(f"{where} needs a point count 'n' and an 'f64le' (or 'xyz') string")
+    try:
+        P = np.array(rec["xyz"].split(), dtype=float)
+    except ValueError:
+        raise KneenavError(f"{where} holds text that is not numbers") from None
+    if P.size != 3 * n:
+        raise KneenavError(f"{where} holds {P.size / 3:g} points, not {n}")
+    return P.reshape(-1, 3)
+
+
+def _joined(old: dict, new: dict, where: str) -> dict:
+    """Region record ``old`` with ``new``'s points appended (24-byte points never pad, so
+    two base64 strings join as they are)."""
+    if isinstance(old.get("f64le"), str) and isinstance(new.get("f64le"), str):
+        return {"n": old["n"] + new["n"], "f64le": old["f64le"] + new["f64le"]}
+    if isinstance(old.get("xyz"), str) and isinstance(new.get("xyz"), str):
+        return {"n": old["n"] + new["n"], "xyz": old["xyz"] + " " + new["xyz"]}
+    return points_record(np.vstack([record_points(old, where), record_points(new, where)]))
 
 
 def _close_fds(fds: dict) -> None:
@@ -79,6 +133,7 @@ class Journal:
         self._finalizer = weakref.finalize(self, _close_fds, self._fds)
         self._appended = self._synced = 0  # changes appended / known durable (counts)
         self._previous: Journal | None = None
+        self._syncer: ThreadPoolExecutor | None = None  # see sync_started
         self.journal_bytes = 0
         if not self.path.parent.is_dir():  # as register/export: a typo'd folder is refused
             raise KneenavError(f"the folder of session file {self.path} does not exist: create "
@@ -139,6 +194,9 @@ class Journal:
             if _HELD.get(key) is self:
                 del _HELD[key]
             self._finalizer()
+        if self._syncer is not None:
+            self._syncer.shutdown(wait=False)
+            self._syncer = None
 
     @property
     def closed(self) -> bool:
@@ -218,28 +276,25 @@ class Journal:
         """Start making every change appended so far durable in a background thread (on a
         duplicate of the descriptor, so a compaction meanwhile is safe); returns ``wait()``,
         which returns once they are on disk or raises what the fsync raised. Changes
-        appended after this call are left to a later sync."""
+        appended after this call are left to a later sync. The thread is kept for the next
+        call (starting one costs ~0.6 ms of the registration's latency on a busy server)."""
         target = self._appended
         if target <= self._synced or "journal" not in self._fds:
             return lambda: None
         fd = os.dup(self._fds["journal"])
-        box: dict = {}
 
         def run() -> None:
             try:
                 os.fdatasync(fd)
-            except BaseException as exc:  # handed to wait()
-                box["exc"] = exc
             finally:
                 os.close(fd)
 
-        t = threading.Thread(target=run, name="kneenav-journal-sync", daemon=True)
-        t.start()
+        if self._syncer is None:
+            self._syncer = ThreadPoolExecutor(1, thread_name_prefix="kneenav-journal-sync")
+        done = self._syncer.submit(run)
 
         def wait() -> None:
-            t.join()
-            if "exc" in box:
-                raise box["exc"]
+            done.result()  # raises what the fsync raised
             self._synced = max(self._synced, target)
 
         return wait
@@ -309,7 +364,7 @@ def replay(snapshot: dict, records: list[dict], where: str = "session file") -> 
                 if old is None:
                     regs[name] = dict(r)
                 else:
-                    regs[name] = {"n": old["n"] + r["n"], "xyz": old["xyz"] + " " + r["xyz"]}
+                    regs[name] = _joined(old, r, f"{where}: journal line {i + 1}, region {name}")
         except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise KneenavError(f"{where}: journal line {i + 1} is damaged: {exc!r}") from None
         d["events"] = (d["events"] + [str(rec.get("event", ""))])[-MAX_EVENTS:]

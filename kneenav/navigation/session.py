@@ -37,7 +37,7 @@ from ..method import (
 from ..method import Verdict as QualityReport
 from ..registration import RegistrationResult
 from ..transforms import apply, as_point, as_points
-from .journal import COMPACT_BYTES, MAX_EVENTS, Journal, replay
+from .journal import COMPACT_BYTES, MAX_EVENTS, Journal, points_record, record_points, replay
 from .pivot import PivotResult, pivot_calibration
 from .plan import SurgicalPlan, default_plan, transfer_plan
 
@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 SESSION_FORMAT = "kneenav-navigation-session"
-SESSION_FORMAT_VERSION = 1
+SESSION_FORMAT_VERSION = 2
 
 #: digitization regions a session accepts: every :mod:`kneenav.anatomy.regions` name (the
 #: published ALL_REGIONS plus the distal condyle faces)
@@ -400,7 +400,7 @@ class NavigationSession:
     def to_dict(self) -> dict:
         d = self._fields()
         d["revision"] = self.revision
-        d["regions"] = {k: _region_record(v) for k, v in self.regions.items()}
+        d["regions"] = {k: points_record(v) for k, v in self.regions.items()}
         d["events"] = list(self.events[-MAX_EVENTS:])
         return d
 
@@ -475,7 +475,7 @@ class NavigationSession:
     def _compact(self) -> None:
         fields = self._fields()
         d = dict(fields, revision=self.revision,
-                 regions={k: _region_record(v) for k, v in self.regions.items()},
+                 regions={k: points_record(v) for k, v in self.regions.items()},
                  events=list(self.events[-MAX_EVENTS:]))
         try:
             self._journal.compact(d)
@@ -521,9 +521,9 @@ class NavigationSession:
             if O is P:
                 continue
             if O is not None and len(P) > len(O) and np.array_equal(P[: len(O)], O):
-                tails[name] = _region_record(P[len(O):])
+                tails[name] = points_record(P[len(O):])
             elif O is None or not np.array_equal(P, O):
-                whole[name] = _region_record(P)
+                whole[name] = points_record(P)
         if whole:
             rec["regions"] = whole
         if tails:
@@ -641,22 +641,8 @@ def _check_version(p: Path, d: dict) -> None:
         )
 
 
-def _region_record(P: np.ndarray) -> dict:
-    # one string of exact float reprs per region: compact, lossless, fast to write
-    return {"n": len(P), "xyz": " ".join(map(repr, P.ravel().tolist()))}
-
-
 def _read_region(name: str, rec) -> np.ndarray:
     if not isinstance(rec, dict):
         return as_points(rec, name=f"stored region {name}")
-    n, xyz = rec.get("n"), rec.get("xyz")
-    if not _is_int(n) or n < 0 or not isinstance(xyz, str):
-        raise KneenavError(f"stored region {name} needs a point count 'n' and an 'xyz' string")
-    try:
-        P = np.array(xyz.split(), dtype=float)
-    except ValueError:
-        raise KneenavError(f"stored region {name} holds text that is not numbers") from None
-    if P.size != 3 * n:
-        raise KneenavError(f"stored region {name} holds {P.size / 3:g} points, not {n}")
-    return as_points(P.reshape(-1, 3), name=f"stored region {name}")
+    return as_points(record_points(rec, f"stored region {name}"), name=f"stored region {name}")
 
