@@ -59,7 +59,6 @@ import threading
 import time
 import traceback
 from collections import OrderedDict
-from typing import NamedTuple
 
 import numpy as np
 import pyigtl
@@ -68,6 +67,14 @@ from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
 from .display import Scene, session_scene
+from .igtl_wire import (
+    ReceivedTransform,
+    TransformBatch,
+    _Closed,
+    _Reader,
+    _Stalled,
+    parse_header,
+)
 from .polydata import PolyDataMessage, cells, triangles
 from .session import REGIONS, NavigationSession
 from .stylus import StylusCalibration, calibrate_stylus
@@ -131,39 +138,11 @@ MAX_DEVICES = 256
 MAX_PIVOT_POSES = 20_000
 #: longest text (characters) echoed back in a STRING reply
 MAX_ECHO_CHARS = 4000
-#: most bytes one recv() of a client connection takes
-READ_CHUNK = 2**16
-_HEADER = struct.Struct("> H 12s 20s II Q Q")
-
-
-class Header(NamedTuple):
-    """An OpenIGTLink message header, its text fields decoded and stripped."""
-
-    version: int
-    raw_type: bytes
-    message_type: str
-    device_name: str
-    timestamp: float
-    body_size: int
-    crc: int
-
-    def fields(self) -> dict:
-        """The header as pyigtl's ``MessageBase.unpack`` takes it."""
-        return {"header_version": self.version, "message_type": self.message_type,
-                "device_name": self.device_name, "timestamp": self.timestamp,
-                "body_size": self.body_size}
-
-
-def parse_header(header: bytes) -> Header:
-    """Decode the 58-byte header (big-endian; timestamp as seconds + 2^-32 fractions)."""
-    version, mtype, dev, ts1, ts2, size, crc = _HEADER.unpack(header)
-    strip = " \t\r\n\0"
-    return Header(version, mtype, mtype.decode("utf-8", "replace").rstrip(strip),
-                  dev.decode("utf-8", "replace").rstrip(strip), ts1 + ts2 / 2.0**32, size, crc)
-_TRANSFORM_BODY = struct.Struct("> 12f")
-_BODY_SIZE = struct.Struct("> Q")
 #: most TRANSFORMs handed to the worker as one queue item
 TRANSFORM_BATCH = 64
+#: longest a worker pass goes on taking messages that arrive while it runs (s) before it
+#: commits and replies
+PASS_S = 0.05
 _logger = logging.getLogger(__name__)
 
 
@@ -214,83 +193,6 @@ def attach_inbox(connection: OpenIGTLinkBase) -> queue.Queue:
     return q
 
 
-class _Closed(Exception):
-    pass
-
-
-class _Stalled(_Closed):
-    pass
-
-
-class _Reader:
-    """Buffered reads from one client socket: a recv() takes whatever has arrived (up to
-    :data:`READ_CHUNK` bytes), so a burst of small messages costs a few system calls
-    instead of two per message."""
-
-    def __init__(self, sock: socket.socket, stop, timeout_s: float = 5.0):
-        self.sock, self.stop, self.timeout_s = sock, stop, timeout_s
-        self.buf = bytearray()
-        self.pos = 0
-
-    def has_message(self) -> bool:
-        """Whether a whole message (header and body) is already buffered."""
-        avail = len(self.buf) - self.pos
-        if avail < MessageBase.IGTL_HEADER_SIZE:
-            return False
-        return avail >= MessageBase.IGTL_HEADER_SIZE + _BODY_SIZE.unpack_from(
-            self.buf, self.pos + 42)[0]
-
-    def read(self, n: int, idle_ok: bool = False) -> bytes:
-        """Exactly ``n`` bytes. TimeoutError when ``idle_ok`` and nothing is pending;
-        _Stalled when a message stops part-way; _Closed when the connection ends."""
-        last = time.monotonic()
-        while len(self.buf) - self.pos < n:
-            if self.stop():
-                raise _Closed
-            try:
-                chunk = self.sock.recv(max(READ_CHUNK, n - len(self.buf) + self.pos))
-            except TimeoutError:
-                if idle_ok and len(self.buf) == self.pos:
-                    raise
-                if time.monotonic() - last > self.timeout_s:
-                    raise _Stalled from None
-                continue
-            except OSError:
-                raise _Closed from None
-            if not chunk:
-                raise _Closed
-            if self.pos:
-                del self.buf[:self.pos]
-                self.pos = 0
-            self.buf += chunk
-            last = time.monotonic()
-        out = bytes(self.buf[self.pos:self.pos + n])
-        self.pos += n
-        if self.pos == len(self.buf):  # all consumed: hold no memory while idle
-            self.buf, self.pos = bytearray(), 0
-        return out
-
-
-class TransformBatch(list):
-    """Consecutive version-1 TRANSFORMs of one connection, ``(device, timestamp, body)``
-    each, handed to the worker as one queue item (one lock and one wake-up, not one each)."""
-
-
-class ReceivedTransform:
-    """A version-1 TRANSFORM decoded without pyigtl's per-message overhead (a tracker
-    streams hundreds a second); it has the fields the server reads from a pyigtl message."""
-
-    __slots__ = ("device_name", "timestamp", "matrix")
-    message_type = "TRANSFORM"
-    header_version = 1
-
-    def __init__(self, device_name: str, timestamp: float, body: bytes):
-        v = _TRANSFORM_BODY.unpack(body)  # R11 R21 R31 R12 R22 R32 R13 R23 R33 TX TY TZ
-        self.device_name, self.timestamp = device_name, timestamp
-        self.matrix = np.array([[v[0], v[3], v[6], v[9]], [v[1], v[4], v[7], v[10]],
-                                [v[2], v[5], v[8], v[11]], [0.0, 0.0, 0.0, 1.0]])
-
-
 class _Connection:
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -317,11 +219,18 @@ class _Handler(socketserver.BaseRequestHandler):
                        "connection: close another client first")
             return
         self.request.settimeout(0.2)
+        # replies are small and go out as they are ready: Nagle's algorithm held the
+        # registration behind the unacknowledged replies before it (2-6 ms)
+        self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
         timeout = srv.body_timeout_s
         reader = _Reader(self.request, stop, timeout)
         try:
             while not stop():
+                if reader.take_transforms(conn.batch, TRANSFORM_BATCH - len(conn.batch)):
+                    if len(conn.batch) >= TRANSFORM_BATCH or not reader.has_message():
+                        srv._queue_batch(conn)
+                    continue
                 try:
                     header = reader.read(MessageBase.IGTL_HEADER_SIZE, idle_ok=True)
                 except TimeoutError:
@@ -627,26 +536,35 @@ class NavigationServer:
                 except Exception:
                     _logger.exception("kneenav navigation server: cannot send an error reply")
 
+    def _queued(self) -> list:
+        """Every message queued now (without waiting)."""
+        out = []
+        while True:
+            try:
+                out.append(self._inbox.get_nowait())
+            except queue.Empty:
+                return out
+
     def _pass(self) -> None:
-        """One pass of the worker: handle every queued message, then send the replies."""
+        """One pass of the worker: handle every queued message, and what arrives meanwhile
+        (a burst still being read: one fsync for it, not one per pass) for up to
+        :data:`PASS_S`, then make it durable and send the replies."""
         try:
             batch = [self._inbox.get(timeout=0.05)]
         except queue.Empty:
             return
-        while True:
-            try:
-                batch.append(self._inbox.get_nowait())
-            except queue.Empty:
-                break
         replies: list = []
         self._replies = replies  # what _send_first sends ahead of an early reply
+        end = time.monotonic() + PASS_S
         try:
             with self.session.batch():  # one durable commit for the batch, before any reply
-                for m in batch:
-                    if isinstance(m, TransformBatch):
-                        replies += self._transforms(m)
-                    else:
-                        replies += self.handle(m, flush=False)
+                while batch:
+                    for m in batch + self._queued():
+                        if isinstance(m, TransformBatch):
+                            replies += self._transforms(m)
+                        else:
+                            replies += self.handle(m, flush=False)
+                    batch = self._queued() if time.monotonic() < end else []
                 replies += self._flush()
         finally:
             self._replies = None

@@ -32,7 +32,8 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 from ..errors import KneenavError
-from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER, parse_header
+from .igtl import FEMUR_MARKER, STYLUS, STYLUS_MARKER
+from .igtl_wire import parse_header
 
 __all__ = ["TrackerClient", "TrackerStatus", "parse_address", "is_this_machine",
            "check_device_name", "device_map", "STYLUS_MARKER"]
