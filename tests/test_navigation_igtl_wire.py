@@ -182,3 +182,23 @@ def test_messages_arriving_during_a_pass_share_its_fsync(tmp_path, monkeypatch):
     assert len(syncs) == 1  # one commit for the burst, before the one reply
     assert [m.string for m in sent] == ["ok collect: anterior (0 points so far)"]
     s.close()
+
+
+def test_a_pass_stops_taking_messages_after_a_register(tmp_path, monkeypatch):
+    s = NavigationSession(sim.demo_atlas(), "right")
+    nav = NavigationServer(s, port=0)
+    sent: list = []
+    nav._srv = type("Srv", (), {"send_message": lambda self, m, wait=True: sent.append(m)})()
+    register = s.register
+
+    def arriving():  # 'status' arrives while the registration runs
+        nav._inbox.put(pyigtl.StringMessage("status", device_name="C"))
+        return register()
+
+    monkeypatch.setattr(s, "register", arriving)
+    nav._inbox.put(pyigtl.StringMessage("register", device_name="C"))
+    nav._pass()
+    assert [m.string.split(":")[0] for m in sent] == ["error register"]  # too few points
+    assert nav._inbox.qsize() == 1  # left to the next pass: the replies went out first
+    nav._pass()
+    assert sent[-1].string.startswith("ok status")

@@ -471,6 +471,7 @@ class NavigationServer:
         self._send_now = None  # set while serving: replies that must not wait for the batch
         self._replies: list | None = None  # a worker pass's replies so far (see _send_first)
         self._current: list | None = None  # handle()'s replies before the current command
+        self._registered = False  # a register ran in this worker pass
         #: callables whose text the ``status`` reply appends (the tracker link's state)
         self.status_sources: list = []
 
@@ -548,11 +549,13 @@ class NavigationServer:
     def _pass(self) -> None:
         """One pass of the worker: handle every queued message, and what arrives meanwhile
         (a burst still being read: one fsync for it, not one per pass) for up to
-        :data:`PASS_S`, then make it durable and send the replies."""
+        :data:`PASS_S` or until a ``register`` (its scene and replies must not wait), then
+        make it durable and send the replies."""
         try:
             batch = [self._inbox.get(timeout=0.05)]
         except queue.Empty:
             return
+        self._registered = False
         replies: list = []
         self._replies = replies  # what _send_first sends ahead of an early reply
         end = time.monotonic() + PASS_S
@@ -564,7 +567,8 @@ class NavigationServer:
                             replies += self._transforms(m)
                         else:
                             replies += self.handle(m, flush=False)
-                    batch = self._queued() if time.monotonic() < end else []
+                    more = time.monotonic() < end and not self._registered
+                    batch = self._queued() if more else []
                 replies += self._flush()
         finally:
             self._replies = None
@@ -853,6 +857,7 @@ class NavigationServer:
 
     def _cmd_register(self, args) -> list:
         self.region = None
+        self._registered = True  # this pass takes no more messages (see _pass)
         # every point and landmark goes to disk while the method runs, and is on disk before
         # anything is shown (an fsync error: nothing is sent, the error is answered)
         durable = self.session.commit_started()

@@ -53,6 +53,8 @@ _TRANSFORM_WIRE = np.dtype([("version", ">u2"), ("type", "S12"), ("device", "S20
 _STRIP = " \t\r\n\0"
 #: fewest whole TRANSFORMs in the buffer worth parsing at once
 MIN_RUN = 8
+#: how a version-1 TRANSFORM's header begins (version, type)
+_RUN_HEAD = struct.pack("> H 12s", 1, b"TRANSFORM")
 
 
 class _Closed(Exception):
@@ -121,8 +123,9 @@ class _Reader:
         :data:`MIN_RUN`: a tracker streaming at its rate sends one at a time)."""
         size = _TRANSFORM_WIRE.itemsize
         k = min(limit, (len(self.buf) - self.pos) // size)
-        if k < MIN_RUN:
-            return 0
+        if k < MIN_RUN or not all(self.buf.startswith(_RUN_HEAD, self.pos + i * size)
+                                  for i in (0, MIN_RUN - 1)):
+            return 0  # a cheap look first: other messages come one by one
         raw = bytes(self.buf[self.pos:self.pos + k * size])  # a copy: buf must stay resizable
         m = np.frombuffer(raw, _TRANSFORM_WIRE)
         ok = (m["version"] == 1) & (m["type"] == b"TRANSFORM") & (m["size"] == 48)

@@ -36,7 +36,6 @@ import os
 import re
 import threading
 import weakref
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +132,6 @@ class Journal:
         self._finalizer = weakref.finalize(self, _close_fds, self._fds)
         self._appended = self._synced = 0  # changes appended / known durable (counts)
         self._previous: Journal | None = None
-        self._syncer: ThreadPoolExecutor | None = None  # see sync_started
         self.journal_bytes = 0
         if not self.path.parent.is_dir():  # as register/export: a typo'd folder is refused
             raise KneenavError(f"the folder of session file {self.path} does not exist: create "
@@ -194,9 +192,6 @@ class Journal:
             if _HELD.get(key) is self:
                 del _HELD[key]
             self._finalizer()
-        if self._syncer is not None:
-            self._syncer.shutdown(wait=False)
-            self._syncer = None
 
     @property
     def closed(self) -> bool:
@@ -276,25 +271,28 @@ class Journal:
         """Start making every change appended so far durable in a background thread (on a
         duplicate of the descriptor, so a compaction meanwhile is safe); returns ``wait()``,
         which returns once they are on disk or raises what the fsync raised. Changes
-        appended after this call are left to a later sync. The thread is kept for the next
-        call (starting one costs ~0.6 ms of the registration's latency on a busy server)."""
+        appended after this call are left to a later sync."""
         target = self._appended
         if target <= self._synced or "journal" not in self._fds:
             return lambda: None
         fd = os.dup(self._fds["journal"])
+        box: dict = {}
 
         def run() -> None:
             try:
                 os.fdatasync(fd)
+            except BaseException as exc:  # handed to wait()
+                box["exc"] = exc
             finally:
                 os.close(fd)
 
-        if self._syncer is None:
-            self._syncer = ThreadPoolExecutor(1, thread_name_prefix="kneenav-journal-sync")
-        done = self._syncer.submit(run)
+        t = threading.Thread(target=run, name="kneenav-journal-sync", daemon=True)
+        t.start()
 
         def wait() -> None:
-            done.result()  # raises what the fsync raised
+            t.join()
+            if "exc" in box:
+                raise box["exc"]
             self._synced = max(self._synced, target)
 
         return wait
