@@ -6,12 +6,12 @@ A session ``FILE`` is stored as
 * ``FILE.journal``  one JSON line per change since that snapshot (``revision``, ``event``,
                     the top-level fields that changed, and new surface points appended to a
                     region), fsync'd before the change is acknowledged;
+* ``FILE.lock``     an ``fcntl.flock`` lock naming the process that has the session open.
 
 Surface points are stored per region as ``{"n": N, "f64le": BASE64}``: the N x 3 coordinates
-(mm) as little-endian float64, base64-encoded (exact, and 50x cheaper to write than text while
+(mm) as little-endian float64, base64-encoded (exact, and ~70x cheaper to write than text while
 a burst of points waits for its reply); files of format 1 held ``"xyz"``, the exact reprs
 separated by spaces, and are still read.
-* ``FILE.lock``     an ``fcntl.flock`` lock naming the process that has the session open.
 
 A change costs one short line and one fsync (a batch of changes shares one), not a rewrite
 of the file. :meth:`Journal.compact` folds the journal into a new snapshot (on open, on
