@@ -118,6 +118,13 @@ def read_text(path, what: str = "file") -> str:
 
 
 # --------------------------------------------------------------------------- meshes
+def _has_duplicate_rows(V: np.ndarray) -> bool:
+    """Whether two rows of ``V`` are equal (by value, as ``np.unique``: -0.0 == 0.0)."""
+    import pandas as pd
+
+    return bool(pd.DataFrame(V).duplicated().any())
+
+
 def merge_duplicate_vertices(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """Merge vertices at bit-identical positions (STL stores 3 per triangle).
 
@@ -128,6 +135,8 @@ def merge_duplicate_vertices(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     F = np.asarray(mesh.faces, dtype=np.int64)
     if len(V) == 0:
         return mesh
+    if np.isfinite(V).all() and not _has_duplicate_rows(V):
+        return mesh  # an indexed mesh: a hash look (2 ms) instead of a sort (9 ms)
     _u, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
     if len(first) == len(V):
         return mesh

@@ -4,6 +4,7 @@ exclusion of patients made from an atlas's own bone. Needs only the shipped mesh
 from __future__ import annotations
 
 import functools
+import hashlib
 import shutil
 
 import numpy as np
@@ -105,6 +106,12 @@ def test_mesh_identity_is_content(quick):
     assert mesh_identity(shuffled) == mesh_identity(s)
     moved = Surface(s.vertices + [0.01, 0, 0], s.faces)
     assert mesh_identity(moved) != mesh_identity(s)
+
+    # the same key as its definition (SHA-1 of np.unique's rows), which manifests store
+    for surf in (s, shuffled, Surface(np.vstack([s.vertices, -0.0 * s.vertices[:50]]),
+                                      s.faces)):
+        V = np.unique(np.round(surf.vertices, 3), axis=0) + 0.0
+        assert mesh_identity(surf) == hashlib.sha1(np.ascontiguousarray(V).tobytes()).hexdigest()
 
 
 def test_patients_of_the_atlas_bone_are_excluded(quick, tmp_path):

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import femur_path
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from kneenav import KneenavError, Surface
 from kneenav.io import read_mesh, read_points, write_points
@@ -174,6 +176,34 @@ def test_merge_duplicate_vertices_merges_only_duplicates():
     assert len(merged.vertices) == 8 and merged.is_watertight
     np.testing.assert_allclose(merged.vertices[merged.faces], soup.vertices[soup.faces])
     assert merge_duplicate_vertices(box) is box
+
+
+def _merged_by_sorting(mesh):
+    """merge_duplicate_vertices as it was before its hash pre-check (np.unique only)."""
+    V, F = np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+    _u, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(V):
+        return V, F
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return V[first[order]], rank[inverse.reshape(-1)][F]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(*[st.sampled_from([0.0, -0.0, 1.0, 2.5, -3.0])] * 3),
+                min_size=3, max_size=40), st.randoms(use_true_random=False))
+def test_merging_is_the_same_with_the_hash_look_first(rows, rnd):
+    """The duplicate look (pandas' hash) merges exactly what np.unique merges, -0.0 == 0.0."""
+    from kneenav.io import merge_duplicate_vertices
+
+    V = np.array(rows, dtype=float)
+    F = np.array([rnd.sample(range(len(V)), 3) for _ in range(len(V))])
+    mesh = trimesh.Trimesh(V, F, process=False)
+    got = merge_duplicate_vertices(mesh)
+    want_V, want_F = _merged_by_sorting(mesh)
+    assert np.array_equal(got.vertices, want_V) and np.array_equal(got.faces, want_F)
+    assert (got is mesh) == (len(want_V) == len(V))
 
 
 # ----------------------------------------------------------------- issue 9: bad input

@@ -62,8 +62,11 @@ def mesh_identity(surface: Surface) -> str:
     Independent of vertex order, duplicated vertices and the name, so one bone read by any
     reader has one identity.
     """
-    V = np.unique(np.round(np.asarray(surface.vertices, float), 3), axis=0) + 0.0
-    return hashlib.sha1(np.ascontiguousarray(V).tobytes()).hexdigest()
+    R = np.round(np.asarray(surface.vertices, float), 3) + 0.0  # -0.0 as 0.0
+    R = R[np.lexsort(R.T[::-1])]  # rows sorted as np.unique(axis=0) sorts them, 2x faster
+    distinct = np.ones(len(R), dtype=bool)
+    distinct[1:] = (R[1:] != R[:-1]).any(axis=1)
+    return hashlib.sha1(np.ascontiguousarray(R[distinct]).tobytes()).hexdigest()
 
 
 def base_femurs(directory=None) -> list[tuple[str, Surface, object]]:
@@ -100,18 +103,23 @@ def base_femurs(directory=None) -> list[tuple[str, Surface, object]]:
     return out
 
 
-def atlas_bone_patients(entries, atlas, surfaces=None) -> list[str]:
+def atlas_bone_patients(entries, atlas, surfaces=None, identities=None) -> list[str]:
     """Ids of the manifest patients that are ``atlas``'s own bone (see module doc).
 
     A patient counts when its manifest ``base_key`` (the :func:`mesh_identity` of the base
     femur it was deformed from, mirrored or not) equals the atlas surface's identity, or
-    when its own surface (``surfaces``: ``{id: Surface}``, optional) is the atlas's.
+    when its own surface (``surfaces``: ``{id: Surface}``, or ``identities``: ``{id:
+    mesh_identity}`` already computed; both optional) is the atlas's.
     """
     ident = mesh_identity(atlas.surface)
-    surfaces = surfaces or {}
-    return [e.id for e in entries
-            if getattr(e, "base_key", None) == ident
-            or (e.id in surfaces and mesh_identity(surfaces[e.id]) == ident)]
+    surfaces, identities = surfaces or {}, identities or {}
+
+    def own(e) -> bool:
+        if e.id in identities:
+            return identities[e.id] == ident
+        return e.id in surfaces and mesh_identity(surfaces[e.id]) == ident
+
+    return [e.id for e in entries if getattr(e, "base_key", None) == ident or own(e)]
 
 
 def exclusion_note(atlas_id: str, ids) -> str:

@@ -43,12 +43,18 @@ from ..evaluation import (
     run_jobs,
     summary_table,
 )
-from ..evaluation.runner import check_resumable, fingerprint, landmarks_hash, registration_record
+from ..evaluation.runner import (
+    check_resumable,
+    connect_scheduler,
+    fingerprint,
+    landmarks_hash,
+    registration_record,
+)
 from ..evaluation.sensitivity import POINTS_STREAM
 from ..evaluation.store import write_parquet
 from ..method import AtlasView, run_method
 from ..surface import Surface
-from .bases import atlas_bone_patients, exclusion_note
+from .bases import atlas_bone_patients, exclusion_note, mesh_identity
 from .manifest import ManifestEntry
 
 __all__ = ["AtlasData", "CohortJob", "CohortStudy", "PatientAtlasStudy", "cohort_study",
@@ -118,6 +124,13 @@ class CohortJob:
     def without_shared(self) -> CohortJob:
         """This job with its atlas meshes replaced by their keys (:meth:`MeshData.ref`)."""
         return replace(self, atlases=tuple(replace(a, mesh=a.mesh.ref()) for a in self.atlases))
+
+    def bind(self, read: tuple[MeshData, str | None]) -> CohortJob:
+        """This job with its patient's mesh as read on the worker (see :func:`run_jobs`)."""
+        if read[0].key != self.mesh.key:
+            raise KneenavError(f"patient {self.entry.id}: the mesh read on the worker is not "
+                               "the one this job was made for")
+        return replace(self, mesh=read[0])
 
     def __call__(self) -> list[dict]:
         surface = self.mesh.surface(cache=False)
@@ -251,10 +264,48 @@ def cohort_study(
     if store is not None and not isinstance(store, ResultStore):
         store = ResultStore(store)
     exclude = {str(k): set(v) for k, v in (exclude or {}).items()}
-    surfaces = {e.id: Surface.load(e.mesh, name=e.id) for e in entries}
+    client, own_client = (None, False) if scheduler is None else connect_scheduler(scheduler)
+    try:
+        return _cohort_study(entries, atlases, seed, n_points, all_vertices, noise_mm, model,
+                             store, workers, client, progress, exclude, exclude_atlas_bone,
+                             registration_options)
+    finally:
+        if own_client:
+            client.close()
+
+
+def _read_patient(item: tuple[ManifestEntry, bool]) -> tuple[MeshData, str | None]:
+    """A manifest patient's mesh as arrays, and its :func:`mesh_identity` if wanted (on the
+    scheduler's workers when there is one: it was a third of a 64-patient cohort's wall)."""
+    entry, identity = item
+    s = Surface.load(entry.mesh, name=entry.id)
+    return MeshData.from_surface(s), mesh_identity(s) if identity else None
+
+
+def _without_arrays(read: tuple[MeshData, str | None]) -> tuple[MeshData, str | None]:
+    return read[0].ref(), read[1]
+
+
+def _cohort_study(entries, atlases, seed, n_points, all_vertices, noise_mm, model, store,
+                  workers, scheduler, progress, exclude, exclude_atlas_bone,
+                  registration_options) -> CohortStudy:
+    # a patient's identity is needed unless its manifest base_key settles every atlas
+    atlas_keys = {mesh_identity(a.surface) for a in atlases} if exclude_atlas_bone else set()
+    wanted_identity = [any(getattr(e, "base_key", None) != k for k in atlas_keys)
+                       for e in entries]
+    items = list(zip(entries, wanted_identity, strict=True))
+    on_workers: dict = {}  # entry id -> future of its _read_patient, kept on the workers
+    if scheduler is None:
+        read = [_read_patient(x) for x in items]
+    else:  # each patient read where its registration will run; only keys come back here
+        futures = scheduler.map(_read_patient, items, pure=False)
+        on_workers = {e.id: f for e, f in zip(entries, futures, strict=True)}
+        read = scheduler.gather(scheduler.map(_without_arrays, futures, pure=False))
+    meshes = {e.id: m for e, (m, _) in zip(entries, read, strict=True)}
+    identities = {e.id: i for e, (_, i) in zip(entries, read, strict=True) if i is not None}
     if exclude_atlas_bone:
         for a in atlases:
-            own = atlas_bone_patients(entries, a, surfaces)
+            own = atlas_bone_patients(entries, a, identities=identities)
             exclude.setdefault(_atlas_id(a), set()).update(own)
     excluded = {_atlas_id(a): sorted(exclude.get(_atlas_id(a), set())
                                      & {e.id for e in entries}) for a in atlases}
@@ -272,7 +323,7 @@ def cohort_study(
                            landmarks_hash(a.landmarks)))
     jobs, wanted = [], set()
     for e in entries:
-        mesh = MeshData.from_surface(surfaces.pop(e.id))
+        mesh = meshes.pop(e.id)
         lm = _landmarks_file(e)
         # landmarks detected (in the job) are a function of the mesh and the side
         lm_hash = landmarks_hash(lm) if lm is not None else f"detected/{e.side}"
@@ -290,7 +341,8 @@ def cohort_study(
             jobs.append(CohortJob(e, mesh, lm, tuple(todo), int(seed), int(n_points),
                                   bool(all_vertices), float(noise_mm), model, options))
     records = run_jobs(jobs, store, workers=workers, scheduler=scheduler, progress=progress,
-                       desc="cohort registrations")
+                       desc="cohort registrations",
+                       inputs=[on_workers[j.entry.id] for j in jobs] if on_workers else None)
     if store is not None:
         records = [r for r in store.records() if r["key"] in wanted]
     df = records_frame(records)

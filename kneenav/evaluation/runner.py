@@ -260,9 +260,18 @@ def run_jobs(
     progress: bool = True,
     desc: str = "registrations",
     total: int | None = None,
+    inputs: Sequence | None = None,
 ) -> list[dict]:
-    """Run ``jobs`` and return all their records (also appended to ``store`` as they finish)."""
+    """Run ``jobs`` and return all their records (also appended to ``store`` as they finish).
+
+    ``inputs`` (with a ``scheduler`` only): per job, a dask future already on the workers
+    (e.g. the patient's mesh read there); the worker runs ``job.bind(value)`` instead, so
+    the data never travels through this process."""
     jobs = list(jobs)
+    if inputs is not None:
+        inputs = list(inputs)
+        if scheduler is None or len(inputs) != len(jobs):
+            raise KneenavError("inputs need a scheduler and one input per job")
     out: list[dict] = []
     if total is None:
         total = sum(int(getattr(j, "n_records", 1)) for j in jobs)
@@ -284,7 +293,7 @@ def run_jobs(
         if not jobs:
             return out
         if scheduler is not None:
-            _run_dask(jobs, scheduler, lambda recs: collect(recs, bar))
+            _run_dask(jobs, scheduler, lambda recs: collect(recs, bar), inputs)
         elif workers == 1 or len(jobs) == 1:
             for j in jobs:
                 collect(_call(j), bar)
@@ -335,12 +344,15 @@ def connect_scheduler(scheduler, timeout_s: float = CONNECT_TIMEOUT_S):
         raise KneenavError(
             "--scheduler needs dask.distributed: pip install 'dask[distributed]'"
         ) from exc
+    from .dask_workers import prepare_workers
+
     if isinstance(scheduler, Client):
+        prepare_workers(scheduler)
         return scheduler, False
     if isinstance(scheduler, str):
         address = check_scheduler_address(scheduler)
         try:
-            return Client(address, timeout=f"{float(timeout_s)}s"), True
+            client = Client(address, timeout=f"{float(timeout_s)}s")
         except (OSError, TimeoutError) as exc:
             raise KneenavError(
                 f"no dask scheduler answered at {address} within {float(timeout_s):g} s "
@@ -350,18 +362,23 @@ def connect_scheduler(scheduler, timeout_s: float = CONNECT_TIMEOUT_S):
             raise KneenavError(
                 f"{address} did not answer as a dask scheduler ({type(exc).__name__}: "
                 f"{str(exc)[:100]}); check the address and port") from None
+        prepare_workers(client)
+        return client, True
     if hasattr(scheduler, "scheduler_address"):  # a LocalCluster or similar
-        return Client(scheduler), True
+        client = Client(scheduler)
+        prepare_workers(client)
+        return client, True
     raise KneenavError(
         "scheduler must be a dask scheduler address ('tcp://host:8786'), a Client or a cluster"
     )
 
 
-def _call_shared(job, meshes):
-    """A job whose shared meshes arrived once per worker: install them, then run it."""
+def _call_shared(job, meshes, bound=None):
+    """A job whose shared meshes arrived once per worker: install them, then run it (given
+    its input, ``bound``, when it has one: see :func:`run_jobs`)."""
     for m in meshes:
         m.surface()  # cached in this worker by key: the job's refs find it
-    return _call(job)
+    return _call(job if bound is None else job.bind(bound))
 
 
 def _shared(jobs) -> dict:
@@ -373,22 +390,23 @@ def _shared(jobs) -> dict:
     return out
 
 
-def _run_dask(jobs, scheduler, collect) -> None:
+def _run_dask(jobs, scheduler, collect, inputs=None) -> None:
     from dask.distributed import as_completed
 
     client, own = connect_scheduler(scheduler)
     try:
         shared = _shared(jobs)
-        if shared:
-            # the atlas goes to every worker once, not inside every job's task
-            sent = dict(zip(shared, client.scatter(list(shared.values()), broadcast=True,
-                                                   hash=False), strict=True))
-            futures = [client.submit(_call_shared, j.without_shared(),
-                                     [sent[m.key] for m in j.shared_meshes()], pure=False)
-                       if hasattr(j, "shared_meshes") else client.submit(_call, j, pure=False)
-                       for j in jobs]
-        else:
-            futures = client.map(_call, jobs, pure=False)
+        # the atlas goes to every worker once, not inside every job's task
+        sent = dict(zip(shared, client.scatter(list(shared.values()), broadcast=True,
+                                               hash=False), strict=True)) if shared else {}
+        futures = []
+        for i, j in enumerate(jobs):
+            meshes = []
+            if hasattr(j, "shared_meshes"):
+                meshes = [sent[m.key] for m in j.shared_meshes()]
+                j = j.without_shared()
+            bound = None if inputs is None else inputs[i]
+            futures.append(client.submit(_call_shared, j, meshes, bound, pure=False))
         try:
             for fut in as_completed(futures):
                 collect(fut.result())
