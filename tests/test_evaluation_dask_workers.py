@@ -69,11 +69,13 @@ def test_inputs_already_on_the_workers_are_bound_there():
         run_jobs([_Job(0)], progress=False, inputs=[np.ones(3)])
 
 
-def test_a_cohort_job_takes_only_the_mesh_it_was_made_for(tmp_path):
-    from kneenav.cohort import read_manifest, synthetic_manifest
+def test_a_cohort_job_takes_only_the_mesh_it_was_made_for():
+    from kneenav.atlas import data_path
+    from kneenav.cohort.manifest import ManifestEntry
     from kneenav.cohort.runner import CohortJob, _read_patient
 
-    entries = read_manifest(synthetic_manifest(tmp_path / "c", 2, 0))
+    entries = [ManifestEntry(p, data_path(f"{p}_femur_r.ply"), side="right")
+               for p in ("MC22", "LHDL_CT")]  # the shipped meshes
     read = [_read_patient((e, True)) for e in entries]
     assert all(len(i) == 40 for _, i in read)  # identities (SHA-1) when asked for
     assert _read_patient((entries[0], False))[1] is None
