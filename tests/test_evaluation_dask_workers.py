@@ -4,6 +4,7 @@ already on the workers (a cohort's patient meshes read there)."""
 from __future__ import annotations
 
 import ctypes.util
+import os
 import sys
 
 import numpy as np
@@ -25,7 +26,7 @@ def test_thresholds_change_only_where_dask_set_the_variable(monkeypatch):
 
 
 @pytest.mark.filterwarnings("ignore:Port")  # the second worker's dashboard port
-def test_every_worker_of_a_client_gets_the_plugin():
+def test_every_worker_of_a_client_gets_the_plugin(monkeypatch):
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
@@ -33,6 +34,13 @@ def test_every_worker_of_a_client_gets_the_plugin():
         assert got is client and not own
         plugins = client.run(lambda dask_worker: list(dask_worker.plugins))
         assert all(MallocThresholds.name in names for names in plugins.values())
+        client.unregister_worker_plugin(MallocThresholds.name)
+        monkeypatch.setenv("KNEENAV_KEEP_DASK_MALLOC", "1")  # the opt-out
+        connect_scheduler(client)
+        assert not any(MallocThresholds.name in names for names in client.run(
+            lambda dask_worker: list(dask_worker.plugins)).values())
+        monkeypatch.delenv("KNEENAV_KEEP_DASK_MALLOC")
+        connect_scheduler(client)
         cluster.scale(2)  # a worker that joins later gets it too
         client.wait_for_workers(2)
         plugins = client.run(lambda dask_worker: list(dask_worker.plugins))
@@ -83,3 +91,45 @@ def test_a_cohort_job_takes_only_the_mesh_it_was_made_for():
     assert job.bind(read[0]).mesh is read[0][0]
     with pytest.raises(KneenavError, match="not the one this job was made for"):
         job.bind(read[1])
+
+
+def test_a_worker_without_the_files_leaves_the_reading_here(monkeypatch, tmp_path):
+    """Regression (review of the worker-side reading): a cluster whose workers do not see
+    this machine's files (or another working directory) still runs the study; meshes are
+    sent to the workers as absolute paths."""
+    import shutil
+
+    import pandas as pd
+
+    import kneenav.cohort.runner as runner
+    from kneenav.atlas import data_path, load_default_atlas
+    from kneenav.cohort import cohort_study
+    from kneenav.cohort.manifest import ManifestEntry
+
+    shutil.copy(data_path("MC22_femur_r.ply"), tmp_path / "p1.ply")
+    monkeypatch.chdir(tmp_path)
+    entries = [ManifestEntry("P1", __import__("pathlib").Path("p1.ply"), side="right")]
+    atlas = load_default_atlas()
+    kw = dict(n_points=150, seed=2, progress=False)
+    local = cohort_study(entries, atlas, workers=1, **kw)
+    read, log = runner._read_patient, tmp_path / "worker_reads.txt"
+
+    def on_a_worker_without_files(item):
+        try:
+            distributed.get_worker()
+        except ValueError:  # here: read as before
+            return read(item)
+        with open(log, "a") as f:  # (the task runs a copy of this function)
+            f.write(f"{item[0].mesh}\n")
+        raise KneenavError(f"mesh file not found: {item[0].mesh}")
+
+    monkeypatch.setattr(runner, "_read_patient", on_a_worker_without_files)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        dask = cohort_study(entries, atlas, scheduler=client, **kw)
+    seen = log.read_text().split()
+    assert seen and all(os.path.isabs(p) for p in seen)
+    cols = ["patient", "atlas", "knee_ml_mm", "mech_frontal_deg", "rms_mm", "verdict"]
+    pd.testing.assert_frame_equal(dask.results[cols].reset_index(drop=True),
+                                  local.results[cols].reset_index(drop=True))

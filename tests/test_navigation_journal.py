@@ -85,6 +85,16 @@ def test_points_are_stored_exactly_and_a_format_1_file_still_opens(tmp_path, atl
                                                           np.vstack([P, P[:2]]))
     mixed = jn._joined(_as_format_1(rec), jn.points_record(P[:2]), "r")
     assert np.array_equal(jn.record_points(mixed, "r"), np.vstack([P, P[:2]]))
+    # a count that does not match its points is refused, not hidden by the join
+    one = jn.points_record(P[:1])
+    for bad in ({"n": 2, "f64le": one["f64le"]}, {"n": True, "f64le": one["f64le"]},
+                {"n": 2, "xyz": "1 2 3"}):
+        with pytest.raises(KneenavError, match="points, not|point count"):
+            jn._joined(bad, {"n": 0, "f64le": one["f64le"]}, "r")
+    # a record holding both forms is read by its f64le, joined or not
+    both_forms = dict(one, xyz="9 9 9")
+    joined = jn._joined(both_forms, _as_format_1(jn.points_record(P[1:2])), "r")
+    assert np.array_equal(jn.record_points(joined, "r"), P[:2])
     # a session written by format 1: its snapshot and journal lines hold "xyz" text
     f = tmp_path / "s.json"
     s = NavigationSession(atlas, "right", f)

@@ -286,6 +286,37 @@ def _without_arrays(read: tuple[MeshData, str | None]) -> tuple[MeshData, str | 
     return read[0].ref(), read[1]
 
 
+def _read_on_workers(items, client, on_workers: dict) -> list:
+    """Each patient's mesh read on a dask worker, where its registration will then run;
+    only its key (and identity) comes back. A worker that cannot read a file (a cluster
+    without this machine's files) leaves it to this process, as before: its mesh then
+    travels with the job. ``on_workers`` gets the futures of the meshes read there."""
+    from dask.distributed import wait
+
+    # absolute: a worker's working directory is not this process's
+    items = [(replace(e, mesh=Path(e.mesh).absolute()), want) for e, want in items]
+    futures = client.map(_read_patient, items, pure=False)
+    small = client.map(_without_arrays, futures, pure=False)
+    wait(small)
+    read = []
+    for (e, want), f, r in zip(items, futures, small, strict=True):
+        if r.status == "finished":
+            read.append(r.result())
+            on_workers[e.id] = f
+        else:
+            read.append(_read_patient((e, want)))  # raises here what it raises
+    return read
+
+
+def _inputs(jobs, on_workers: dict) -> list | None:
+    """Per job, the future of its patient's mesh on the workers, or None where the mesh
+    was read here and travels with its job; the futures of patients with no job left (a
+    resumed study) are let go."""
+    futures = [on_workers.pop(j.entry.id, None) for j in jobs]
+    on_workers.clear()
+    return futures if any(f is not None for f in futures) else None
+
+
 def _cohort_study(entries, atlases, seed, n_points, all_vertices, noise_mm, model, store,
                   workers, scheduler, progress, exclude, exclude_atlas_bone,
                   registration_options) -> CohortStudy:
@@ -295,12 +326,8 @@ def _cohort_study(entries, atlases, seed, n_points, all_vertices, noise_mm, mode
                        for e in entries]
     items = list(zip(entries, wanted_identity, strict=True))
     on_workers: dict = {}  # entry id -> future of its _read_patient, kept on the workers
-    if scheduler is None:
-        read = [_read_patient(x) for x in items]
-    else:  # each patient read where its registration will run; only keys come back here
-        futures = scheduler.map(_read_patient, items, pure=False)
-        on_workers = {e.id: f for e, f in zip(entries, futures, strict=True)}
-        read = scheduler.gather(scheduler.map(_without_arrays, futures, pure=False))
+    read = _read_on_workers(items, scheduler, on_workers) if scheduler is not None else [
+        _read_patient(x) for x in items]
     meshes = {e.id: m for e, (m, _) in zip(entries, read, strict=True)}
     identities = {e.id: i for e, (_, i) in zip(entries, read, strict=True) if i is not None}
     if exclude_atlas_bone:
@@ -342,7 +369,7 @@ def _cohort_study(entries, atlases, seed, n_points, all_vertices, noise_mm, mode
                                   bool(all_vertices), float(noise_mm), model, options))
     records = run_jobs(jobs, store, workers=workers, scheduler=scheduler, progress=progress,
                        desc="cohort registrations",
-                       inputs=[on_workers[j.entry.id] for j in jobs] if on_workers else None)
+                       inputs=_inputs(jobs, on_workers))
     if store is not None:
         records = [r for r in store.records() if r["key"] in wanted]
     df = records_frame(records)

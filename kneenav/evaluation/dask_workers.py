@@ -9,6 +9,12 @@ cohort registrations 1.64 s with the variable against 1.06 s without, 64 patient
 read in 2.70 s against 1.38 s. :func:`prepare_workers` gives each worker of a client
 (present and future) glibc's large thresholds back (32 MiB mmap, 64 MiB trim: the most its
 own dynamic setting reaches); elsewhere (no glibc, the variable not set) it changes nothing.
+
+The cost: a worker may hold up to 64 MiB of freed memory instead of returning it at once
+(dask's memory monitor counts it as unmanaged memory), on every worker of the cluster, for
+as long as the workers live (a worker plugin stays registered). On a cluster shared with
+memory-bound work, set ``KNEENAV_KEEP_DASK_MALLOC=1`` in the process that runs the study:
+the workers are left as dask made them.
 """
 
 from __future__ import annotations
@@ -23,6 +29,8 @@ __all__ = ["MallocThresholds", "prepare_workers", "restore_malloc_thresholds"]
 
 #: glibc's mallopt parameters
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: set (not "0") to leave dask's workers as dask made them
+KEEP_ENV = "KNEENAV_KEEP_DASK_MALLOC"
 MMAP_THRESHOLD = 32 * 2**20
 TRIM_THRESHOLD = 64 * 2**20
 
@@ -53,5 +61,7 @@ class MallocThresholds(WorkerPlugin):
 
 def prepare_workers(client) -> None:
     """Set up every worker of ``client`` (a dask Client) for kneenav's jobs (module doc)."""
+    if os.environ.get(KEEP_ENV, "").strip() not in ("", "0"):
+        return
     register = getattr(client, "register_plugin", None) or client.register_worker_plugin
     register(MallocThresholds())

@@ -264,14 +264,15 @@ def run_jobs(
 ) -> list[dict]:
     """Run ``jobs`` and return all their records (also appended to ``store`` as they finish).
 
-    ``inputs`` (with a ``scheduler`` only): per job, a dask future already on the workers
-    (e.g. the patient's mesh read there); the worker runs ``job.bind(value)`` instead, so
-    the data never travels through this process."""
+    ``inputs`` (with a ``scheduler`` that is a dask Client: the futures must be its own):
+    per job, a future already on the workers (e.g. the patient's mesh read there) or None;
+    the worker runs ``job.bind(value)`` instead, so the data never travels through this
+    process. Each is let go once its job is submitted."""
     jobs = list(jobs)
     if inputs is not None:
         inputs = list(inputs)
         if scheduler is None or len(inputs) != len(jobs):
-            raise KneenavError("inputs need a scheduler and one input per job")
+            raise KneenavError("inputs need a scheduler and one input (or None) per job")
     out: list[dict] = []
     if total is None:
         total = sum(int(getattr(j, "n_records", 1)) for j in jobs)
@@ -362,15 +363,24 @@ def connect_scheduler(scheduler, timeout_s: float = CONNECT_TIMEOUT_S):
             raise KneenavError(
                 f"{address} did not answer as a dask scheduler ({type(exc).__name__}: "
                 f"{str(exc)[:100]}); check the address and port") from None
-        prepare_workers(client)
-        return client, True
+        return _prepared(client), True
     if hasattr(scheduler, "scheduler_address"):  # a LocalCluster or similar
-        client = Client(scheduler)
-        prepare_workers(client)
-        return client, True
+        return _prepared(Client(scheduler)), True
     raise KneenavError(
         "scheduler must be a dask scheduler address ('tcp://host:8786'), a Client or a cluster"
     )
+
+
+def _prepared(client):
+    """``client`` with its workers set up (:func:`prepare_workers`), closed if that fails."""
+    from .dask_workers import prepare_workers
+
+    try:
+        prepare_workers(client)
+    except BaseException:
+        client.close()
+        raise
+    return client
 
 
 def _call_shared(job, meshes, bound=None):
@@ -405,7 +415,9 @@ def _run_dask(jobs, scheduler, collect, inputs=None) -> None:
             if hasattr(j, "shared_meshes"):
                 meshes = [sent[m.key] for m in j.shared_meshes()]
                 j = j.without_shared()
-            bound = None if inputs is None else inputs[i]
+            bound = None
+            if inputs is not None:
+                bound, inputs[i] = inputs[i], None  # the task holds it from now on
             futures.append(client.submit(_call_shared, j, meshes, bound, pure=False))
         try:
             for fut in as_completed(futures):

@@ -218,14 +218,14 @@ class _Handler(socketserver.BaseRequestHandler):
             srv._error(conn, f"the server already serves {MAX_CLIENTS} clients; closing this "
                        "connection: close another client first")
             return
-        self.request.settimeout(0.2)
-        # replies are small and go out as they are ready: Nagle's algorithm held the
-        # registration behind the unacknowledged replies before it (2-6 ms)
-        self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         stop = lambda: srv.communication_thread_stop_requested or not conn.open  # noqa: E731
         timeout = srv.body_timeout_s
         reader = _Reader(self.request, stop, timeout)
         try:
+            self.request.settimeout(0.2)
+            # replies are small and go out as they are ready: Nagle's algorithm held the
+            # registration behind the unacknowledged replies before it (2-6 ms)
+            self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             while not stop():
                 if reader.take_transforms(conn.batch, TRANSFORM_BATCH - len(conn.batch)):
                     if len(conn.batch) >= TRANSFORM_BATCH or not reader.has_message():
@@ -547,10 +547,10 @@ class NavigationServer:
                 return out
 
     def _pass(self) -> None:
-        """One pass of the worker: handle every queued message, and what arrives meanwhile
-        (a burst still being read: one fsync for it, not one per pass) for up to
-        :data:`PASS_S` or until a ``register`` (its scene and replies must not wait), then
-        make it durable and send the replies."""
+        """One pass of the worker: handle every queued message, then what has arrived
+        meanwhile (a burst still being read: one fsync for it, not one per pass), until
+        nothing more is queued, :data:`PASS_S` has passed or a ``register`` ran (its scene
+        and replies must not wait); then make it durable and send the replies."""
         try:
             batch = [self._inbox.get(timeout=0.05)]
         except queue.Empty:

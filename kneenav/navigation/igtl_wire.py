@@ -113,7 +113,6 @@ class _Reader:
             self.buf, self.pos = bytearray(), 0
         return out
 
-
     def take_transforms(self, out: list, limit: int) -> int:
         """Append to ``out`` up to ``limit`` whole version-1 48-byte TRANSFORMs from the head
         of the buffer, as ``(device, timestamp, body)``: what :meth:`read` and

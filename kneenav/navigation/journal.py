@@ -98,13 +98,20 @@ def record_points(rec, where: str) -> np.ndarray:
 
 
 def _joined(old: dict, new: dict, where: str) -> dict:
-    """Region record ``old`` with ``new``'s points appended (24-byte points never pad, so
-    two base64 strings join as they are)."""
-    if isinstance(old.get("f64le"), str) and isinstance(new.get("f64le"), str):
+    """Region record ``old`` with ``new``'s points appended: two well-formed ``f64le``
+    records join as they are (24-byte points never pad base64: 32 characters each); any
+    other pair is read, checked and written again."""
+    if _plain_f64le(old) and _plain_f64le(new):
         return {"n": old["n"] + new["n"], "f64le": old["f64le"] + new["f64le"]}
-    if isinstance(old.get("xyz"), str) and isinstance(new.get("xyz"), str):
-        return {"n": old["n"] + new["n"], "xyz": old["xyz"] + " " + new["xyz"]}
     return points_record(np.vstack([record_points(old, where), record_points(new, where)]))
+
+
+def _plain_f64le(rec) -> bool:
+    """A region record of format 2 whose count matches its text (its base64 is checked
+    when the joined record is read)."""
+    n, text = rec.get("n"), rec.get("f64le")
+    return (isinstance(n, int) and not isinstance(n, bool) and n >= 0
+            and isinstance(text, str) and len(text) == 32 * n)
 
 
 def _close_fds(fds: dict) -> None:
