@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import socket
 import struct
+import time
 
 import numpy as np
 import pyigtl
@@ -24,6 +25,10 @@ def _tip(p, device="StylusTipToReference", ts=1234.5) -> bytes:
     M = np.eye(4)
     M[:3, 3] = p
     return pyigtl.TransformMessage(M, device_name=device, timestamp=ts).pack()
+
+
+def _cmd(text: str) -> bytes:
+    return pyigtl.StringMessage(text, device_name="C").pack()
 
 
 def _raw(mtype: str, device: bytes, body: bytes, version: int = 1, crc=None) -> bytes:
@@ -202,3 +207,33 @@ def test_a_pass_stops_taking_messages_after_a_register(tmp_path, monkeypatch):
     assert nav._inbox.qsize() == 1  # left to the next pass: the replies went out first
     nav._pass()
     assert sent[-1].string.startswith("ok status")
+
+
+def test_a_client_that_never_reads_its_replies_is_still_read(tmp_path):
+    """Regression (noted in stop 19): a reply that could not be sent (the client takes none:
+    a tracker bridge that only streams) closed the connection, and the points it went on
+    streaming were lost. Now nothing more is sent to it, and it is still read."""
+    s = NavigationSession(sim.demo_atlas(), "right")
+    srv = NavigationServer(s, port=0).start()
+    try:
+        with socket.create_connection(("127.0.0.1", srv.port)) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.sendall(_cmd("collect anterior"))
+            t0 = time.time()
+            while not srv._srv._conns and time.time() - t0 < 10:
+                time.sleep(0.01)
+            (conn,) = srv._srv._conns
+            conn.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+            sock.sendall(_cmd("status") * 3000)  # ~0.5 MB of replies it never reads
+            t0 = time.time()
+            while conn.writable and time.time() - t0 < 30:
+                time.sleep(0.05)
+            assert not conn.writable and conn.open  # no more replies; still read
+            tips = np.arange(60.0).reshape(20, 3)
+            sock.sendall(b"".join(_tip(p) for p in tips) + _cmd("collect stop"))
+            t0 = time.time()
+            while s.n_points < 20 and time.time() - t0 < 30:
+                time.sleep(0.05)
+            assert np.allclose(s.regions["anterior"], tips, atol=1e-4)
+    finally:
+        srv.stop()

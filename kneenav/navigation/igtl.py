@@ -198,16 +198,24 @@ class _Connection:
         self.sock = sock
         self.lock = threading.Lock()
         self.open = True
+        #: replies still go to this client (False once one could not be sent whole)
+        self.writable = True
         self.batch: list = []  # received TRANSFORM bodies not yet handed to the worker
 
     def send(self, data: bytes) -> None:
+        """Send a reply; one that cannot be sent (the client takes no replies: its buffer
+        stays full for the socket timeout, or it is gone) ends the replies to this client,
+        not the reading of what it sends (a tracker bridge that only streams)."""
         with self.lock:
-            if not self.open:
+            if not self.open or not self.writable:
                 return
             try:
                 self.sock.sendall(data)
-            except OSError:
-                self.open = False
+            except OSError as exc:  # part of a message may be out: the stream is broken
+                self.writable = False
+                _logger.warning("kneenav navigation server: a client takes no replies (%s); "
+                                "none is sent to it any more, what it sends is still taken",
+                                exc)
 
 
 class _Handler(socketserver.BaseRequestHandler):
