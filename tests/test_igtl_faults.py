@@ -16,9 +16,10 @@ import pyigtl
 import pytest
 from pyigtl.messages import CRC64
 
-from kneenav.navigation import NavigationSession, igtl
+from kneenav.navigation import NavigationSession, igtl, igtl_transport
 from kneenav.navigation import demo as sim
-from kneenav.navigation.igtl import NavigationServer, safe_text
+from kneenav.navigation.igtl import NavigationServer
+from kneenav.navigation.igtl_transport import safe_text
 
 _HEAD = struct.Struct("> H 12s 20s II Q Q")
 
@@ -150,7 +151,7 @@ def test_safe_text_is_printable_ascii():
     assert safe_text("café\x00\x1b") == "caf\\xe9\\x00\\x1b"
     assert safe_text("a\nb") == "a\nb"
     assert safe_text("😀" * 10, limit=3) == "\\U0001f600" * 3 + "... (10 characters)"
-    m = igtl._string("ü" * 70_000, igtl.ERROR)
+    m = igtl_transport._string("ü" * 70_000, igtl.ERROR)
     assert len(m.pack()) < 65_000
 
 
@@ -214,7 +215,7 @@ def test_random_bytes_abrupt_disconnects_and_many_clients(server):
     t0 = time.monotonic()
     while len(server._srv._conns) and time.monotonic() - t0 < 30:
         time.sleep(0.05)
-    peers = [_Peer(server.port) for _ in range(igtl.MAX_CLIENTS)]
+    peers = [_Peer(server.port) for _ in range(igtl_transport.MAX_CLIENTS)]
     assert all("ok status" in p.status() for p in peers)
     extra = _Peer(server.port)
     assert extra.closed.wait(5)
@@ -287,7 +288,7 @@ def test_memory_is_bounded_for_any_number_of_device_names(server):
 def test_inbox_of_a_client_keeps_only_recent_devices():
     import queue
 
-    box = igtl._Inbox(queue.Queue(), max_devices=3)
+    box = igtl_transport._Inbox(queue.Queue(), max_devices=3)
     for i in range(10):
         box[f"d{i}"] = i
     box["d8"] = 99

@@ -17,7 +17,8 @@ from pyigtl.messages import CRC64
 
 from kneenav.navigation import NavigationSession
 from kneenav.navigation import demo as sim
-from kneenav.navigation.igtl import TRANSFORM_BATCH, NavigationServer
+from kneenav.navigation.igtl import NavigationServer
+from kneenav.navigation.igtl_transport import TRANSFORM_BATCH
 from kneenav.navigation.igtl_wire import MIN_RUN, TransformBatch, _Reader, parse_header
 
 
