@@ -17,7 +17,9 @@ from kneenav.transforms import from_rotation_translation, rotation_about_axis
 
 DATA = Path(__file__).parents[1].parent / "shared" / "data" / "femurs"
 NAMES = ("LHDL_CT_femur_r", "MC22_femur_r", "MC22_femur_l")
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared femur meshes not available")
+pytestmark = pytest.mark.skipif(
+    not all((DATA / f"{n}.ply").exists() for n in NAMES),
+    reason=f"shared femur meshes {', '.join(n + '.ply' for n in NAMES)} not available in {DATA}")
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,7 @@ FEMURS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "femur
 def right_atlas():
     p = FEMURS / "LHDL_CT_femur_r.ply"
     if not p.exists():
-        pytest.skip("shared femurs not available")
+        pytest.skip(f"shared femur mesh {p} not available")
     a = load_default_atlas()
     return a.surface, a.require_landmarks()
 
