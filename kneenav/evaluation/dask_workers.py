@@ -3,12 +3,14 @@
 dask starts every worker process with ``MALLOC_TRIM_THRESHOLD_=65536`` (its
 ``distributed.nanny.pre-spawn-environ``: memory goes back to the system at once). Setting
 that variable also fixes glibc's mmap threshold at 128 KiB, so every array above it is
-mapped afresh and unmapped when freed; kneenav's registrations make many such arrays
-(exact closest points of 1,000 points, mesh reading). Measured on this 2-core machine: 16
-cohort registrations 1.64 s with the variable against 1.06 s without, 64 patient meshes
-read in 2.70 s against 1.38 s. :func:`prepare_workers` gives each worker of a client
-(present and future) glibc's large thresholds back (32 MiB mmap, 64 MiB trim: the most its
-own dynamic setting reaches); elsewhere (no glibc, the variable not set) it changes nothing.
+mapped afresh and unmapped when freed; kneenav's jobs on whole bone meshes make many such
+arrays (reading a mesh, detecting its landmarks, digitizing it). Measured on this 2-core
+machine: 16 cohort jobs (each patient's landmarks, digitization and registration) 1.64 s with
+the variable against 1.06 s without, 64 patient meshes read in 2.70 s against 1.38 s; the
+sensitivity study's jobs (registrations of 1,000 points) only 4% (5.30 against 5.07 s).
+:func:`prepare_workers` gives each worker of a client (present and future) glibc's large
+thresholds back (32 MiB mmap, 64 MiB trim: the most its own dynamic setting reaches);
+elsewhere (no glibc, the variable not set) it changes nothing.
 
 The cost: a worker may hold up to 64 MiB of freed memory instead of returning it at once
 (dask's memory monitor counts it as unmanaged memory), on every worker of the cluster, for
