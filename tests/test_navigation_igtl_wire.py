@@ -238,3 +238,37 @@ def test_a_client_that_never_reads_its_replies_is_still_read(tmp_path):
             assert np.allclose(s.regions["anterior"], tips, atol=1e-4)
     finally:
         srv.stop()
+
+
+def test_a_warmed_up_server_records_nothing_and_starts_even_if_warming_fails(tmp_path,
+                                                                           monkeypatch):
+    """``kneenav serve`` warms up (the method once, in the worker) before it listens: a fresh
+    server's first registration had cost 363 ms against 23 ms for the next ones."""
+    s = NavigationSession(sim.demo_atlas(), "right", tmp_path / "s.json")
+    before = (s.revision, s.n_points, s.registration, dict(s.landmarks))
+    logged: list = []
+    srv = NavigationServer(s, port=0, warm_up=True, log=logged.append).start()
+    try:
+        assert any(line.startswith("warmed up in") for line in logged)
+        assert (s.revision, s.n_points, s.registration, dict(s.landmarks)) == before
+        with socket.create_connection(("127.0.0.1", srv.port)) as sock:
+            sock.sendall(_cmd("status"))
+            sock.settimeout(10)
+            assert sock.recv(58)
+    finally:
+        srv.stop()
+    s.close()
+
+    def broken():
+        raise RuntimeError("no warm-up today")
+
+    s2 = NavigationSession(sim.demo_atlas(), "right")
+    monkeypatch.setattr(s2, "warm_up", broken)
+    srv = NavigationServer(s2, port=0, warm_up=True).start()
+    try:
+        with socket.create_connection(("127.0.0.1", srv.port)) as sock:
+            sock.sendall(_cmd("status"))
+            sock.settimeout(10)
+            assert sock.recv(58)
+    finally:
+        srv.stop()

@@ -82,7 +82,8 @@ def run(args) -> int:
         side = args.side or atlas.landmarks.side
         session = NavigationSession(atlas, side, path, model=args.model)
     try:
-        server = NavigationServer(session, port=args.port, host=args.host, log=_log).start()
+        server = NavigationServer(session, port=args.port, host=args.host, log=_log,
+                                  warm_up=True).start()
         _log(f"kneenav navigation server on {args.host}:{server.port} (atlas {atlas.name}, "
              f"{session.side} femur); Ctrl-C to stop")
         link = None

@@ -167,10 +167,13 @@ class NavigationServer:
     """
 
     def __init__(self, session: NavigationSession, port: int = DEFAULT_PORT,
-                 host: str = "127.0.0.1", log=None) -> None:
+                 host: str = "127.0.0.1", log=None, warm_up: bool = False) -> None:
         if not isinstance(session, NavigationSession):
             raise KneenavError(f"expected a NavigationSession, got {type(session).__name__}")
         self.session = session
+        #: run the method once in the worker before listening (:meth:`NavigationSession.
+        #: warm_up`): the first registration then costs what the next ones do
+        self.warm_up = bool(warm_up)
         self.host = host
         self.requested_port = int(port)
         self.log = log
@@ -207,11 +210,14 @@ class NavigationServer:
                 f"cannot listen on {self.host}:{self.requested_port} ({exc.strerror}); is another "
                 "server running? choose another --port"
             ) from None
-        self._srv.start()
         self._send_now = self._srv.send_message
         self._stop.clear()
-        self._worker = threading.Thread(target=self._loop, name="kneenav-nav", daemon=True)
+        warmed = threading.Event()
+        self._worker = threading.Thread(target=self._loop, args=(warmed,), name="kneenav-nav",
+                                        daemon=True)
         self._worker.start()
+        warmed.wait()  # in the worker's own thread (its per-thread closest-point state too)
+        self._srv.start()
         return self
 
     def stop(self) -> None:
@@ -246,7 +252,17 @@ class NavigationServer:
     def __exit__(self, *exc):
         self.stop()
 
-    def _loop(self) -> None:
+    def _loop(self, warmed: threading.Event) -> None:
+        try:
+            if self.warm_up:
+                took = self.session.warm_up()
+                if self.log:
+                    self.log(f"warmed up in {took:.1f} s: the first registration costs what "
+                             "the next ones do")
+        except Exception:  # never keep the server from starting
+            _logger.exception("kneenav navigation server: warm-up failed")
+        finally:
+            warmed.set()
         while not self._stop.is_set():
             try:
                 self._pass()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -268,6 +269,23 @@ class NavigationSession:
         self._changed(f"register rms {m.registration.rms:.3f} mm ({m.start_source}, "
                       f"{m.verdict.status})")
         return m.registration
+
+    def warm_up(self) -> float:
+        """Run the method once on points of the atlas itself, recording nothing, so that the
+        operation's first registration does not also load the compiled kernels and build the
+        atlas's closest-point structures (``kneenav serve`` does this before it listens: a
+        fresh server's first registration measured 363 ms, the next ones 23 ms). Returns
+        the seconds it took."""
+        t = time.perf_counter()
+        rng = np.random.default_rng(0)
+        # off the surface as a stylus's points are: closest points on edges and vertices
+        # (libigl's tie settling, built on first use) and every stage run as in the OR
+        P = self.atlas.surface.sample(1000, rng) + rng.normal(0.0, 0.5, (1000, 3))
+        try:
+            self._run(P, "infer", landmarks=self.atlas.require_landmarks())
+        except KneenavError:
+            pass  # only warming: a refused registration of these points changes nothing
+        return time.perf_counter() - t
 
     def _run(self, P, labels, **start):
         # overlap: the basin check beside the affine stage (same result, less latency)
