@@ -32,8 +32,13 @@ Printed: medians and the ratio session file / memory.
 
 Stages (``--stages``): the method as the server calls it, in this process, stage by stage.
 
+First (``--first``): the first registration of each of ``--runs`` freshly started servers (the
+main measurement warms its servers up first; the OR's first registration is the one that
+counts).
+
 Run:  python benchmarks/bench_navigation.py [--runs 10] [--baseline /work/main]
       python benchmarks/bench_navigation.py --stages [--runs 3]
+      python benchmarks/bench_navigation.py --first [--runs 6] [--baseline /work/main]
       python benchmarks/bench_navigation.py --in-process [--runs 10] [--burst-runs 5]
 """
 
@@ -381,6 +386,27 @@ def latency(runs: int, n: int, baseline: Path | None) -> None:
         print(f"  {case}: {what}")
 
 
+def first(runs: int, n: int, baseline: Path | None) -> None:
+    """The first registration of a freshly started ``kneenav serve`` (what the benchmark's
+    warm-up run hides, and what the OR waits for): ``runs`` fresh servers per source tree,
+    in alternation; median and max, ms."""
+    trees = [("checkout", _ROOT)] + ([("baseline", baseline)] if baseline else [])
+    res: dict = {label: [] for label, _ in trees}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(runs):
+            for label, tree in trees if k % 2 == 0 else trees[::-1]:
+                srv = _Served(tree, Path(tmp), f"{label}{k}")
+                try:
+                    res[label].append(latency_once(srv, n, k)[0])
+                finally:
+                    srv.close()
+    print(f"\nfirst registration of a fresh server, {n} points (runs={runs}; ms)")
+    for label, rows in res.items():
+        lat, method = 1000 * np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+        print(f"{label:>9} median {np.median(lat):7.1f} max {lat.max():7.1f}   method median "
+              f"{np.median(method):7.1f}")
+
+
 def stages(runs: int, n: int) -> None:
     """Where the method's time goes as the server calls it (in this process, the demo
     patient, n points): each stage alone, median thread CPU and wall (ms), then the whole
@@ -447,7 +473,12 @@ def main() -> None:
     ap.add_argument("--burst-only", action="store_true")
     ap.add_argument("--stages", action="store_true",
                     help="instead: where the method's time goes, stage by stage (in-process)")
+    ap.add_argument("--first", action="store_true",
+                    help="instead: the first registration of freshly started servers")
     args = ap.parse_args()
+    if args.first:
+        first(args.runs, args.points, args.baseline)
+        return
     if args.stages:
         stages(args.runs, args.points)
         return
