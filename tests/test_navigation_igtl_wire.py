@@ -240,6 +240,14 @@ def test_a_client_that_never_reads_its_replies_is_still_read(tmp_path):
         srv.stop()
 
 
+def _answers_status(port: int) -> bytes:
+    """The first reply header a server on ``port`` sends to ``status``."""
+    with socket.create_connection(("127.0.0.1", port)) as sock:
+        sock.sendall(_cmd("status"))
+        sock.settimeout(10)
+        return sock.recv(58)
+
+
 def test_a_warmed_up_server_records_nothing_and_starts_even_if_warming_fails(tmp_path,
                                                                            monkeypatch):
     """``kneenav serve`` warms up (the method once, in the worker) before it listens: a fresh
@@ -251,10 +259,7 @@ def test_a_warmed_up_server_records_nothing_and_starts_even_if_warming_fails(tmp
     try:
         assert any(line.startswith("warmed up in") for line in logged)
         assert (s.revision, s.n_points, s.registration, dict(s.landmarks)) == before
-        with socket.create_connection(("127.0.0.1", srv.port)) as sock:
-            sock.sendall(_cmd("status"))
-            sock.settimeout(10)
-            assert sock.recv(58)
+        assert _answers_status(srv.port)
     finally:
         srv.stop()
     s.close()
@@ -266,9 +271,6 @@ def test_a_warmed_up_server_records_nothing_and_starts_even_if_warming_fails(tmp
     monkeypatch.setattr(s2, "warm_up", broken)
     srv = NavigationServer(s2, port=0, warm_up=True).start()
     try:
-        with socket.create_connection(("127.0.0.1", srv.port)) as sock:
-            sock.sendall(_cmd("status"))
-            sock.settimeout(10)
-            assert sock.recv(58)
+        assert _answers_status(srv.port)
     finally:
         srv.stop()
