@@ -1,0 +1,126 @@
+"""How much of the fracture study's error is the frame's, not the fragment's pose.
+
+The malalignment is expressed in the fracture frame: z the anatomic axis, x the posterior
+condylar line, origin the proximal fragment's most distal full section. The truth uses the
+*patient's* intact femur for these; a measurement has only the atlas's, carried by the
+proximal fit. This re-expresses each accepted measured displacement (rep 0, every arm but
+the oracle) in
+
+* the patient's true frame (``true_frame``): what is left is the error of the distal
+  fragment's reduced (neutral) pose alone;
+* the frame with the patient's true z axis but the measured x turn and origin
+  (``true_z``): what the atlas's anatomic-axis tilt adds.
+
+It needs no new measurement: the study's records hold the measured frame
+(``input_to_frame``) and displacement; the true frame comes from re-simulating the case
+(the same seeded draws). Run on a finished study directory::
+
+    python studies/fracture_frame_attribution.py STUDY_DIR --seed S [--synthetic 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from kneenav.fracture.decompose import DOF, decompose, shortest_turn_deg
+from kneenav.transforms import invert
+
+FRAMES = ("measured", "true_z", "true_frame")
+
+
+def _study():
+    path = Path(__file__).resolve().parent / "fracture_malalignment.py"
+    spec = importlib.util.spec_from_file_location("fracture_malalignment_study", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _err(m, truth: dict) -> dict:
+    return {k: (shortest_turn_deg(getattr(m, k) - truth[k]) if k.endswith("_deg")
+                else getattr(m, k) - truth[k]) for k in DOF}
+
+
+def attribute(record: dict, frame_to_mesh) -> dict:
+    """The record's per-DOF error with its measured displacement expressed in each of
+    :data:`FRAMES` (``frame_to_mesh``: the patient's true case frame -> the scan, 4 x 4)."""
+    F = np.asarray(record["input_to_frame"], float)  # scan -> measured case frame
+    D = np.asarray(record["displacement"], float)
+    f2m = np.asarray(frame_to_mesh, float)
+    D_scan = invert(F) @ D @ F
+    side = record["side"]
+    out = {"measured": _err(decompose(D, record["atlas_side"]), record["truth"]),
+           "true_frame": _err(decompose(invert(f2m) @ D_scan @ f2m, side), record["truth"])}
+    # the patient's z, the measured condylar line projected perpendicular to it, the
+    # measured origin (a mirrored atlas's x, brought back to the scan, points the other
+    # way: toward the patient's right as the truth's)
+    to_scan = invert(F)
+    z = f2m[:3, 2]
+    x = to_scan[:3, 0] - (to_scan[:3, 0] @ z) * z
+    x /= np.linalg.norm(x)
+    if x @ f2m[:3, 0] < 0:
+        x = -x
+    G = np.eye(4)
+    G[:3, 0], G[:3, 1], G[:3, 2] = x, np.cross(z, x), z
+    G[:3, 3] = to_scan[:3, 3]
+    out["true_z"] = _err(decompose(invert(G) @ D_scan @ G, side), record["truth"])
+    for v in out.values():  # a length along the shaft, no frame's
+        v["leg_length_mm"] = record["error"]["leg_length_mm"]
+    return out
+
+
+def summarise(rows: list[tuple[str, dict]], tolerances: dict) -> dict:
+    """Per arm: mean |error| per DOF and the runs outside any of ``tolerances`` in each
+    frame."""
+    out: dict = {}
+    for arm in sorted({a for a, _ in rows}):
+        got = [r for a, r in rows if a == arm]
+        out[arm] = {"n": len(got)}
+        for f in FRAMES:
+            out[arm][f] = {k: float(np.mean([abs(r[f][k]) for r in got])) for k in DOF}
+            out[arm][f]["outside"] = int(sum(any(abs(r[f][k]) > t for k, t in
+                                                 tolerances.items()) for r in got))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("study_dir", type=Path)
+    ap.add_argument("--seed", type=int, required=True, help="the study's --seed")
+    ap.add_argument("--synthetic", type=int, default=7, help="the study's --synthetic")
+    args = ap.parse_args(argv)
+    study = _study()
+    records = [json.loads(line) for line in
+               (args.study_dir / "results.jsonl").read_text().splitlines() if line.strip()]
+    pats = study.patients(args.synthetic, args.seed)
+    frames, rows = {}, []
+    for r in records:
+        if not (r.get("ok") and r.get("accepted") and r["rep"] == 0 and r["arm"] != "own"):
+            continue
+        key = (r["patient"], r["config"])
+        if key not in frames:
+            surface, lm, _ = pats[r["patient"]]
+            case = study.simulate_configuration(
+                surface, lm, r["config"], study.case_rng(args.seed, r["config"], r["patient"]))
+            frames[key] = case.truth["frame_to_mesh"]
+        rows.append((r["arm"], attribute(r, frames[key])))
+    s = summarise(rows, study.FIVE_TOLERANCES)
+    print(f"accepted runs (rep 0, not the oracle), mean |error|; outside: any of the five "
+          f"tolerances ({', '.join(study.FIVE_TOLERANCES)})")
+    for arm, a in s.items():
+        for f in FRAMES:
+            print(f"{arm:>14} {a['n']:3d} {f:>10}: " + "  ".join(
+                f"{k.split('_')[0][:5]} {a[f][k]:5.2f}" for k in DOF) +
+                f"  outside {a[f]['outside']}")
+    (args.study_dir / "frame_attribution.json").write_text(json.dumps(s, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""The fracture study's frame attribution: a displacement measured exactly but expressed in
+a frame tilted and turned from the patient's is exact in the patient's frame, and the
+true-z frame removes exactly the tilt."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from kneenav.fracture.decompose import DOF, Malalignment, displacement
+from kneenav.transforms import invert
+
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_frame_attribution.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("fracture_frame_attribution", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rigid(rotvec_deg, t):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+TRUTH = {"x_mm": 40.0, "y_mm": -25.0, "z_mm": 6.0, "flexion_extension_deg": 8.0,
+         "varus_valgus_deg": -4.0, "rotation_deg": 35.0}
+
+
+def _record(E, side="right"):
+    """The true motion measured exactly, in the true frame composed with ``E``."""
+    f2m = _rigid([10.0, -20.0, 70.0], [100.0, -40.0, 300.0])  # true case frame -> scan
+    D_true = displacement(Malalignment(**TRUTH), side)
+    D_meas = invert(E) @ D_true @ E
+    rec = {"input_to_frame": invert(f2m @ E).tolist(), "displacement": D_meas.tolist(),
+           "side": side, "atlas_side": side, "truth": dict(TRUTH, leg_length_mm=20.0),
+           "error": {"leg_length_mm": 0.3}}
+    return rec, f2m
+
+
+def test_an_exact_pose_in_a_tilted_turned_frame_is_exact_in_the_patients_frame():
+    mod = _module()
+    for side in ("right", "left"):
+        rec, f2m = _record(_rigid([4.0, -3.0, 9.0], [0.0, 0.0, 0.0]), side)
+        a = mod.attribute(rec, f2m)
+        assert max(abs(a["true_frame"][k]) for k in DOF) < 1e-9
+        assert abs(a["measured"]["x_mm"]) > 1.0  # the turned frame's lever on the shift
+        assert a["true_frame"]["leg_length_mm"] == 0.3  # no frame's
+
+
+def test_the_true_z_frame_removes_a_tilt_and_keeps_a_turn():
+    mod = _module()
+    rec, f2m = _record(_rigid([5.0, 0.0, 0.0], [0.0, 0.0, 0.0]))  # a tilt alone
+    a = mod.attribute(rec, f2m)
+    assert max(abs(a["true_z"][k]) for k in DOF) < 1e-9
+    assert abs(a["measured"]["varus_valgus_deg"]) > 0.5
+    # tilted about both axes, the measured x projected on the patient's transverse plane
+    # turns by a second-order amount (here 0.06 deg)
+    rec, f2m = _record(_rigid([5.0, 2.0, 0.0], [0.0, 0.0, 0.0]))
+    a = mod.attribute(rec, f2m)
+    assert max(abs(a["true_z"][k]) for k in DOF) < 0.1
+    rec, f2m = _record(_rigid([0.0, 0.0, 8.0], [0.0, 0.0, 0.0]))  # a turn about z alone
+    a = mod.attribute(rec, f2m)
+    assert all(abs(a["true_z"][k] - a["measured"][k]) < 1e-9 for k in DOF)
+    assert abs(a["measured"]["y_mm"]) > 1.0
+
+
+def test_summary_counts_the_runs_outside_a_tolerance_per_frame():
+    mod = _module()
+    rec, f2m = _record(_rigid([0.0, 0.0, 25.0], [0.0, 0.0, 0.0]))
+    s = mod.summarise([("LHDL", mod.attribute(rec, f2m))], {"x_mm": 10.0, "y_mm": 10.0})
+    assert s["LHDL"]["n"] == 1
+    assert s["LHDL"]["measured"]["outside"] == 1 and s["LHDL"]["true_frame"]["outside"] == 0
