@@ -12,8 +12,9 @@ the oracle) in
   (``true_z``): what the atlas's anatomic-axis tilt adds.
 
 It needs no new measurement: the study's records hold the measured frame
-(``input_to_frame``) and displacement; the true frame comes from re-simulating the case
-(the same seeded draws). Run on a finished study directory::
+(``input_to_frame``) and displacement, and (since 2026-12-24) the true frame
+(``truth_frame_to_mesh``); for older records the true frame comes from re-simulating the
+case (the same seeded draws). Run on a finished study directory::
 
     python studies/fracture_frame_attribution.py STUDY_DIR --seed S [--synthetic 7]
 """
@@ -98,14 +99,15 @@ def main(argv=None) -> int:
     study = _study()
     records = [json.loads(line) for line in
                (args.study_dir / "results.jsonl").read_text().splitlines() if line.strip()]
-    pats = study.patients(args.synthetic, args.seed)
     frames, rows = {}, []
     for r in records:
         if not (r.get("ok") and r.get("accepted") and r["rep"] == 0 and r["arm"] != "own"):
             continue
         key = (r["patient"], r["config"])
-        if key not in frames:
-            surface, lm, _ = pats[r["patient"]]
+        if "truth_frame_to_mesh" in r:  # recorded since 2026-12-24
+            frames[key] = r["truth_frame_to_mesh"]
+        elif key not in frames:
+            surface, lm, _ = study.patients(args.synthetic, args.seed)[r["patient"]]
             case = study.simulate_configuration(
                 surface, lm, r["config"], study.case_rng(args.seed, r["config"], r["patient"]))
             frames[key] = case.truth["frame_to_mesh"]

@@ -131,6 +131,7 @@ class CaseJob:
             pieces[1] = _moved(case.distal, back)
             rec["truth"] = {k: 0.0 for k in DOFS} | {"leg_length_mm": case.truth["gap_mm"]}
         motion = np.asarray(case.truth["distal_displacement_mesh"])
+        frame = np.asarray(case.truth["frame_to_mesh"])  # the patient's true case frame
         if self.rep == UNDISPLACED:
             motion = np.eye(4)
         if self.rep == 2:  # the same scan in another pose: every piece moved rigidly
@@ -142,6 +143,7 @@ class CaseJob:
             pieces = [_moved(pieces[0], T), _moved(pieces[1], T),
                       [_moved(c, T) for c in pieces[2]]]
             motion = T @ motion @ np.linalg.inv(T)
+            frame = T @ frame
         t = time.perf_counter()
         try:
             r = malalignment(*pieces, lm.side, atlas,
@@ -161,7 +163,8 @@ class CaseJob:
                    # what propagated_floor() needs: the measured frame and displacement,
                    # the true motion of the distal piece in this run's scan coordinates
                    input_to_frame=d["input_to_frame"], displacement=d["displacement"],
-                   atlas_side=atlas.landmarks.side, true_motion=motion.tolist())
+                   atlas_side=atlas.landmarks.side, true_motion=motion.tolist(),
+                   truth_frame_to_mesh=frame.tolist())
         return [rec]
 
 
