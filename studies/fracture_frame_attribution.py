@@ -59,13 +59,13 @@ def attribute(record: dict, frame_to_mesh) -> dict:
     out = {"measured": _err(decompose(D, record["atlas_side"]), record["truth"]),
            "true_frame": _err(decompose(invert(f2m) @ D_scan @ f2m, side), record["truth"])}
     # the patient's z, the measured condylar line projected perpendicular to it, the
-    # measured origin (a mirrored atlas's x, brought back to the scan, points the other
-    # way: toward the patient's right as the truth's)
+    # measured origin (a mirrored atlas's frame is a reflection of the scan: its x, lateral,
+    # brought back to the scan points away from the patient's right, the truth's x)
     to_scan = invert(F)
     z = f2m[:3, 2]
     x = to_scan[:3, 0] - (to_scan[:3, 0] @ z) * z
     x /= np.linalg.norm(x)
-    if x @ f2m[:3, 0] < 0:
+    if np.linalg.det(to_scan[:3, :3]) < 0:
         x = -x
     G = np.eye(4)
     G[:3, 0], G[:3, 1], G[:3, 2] = x, np.cross(z, x), z

@@ -43,6 +43,49 @@ def _record(E, side="right"):
     return rec, f2m
 
 
+def _mirrored_record(E, truth=TRUTH):
+    """A left patient measured with a right atlas: the measured case frame is the true one
+    reflected in x (lateral +, as the pipeline's mirrored frame), then turned by ``E``."""
+    f2m = _rigid([-15.0, 30.0, -60.0], [-80.0, 20.0, 150.0])
+    Mx = np.diag([-1.0, 1.0, 1.0, 1.0])
+    F = invert(E) @ Mx @ invert(f2m)  # scan -> measured (mirrored) case frame
+    D_scan = f2m @ displacement(Malalignment(**truth), "left") @ invert(f2m)
+    rec = {"input_to_frame": F.tolist(), "displacement": (F @ D_scan @ invert(F)).tolist(),
+           "side": "left", "atlas_side": "right", "truth": dict(truth, leg_length_mm=20.0),
+           "error": {"leg_length_mm": 0.0}}
+    return rec, f2m
+
+
+def test_a_mirrored_measurement_keeps_its_clinical_signs_in_every_frame():
+    mod = _module()
+    rec, f2m = _mirrored_record(np.eye(4))  # exact
+    a = mod.attribute(rec, f2m)
+    for f in mod.FRAMES:
+        assert max(abs(a[f][k]) for k in DOF) < 1e-9, f
+    # the measured origin moved (3, -2) mm: the patient's z frame keeps it, the true one not
+    rec, f2m = _mirrored_record(_rigid([0.0, 0.0, 0.0], [3.0, -2.0, 0.0]))
+    a = mod.attribute(rec, f2m)
+    assert max(abs(a["true_frame"][k]) for k in DOF) < 1e-9
+    assert max(abs(a["measured"][k]) for k in DOF) > 1.0
+    assert all(abs(a["true_z"][k] - a["measured"][k]) < 1e-9 for k in DOF)
+    # turned and tilted: exact in the true frame, a tilt alone removed by the true z
+    rec, f2m = _mirrored_record(_rigid([4.0, 0.0, 7.0], [2.0, 1.0, 0.0]))
+    a = mod.attribute(rec, f2m)
+    assert max(abs(a["true_frame"][k]) for k in DOF) < 1e-9
+    assert abs(a["measured"]["x_mm"]) > 1.0
+
+
+def test_an_angle_error_across_180_deg_is_the_short_turn():
+    mod = _module()
+    rec, f2m = _record(np.eye(4))
+    rec["truth"]["rotation_deg"] = 175.0
+    rec["displacement"] = displacement(Malalignment(**dict(TRUTH, rotation_deg=-175.0)),
+                                       "right").tolist()  # measured -175: 10 deg further
+    a = mod.attribute(rec, f2m)
+    for f in mod.FRAMES:
+        assert abs(a[f]["rotation_deg"] - 10.0) < 1e-6, f
+
+
 def test_an_exact_pose_in_a_tilted_turned_frame_is_exact_in_the_patients_frame():
     mod = _module()
     for side in ("right", "left"):
