@@ -9,7 +9,10 @@ the oracle) in
 * the patient's true frame (``true_frame``): what is left is the error of the distal
   fragment's reduced (neutral) pose alone;
 * the frame with the patient's true z axis but the measured x turn and origin
-  (``true_z``): what the atlas's anatomic-axis tilt adds.
+  (``true_z``): what the atlas's anatomic-axis tilt adds;
+* the measured frame itself, the truth's motion re-expressed in it (``atlas_frame``): the
+  score in the paper's frame (Crookshank et al. define the fracture frame on the atlas),
+  the same physical truth with the axes the measurement can know.
 
 It needs no new measurement: the study's records hold the measured frame
 (``input_to_frame``) and displacement, and (since 2026-12-24) the true frame
@@ -32,7 +35,7 @@ import numpy as np
 from kneenav.fracture.decompose import DOF, decompose, shortest_turn_deg
 from kneenav.transforms import invert
 
-FRAMES = ("measured", "true_z", "true_frame")
+FRAMES = ("measured", "true_z", "true_frame", "atlas_frame")
 
 
 def _study():
@@ -71,6 +74,13 @@ def attribute(record: dict, frame_to_mesh) -> dict:
     G[:3, 0], G[:3, 1], G[:3, 2] = x, np.cross(z, x), z
     G[:3, 3] = to_scan[:3, 3]
     out["true_z"] = _err(decompose(invert(G) @ D_scan @ G, side), record["truth"])
+    # the true motion in the measured frame: the paper's frame, the atlas's axes carried by
+    # the proximal fit (both motions about the measured origin, in the atlas's side)
+    if "true_motion" in record:
+        T_true = np.asarray(record["true_motion"], float)
+        truth = decompose(F @ T_true @ invert(F), record["atlas_side"])
+        out["atlas_frame"] = _err(decompose(D, record["atlas_side"]),
+                                  {k: getattr(truth, k) for k in DOF})
     for v in out.values():  # a length along the shaft, no frame's
         v["leg_length_mm"] = record["error"]["leg_length_mm"]
     return out
@@ -84,9 +94,13 @@ def summarise(rows: list[tuple[str, dict]], tolerances: dict) -> dict:
         got = [r for a, r in rows if a == arm]
         out[arm] = {"n": len(got)}
         for f in FRAMES:
-            out[arm][f] = {k: float(np.mean([abs(r[f][k]) for r in got])) for k in DOF}
-            out[arm][f]["outside"] = int(sum(any(abs(r[f][k]) > t for k, t in
-                                                 tolerances.items()) for r in got))
+            have = [r[f] for r in got if f in r]  # atlas_frame: records with the true motion
+            if not have:
+                continue
+            out[arm][f] = {k: float(np.mean([abs(r[k]) for r in have])) for k in DOF}
+            out[arm][f]["outside"] = int(sum(any(abs(r[k]) > t for k, t in
+                                                 tolerances.items()) for r in have))
+            out[arm][f]["n"] = len(have)
     return out
 
 
@@ -116,8 +130,8 @@ def main(argv=None) -> int:
     print(f"accepted runs (rep 0, not the oracle), mean |error|; outside: any of the five "
           f"tolerances ({', '.join(study.FIVE_TOLERANCES)})")
     for arm, a in s.items():
-        for f in FRAMES:
-            print(f"{arm:>14} {a['n']:3d} {f:>10}: " + "  ".join(
+        for f in (f for f in FRAMES if f in a):
+            print(f"{arm:>14} {a[f]['n']:3d} {f:>11}: " + "  ".join(
                 f"{k.split('_')[0][:5]} {a[f][k]:5.2f}" for k in DOF) +
                 f"  outside {a[f]['outside']}")
     (args.study_dir / "frame_attribution.json").write_text(json.dumps(s, indent=2))

@@ -39,7 +39,8 @@ def _record(E, side="right"):
     D_meas = invert(E) @ D_true @ E
     rec = {"input_to_frame": invert(f2m @ E).tolist(), "displacement": D_meas.tolist(),
            "side": side, "atlas_side": side, "truth": dict(TRUTH, leg_length_mm=20.0),
-           "error": {"leg_length_mm": 0.3}}
+           "error": {"leg_length_mm": 0.3},
+           "true_motion": (f2m @ D_true @ invert(f2m)).tolist()}
     return rec, f2m
 
 
@@ -52,7 +53,7 @@ def _mirrored_record(E, truth=TRUTH):
     D_scan = f2m @ displacement(Malalignment(**truth), "left") @ invert(f2m)
     rec = {"input_to_frame": F.tolist(), "displacement": (F @ D_scan @ invert(F)).tolist(),
            "side": "left", "atlas_side": "right", "truth": dict(truth, leg_length_mm=20.0),
-           "error": {"leg_length_mm": 0.0}}
+           "error": {"leg_length_mm": 0.0}, "true_motion": D_scan.tolist()}
     return rec, f2m
 
 
@@ -72,6 +73,7 @@ def test_a_mirrored_measurement_keeps_its_clinical_signs_in_every_frame():
     rec, f2m = _mirrored_record(_rigid([4.0, 0.0, 7.0], [2.0, 1.0, 0.0]))
     a = mod.attribute(rec, f2m)
     assert max(abs(a["true_frame"][k]) for k in DOF) < 1e-9
+    assert max(abs(a["atlas_frame"][k]) for k in DOF) < 1e-9
     assert abs(a["measured"]["x_mm"]) > 1.0
 
 
@@ -81,8 +83,10 @@ def test_an_angle_error_across_180_deg_is_the_short_turn():
     rec["truth"]["rotation_deg"] = 175.0
     rec["displacement"] = displacement(Malalignment(**dict(TRUTH, rotation_deg=-175.0)),
                                        "right").tolist()  # measured -175: 10 deg further
+    del rec["true_motion"]  # (no atlas-frame score without it)
     a = mod.attribute(rec, f2m)
-    for f in mod.FRAMES:
+    assert "atlas_frame" not in a
+    for f in ("measured", "true_z", "true_frame"):
         assert abs(a[f]["rotation_deg"] - 10.0) < 1e-6, f
 
 
@@ -92,6 +96,7 @@ def test_an_exact_pose_in_a_tilted_turned_frame_is_exact_in_the_patients_frame()
         rec, f2m = _record(_rigid([4.0, -3.0, 9.0], [0.0, 0.0, 0.0]), side)
         a = mod.attribute(rec, f2m)
         assert max(abs(a["true_frame"][k]) for k in DOF) < 1e-9
+        assert max(abs(a["atlas_frame"][k]) for k in DOF) < 1e-9  # its own axes: exact
         assert abs(a["measured"]["x_mm"]) > 1.0  # the turned frame's lever on the shift
         assert a["true_frame"]["leg_length_mm"] == 0.3  # no frame's
 
@@ -137,3 +142,16 @@ def test_main_reads_the_recorded_true_frame_and_writes_the_summary(tmp_path, cap
     assert s["LHDL"]["n"] == 1 and s["LHDL"]["true_frame"]["outside"] == 0
     assert s["LHDL"]["measured"]["outside"] == 1  # a 25 deg turn levers the 47 mm shift
     assert "LHDL" in capsys.readouterr().out
+
+
+def test_a_wrong_pose_is_wrong_in_the_atlas_frame_too():
+    """The atlas frame scores the pose, not the axes: a distal fragment measured 6 deg
+    off in flexion is 6 deg off there, in a frame turned or not."""
+    mod = _module()
+    for E in (np.eye(4), _rigid([0.0, 0.0, 12.0], [0.0, 0.0, 0.0])):
+        rec, f2m = _record(E)
+        wrong = displacement(Malalignment(**dict(TRUTH, flexion_extension_deg=14.0)), "right")
+        rec["displacement"] = (invert(E) @ wrong @ E).tolist()
+        a = mod.attribute(rec, f2m)
+        assert abs(a["true_frame"]["flexion_extension_deg"] - 6.0) < 1e-6
+        assert abs(abs(a["atlas_frame"]["flexion_extension_deg"]) - 6.0) < 0.5
