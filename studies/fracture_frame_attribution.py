@@ -125,7 +125,10 @@ def main(argv=None) -> int:
             case = study.simulate_configuration(
                 surface, lm, r["config"], study.case_rng(args.seed, r["config"], r["patient"]))
             frames[key] = case.truth["frame_to_mesh"]
-        rows.append((r["arm"], attribute(r, frames[key])))
+        a = attribute(r, frames[key])
+        rows.append((r["arm"], a))
+        if study._independent(r):  # not the atlas's own bone nor a deformed copy of it
+            rows.append((f"{r['arm']} (independent)", a))
     s = summarise(rows, study.FIVE_TOLERANCES)
     print(f"accepted runs (rep 0, not the oracle), mean |error|; outside: any of the five "
           f"tolerances ({', '.join(study.FIVE_TOLERANCES)})")
