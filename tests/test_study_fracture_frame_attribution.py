@@ -133,14 +133,15 @@ def test_main_reads_the_recorded_true_frame_and_writes_the_summary(tmp_path, cap
 
     mod = _module()
     rec, f2m = _record(_rigid([0.0, 0.0, 25.0], [0.0, 0.0, 0.0]))
-    rec.update(ok=True, accepted=True, rep=0, arm="LHDL", patient="P", config=0,
-               truth_frame_to_mesh=f2m.tolist())
+    rec.update(ok=True, accepted=True, rep=0, arm="LHDL", atlas="LHDL", patient="P",
+               base="P", config=0, truth_frame_to_mesh=f2m.tolist())
     rec["error"].update({k: 0.0 for k in DOF})
     (tmp_path / "results.jsonl").write_text(json.dumps(rec) + "\n")
     assert mod.main([str(tmp_path), "--seed", "0"]) == 0
     s = json.loads((tmp_path / "frame_attribution.json").read_text())
     assert s["LHDL"]["n"] == 1 and s["LHDL"]["true_frame"]["outside"] == 0
     assert s["LHDL"]["measured"]["outside"] == 1  # a 25 deg turn levers the 47 mm shift
+    assert s["LHDL (independent)"]["n"] == 1  # P is not derived from LHDL's bone
     assert "LHDL" in capsys.readouterr().out
 
 
