@@ -32,7 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from kneenav.fracture.decompose import DOF, decompose, shortest_turn_deg
+from kneenav.errors import KneenavError
+from kneenav.evaluation.store import ResultStore
+from kneenav.fracture.decompose import DOF, decompose
+from kneenav.fracture.malalignment_result import score
 from kneenav.transforms import invert
 
 FRAMES = ("measured", "true_z", "true_frame", "atlas_frame")
@@ -46,9 +49,11 @@ def _study():
     return mod
 
 
-def _err(m, truth: dict) -> dict:
-    return {k: (shortest_turn_deg(getattr(m, k) - truth[k]) if k.endswith("_deg")
-                else getattr(m, k) - truth[k]) for k in DOF}
+def _err(m, truth: dict, leg_error_mm: float) -> dict:
+    """``score``'s per-DOF error of decomposition ``m``; the leg length's, no frame's, as
+    given."""
+    return score({**{k: getattr(m, k) for k in DOF}, "leg_length_mm": leg_error_mm},
+                 {**{k: truth[k] for k in DOF}, "leg_length_mm": 0.0})["error"]
 
 
 def attribute(record: dict, frame_to_mesh) -> dict:
@@ -58,9 +63,10 @@ def attribute(record: dict, frame_to_mesh) -> dict:
     D = np.asarray(record["displacement"], float)
     f2m = np.asarray(frame_to_mesh, float)
     D_scan = invert(F) @ D @ F
-    side = record["side"]
-    out = {"measured": _err(decompose(D, record["atlas_side"]), record["truth"]),
-           "true_frame": _err(decompose(invert(f2m) @ D_scan @ f2m, side), record["truth"])}
+    side, leg = record["side"], record["error"]["leg_length_mm"]
+    out = {"measured": _err(decompose(D, record["atlas_side"]), record["truth"], leg),
+           "true_frame": _err(decompose(invert(f2m) @ D_scan @ f2m, side), record["truth"],
+                              leg)}
     # the patient's z, the measured condylar line projected perpendicular to it, the
     # measured origin (a mirrored atlas's frame is a reflection of the scan: its x, lateral,
     # brought back to the scan points away from the patient's right, the truth's x)
@@ -73,16 +79,14 @@ def attribute(record: dict, frame_to_mesh) -> dict:
     G = np.eye(4)
     G[:3, 0], G[:3, 1], G[:3, 2] = x, np.cross(z, x), z
     G[:3, 3] = to_scan[:3, 3]
-    out["true_z"] = _err(decompose(invert(G) @ D_scan @ G, side), record["truth"])
+    out["true_z"] = _err(decompose(invert(G) @ D_scan @ G, side), record["truth"], leg)
     # the true motion in the measured frame: the paper's frame, the atlas's axes carried by
     # the proximal fit (both motions about the measured origin, in the atlas's side)
     if "true_motion" in record:
         T_true = np.asarray(record["true_motion"], float)
         truth = decompose(F @ T_true @ invert(F), record["atlas_side"])
         out["atlas_frame"] = _err(decompose(D, record["atlas_side"]),
-                                  {k: getattr(truth, k) for k in DOF})
-    for v in out.values():  # a length along the shaft, no frame's
-        v["leg_length_mm"] = record["error"]["leg_length_mm"]
+                                  {k: getattr(truth, k) for k in DOF}, leg)
     return out
 
 
@@ -110,12 +114,22 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, required=True, help="the study's --seed")
     ap.add_argument("--synthetic", type=int, default=7, help="the study's --synthetic")
     args = ap.parse_args(argv)
+    path = args.study_dir / "results.jsonl"
+    if not path.is_file():
+        print(f"error: no {path}: give the --out folder of a fracture study", file=sys.stderr)
+        return 2
     study = _study()
-    records = [json.loads(line) for line in
-               (args.study_dir / "results.jsonl").read_text().splitlines() if line.strip()]
-    frames, rows = {}, []
+    try:  # the study's own reader: a damaged line is an error naming it
+        records = ResultStore(path).records()
+    except KneenavError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    frames, rows, lacking = {}, [], 0
     for r in records:
         if not (r.get("ok") and r.get("accepted") and r["rep"] == 0 and r["arm"] != "own"):
+            continue
+        if not {"input_to_frame", "displacement"} <= r.keys():
+            lacking += 1  # recorded before the study kept the measured frame
             continue
         key = (r["patient"], r["config"])
         if "truth_frame_to_mesh" in r:  # recorded since 2026-12-24
@@ -132,6 +146,9 @@ def main(argv=None) -> int:
     s = summarise(rows, study.FIVE_TOLERANCES)
     print(f"accepted runs (rep 0, not the oracle), mean |error|; outside: any of the five "
           f"tolerances ({', '.join(study.FIVE_TOLERANCES)})")
+    if lacking:
+        print(f"left out: {lacking} accepted runs recorded without their measured frame "
+              "(rerun the study to include them)")
     for arm, a in s.items():
         for f in (f for f in FRAMES if f in a):
             print(f"{arm:>14} {a[f]['n']:3d} {f:>11}: " + "  ".join(

@@ -133,7 +133,8 @@ def test_main_reads_the_recorded_true_frame_and_writes_the_summary(tmp_path, cap
 
     mod = _module()
     rec, f2m = _record(_rigid([0.0, 0.0, 25.0], [0.0, 0.0, 0.0]))
-    rec.update(ok=True, accepted=True, rep=0, arm="LHDL", atlas="LHDL", patient="P",
+    rec.update(key="P/c0/LHDL/r0", ok=True, accepted=True, rep=0, arm="LHDL", atlas="LHDL",
+               patient="P",
                base="P", config=0, truth_frame_to_mesh=f2m.tolist())
     rec["error"].update({k: 0.0 for k in DOF})
     (tmp_path / "results.jsonl").write_text(json.dumps(rec) + "\n")
