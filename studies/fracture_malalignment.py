@@ -18,7 +18,8 @@ the pipeline's own deterministic samples but every piece moved by a random rigid
 different scan pose and so a different automatic start; mean and max absolute difference,
 also split by rep 0's verdict: accepted or rejected), each displaced case's error predicted
 from its floor carried through its displacement (``propagated_floor``), femoral
-version (proxy) of patient and atlas beside the rotation error, time per case, and a
+version of patient and atlas (the neck axis against the posterior condylar line,
+:mod:`kneenav.anatomy.neck`) beside the rotation error, time per case, and a
 figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
 OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
 
@@ -107,7 +108,6 @@ class CaseJob:
 
     def __call__(self) -> list[dict]:
         from kneenav.errors import KneenavError
-        from kneenav.fracture.frame import version_deg
         from kneenav.fracture.malalignment import malalignment, score
 
         pat = patients(self.n_synthetic, self.seed)[self.pid]
@@ -123,8 +123,8 @@ class CaseJob:
                "gap_mm": case.truth["gap_mm"], "oblique_deg": case.truth["oblique_deg"],
                "shortest_visible_mm": case.truth["shortest_visible_mm"],
                "truth": {k: case.truth[k] for k in DOFS},
-               "patient_version_deg": version_deg(lm),
-               "atlas_version_deg": version_deg(atlas.landmarks)}
+               "patient_version_deg": _version(surface, lm),
+               "atlas_version_deg": _version(atlas.surface, atlas.landmarks)}
         pieces = [case.proximal, case.distal, list(case.comminution)]
         if self.rep == UNDISPLACED:  # the same pieces, the distal one back in place
             back = np.linalg.inv(np.asarray(case.truth["distal_displacement_mesh"]))
@@ -166,6 +166,16 @@ class CaseJob:
                    atlas_side=atlas.landmarks.side, true_motion=motion.tolist(),
                    truth_frame_to_mesh=frame.tolist())
         return [rec]
+
+
+def _version(surface, lm) -> float:
+    """Femoral version of an intact femur (cached per femur within a worker)."""
+    from kneenav.anatomy.neck import femoral_version_deg
+
+    key = ("version", id(surface))
+    if key not in _CACHE:
+        _CACHE[key] = (surface, femoral_version_deg(surface, lm))  # holds the id's owner
+    return _CACHE[key][1]
 
 
 def _moved(mesh, T):

@@ -28,7 +28,6 @@ from ..surface import Surface
 
 __all__ = [
     "fracture_frame",
-    "version_deg",
     "section_area",
     "section_centroid",
     "section_centroids",
@@ -54,22 +53,6 @@ def fracture_frame(landmarks: FemurLandmarks) -> np.ndarray:
     F = np.eye(4)
     F[:3, 0], F[:3, 1], F[:3, 2], F[:3, 3] = x, y, z, landmarks.knee_center
     return F
-
-
-def version_deg(landmarks: FemurLandmarks) -> float:
-    """Femoral version (anteversion +, deg): the femoral neck (shaft axis -> hip centre, in
-    the transverse plane of the fracture frame) against the posterior condylar line.
-
-    A proxy from the landmarks kneenav detects (no neck axis): the head centre's offset from
-    the anatomic axis stands for the neck's direction.
-    """
-    F = fracture_frame(landmarks)
-    z = F[:3, 2]
-    a = landmarks.anatomic_axis_point
-    h = landmarks.hip_center - a
-    h = h - (h @ z) * z
-    medial = -landmarks.side_sign * (h @ F[:3, 0])
-    return float(np.degrees(np.arctan2(h @ F[:3, 1], medial)))
 
 
 def _as_trimesh(mesh) -> trimesh.Trimesh:
