@@ -163,6 +163,7 @@ class CaseJob:
                    # what propagated_floor() needs: the measured frame and displacement,
                    # the true motion of the distal piece in this run's scan coordinates
                    input_to_frame=d["input_to_frame"], displacement=d["displacement"],
+                   axial_correction_mm=r.axial_correction_mm,
                    atlas_side=atlas.landmarks.side, true_motion=motion.tolist(),
                    truth_frame_to_mesh=frame.tolist())
         return [rec]

@@ -1,0 +1,218 @@
+"""Issue #10's contralateral target against a measurement of the person's own asymmetry.
+
+The target: with the patient's mirrored contralateral femur as the atlas, every error within
+the measured left-right asymmetry of that person plus 0.5 mm / 0.5 deg. The asymmetry is
+measured here on the two **intact** femurs, without the fracture pipeline: for each case,
+the patient's intact bone surface over the proximal fragment's extent is fitted to the
+mirrored contralateral femur (started from the two femurs' landmark frames, 9-DOF scaled
+ICP on the area-weighted face centres, scales as the pipeline allows them: three with the
+femoral head in view, one without), then the intact bone over the distal fragment's extent
+rigidly to it; the distal part's pose against the contralateral's, decomposed about the
+case origin in the case frame, is the person's asymmetry in the six DOF *at that case's
+fracture level* (a transform, not six numbers). Each displaced case's error is then
+predicted from it exactly (the true motion written in that frame, after the asymmetry: as
+``fracture_malalignment.propagated_floor`` does with the pipeline's own undisplaced run),
+and the target holds for a case when measured minus predicted is within 0.5 mm / 0.5 deg
+in x, y, flexion/extension, varus/valgus and rotation. (The axial position and leg length
+come from the comminution's volume, not from the atlas's shape: reported apart.)
+
+Also printed: the asymmetry against the pipeline's own undisplaced run (rep 3: what the
+fragments' crops, cut faces and automatic start add to the anatomy), and the person's
+clinical asymmetry: femoral version (neck axis, :mod:`kneenav.anatomy.neck`), neck-shaft
+angle, head radius and hip-knee length of each femur.
+
+    python studies/fracture_contralateral_asymmetry.py --seed S [--arm contralateral|LHDL]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import fracture_malalignment as study  # noqa: E402
+
+from kneenav.errors import KneenavError  # noqa: E402
+
+#: a face of a piece lies on the intact bone surface within this (mm); cut caps lie inside
+ON_SURFACE_MM = 0.05
+DOF5 = ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg")
+
+
+def bone_samples(piece, intact) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted face centres of ``piece`` lying on the ``intact`` femur's surface."""
+    from kneenav.fracture.align import face_samples
+
+    d = intact.signed_distance(np.asarray(piece.triangles_center, float))
+    return face_samples(piece, np.abs(d) < ON_SURFACE_MM)
+
+
+def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
+    """The record ``propagated_floor`` needs (``input_to_frame``, ``displacement``,
+    ``estimate``) for the intact femurs' asymmetry at this case's level."""
+    from kneenav.anatomy.mirror import reflection
+    from kneenav.fracture.decompose import decompose, recentre
+    from kneenav.fracture.frame import fracture_frame
+    from kneenav.fracture.refine import into_frame
+    from kneenav.registration import icp
+    from kneenav.registration.damped import DAMPED_RIGID
+    from kneenav.registration.scaled import ScaledRigidModel, axis_scales
+    from kneenav.transforms import invert
+
+    atlas_side = atlas.landmarks.side
+    M = reflection((0, 0, 0), (1, 0, 0)) if atlas_side != lm.side else np.eye(4)
+    A = atlas.surface.transformed(invert(fracture_frame(atlas.landmarks)))
+    intact = surface.transformed(M)
+    prox = study._moved(case.proximal, M)
+    back = np.linalg.inv(np.asarray(case.truth["distal_displacement_mesh"]))
+    dist = study._moved(case.distal, M @ back)
+    Xp, wp = bone_samples(prox, intact)
+    # the landmark frames put the knee centres and axes together
+    start = invert(fracture_frame(lm.transformed(M)))
+    free = (True, True, True) if head else (True, False, False)
+    res9 = icp(Xp, A, init=start, model=ScaledRigidModel(free), weights=wp,
+               max_iterations=300, tolerance=1e-10)
+    s = axis_scales(res9.transform, start)
+    f = into_frame(prox, dist, A, res9.transform, s, near_planar=False)
+    Xd, wd = bone_samples(f["dist_w"], intact.transformed(f["to_w"]))
+    res_d = icp(Xd, f["A_w"], init=np.eye(4), model=DAMPED_RIGID, weights=wd,
+                max_iterations=300, tolerance=1e-10)
+    D = recentre(invert(res_d.transform), f["origin"])
+    Tc = np.eye(4)
+    Tc[:3, 3] = -f["origin"]
+    return {"input_to_frame": (Tc @ f["to_w"] @ M).tolist(), "displacement": D.tolist(),
+            "estimate": decompose(D, atlas_side).as_dict(), "atlas_side": atlas_side,
+            "proximal_rms_mm": float(res9.rms), "distal_rms_mm": float(res_d.rms),
+            "scales": [float(v) for v in s],
+            "converged": bool(res9.converged and res_d.converged)}
+
+
+def clinical(surface, lm) -> dict:
+    from kneenav.anatomy.neck import femoral_neck, femoral_version_deg
+
+    neck = femoral_neck(surface, lm)
+    return {"version_deg": femoral_version_deg(surface, lm, neck),
+            "neck_shaft_deg": neck.neck_shaft_angle_deg, "head_radius_mm": neck.head_radius_mm,
+            "length_mm": float(np.linalg.norm(lm.hip_center - lm.knee_center))}
+
+
+def cases(seed: int, arm: str) -> list[tuple[str, int, str]]:
+    """(patient, configuration, atlas) of the study's cases in ``arm``."""
+    return [(j.pid, j.config, j.atlas_name) for j in study.jobs(7, seed, quick=False)
+            if j.arm == arm and j.rep == 0]
+
+
+def assess(seed: int, arm: str, progress=None) -> dict:
+    """Per case of ``arm``: the study's run (rep 0) and undisplaced run (rep 3, the
+    pipeline's floor), the intact femurs' asymmetry, and the displaced error against the
+    asymmetry carried through the displacement. The asymmetry's axial position is the
+    run's own (from the comminution: ``axial_correction_mm``), so x and y compare the
+    registrations, not a leg-length error turned by the displacement's tilt."""
+    from kneenav.fracture.decompose import decompose
+
+    todo = cases(seed, arm)
+    if not todo:
+        raise KneenavError(f"the fracture study has no {arm!r} arm")
+    pats = study.patients(7, seed)
+    out = []
+    for pid, config, atlas_name in (progress or (lambda x: x))(todo):
+        r = study.CaseJob(pid, config, arm, atlas_name, 7, seed)()[0]
+        if not r.get("ok"):
+            out.append({"patient": pid, "config": config, "failed": r.get("reason")})
+            continue
+        fl = study.CaseJob(pid, config, arm, atlas_name, 7, seed, rep=study.UNDISPLACED)()[0]
+        pat = pats[pid]
+        case = study._CACHE[("case", pid, config, seed)]
+        a = intact_asymmetry(case, pat[0], pat[1], study.atlas_for(atlas_name, pat),
+                             r["femoral_head_in_view"])
+        Tz = np.eye(4)
+        Tz[2, 3] = -r["axial_correction_mm"]
+        D = np.asarray(a["displacement"]) @ Tz
+        fake = {**a, "ok": True, "arm": arm, "patient": pid, "config": config,
+                "rep": study.UNDISPLACED, "displacement": D.tolist(),
+                "estimate": {**decompose(D, a["atlas_side"]).as_dict(),
+                             "leg_length_mm": r["estimate"]["leg_length_mm"]}}
+        prop = study.propagated_floor([r, fake])[arm]["cases"][0]
+        out.append({"patient": pid, "config": config, "accepted": r["accepted"],
+                    "head": r["femoral_head_in_view"], "asymmetry": a["estimate"],
+                    "asymmetry_fit_rms_mm": [a["proximal_rms_mm"], a["distal_rms_mm"]],
+                    "asymmetry_converged": a["converged"],
+                    "pipeline_floor": fl["estimate"] if fl.get("ok") else None,
+                    "error": r["error"], "residual": prop["residual"],
+                    "within": bool(all(abs(prop["residual"][k]) <= 0.5 for k in DOF5))})
+    return {"arm": arm, "seed": seed, "cases": out}
+
+
+def _turn(k, v):
+    return (v + 180.0) % 360.0 - 180.0 if k.endswith("_deg") else v
+
+
+def report(res: dict, people: dict) -> None:
+    print(f"arm {res['arm']}, seed {res['seed']}: {len(res['cases'])} cases")
+    for name, c in people.items():
+        print(f"  {name}: version {c['version_deg']:.1f} deg, neck-shaft "
+              f"{c['neck_shaft_deg']:.1f} deg, head radius {c['head_radius_mm']:.1f} mm, "
+              f"hip-knee {c['length_mm']:.1f} mm")
+    short = {"x_mm": "x", "y_mm": "y", "flexion_extension_deg": "FE",
+             "varus_valgus_deg": "VV", "rotation_deg": "rot"}
+    print("  case             head acc | asymmetry (intact)            | pipeline floor - "
+          "asymmetry       | error - asymmetry carried     | within")
+    failed = [c for c in res["cases"] if "failed" in c]
+    for c in failed:
+        print(f"  {c['patient']:>12} c{c['config']}: the run failed: {c['failed']}")
+    res = {**res, "cases": [c for c in res["cases"] if "failed" not in c]}
+    for c in res["cases"]:
+        asym = " ".join(f"{c['asymmetry'][k]:6.1f}" for k in DOF5)
+        fl = ("   n/a" * 5 if c["pipeline_floor"] is None else " ".join(
+            f"{_turn(k, c['pipeline_floor'][k] - c['asymmetry'][k]):6.2f}" for k in DOF5))
+        rs = " ".join(f"{c['residual'][k]:6.2f}" for k in DOF5)
+        print(f"  {c['patient']:>12} c{c['config']} {c['head']!s:>5} {c['accepted']!s:>5} |"
+              f"{asym} |{fl} |{rs} | {c['within']}")
+    n = len(res["cases"])
+    w = sum(c["within"] for c in res["cases"])
+    acc = [c for c in res["cases"] if c["accepted"]]
+    print(f"  within the asymmetry + 0.5 mm / 0.5 deg in {', '.join(short.values())}: {w} of "
+          f"{n} ({sum(c['within'] for c in acc)} of {len(acc)} accepted)")
+    for k in DOF5:
+        r = np.abs([c["residual"][k] for c in res["cases"]])
+        print(f"    {short[k]:>3}: |error - asymmetry carried| mean {r.mean():.2f}, max "
+              f"{r.max():.2f}")
+    for k in ("z_mm", "leg_length_mm"):
+        e = np.abs([c["error"][k] for c in res["cases"]])
+        print(f"    {k} error (from the comminution, not the asymmetry): mean {e.mean():.2f},"
+              f" max {e.max():.2f}")
+
+
+def main(argv=None) -> int:
+    from tqdm import tqdm
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=0, help="the fracture study's --seed")
+    ap.add_argument("--arm", default="contralateral",
+                    help="the study's arm (contralateral: 6 cases; LHDL: 27)")
+    ap.add_argument("--json", default=None, help="also write the cases here")
+    a = ap.parse_args(argv)
+    try:
+        res = assess(a.seed, a.arm, lambda x: tqdm(x, desc=f"{a.arm} cases"))
+        people = {}
+        pats = study.patients(7, a.seed)
+        for pid, _, atlas_name in cases(a.seed, a.arm):
+            atl = study.atlas_for(atlas_name, pats[pid])
+            people.setdefault(pid, clinical(*pats[pid][:2]))
+            people.setdefault(f"{atl.name} (atlas)", clinical(atl.surface, atl.landmarks))
+    except KneenavError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    report(res, people)
+    if a.json:
+        Path(a.json).write_text(json.dumps({**res, "people": people}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,136 @@
+"""The intact femurs' asymmetry (issue #10's contralateral target): zero against the
+patient's own femur, a known twist of the atlas's distal part recovered as that rotation,
+and a displaced case's error predicted from it."""
+
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import femur_path
+from scipy.spatial.transform import Rotation
+
+from kneenav import Surface
+from kneenav.anatomy.detection import detect_landmarks
+from kneenav.atlas import Atlas
+from kneenav.fracture.decompose import DOF, Malalignment
+from kneenav.fracture.simulate import simulate_fracture
+
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_contralateral_asymmetry.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("fracture_contralateral_asymmetry", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def femur():
+    s = Surface.load(femur_path("MC22_femur_r.ply"))
+    return s, detect_landmarks(s)
+
+
+def _case(femur, m):
+    s, lm = femur
+    return simulate_fracture(s, lm, np.random.default_rng(3), gap_mm=40.0, oblique_deg=0.0,
+                             malalignment=m)
+
+
+def _turned_below(femur, case, theta_deg):
+    """The femur with everything below the middle of the gap turned by theta about the case
+    frame's z (through the case origin): an atlas whose distal part is twisted."""
+    s, lm = femur
+    F = np.asarray(case.truth["frame_to_mesh"])
+    R = np.eye(4)
+    R[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(theta_deg)]).as_matrix()
+    T = F @ R @ np.linalg.inv(F)
+    zc = -case.truth["gap_mm"] / 2  # frame z of the gap's middle
+
+    def turn(P):
+        P = np.atleast_2d(P)
+        below = (np.c_[P, np.ones(len(P))] @ np.linalg.inv(F).T)[:, 2] < zc
+        out = P.copy()
+        out[below] = (np.c_[P[below], np.ones(below.sum())] @ T.T)[:, :3]
+        return out
+
+    m = s.mesh.copy()
+    m.vertices = turn(m.vertices)
+    pts = {k: turn(getattr(lm, k))[0] for k in (
+        "knee_center", "medial_epicondyle", "lateral_epicondyle", "medial_posterior_condyle",
+        "lateral_posterior_condyle", "trochlear_groove", "intercondylar_notch")}
+    return Atlas(Surface.from_mesh(m), replace(lm, **pts), "turned")
+
+
+NO_MOTION = Malalignment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_the_patients_own_femur_has_no_asymmetry(femur):
+    mod = _module()
+    case = _case(femur, NO_MOTION)
+    a = mod.intact_asymmetry(case, *femur, Atlas(*femur, "own"), head=True)
+    for k in DOF:
+        assert abs(a["estimate"][k]) < 0.02, k
+    assert a["converged"] and a["proximal_rms_mm"] < 0.01
+
+
+def test_the_patients_own_femur_mirrored_has_no_asymmetry(femur):
+    """A right patient against a left atlas (its own femur mirrored): the pieces are
+    mirrored onto the atlas's side, as the pipeline does."""
+    from kneenav.anatomy.mirror import mirror
+
+    mod = _module()
+    case = _case(femur, NO_MOTION)
+    sm, lmm, _ = mirror(*femur)
+    a = mod.intact_asymmetry(case, *femur, Atlas(sm, lmm, "own, mirrored"), head=True)
+    assert a["atlas_side"] == "left"
+    for k in DOF:
+        assert abs(a["estimate"][k]) < 0.02, k
+
+
+@pytest.mark.parametrize("theta", [-8.0, 6.0])
+def test_a_twisted_distal_part_is_that_rotation(femur, theta):
+    """The patient's distal part sits turned by -theta against the atlas's: on a right
+    femur, turned right-hand about +z (proximal) is internal, so rotation = +theta."""
+    mod = _module()
+    case = _case(femur, NO_MOTION)
+    a = mod.intact_asymmetry(case, *femur, _turned_below(femur, case, theta), head=True)
+    e = a["estimate"]
+    assert e["rotation_deg"] == pytest.approx(theta, abs=0.05)
+    for k in ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg"):
+        assert abs(e[k]) < 0.05, k
+
+
+def test_the_pipelines_error_is_the_asymmetry_carried_through_the_displacement(femur):
+    """The pipeline on a displaced case with an atlas twisted 7 deg below the gap: its error
+    is that asymmetry carried through the displacement (within 0.1 mm / 0.1 deg), which is
+    not the asymmetry's own numbers once the fragment is turned 30 deg about the shaft."""
+    from kneenav.fracture.malalignment import malalignment, score
+
+    mod = _module()
+    m = Malalignment(12.0, -20.0, 4.0, 8.0, -5.0, 30.0)
+    case = _case(femur, m)
+    atlas = _turned_below(femur, case, 7.0)
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "right", atlas)
+    d = r.as_dict()
+    truth = {**{k: getattr(m, k) for k in DOF}, "leg_length_mm": case.truth["gap_mm"]}
+    r0 = {"ok": True, "arm": "x", "patient": "p", "config": 0, "rep": 0, "accepted": r.accepted,
+          "input_to_frame": d["input_to_frame"], "displacement": d["displacement"],
+          "true_motion": case.truth["distal_displacement_mesh"], "atlas_side": "right",
+          "estimate": {k: d[k] for k in truth}, "truth": truth}
+    a = mod.intact_asymmetry(case, *femur, atlas, head=r.femoral_head_in_view)
+    Tz = np.eye(4)
+    Tz[2, 3] = -r.axial_correction_mm
+    fake = {**a, "ok": True, "arm": "x", "patient": "p", "config": 0,
+            "rep": mod.study.UNDISPLACED,
+            "displacement": (np.asarray(a["displacement"]) @ Tz).tolist(),
+            "estimate": {**a["estimate"], "leg_length_mm": d["leg_length_mm"]}}
+    res = mod.study.propagated_floor([r0, fake])["x"]["cases"][0]["residual"]
+    for k in mod.DOF5:
+        assert abs(res[k]) < 0.1, (k, res)
+    err = score(d, truth)["error"]
+    assert err["rotation_deg"] == pytest.approx(7.0, abs=0.1)
+    # turned 30 deg about the shaft, the twist is no longer the asymmetry's x/y
+    assert max(abs(err[k] - a["estimate"][k]) for k in ("x_mm", "y_mm")) > 1.0
