@@ -225,6 +225,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "flagged": r["rotation_ambiguous"] or not r.get("fits_converged", True),
              "accepted": not _unreliable(r),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
+             "head": bool(r.get("femoral_head_in_view", False)),
              "truth_x_mm": r["truth"]["x_mm"], "truth_y_mm": r["truth"]["y_mm"],
              # angle errors as the shortest turn also in records stored before score()
              # wrapped them (the results file is resumable)
@@ -291,6 +292,7 @@ def analyse(records: list[dict], out: Path) -> dict:
     summary["floor"] = floor(df)
     summary["propagated_floor"] = propagated_floor(records)
     summary["rotation_lever"] = rotation_lever(arms)
+    summary["version_lever"] = version_lever(base)
     summary["repeatability"] = {name: repeatability(df, k)
                                 for name, k in (("samples", 1), ("pose", 2))}
     summary["rotation_vs_version"] = base[base.arm != "own"][
@@ -471,6 +473,24 @@ def rotation_lever(arms) -> dict:
     return out
 
 
+def version_lever(base) -> dict:
+    """How much of the accepted rotation error the atlas's femoral version explains: per
+    arm (not ``own``) and with / without the femoral head in view, the Pearson r and the
+    least-squares slope of the rotation error on the version difference (atlas - patient),
+    and the mean |version difference| and |rotation error| (deg)."""
+    out = {}
+    g0 = base[(base.rep == 0) & base.accepted & (base.arm != "own")]
+    for (arm, head), g in g0.groupby(["arm", "head"]):
+        dv, e = g.version_diff_deg.to_numpy(), g.rotation_deg.to_numpy()
+        fit = len(g) > 2 and dv.std() > 0 and e.std() > 0
+        out[f"{arm}, {'head' if head else 'no head'} in view"] = {
+            "n": int(len(g)), "r": float(np.corrcoef(dv, e)[0, 1]) if fit else None,
+            "slope": float(np.polyfit(dv, e, 1)[0]) if fit else None,
+            "version_diff_mean": float(np.abs(dv).mean()),
+            "rotation_error_mean": float(np.abs(e).mean())}
+    return out
+
+
 def repeatability(df, rep: int) -> dict:
     """Mean and max |difference| per DOF between the LHDL runs rep 0 and ``rep``: all
     cases, and split by rep 0's verdict (accepted: every DOF vouched for; rejected: some
@@ -561,6 +581,14 @@ def print_summary(s: dict) -> None:
                   f"{v['y_mm'][0]:.2f} -> {v['y_mm'][1]:.2f}"
                   + (f" (r = {v['corr'][0]:.2f} / {v['corr'][1]:.2f})" if v["corr"] else "")
                   for arm, v in lever.items()))
+    vl = s.get("version_lever", {})
+    if vl:
+        print("rotation error against the femoral version difference (atlas - patient, neck "
+              "axis; accepted): " + "; ".join(
+                  f"{k} ({v['n']}): mean |version diff| {v['version_diff_mean']:.1f}, |rotation"
+                  f" error| {v['rotation_error_mean']:.1f}"
+                  + (f", r = {v['r']:.2f}, slope {v['slope']:.2f}" if v["r"] is not None
+                     else "") for k, v in vl.items()))
     for name, rep in s["repeatability"].items():
         if not rep:
             continue

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 _PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_malalignment.py"
 
@@ -49,3 +50,19 @@ def test_angle_differences_are_the_shortest_turn():
     np.testing.assert_allclose(out.rotation_deg, [-2.0, 15.0])
     np.testing.assert_allclose(out.x_mm, [300.0, -300.0])
     np.testing.assert_allclose(study._turn(pd.Series([350.0], name="rotation_deg")), [-10.0])
+
+
+def test_version_lever_recovers_a_known_share_of_the_version_difference():
+    study = _study()
+    rng = np.random.default_rng(5)
+    dv = rng.uniform(-20, 20, 30)
+    head = np.arange(30) % 2 == 0
+    rot = np.where(head, 0.4, 0.9) * dv + rng.normal(scale=0.01, size=30)
+    df = pd.DataFrame({"arm": "LHDL", "rep": 0, "accepted": True, "head": head,
+                       "version_diff_deg": dv, "rotation_deg": rot})
+    df = pd.concat([df, df.assign(arm="own"), df.assign(accepted=False, rotation_deg=99.0)])
+    out = study.version_lever(df)
+    assert set(out) == {"LHDL, head in view", "LHDL, no head in view"}
+    assert out["LHDL, head in view"]["slope"] == pytest.approx(0.4, abs=0.01)
+    assert out["LHDL, no head in view"]["slope"] == pytest.approx(0.9, abs=0.01)
+    assert out["LHDL, head in view"]["n"] == 15 and out["LHDL, head in view"]["r"] > 0.99
