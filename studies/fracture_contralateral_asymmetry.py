@@ -56,9 +56,10 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
     """The record ``propagated_floor`` needs (``input_to_frame``, ``displacement``,
     ``estimate``) for the intact femurs' asymmetry at this case's level."""
     from kneenav.anatomy.mirror import reflection
+    from kneenav.fracture.align import FIT_NORMALS, settled
     from kneenav.fracture.decompose import decompose, recentre
     from kneenav.fracture.frame import fracture_frame
-    from kneenav.fracture.refine import into_frame
+    from kneenav.fracture.refine import into_frame, within_scale_range
     from kneenav.registration import icp
     from kneenav.registration.damped import DAMPED_RIGID
     from kneenav.registration.scaled import ScaledRigidModel, axis_scales
@@ -74,14 +75,20 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
     Xp, wp = bone_samples(prox, intact)
     # the landmark frames put the knee centres and axes together
     start = invert(fracture_frame(lm.transformed(M)))
-    free = (True, True, True) if head else (True, False, False)
-    res9 = icp(Xp, A, init=start, model=ScaledRigidModel(free), weights=wp,
-               max_iterations=300, tolerance=1e-10)
-    s = axis_scales(res9.transform, start)
+    # the pipeline's scale rule: three with the femoral head in view, else one; one also
+    # where three leave the plausible range
+    for free in ([(True, True, True)] if head else []) + [(True, False, False)]:
+        model = ScaledRigidModel(free, about=start)
+        res9 = settled(icp(Xp, A, init=start, model=model, weights=wp, normals=FIT_NORMALS,
+                           max_iterations=300, tolerance=1e-10), Xp, A, model, weights=wp)
+        s = axis_scales(res9.transform, start)
+        if within_scale_range(s):
+            break
     f = into_frame(prox, dist, A, res9.transform, s, near_planar=False)
     Xd, wd = bone_samples(f["dist_w"], intact.transformed(f["to_w"]))
-    res_d = icp(Xd, f["A_w"], init=np.eye(4), model=DAMPED_RIGID, weights=wd,
-                max_iterations=300, tolerance=1e-10)
+    res_d = settled(icp(Xd, f["A_w"], init=np.eye(4), model=DAMPED_RIGID, weights=wd,
+                        normals=FIT_NORMALS, max_iterations=300, tolerance=1e-10),
+                    Xd, f["A_w"], DAMPED_RIGID, weights=wd)
     D = recentre(invert(res_d.transform), f["origin"])
     Tc = np.eye(4)
     Tc[:3, 3] = -f["origin"]
@@ -90,6 +97,22 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
             "proximal_rms_mm": float(res9.rms), "distal_rms_mm": float(res_d.rms),
             "scales": [float(v) for v in s],
             "converged": bool(res9.converged and res_d.converged)}
+
+
+def as_floor(a: dict, run: dict) -> dict:
+    """The asymmetry ``a`` as the undisplaced record of ``run`` (a study record, rep 0) for
+    ``propagated_floor``, with the run's own axial position: the pipeline moves its
+    registered distal fragment along z to where the comminution puts it
+    (``Td = Tz(axial) Td``, so the displacement gains ``Tz(-axial)`` on the right)."""
+    from kneenav.fracture.decompose import decompose
+
+    Tz = np.eye(4)
+    Tz[2, 3] = -run["axial_correction_mm"]
+    D = np.asarray(a["displacement"]) @ Tz
+    return {**a, "ok": True, "arm": run["arm"], "patient": run["patient"],
+            "config": run["config"], "rep": study.UNDISPLACED, "displacement": D.tolist(),
+            "estimate": {**decompose(D, a["atlas_side"]).as_dict(),
+                         "leg_length_mm": run["estimate"]["leg_length_mm"]}}
 
 
 def clinical(surface, lm) -> dict:
@@ -130,21 +153,26 @@ def assess(seed: int, arm: str, progress=None) -> dict:
         case = study._CACHE[("case", pid, config, seed)]
         a = intact_asymmetry(case, pat[0], pat[1], study.atlas_for(atlas_name, pat),
                              r["femoral_head_in_view"])
-        Tz = np.eye(4)
-        Tz[2, 3] = -r["axial_correction_mm"]
-        D = np.asarray(a["displacement"]) @ Tz
-        fake = {**a, "ok": True, "arm": arm, "patient": pid, "config": config,
-                "rep": study.UNDISPLACED, "displacement": D.tolist(),
-                "estimate": {**decompose(D, a["atlas_side"]).as_dict(),
-                             "leg_length_mm": r["estimate"]["leg_length_mm"]}}
+        fake = as_floor(a, r)
         prop = study.propagated_floor([r, fake])[arm]["cases"][0]
+        floor = None
+        if fl.get("ok"):  # the asymmetry with the undisplaced run's own axial position
+            Tf = np.eye(4)
+            Tf[2, 3] = -fl["axial_correction_mm"]
+            asym_f = decompose(np.asarray(a["displacement"]) @ Tf, a["atlas_side"]).as_dict()
+            floor = {k: fl["estimate"][k] - asym_f[k] for k in DOF5}
         out.append({"patient": pid, "config": config, "accepted": r["accepted"],
-                    "head": r["femoral_head_in_view"], "asymmetry": a["estimate"],
+                    "head": r["femoral_head_in_view"],
+                    # with the run's axial position, as the prediction uses it
+                    "asymmetry": {k: fake["estimate"][k] for k in DOF5},
+                    "scales_asymmetry_minus_run": float(np.max(np.abs(
+                        np.subtract(a["scales"], r["scales"])))),
                     "asymmetry_fit_rms_mm": [a["proximal_rms_mm"], a["distal_rms_mm"]],
                     "asymmetry_converged": a["converged"],
-                    "pipeline_floor": fl["estimate"] if fl.get("ok") else None,
+                    "floor_minus_asymmetry": floor,
                     "error": r["error"], "residual": prop["residual"],
-                    "within": bool(all(abs(prop["residual"][k]) <= 0.5 for k in DOF5))})
+                    "within": bool(a["converged"] and all(abs(prop["residual"][k]) <= 0.5
+                                                          for k in DOF5))})
     return {"arm": arm, "seed": seed, "cases": out}
 
 
@@ -168,11 +196,16 @@ def report(res: dict, people: dict) -> None:
     res = {**res, "cases": [c for c in res["cases"] if "failed" not in c]}
     for c in res["cases"]:
         asym = " ".join(f"{c['asymmetry'][k]:6.1f}" for k in DOF5)
-        fl = ("   n/a" * 5 if c["pipeline_floor"] is None else " ".join(
-            f"{_turn(k, c['pipeline_floor'][k] - c['asymmetry'][k]):6.2f}" for k in DOF5))
+        f = c["floor_minus_asymmetry"]
+        fl = "   n/a" * 5 if f is None else " ".join(f"{_turn(k, f[k]):6.2f}" for k in DOF5)
         rs = " ".join(f"{c['residual'][k]:6.2f}" for k in DOF5)
         print(f"  {c['patient']:>12} c{c['config']} {c['head']!s:>5} {c['accepted']!s:>5} |"
               f"{asym} |{fl} |{rs} | {c['within']}")
+    loose = [c for c in res["cases"] if not c["asymmetry_converged"]]
+    for c in loose:
+        print(f"  {c['patient']:>12} c{c['config']}: the intact femurs' fit did not converge;"
+              " not counted")
+    res = {**res, "cases": [c for c in res["cases"] if c["asymmetry_converged"]]}
     n = len(res["cases"])
     w = sum(c["within"] for c in res["cases"])
     acc = [c for c in res["cases"] if c["accepted"]]
@@ -182,6 +215,8 @@ def report(res: dict, people: dict) -> None:
         r = np.abs([c["residual"][k] for c in res["cases"]])
         print(f"    {short[k]:>3}: |error - asymmetry carried| mean {r.mean():.2f}, max "
               f"{r.max():.2f}")
+    print("    scales, asymmetry fit against the run's: max |difference| "
+          f"{max(c['scales_asymmetry_minus_run'] for c in res['cases']):.3f}")
     for k in ("z_mm", "leg_length_mm"):
         e = np.abs([c["error"][k] for c in res["cases"]])
         print(f"    {k} error (from the comminution, not the asymmetry): mean {e.mean():.2f},"
@@ -203,8 +238,10 @@ def main(argv=None) -> int:
         pats = study.patients(7, a.seed)
         for pid, _, atlas_name in cases(a.seed, a.arm):
             atl = study.atlas_for(atlas_name, pats[pid])
-            people.setdefault(pid, clinical(*pats[pid][:2]))
-            people.setdefault(f"{atl.name} (atlas)", clinical(atl.surface, atl.landmarks))
+            if pid not in people:
+                people[pid] = clinical(*pats[pid][:2])
+            if f"{atl.name} (atlas)" not in people:
+                people[f"{atl.name} (atlas)"] = clinical(atl.surface, atl.landmarks)
     except KneenavError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -62,7 +62,7 @@ def test_real_femurs_have_a_plausible_neck(name):
     assert 115 < neck.neck_shaft_angle_deg < 145  # normal adult range, within the check's
     assert lo < neck.neck_shaft_angle_deg < hi
     assert 18 < neck.head_radius_mm < 28
-    assert neck.isthmus_area_mm2 < np.pi * neck.head_radius_mm**2
+    assert neck.isthmus_area_mm2 < 0.6 * np.pi * neck.head_radius_mm**2
     assert -10 < femoral_version_deg(s, lm, neck) < 35
 
 

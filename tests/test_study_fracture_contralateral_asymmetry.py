@@ -39,13 +39,16 @@ def _case(femur, m):
                              malalignment=m)
 
 
-def _turned_below(femur, case, theta_deg):
+def _turned_below(femur, case, theta_deg, tilt_deg=0.0, shift_mm=0.0):
     """The femur with everything below the middle of the gap turned by theta about the case
-    frame's z (through the case origin): an atlas whose distal part is twisted."""
+    frame's z (through the case origin), optionally also tilted about its x and moved along
+    z: an atlas whose distal part is twisted (tilted, lower)."""
     s, lm = femur
     F = np.asarray(case.truth["frame_to_mesh"])
     R = np.eye(4)
-    R[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(theta_deg)]).as_matrix()
+    R[:3, :3] = (Rotation.from_rotvec([np.radians(tilt_deg), 0, 0])
+                 * Rotation.from_rotvec([0, 0, np.radians(theta_deg)])).as_matrix()
+    R[2, 3] = shift_mm
     T = F @ R @ np.linalg.inv(F)
     zc = -case.truth["gap_mm"] / 2  # frame z of the gap's middle
 
@@ -62,6 +65,17 @@ def _turned_below(femur, case, theta_deg):
         "knee_center", "medial_epicondyle", "lateral_epicondyle", "medial_posterior_condyle",
         "lateral_posterior_condyle", "trochlear_groove", "intercondylar_notch")}
     return Atlas(Surface.from_mesh(m), replace(lm, **pts), "turned")
+
+
+def _off_landmarks(lm):
+    """The same femur's landmarks moved 3 mm and turned 2 deg: the fits start off."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians([1.0, -1.0, 1.5])).as_matrix()
+    T[:3, 3] = [2.0, -1.5, 1.5]
+    c = lm.knee_center
+    C = np.eye(4)
+    C[:3, 3] = c
+    return lm.transformed(C @ T @ np.linalg.inv(C))
 
 
 NO_MOTION = Malalignment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -90,6 +104,21 @@ def test_the_patients_own_femur_mirrored_has_no_asymmetry(femur):
         assert abs(a["estimate"][k]) < 0.02, k
 
 
+@pytest.mark.parametrize("head", [True, False])
+def test_no_asymmetry_is_found_from_an_offset_start(femur, head):
+    """The patient's own femur with its landmarks 3 mm / 2 deg off: the fits must move back
+    to the identity (no motion reads the same in any frame), with the femoral head in view
+    (three scales) or a proximal piece of shaft (one scale; cropped by a 30.5 cm scan)."""
+    mod = _module()
+    s, lm = femur
+    case = simulate_fracture(s, lm, np.random.default_rng(3), gap_mm=30.0, oblique_deg=0.0,
+                             malalignment=NO_MOTION, fov_mm=None if head else 305.0)
+    a = mod.intact_asymmetry(case, s, lm, Atlas(s, _off_landmarks(lm), "own, off"), head=head)
+    assert a["converged"]
+    for k in DOF:
+        assert abs(a["estimate"][k]) < 0.05, (k, a["estimate"])
+
+
 @pytest.mark.parametrize("theta", [-8.0, 6.0])
 def test_a_twisted_distal_part_is_that_rotation(femur, theta):
     """The patient's distal part sits turned by -theta against the atlas's: on a right
@@ -104,33 +133,30 @@ def test_a_twisted_distal_part_is_that_rotation(femur, theta):
 
 
 def test_the_pipelines_error_is_the_asymmetry_carried_through_the_displacement(femur):
-    """The pipeline on a displaced case with an atlas twisted 7 deg below the gap: its error
-    is that asymmetry carried through the displacement (within 0.1 mm / 0.1 deg), which is
-    not the asymmetry's own numbers once the fragment is turned 30 deg about the shaft."""
+    """The pipeline on a displaced case with an atlas whose part below the gap is twisted
+    7 deg, tilted 4 deg and 6 mm lower (so the run's axial position, from the comminution,
+    is not the registration's): its error is that asymmetry carried through the displacement
+    (within 0.1 mm / 0.1 deg), which is not the asymmetry's own numbers once the fragment is
+    turned 30 deg about the shaft."""
     from kneenav.fracture.malalignment import malalignment, score
 
     mod = _module()
     m = Malalignment(12.0, -20.0, 4.0, 8.0, -5.0, 30.0)
     case = _case(femur, m)
-    atlas = _turned_below(femur, case, 7.0)
+    atlas = _turned_below(femur, case, 7.0, tilt_deg=4.0, shift_mm=-6.0)
     r = malalignment(case.proximal, case.distal, list(case.comminution), "right", atlas)
     d = r.as_dict()
     truth = {**{k: getattr(m, k) for k in DOF}, "leg_length_mm": case.truth["gap_mm"]}
     r0 = {"ok": True, "arm": "x", "patient": "p", "config": 0, "rep": 0, "accepted": r.accepted,
           "input_to_frame": d["input_to_frame"], "displacement": d["displacement"],
           "true_motion": case.truth["distal_displacement_mesh"], "atlas_side": "right",
-          "estimate": {k: d[k] for k in truth}, "truth": truth}
+          "estimate": {k: d[k] for k in truth}, "truth": truth,
+          "axial_correction_mm": r.axial_correction_mm}
     a = mod.intact_asymmetry(case, *femur, atlas, head=r.femoral_head_in_view)
-    Tz = np.eye(4)
-    Tz[2, 3] = -r.axial_correction_mm
-    fake = {**a, "ok": True, "arm": "x", "patient": "p", "config": 0,
-            "rep": mod.study.UNDISPLACED,
-            "displacement": (np.asarray(a["displacement"]) @ Tz).tolist(),
-            "estimate": {**a["estimate"], "leg_length_mm": d["leg_length_mm"]}}
-    res = mod.study.propagated_floor([r0, fake])["x"]["cases"][0]["residual"]
+    res = mod.study.propagated_floor([r0, mod.as_floor(a, r0)])["x"]["cases"][0]["residual"]
     for k in mod.DOF5:
         assert abs(res[k]) < 0.1, (k, res)
+    assert abs(r.axial_correction_mm) > 3.0  # the axial correction matters here
     err = score(d, truth)["error"]
-    assert err["rotation_deg"] == pytest.approx(7.0, abs=0.1)
     # turned 30 deg about the shaft, the twist is no longer the asymmetry's x/y
     assert max(abs(err[k] - a["estimate"][k]) for k in ("x_mm", "y_mm")) > 1.0

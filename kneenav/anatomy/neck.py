@@ -11,7 +11,7 @@ condylar line: the femoral torsion a periaxial malrotation is measured against
 (anteversion +, either side).
 
 Plausibility (each failure a :class:`KneenavError` saying what to check): the iteration
-converges, every section finds the neck, the narrowest neck section is smaller than the
+converges, every section finds the neck, the narrowest neck section is at most 80 % of the
 head's great circle, the neck-shaft angle lies in ``NECK_SHAFT_RANGE_DEG`` and the version
 in ``VERSION_RANGE_DEG``.
 """
@@ -39,6 +39,9 @@ NECK_WIDENING = 1.25
 NECK_SHAFT_RANGE_DEG = (100.0, 160.0)
 #: plausible femoral version (deg): marked retroversion to marked anteversion
 VERSION_RANGE_DEG = (-30.0, 60.0)
+#: the narrowest neck section is at most this fraction of the head's great circle (real
+#: necks: ~0.45)
+ISTHMUS_MAX = 0.8
 #: the shell (head radii) whose surface points the first neck direction
 START_SHELL = (1.15, 1.45)
 _MAX_STEPS = 30
@@ -154,7 +157,7 @@ def femoral_neck(mesh, landmarks: FemurLandmarks) -> FemoralNeck:
         raise KneenavError(f"the femoral neck axis makes {nsa:.0f} deg with the shaft, outside "
                            f"{lo:.0f}-{hi:.0f} deg: the hip centre or the shaft axis is wrong")
     isthmus = float(areas.min())
-    if isthmus >= np.pi * r * r:
+    if isthmus >= ISTHMUS_MAX * np.pi * r * r:
         raise KneenavError(f"the femoral neck section ({isthmus:.0f} mm^2) is no narrower than "
                            "the head: this is not a femoral neck; check the mesh")
     return FemoralNeck(c, d, r, nsa, isthmus, steps)
