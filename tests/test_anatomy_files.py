@@ -175,6 +175,8 @@ def test_plot_and_cli(atlas, tmp_path, capsys):
     for key in ("femoral head radius", "mechanical-anatomic angle", "epicondylar width",
                 "AP axis vs epicondylar axis", "distal ML width", "distal AP depth"):
         assert key in text
+    assert "neck-shaft angle                 126.1 deg" in text
+    assert "femoral version (anteversion +)  22.4 deg" in text
     assert read_landmarks(out).side == "right" and (tmp_path / "p.png").exists()
     assert main(["landmarks", str(mesh), "--side", "left"]) == 2
     assert "error:" in capsys.readouterr().err

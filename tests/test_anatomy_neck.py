@@ -144,3 +144,15 @@ def test_an_implausible_version_is_refused():
                   lateral_posterior_condyle=c + R @ (lm.lateral_posterior_condyle - c))
     with pytest.raises(KneenavError, match="version"):
         femoral_version_deg(s, bad)
+
+
+def test_the_landmarks_command_says_why_the_neck_was_not_measured():
+    from kneenav.cli.landmarks import _neck_rows
+
+    s, lm = _femur("LHDL_CT_femur_r.ply")
+    moved = lm.transformed(np.array([[1, 0, 0, 150.0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                     [0, 0, 0, 1]]))
+    (name, text), = _neck_rows(s, moved)
+    assert name == "femoral neck" and text.startswith("not measured: ")
+    assert [r[0] for r in _neck_rows(s, lm)] == ["neck-shaft angle",
+                                                 "femoral version (anteversion +)"]

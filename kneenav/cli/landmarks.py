@@ -22,6 +22,21 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _neck_rows(surface, lm) -> list:
+    """Neck-shaft angle and femoral version, or why the neck was not measured (the landmarks
+    stand without it)."""
+    from ..anatomy.neck import femoral_neck, femoral_version_deg
+    from ..errors import KneenavError
+
+    try:
+        neck = femoral_neck(surface, lm)
+        version = femoral_version_deg(surface, lm, neck)
+    except KneenavError as exc:
+        return [("femoral neck", f"not measured: {exc}")]
+    return [("neck-shaft angle", f"{neck.neck_shaft_angle_deg:.1f} deg"),
+            ("femoral version (anteversion +)", f"{version:.1f} deg")]
+
+
 def run(args: argparse.Namespace) -> int:
     # check where the results go before the detection runs
     if args.out:
@@ -49,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         ("mechanical-anatomic angle", f"{m['mechanical_anatomic_angle_deg']:.1f} deg"),
         ("AP axis vs epicondylar axis", f"{m['ap_vs_epicondylar_angle_deg']:.1f} deg"),
         ("posterior condylar angle", f"{m['posterior_condylar_angle_deg']:.1f} deg"),
+        *_neck_rows(surface, lm),
     ]
     print(f"{surface.name}:")
     for k, v in rows:
