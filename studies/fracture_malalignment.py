@@ -300,6 +300,7 @@ def analyse(records: list[dict], out: Path) -> dict:
         "records")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _figure(base, out / "error_vs_gap.png")
+    _version_figure(base, out / "rotation_vs_version.png")
     return summary
 
 
@@ -531,6 +532,33 @@ def _figure(df, path: Path) -> None:
     plt.close(fig)
 
 
+def _version_figure(base, path: Path) -> None:
+    """Accepted rotation errors against the atlas-patient version difference, head in view
+    or a proximal piece of shaft, one colour per arm, with the identity line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g0 = base[(base.rep == 0) & base.accepted & (base.arm != "own")]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharex=True, sharey=True)
+    for ax, head in zip(axes, (True, False), strict=True):
+        for arm, g in g0[g0["head"] == head].groupby("arm"):
+            ax.scatter(g.version_diff_deg, g.rotation_deg, s=16, label=arm)
+        lim = max(25.0, float(np.abs(g0[["version_diff_deg", "rotation_deg"]]).max().max()))
+        ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.7, label="error = version difference")
+        ax.axhline(0, color="k", lw=0.4)
+        ax.axvline(0, color="k", lw=0.4)
+        ax.set_title("femoral head in view" if head else "proximal piece of shaft")
+        ax.set_xlabel("femoral version, atlas - patient (deg, neck axis)")
+    axes[0].set_ylabel("periaxial rotation error (deg)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("accepted runs: rotation error against the atlas's femoral version")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def print_summary(s: dict) -> None:
     print(f"{s['cases']} cases per arm; failed runs: {len(s['failed'])}")
     for f in s["failed"]:
@@ -635,7 +663,7 @@ def main(argv=None) -> int:
     run_jobs(todo, store, workers=args.workers, scheduler=args.scheduler, desc="fracture cases")
     summary = analyse(store.records(), out)
     print_summary(summary)
-    print(f"summary.json and error_vs_gap.png written to {out}")
+    print(f"summary.json, error_vs_gap.png and rotation_vs_version.png written to {out}")
     return 0
 
 

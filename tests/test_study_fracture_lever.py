@@ -66,3 +66,14 @@ def test_version_lever_recovers_a_known_share_of_the_version_difference():
     assert out["LHDL, head in view"]["slope"] == pytest.approx(0.4, abs=0.01)
     assert out["LHDL, no head in view"]["slope"] == pytest.approx(0.9, abs=0.01)
     assert out["LHDL, head in view"]["n"] == 15 and out["LHDL, head in view"]["r"] > 0.99
+
+
+def test_version_figure_is_drawn_for_both_proximal_kinds(tmp_path):
+    study = _study()
+    rng = np.random.default_rng(2)
+    dv = rng.uniform(-20, 20, 12)
+    df = pd.DataFrame({"arm": ["LHDL", "MC22_r"] * 6, "rep": 0, "accepted": True,
+                       "head": np.arange(12) < 6, "version_diff_deg": dv,
+                       "rotation_deg": 0.4 * dv})
+    study._version_figure(df, tmp_path / "v.png")
+    assert (tmp_path / "v.png").stat().st_size > 20_000
