@@ -7,7 +7,10 @@ the patient's intact bone surface over the proximal fragment's extent is fitted 
 mirrored contralateral femur (started from the two femurs' landmark frames, 9-DOF scaled
 ICP on the area-weighted face centres, scales as the pipeline allows them: three with the
 femoral head in view, one without), then the intact bone over the distal fragment's extent
-rigidly to it; the distal part's pose against the contralateral's, decomposed about the
+rigidly to it (both the distal fit and a proximal piece of shaft's started at turns about
+the shaft and shifts along it, the lowest RMS kept: a piece of shaft leaves both to
+basins); the
+distal part's pose against the contralateral's, decomposed about the
 case origin in the case frame, is the person's asymmetry in the six DOF *at that case's
 fracture level* (a transform, not six numbers). Each displaced case's error is then
 predicted from it exactly (the true motion written in that frame, after the asymmetry: as
@@ -41,6 +44,12 @@ from kneenav.errors import KneenavError  # noqa: E402
 
 #: a face of a piece lies on the intact bone surface within this (mm); cut caps lie inside
 ON_SURFACE_MM = 0.05
+#: the starts of the distal fit, turned about the shaft (deg) and moved along it (mm), and of
+#: a proximal piece of shaft's (the turns, moved by -10 / 0 / 10 mm): the shaft leaves both
+#: to basins (from the landmark pose alone a distal fit ended 0.09 mm RMS worse, 3.5 deg
+#: away, than the one reached from 5 mm up, which the pipeline had found)
+PERIAXIAL_STARTS_DEG = (-20.0, -10.0, 0.0, 10.0, 20.0)
+AXIAL_STARTS_MM = (-10.0, -5.0, 0.0, 5.0, 10.0)
 DOF5 = ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg", "rotation_deg")
 
 
@@ -52,9 +61,12 @@ def bone_samples(piece, intact) -> tuple[np.ndarray, np.ndarray]:
     return face_samples(piece, np.abs(d) < ON_SURFACE_MM)
 
 
-def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
+def intact_asymmetry(case, surface, lm, atlas, head: bool, turns=None, shifts=None) -> dict:
     """The record ``propagated_floor`` needs (``input_to_frame``, ``displacement``,
-    ``estimate``) for the intact femurs' asymmetry at this case's level."""
+    ``estimate``) for the intact femurs' asymmetry at this case's level. ``turns`` (deg) and
+    ``shifts`` (mm): the starts about and along the shaft (default the module's)."""
+    turns = PERIAXIAL_STARTS_DEG if turns is None else tuple(turns)
+    shifts = AXIAL_STARTS_MM if shifts is None else tuple(shifts)
     from kneenav.anatomy.mirror import reflection
     from kneenav.fracture.align import FIT_NORMALS, settled
     from kneenav.fracture.decompose import decompose, recentre
@@ -63,7 +75,7 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
     from kneenav.registration import icp
     from kneenav.registration.damped import DAMPED_RIGID
     from kneenav.registration.scaled import ScaledRigidModel, axis_scales
-    from kneenav.transforms import invert
+    from kneenav.transforms import apply, invert
 
     atlas_side = atlas.landmarks.side
     M = reflection((0, 0, 0), (1, 0, 0)) if atlas_side != lm.side else np.eye(4)
@@ -73,22 +85,34 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
     back = np.linalg.inv(np.asarray(case.truth["distal_displacement_mesh"]))
     dist = study._moved(case.distal, M @ back)
     Xp, wp = bone_samples(prox, intact)
-    # the landmark frames put the knee centres and axes together
-    start = invert(fracture_frame(lm.transformed(M)))
-    # the pipeline's scale rule: three with the femoral head in view, else one; one also
-    # where three leave the plausible range
-    for free in ([(True, True, True)] if head else []) + [(True, False, False)]:
-        model = ScaledRigidModel(free, about=start)
-        res9 = settled(icp(Xp, A, init=start, model=model, weights=wp, normals=FIT_NORMALS,
-                           max_iterations=300, tolerance=1e-10), Xp, A, model, weights=wp)
-        s = axis_scales(res9.transform, start)
-        if within_scale_range(s):
-            break
+    # the landmark frames put the knee centres and axes together; a piece of shaft (no
+    # head) and the distal part are also started turned about the shaft, lowest RMS kept
+    landmark_start = invert(fracture_frame(lm.transformed(M)))
+    best9 = None
+    grid = [(t, z) for t in turns for z in sorted({min(shifts), 0.0, max(shifts)})]
+    for turn, shift in (grid if not head else [(0.0, 0.0)]):
+        start = _turned(landmark_start, turn, apply(landmark_start, Xp), shift)
+        # the pipeline's scale rule: three with the femoral head in view, else one; one
+        # also where three leave the plausible range
+        for free in ([(True, True, True)] if head else []) + [(True, False, False)]:
+            model = ScaledRigidModel(free, about=start)
+            res9 = settled(icp(Xp, A, init=start, model=model, weights=wp,
+                               normals=FIT_NORMALS, max_iterations=300, tolerance=1e-10),
+                           Xp, A, model, weights=wp)
+            s = axis_scales(res9.transform, start)
+            if within_scale_range(s):
+                break
+        if best9 is None or res9.rms < best9[0].rms:
+            best9 = (res9, s)
+    res9, s = best9
     f = into_frame(prox, dist, A, res9.transform, s, near_planar=False)
     Xd, wd = bone_samples(f["dist_w"], intact.transformed(f["to_w"]))
-    res_d = settled(icp(Xd, f["A_w"], init=np.eye(4), model=DAMPED_RIGID, weights=wd,
-                        normals=FIT_NORMALS, max_iterations=300, tolerance=1e-10),
-                    Xd, f["A_w"], DAMPED_RIGID, weights=wd)
+    res_d = min((settled(icp(Xd, f["A_w"], init=_turned(np.eye(4), turn, Xd, shift),
+                             model=DAMPED_RIGID, weights=wd, normals=FIT_NORMALS,
+                             max_iterations=300, tolerance=1e-10),
+                         Xd, f["A_w"], DAMPED_RIGID, weights=wd)
+                 for turn in turns for shift in shifts),
+                key=lambda r: r.rms)
     D = recentre(invert(res_d.transform), f["origin"])
     Tc = np.eye(4)
     Tc[:3, 3] = -f["origin"]
@@ -97,6 +121,19 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool) -> dict:
             "proximal_rms_mm": float(res9.rms), "distal_rms_mm": float(res_d.rms),
             "scales": [float(v) for v in s],
             "converged": bool(res9.converged and res_d.converged)}
+
+
+def _turned(T, turn_deg: float, X, shift_mm: float = 0.0) -> np.ndarray:
+    """``T`` followed by a turn about the frame's z through the centroid of ``X`` (already in
+    the frame, deg) and a shift along z (mm)."""
+    from scipy.spatial.transform import Rotation
+
+    c = np.asarray(X, float).mean(axis=0)
+    R = np.eye(4)
+    R[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.radians(turn_deg)]).as_matrix()
+    R[:2, 3] = c[:2] - R[:2, :2] @ c[:2]
+    R[2, 3] = shift_mm
+    return R @ T
 
 
 def as_floor(a: dict, run: dict) -> dict:

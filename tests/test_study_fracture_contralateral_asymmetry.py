@@ -84,7 +84,8 @@ NO_MOTION = Malalignment(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 def test_the_patients_own_femur_has_no_asymmetry(femur):
     mod = _module()
     case = _case(femur, NO_MOTION)
-    a = mod.intact_asymmetry(case, *femur, Atlas(*femur, "own"), head=True)
+    a = mod.intact_asymmetry(case, *femur, Atlas(*femur, "own"), head=True, turns=[0],
+                             shifts=[0])
     for k in DOF:
         assert abs(a["estimate"][k]) < 0.02, k
     assert a["converged"] and a["proximal_rms_mm"] < 0.01
@@ -98,7 +99,8 @@ def test_the_patients_own_femur_mirrored_has_no_asymmetry(femur):
     mod = _module()
     case = _case(femur, NO_MOTION)
     sm, lmm, _ = mirror(*femur)
-    a = mod.intact_asymmetry(case, *femur, Atlas(sm, lmm, "own, mirrored"), head=True)
+    a = mod.intact_asymmetry(case, *femur, Atlas(sm, lmm, "own, mirrored"), head=True,
+                             turns=[0], shifts=[0])
     assert a["atlas_side"] == "left"
     for k in DOF:
         assert abs(a["estimate"][k]) < 0.02, k
@@ -113,7 +115,8 @@ def test_no_asymmetry_is_found_from_an_offset_start(femur, head):
     s, lm = femur
     case = simulate_fracture(s, lm, np.random.default_rng(3), gap_mm=30.0, oblique_deg=0.0,
                              malalignment=NO_MOTION, fov_mm=None if head else 305.0)
-    a = mod.intact_asymmetry(case, s, lm, Atlas(s, _off_landmarks(lm), "own, off"), head=head)
+    a = mod.intact_asymmetry(case, s, lm, Atlas(s, _off_landmarks(lm), "own, off"), head=head,
+                             turns=[-10, 0], shifts=[0, 5])
     assert a["converged"]
     for k in DOF:
         assert abs(a["estimate"][k]) < 0.05, (k, a["estimate"])
@@ -125,7 +128,8 @@ def test_a_twisted_distal_part_is_that_rotation(femur, theta):
     femur, turned right-hand about +z (proximal) is internal, so rotation = +theta."""
     mod = _module()
     case = _case(femur, NO_MOTION)
-    a = mod.intact_asymmetry(case, *femur, _turned_below(femur, case, theta), head=True)
+    a = mod.intact_asymmetry(case, *femur, _turned_below(femur, case, theta), head=True,
+                             turns=[-10, 0, 10], shifts=[0])
     e = a["estimate"]
     assert e["rotation_deg"] == pytest.approx(theta, abs=0.05)
     for k in ("x_mm", "y_mm", "flexion_extension_deg", "varus_valgus_deg"):
