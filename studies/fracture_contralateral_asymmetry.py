@@ -102,6 +102,9 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool, turns=None, shifts=No
             s = axis_scales(res9.transform, start)
             if within_scale_range(s):
                 break
+        else:
+            raise KneenavError("the intact femurs could not be fitted within the atlas's "
+                               f"scale range (scales {np.round(s, 3).tolist()})")
         if best9 is None or res9.rms < best9[0].rms:
             best9 = (res9, s)
     res9, s = best9
