@@ -191,8 +191,12 @@ def assess(seed: int, arm: str, progress=None) -> dict:
         fl = study.CaseJob(pid, config, arm, atlas_name, 7, seed, rep=study.UNDISPLACED)()[0]
         pat = pats[pid]
         case = study._CACHE[("case", pid, config, seed)]
-        a = intact_asymmetry(case, pat[0], pat[1], study.atlas_for(atlas_name, pat),
-                             r["femoral_head_in_view"])
+        try:
+            a = intact_asymmetry(case, pat[0], pat[1], study.atlas_for(atlas_name, pat),
+                                 r["femoral_head_in_view"])
+        except KneenavError as exc:
+            out.append({"patient": pid, "config": config, "failed": f"asymmetry: {exc}"})
+            continue
         fake = as_floor(a, r)
         prop = study.propagated_floor([r, fake])[arm]["cases"][0]
         floor = None
