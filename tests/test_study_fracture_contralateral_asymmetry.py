@@ -156,7 +156,8 @@ def test_the_pipelines_error_is_the_asymmetry_carried_through_the_displacement(f
           "true_motion": case.truth["distal_displacement_mesh"], "atlas_side": "right",
           "estimate": {k: d[k] for k in truth}, "truth": truth,
           "axial_correction_mm": r.axial_correction_mm}
-    a = mod.intact_asymmetry(case, *femur, atlas, head=r.femoral_head_in_view)
+    a = mod.intact_asymmetry(case, *femur, atlas, head=r.femoral_head_in_view,
+                             turns=[-10, 0, 10], shifts=[-5, 0, 5])
     res = mod.study.propagated_floor([r0, mod.as_floor(a, r0)])["x"]["cases"][0]["residual"]
     for k in mod.DOF5:
         assert abs(res[k]) < 0.1, (k, res)
