@@ -102,11 +102,14 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool, turns=None, shifts=No
             s = axis_scales(res9.transform, start)
             if within_scale_range(s):
                 break
-        else:
-            raise KneenavError("the intact femurs could not be fitted within the atlas's "
-                               f"scale range (scales {np.round(s, 3).tolist()})")
+        else:  # this start's fit left the plausible scales: not a measure
+            failed = np.round(s, 3).tolist()
+            continue
         if best9 is None or res9.rms < best9[0].rms:
             best9 = (res9, s)
+    if best9 is None:
+        raise KneenavError("the intact femurs could not be fitted within the atlas's scale "
+                           f"range from any start (scales {failed})")
     res9, s = best9
     f = into_frame(prox, dist, A, res9.transform, s, near_planar=False)
     Xd, wd = bone_samples(f["dist_w"], intact.transformed(f["to_w"]))
