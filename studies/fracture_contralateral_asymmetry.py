@@ -9,10 +9,9 @@ ICP on the area-weighted face centres, scales as the pipeline allows them: three
 femoral head in view, one without), then the intact bone over the distal fragment's extent
 rigidly to it (both the distal fit and a proximal piece of shaft's started at turns about
 the shaft and shifts along it, the lowest RMS kept: a piece of shaft leaves both to
-basins); the
-distal part's pose against the contralateral's, decomposed about the
-case origin in the case frame, is the person's asymmetry in the six DOF *at that case's
-fracture level* (a transform, not six numbers). Each displaced case's error is then
+basins); the distal part's pose against the contralateral's, decomposed about the case
+origin in the case frame, is the person's asymmetry in the six DOF *at that case's fracture
+level* (a transform, not six numbers). Each displaced case's error is then
 predicted from it exactly (the true motion written in that frame, after the asymmetry: as
 ``fracture_malalignment.propagated_floor`` does with the pipeline's own undisplaced run),
 and the target holds for a case when measured minus predicted is within 0.5 mm / 0.5 deg
@@ -179,8 +178,6 @@ def assess(seed: int, arm: str, progress=None) -> dict:
     asymmetry carried through the displacement. The asymmetry's axial position is the
     run's own (from the comminution: ``axial_correction_mm``), so x and y compare the
     registrations, not a leg-length error turned by the displacement's tilt."""
-    from kneenav.fracture.decompose import decompose
-
     todo = cases(seed, arm)
     if not todo:
         raise KneenavError(f"the fracture study has no {arm!r} arm")
@@ -204,9 +201,7 @@ def assess(seed: int, arm: str, progress=None) -> dict:
         prop = study.propagated_floor([r, fake])[arm]["cases"][0]
         floor = None
         if fl.get("ok"):  # the asymmetry with the undisplaced run's own axial position
-            Tf = np.eye(4)
-            Tf[2, 3] = -fl["axial_correction_mm"]
-            asym_f = decompose(np.asarray(a["displacement"]) @ Tf, a["atlas_side"]).as_dict()
+            asym_f = as_floor(a, fl)["estimate"]
             floor = {k: fl["estimate"][k] - asym_f[k] for k in DOF5}
         out.append({"patient": pid, "config": config, "accepted": r["accepted"],
                     "head": r["femoral_head_in_view"],
@@ -223,11 +218,9 @@ def assess(seed: int, arm: str, progress=None) -> dict:
     return {"arm": arm, "seed": seed, "cases": out}
 
 
-def _turn(k, v):
-    return (v + 180.0) % 360.0 - 180.0 if k.endswith("_deg") else v
-
-
 def report(res: dict, people: dict) -> None:
+    from kneenav.fracture.decompose import shortest_turn_deg
+
     print(f"arm {res['arm']}, seed {res['seed']}: {len(res['cases'])} cases")
     for name, c in people.items():
         print(f"  {name}: version {c['version_deg']:.1f} deg, neck-shaft "
@@ -244,7 +237,8 @@ def report(res: dict, people: dict) -> None:
     for c in res["cases"]:
         asym = " ".join(f"{c['asymmetry'][k]:6.1f}" for k in DOF5)
         f = c["floor_minus_asymmetry"]
-        fl = "   n/a" * 5 if f is None else " ".join(f"{_turn(k, f[k]):6.2f}" for k in DOF5)
+        fl = "   n/a" * 5 if f is None else " ".join(
+            f"{shortest_turn_deg(f[k]) if k.endswith('_deg') else f[k]:6.2f}" for k in DOF5)
         rs = " ".join(f"{c['residual'][k]:6.2f}" for k in DOF5)
         print(f"  {c['patient']:>12} c{c['config']} {c['head']!s:>5} {c['accepted']!s:>5} |"
               f"{asym} |{fl} |{rs} | {c['within']}")
@@ -254,6 +248,9 @@ def report(res: dict, people: dict) -> None:
               " not counted")
     res = {**res, "cases": [c for c in res["cases"] if c["asymmetry_converged"]]}
     n = len(res["cases"])
+    if not n:
+        print("  no case measured: nothing to compare")
+        return
     w = sum(c["within"] for c in res["cases"])
     acc = [c for c in res["cases"] if c["accepted"]]
     print(f"  within the asymmetry + 0.5 mm / 0.5 deg in {', '.join(short.values())}: {w} of "

@@ -124,10 +124,16 @@ def test_a_femur_without_its_head_is_refused():
         femoral_neck(distal, lm)
 
 
+def _shifted(lm, dx_mm):
+    """The landmarks moved along x, off their mesh."""
+    T = np.eye(4)
+    T[0, 3] = dx_mm
+    return lm.transformed(T)
+
+
 def test_landmarks_of_another_mesh_are_refused():
     s, lm = _femur("LHDL_CT_femur_r.ply")
-    moved = lm.transformed(np.array([[1, 0, 0, 150.0], [0, 1, 0, 0], [0, 0, 1, 0],
-                                     [0, 0, 0, 1]]))
+    moved = _shifted(lm, 150.0)
     with pytest.raises(KneenavError, match="femoral head|hip centre"):
         femoral_neck(s, moved)
     with pytest.raises(KneenavError, match="femur mesh"):
@@ -135,7 +141,7 @@ def test_landmarks_of_another_mesh_are_refused():
 
 
 def test_an_implausible_version_is_refused():
-    """Posterior condyles swapped for the epicondyles turned 90 deg: version far outside."""
+    """The posterior condyles turned 95 deg about the shaft: the version falls far outside."""
     s, lm = _femur("LHDL_CT_femur_r.ply")
     z = lm.anatomic_axis_direction / np.linalg.norm(lm.anatomic_axis_direction)
     R = Rotation.from_rotvec(np.radians(95.0) * z).as_matrix()
@@ -150,8 +156,7 @@ def test_the_landmarks_command_says_why_the_neck_was_not_measured():
     from kneenav.cli.landmarks import _neck_rows
 
     s, lm = _femur("LHDL_CT_femur_r.ply")
-    moved = lm.transformed(np.array([[1, 0, 0, 150.0], [0, 1, 0, 0], [0, 0, 1, 0],
-                                     [0, 0, 0, 1]]))
+    moved = _shifted(lm, 150.0)
     (name, text), = _neck_rows(s, moved)
     assert name == "femoral neck" and text.startswith("not measured: ")
     assert [r[0] for r in _neck_rows(s, lm)] == ["neck-shaft angle",

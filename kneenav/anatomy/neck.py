@@ -158,8 +158,9 @@ def femoral_neck(mesh, landmarks: FemurLandmarks) -> FemoralNeck:
                            f"{lo:.0f}-{hi:.0f} deg: the hip centre or the shaft axis is wrong")
     isthmus = float(areas.min())
     if isthmus >= ISTHMUS_MAX * np.pi * r * r:
-        raise KneenavError(f"the femoral neck section ({isthmus:.0f} mm^2) is no narrower than "
-                           "the head: this is not a femoral neck; check the mesh")
+        raise KneenavError(f"the femoral neck's narrowest section ({isthmus:.0f} mm^2) is over "
+                           f"{ISTHMUS_MAX:.0%} of the head's great circle: this is not a femoral "
+                           "neck; check the mesh")
     return FemoralNeck(c, d, r, nsa, isthmus, steps)
 
 
