@@ -218,6 +218,41 @@ def assess(seed: int, arm: str, progress=None) -> dict:
     return {"arm": arm, "seed": seed, "cases": out}
 
 
+#: the clinical tolerances the shapes alone decide (leg length is the comminution's)
+SHAPE_TOLERANCES = {k: v for k, v in study.FIVE_TOLERANCES.items() if k != "leg_length_mm"}
+
+
+def ceiling(cases: list[dict]) -> dict:
+    """What any registration of this atlas could reach (issue #10's "every case within x,
+    y, leg length, flexion/extension and varus/valgus"): a case's *floor*, the intact
+    femurs' disagreement carried through its displacement (measured minus the residual),
+    within ``SHAPE_TOLERANCES``, against the run's own error within them and leg length's.
+    Counts over the measured cases (failed and unconverged left out); ``outside``: the cases
+    whose floor alone is outside (patient, configuration, the DOFs)."""
+    from kneenav.fracture.decompose import shortest_turn_deg
+
+    out = {"n": 0, "floor_within": 0, "run_within": 0, "both": 0, "accepted": 0,
+           "accepted_floor_within": 0, "outside": []}
+    for c in cases:
+        if "failed" in c or not c["asymmetry_converged"]:
+            continue
+        floor = {k: c["error"][k] - c["residual"][k] for k in SHAPE_TOLERANCES}
+        floor = {k: shortest_turn_deg(v) if k.endswith("_deg") else v
+                 for k, v in floor.items()}
+        fw = all(abs(floor[k]) <= t for k, t in SHAPE_TOLERANCES.items())
+        rw = all(abs(c["error"][k]) <= t for k, t in study.FIVE_TOLERANCES.items())
+        out["n"] += 1
+        out["floor_within"] += fw
+        out["run_within"] += rw
+        out["both"] += fw and rw
+        out["accepted"] += bool(c["accepted"])
+        out["accepted_floor_within"] += bool(c["accepted"]) and fw
+        if not fw:
+            out["outside"].append((c["patient"], c["config"], [
+                k for k, t in SHAPE_TOLERANCES.items() if abs(floor[k]) > t]))
+    return out
+
+
 def report(res: dict, people: dict) -> None:
     from kneenav.fracture.decompose import shortest_turn_deg
 
@@ -265,6 +300,15 @@ def report(res: dict, people: dict) -> None:
         e = np.abs([c["error"][k] for c in res["cases"]])
         print(f"    {k} error (from the comminution, not the asymmetry): mean {e.mean():.2f},"
               f" max {e.max():.2f}")
+    c = ceiling(res["cases"])
+    print(f"  the shapes' floor (the asymmetry carried) within the clinical tolerances in "
+          f"x, y, FE, VV: {c['floor_within']} of {c['n']} (the best the pipeline's surface "
+          f"objective can do with this atlas);"
+          f" the run within the five: {c['run_within']} ({c['both']} of them where the "
+          f"floor is); accepted {c['accepted']}, {c['accepted_floor_within']} where the "
+          "floor is within")
+    for pid, config, dofs in c["outside"]:
+        print(f"    floor outside: {pid} c{config} in {', '.join(short[k] for k in dofs)}")
 
 
 def main(argv=None) -> int:
@@ -275,7 +319,20 @@ def main(argv=None) -> int:
     ap.add_argument("--arm", default="contralateral",
                     help="the study's arm (contralateral: 6 cases; LHDL: 27)")
     ap.add_argument("--json", default=None, help="also write the cases here")
+    ap.add_argument("--report", default=None, metavar="JSON",
+                    help="print the report of a saved --json file instead of measuring")
     a = ap.parse_args(argv)
+    if a.report:
+        try:
+            saved = json.loads(Path(a.report).read_text())
+            people = saved.pop("people")
+            saved["cases"]  # noqa: B018 (a file of another kind fails here)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            print(f"error: {a.report} is not a saved --json file of this study ({exc}); "
+                  "give the file this script wrote with --json", file=sys.stderr)
+            return 2
+        report(saved, people)
+        return 0
     try:
         res = assess(a.seed, a.arm, lambda x: tqdm(x, desc=f"{a.arm} cases"))
         people = {}

@@ -165,3 +165,52 @@ def test_the_pipelines_error_is_the_asymmetry_carried_through_the_displacement(f
     err = score(d, truth)["error"]
     # turned 30 deg about the shaft, the twist is no longer the asymmetry's x/y
     assert max(abs(err[k] - a["estimate"][k]) for k in ("x_mm", "y_mm")) > 1.0
+
+
+def _record(error, residual, accepted=True, **extra):
+    keys = (*DOF, "leg_length_mm")
+    return {"patient": "p", "config": 0, "accepted": accepted, "asymmetry_converged": True,
+            "error": {k: error.get(k, 0.0) for k in keys},
+            "residual": {k: residual.get(k, 0.0) for k in (*DOF, "leg_length_mm")}, **extra}
+
+
+def test_the_ceiling_counts_the_cases_whose_floor_alone_is_outside_a_tolerance():
+    """The floor is the error minus the residual: a run 12 mm off in x whose residual is
+    4 mm has a floor of 8 mm (within), one 6 deg off in varus/valgus with no residual a
+    floor outside (5 deg); a varus/valgus floor of 179 minus -179 deg wraps to -2; failed and
+    unconverged cases are not counted."""
+    mod = _module()
+    cases = [
+        _record({"x_mm": 12.0}, {"x_mm": 4.0}),                                  # floor in, run out
+        _record({"varus_valgus_deg": 6.0}, {}),                                  # floor out
+        _record({"varus_valgus_deg": 179.0}, {"varus_valgus_deg": -179.0}, accepted=False),
+        _record({"leg_length_mm": 11.0}, {"leg_length_mm": 11.0}),  # floor in, run out (leg)
+        _record({"x_mm": 3.0}, {}),                                             # both in
+        {"patient": "q", "config": 1, "failed": "no fit"},
+        {**_record({"x_mm": 50.0}, {}), "asymmetry_converged": False},
+    ]
+    c = mod.ceiling(cases)
+    assert (c["n"], c["floor_within"], c["run_within"], c["both"]) == (5, 4, 1, 1)
+    assert (c["accepted"], c["accepted_floor_within"]) == (4, 3)
+    assert c["outside"] == [("p", 0, ["varus_valgus_deg"])]
+    # at the tolerance itself the floor is within
+    assert mod.ceiling([_record({"y_mm": 10.0}, {})])["floor_within"] == 1
+
+
+def test_a_saved_report_is_printed_and_a_wrong_file_is_one_error(tmp_path, capsys):
+    mod = _module()
+    saved = {"arm": "LHDL", "seed": 0, "people": {},
+             "cases": [{**_record({"x_mm": 3.0}, {}), "head": True, "asymmetry": {
+                 k: 0.0 for k in mod.DOF5}, "floor_minus_asymmetry": None,
+                 "scales_asymmetry_minus_run": 0.01, "within": True}]}
+    f = tmp_path / "asym.json"
+    f.write_text(__import__("json").dumps(saved))
+    assert mod.main(["--report", str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "within the clinical tolerances in x, y, FE, VV: 1 of 1" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    assert mod.main(["--report", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1 and "--json" in err
+    assert mod.main(["--report", str(tmp_path / "missing.json")]) == 2
