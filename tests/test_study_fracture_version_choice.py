@@ -1,0 +1,75 @@
+"""What a version-aware atlas choice could gain: each rule keeps the atlas it says, on
+constructed study records with known rotation errors, RMS and version differences."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from kneenav.evaluation.store import ResultStore
+
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_version_choice.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("fracture_version_choice", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rec(patient, arm, rotation, rms, version_diff, *, config=0, head=True, accepted=True,
+         rep=0, base=None):
+    return {"key": f"{patient}/c{config}/{arm}/r{rep}", "ok": True, "patient": patient,
+            "base": base or patient, "config": config, "arm": arm, "atlas": arm, "rep": rep,
+            "femoral_head_in_view": head, "accepted": accepted,
+            "error": {"rotation_deg": rotation}, "proximal_rms_mm": rms,
+            "patient_version_deg": 10.0, "atlas_version_deg": 10.0 + version_diff}
+
+
+def _records():
+    return [
+        # the lower RMS is the atlas with the larger version difference and rotation error
+        _rec("P1", "LHDL", -8.0, 0.5, 20.0), _rec("P1", "MC22_r", 2.0, 1.5, -4.0),
+        # here the lower RMS is also the better one; MC22_r not accepted
+        _rec("P2", "LHDL", 1.0, 0.4, 3.0, base="LHDL_CT_femur_r"),
+        _rec("P2", "MC22_r", 6.0, 1.9, 12.0, accepted=False),
+        # not counted: no head in view, one atlas only, a repetition
+        _rec("P3", "LHDL", 30.0, 0.1, 1.0, head=False), _rec("P3", "MC22_r", 1.0, 2.0, 1.0),
+        _rec("P4", "LHDL", 50.0, 0.1, 1.0),
+        _rec("P1", "LHDL", 99.0, 0.1, 0.0, rep=1), _rec("P1", "MC22_r", 99.0, 0.2, 0.0, rep=1),
+    ]
+
+
+def test_each_rule_keeps_its_atlas():
+    mod = _module()
+    ps = mod.pairs(_records())
+    assert [p["case"][1] for p in ps] == ["P1", "P2"]
+    assert [p["independent"] for p in ps] == [True, False]  # P2 derives from LHDL's bone
+    s = mod.summarise(ps)
+    a = s["all"]
+    assert a["n"] == 2
+    assert a["LHDL"] == pytest.approx((4.5, 8.0)) and a["MC22_r"] == pytest.approx((4.0, 6.0))
+    assert a["rms"] == pytest.approx((4.5, 8.0))       # P1 LHDL 8, P2 LHDL 1
+    assert a["version"] == pytest.approx((1.5, 2.0))   # P1 MC22_r 2, P2 LHDL 1
+    assert a["best"] == pytest.approx((1.5, 2.0))
+    assert s["both accepted"]["n"] == 1 and s["both accepted"]["rms"] == pytest.approx((8.0, 8.0))
+    assert s["independent"]["n"] == 1 and s["independent"]["version"] == pytest.approx((2.0, 2.0))
+
+
+def test_the_command_prints_the_table_and_says_what_is_missing(tmp_path, capsys):
+    mod = _module()
+    d = tmp_path / "study"
+    d.mkdir()
+    ResultStore(d / "results.jsonl").extend(_records())
+    assert mod.main([str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "all (2)" in out and "independent (1)" in out
+    assert mod.main([str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and err.count("\n") == 1 and "--out" in err
+    e = tmp_path / "empty"
+    e.mkdir()
+    ResultStore(e / "results.jsonl").extend([_rec("P4", "LHDL", 5.0, 0.1, 1.0)])
+    assert mod.main([str(e)]) == 2
+    assert "nothing to compare" in capsys.readouterr().err
