@@ -238,7 +238,7 @@ def malalignment(
     t = time.perf_counter()
     if refined:
         try:
-            best = refine(best, prox, dist, A, near_planar)
+            best = refine(best, prox, dist, A, near_planar, head=head)
         except KneenavError as exc:  # the whole surface disagrees with the samples' fit
             timings["refine_failed"] = str(exc)
     timings["refine_s"] = time.perf_counter() - t

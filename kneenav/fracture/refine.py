@@ -31,7 +31,7 @@ from .frame import end_fracture_faces, full_section_level, section_area, section
 from .simulate import FULL_SECTION_OFFSET_MM
 
 __all__ = ["into_frame", "refine", "moved", "scale_matrix", "within_scale_range",
-           "DISTAL_MARGIN_MM", "SCALE_RANGE"]
+           "AXIAL_RESTARTS_MM", "DISTAL_MARGIN_MM", "SCALE_RANGE"]
 
 #: plausible scales of an atlas fitted to another adult femur (about +-2.5 SD of size)
 SCALE_RANGE = (0.8, 1.25)
@@ -51,6 +51,12 @@ MAX_ITERATIONS = 100
 REFIT_MARGIN_MM = 30.0
 #: ... and is not trusted when it ends closer than this to that region's edge (mm)
 EDGE_MM = 10.0
+#: a proximal piece of shaft's refit (no femoral head to fix its place) is also restarted
+#: this far (mm) along the atlas's shaft from where it settled, the lowest RMS kept: the
+#: shaft twists along its length, so a refit settles in a valley a few mm and ~1 deg from a
+#: better one (seed 0's MC22_r c1 against the mirrored MC22_l: 1.0 deg off the intact femurs'
+#: own fit, 0.009 mm RMS above it; issue #10's contralateral target missed by 5 of 30 cases)
+AXIAL_RESTARTS_MM = (-10.0, -5.0, 5.0, 10.0)
 
 
 def within_scale_range(s) -> bool:
@@ -86,11 +92,20 @@ def into_frame(prox, dist, A: Surface, T9: np.ndarray, s: np.ndarray,
             "area_p": section_area(prox_w, [0, 0, level_p], [0, 0, 1])}
 
 
-def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
+def _shifted(T: np.ndarray, dz: float) -> np.ndarray:
+    """Pose ``T`` moved ``dz`` mm along the atlas frame's z (its shaft axis)."""
+    S = np.eye(4)
+    S[2, 3] = dz
+    return S @ T
+
+
+def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> dict:
     """The chosen candidate ``b`` (see ``malalignment._fit``) with both fits repeated on
     the area-weighted face centres of the bone surfaces, and step 2 redone from them.
     Each fit starts where the sampled one ended; its convergence replaces the sampled
-    one's in the verdict. A refit whose scales leave :data:`SCALE_RANGE` raises."""
+    one's in the verdict. Without the femoral head in view (``head=False``) the proximal
+    refit is also restarted :data:`AXIAL_RESTARTS_MM` along the shaft, the lowest RMS kept.
+    A refit whose scales leave :data:`SCALE_RANGE` raises."""
     model = b["model"]
     bone = ~end_fracture_faces(prox, A, "distal", b["T9"], near_planar=near_planar)
     X, w = face_samples(prox, bone)
@@ -103,10 +118,20 @@ def refine(b: dict, prox, dist, A: Surface, near_planar) -> dict:
     start = scale_matrix(1.0 / b["s"]) @ b["T9"]  # the sampled fit's rigid part
     # started at the sampled fit itself, composed with its rigid part as before
     model = ScaledRigidModel(model.free_axes, about=start)
-    res9 = icp(X, A_prox, init=b["T9"], model=model, weights=w,
-               max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
-    # composed about ``start`` whatever it starts from, so a continuation is the same fit
-    res9 = settled(res9, X, A_prox, model, weights=w)
+    def fit(init):
+        res = icp(X, A_prox, init=init, model=model, weights=w,
+                  max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
+        # composed about ``start`` whatever it starts from: a continuation is the same fit
+        return settled(res, X, A_prox, model, weights=w)
+
+    res9 = fit(b["T9"])
+    for dz in () if head else AXIAL_RESTARTS_MM:
+        try:
+            other = fit(_shifted(res9.transform, dz))
+        except KneenavError:  # a degenerate restart is no rival
+            continue
+        if other.rms < res9.rms - 1e-6:  # (a tie keeps the first)
+            res9 = other
     z = apply(res9.transform, X)[:, 2]
     a_lo, a_hi = A.bounds[0, 2], A.bounds[1, 2]  # the atlas's own ends are no crop edge
     if (lo > a_lo and z.min() < lo + EDGE_MM) or (hi < a_hi and z.max() > hi - EDGE_MM):
