@@ -95,20 +95,24 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool, turns=None, shifts=No
         # also where three leave the plausible range
         for free in ([(True, True, True)] if head else []) + [(True, False, False)]:
             model = ScaledRigidModel(free, about=start)
-            res9 = settled(icp(Xp, A, init=start, model=model, weights=wp,
-                               normals=FIT_NORMALS, max_iterations=300, tolerance=1e-10),
-                           Xp, A, model, weights=wp)
+            try:
+                res9 = settled(icp(Xp, A, init=start, model=model, weights=wp,
+                                   normals=FIT_NORMALS, max_iterations=300, tolerance=1e-10),
+                               Xp, A, model, weights=wp)
+            except KneenavError as exc:  # degenerate scales (seed 3's S06 c0, 3 scales)
+                failed = str(exc)
+                continue
             s = axis_scales(res9.transform, start)
             if within_scale_range(s):
                 break
-        else:  # this start's fit left the plausible scales: not a measure
-            failed = np.round(s, 3).tolist()
+            failed = f"scales {np.round(s, 3).tolist()}"
+        else:  # no fit from this start stayed within the plausible scales: not a measure
             continue
         if best9 is None or res9.rms < best9[0].rms:
             best9 = (res9, s)
     if best9 is None:
         raise KneenavError("the intact femurs could not be fitted within the atlas's scale "
-                           f"range from any start (scales {failed})")
+                           f"range from any start ({failed})")
     res9, s = best9
     f = into_frame(prox, dist, A, res9.transform, s, near_planar=False)
     Xd, wd = bone_samples(f["dist_w"], intact.transformed(f["to_w"]))

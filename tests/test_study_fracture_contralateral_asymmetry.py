@@ -214,3 +214,34 @@ def test_a_saved_report_is_printed_and_a_wrong_file_is_one_error(tmp_path, capsy
     err = capsys.readouterr().err
     assert err.startswith("error:") and err.count("\n") == 1 and "--json" in err
     assert mod.main(["--report", str(tmp_path / "missing.json")]) == 2
+
+
+def test_a_degenerate_three_scale_fit_falls_back_to_one_scale(femur, monkeypatch):
+    """Regression (seed 3's S06 c0 with LHDL: the 3-scale intact fit degenerated and the
+    whole case failed): a start whose 3-scale fit raises is fitted with one scale."""
+    import kneenav.registration as reg
+
+    mod = _module()
+    case = _case(femur, NO_MOTION)
+    real = reg.icp
+
+    def icp(*args, model=None, **kw):
+        if getattr(model, "free_axes", None) == (True, True, True):
+            raise mod.KneenavError("scaled-rigid ICP degenerated")
+        return real(*args, model=model, **kw)
+
+    monkeypatch.setattr(reg, "icp", icp)
+    a = mod.intact_asymmetry(case, *femur, Atlas(*femur, "own"), head=True, turns=[0],
+                             shifts=[0])
+    assert a["converged"] and a["proximal_rms_mm"] < 0.01
+    assert a["scales"][0] == pytest.approx(a["scales"][2], abs=1e-9)  # one scale
+
+
+def test_an_atlas_no_start_can_scale_to_is_one_error(femur):
+    s, lm = femur
+    mod = _module()
+    case = _case(femur, NO_MOTION)
+    S = np.diag([0.6, 0.6, 0.6, 1.0])
+    tiny = Atlas(s.transformed(S), lm.transformed(S), "tiny")
+    with pytest.raises(mod.KneenavError, match="could not be fitted.*scales"):
+        mod.intact_asymmetry(case, s, lm, tiny, head=True, turns=[0], shifts=[0])
