@@ -245,3 +245,37 @@ def test_an_atlas_no_start_can_scale_to_is_one_error(femur):
     tiny = Atlas(s.transformed(S), lm.transformed(S), "tiny")
     with pytest.raises(mod.KneenavError, match="could not be fitted.*scales"):
         mod.intact_asymmetry(case, s, lm, tiny, head=True, turns=[0], shifts=[0])
+
+
+def test_a_piece_of_shaft_refit_is_not_trapped_along_the_shaft(femur):
+    """Regression (issue #10's contralateral target, seed 0's MC22 right c1 against the
+    mirrored MC22 left): the proximal piece of shaft's refit settled 1.0 deg about the shaft
+    from the intact femurs' own fit (0.009 mm RMS above it), so the error missed the
+    person's asymmetry carried through the displacement by 1.0 deg; restarted along the
+    shaft it is within 0.1 mm / 0.3 deg of it."""
+    from kneenav.atlas import load_atlas
+    from kneenav.fracture.malalignment import malalignment
+
+    mod = _module()
+    s, lm = femur
+    pid = "MC22_femur_r"
+    case = mod.study.simulate_configuration(s, lm, 1, mod.study.case_rng(0, 1, pid))
+    atlas = load_atlas(femur_path("MC22_femur_l.ply"), side="left")
+    r = malalignment(case.proximal, case.distal, list(case.comminution), "right", atlas)
+    assert not r.femoral_head_in_view
+    d = r.as_dict()
+    truth = {k: case.truth[k] for k in (*DOF, "leg_length_mm")}
+    r0 = {"ok": True, "arm": "x", "patient": pid, "config": 1, "rep": 0,
+          "accepted": r.accepted, "input_to_frame": d["input_to_frame"],
+          "displacement": d["displacement"],
+          "true_motion": case.truth["distal_displacement_mesh"], "atlas_side": "left",
+          "estimate": {k: d[k] for k in truth}, "truth": truth,
+          "axial_correction_mm": r.axial_correction_mm}
+    a = mod.intact_asymmetry(case, s, lm, atlas, head=False, turns=[-10, 0, 10],
+                             shifts=[-10, 0, 10])
+    res = mod.study.propagated_floor([r0, mod.as_floor(a, r0)])["x"]["cases"][0]["residual"]
+    assert abs(res["rotation_deg"]) < 0.3, res
+    for k in ("x_mm", "y_mm"):
+        assert abs(res[k]) < 0.1, res
+    for k in ("flexion_extension_deg", "varus_valgus_deg"):
+        assert abs(res[k]) < 0.1, res
