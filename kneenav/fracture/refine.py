@@ -12,7 +12,9 @@ region's edge, a piece of shaft whose place along the shaft nothing fixes, raise
 Their point-to-plane steps follow the closest-point directions (``normals="closest"``):
 with face normals such a refit of ~29,000 face centres to an MRI atlas crept for 269
 iterations (each plane step raised the RMS), and 23 study runs stopped at a 100-step cap;
-with them it converges in ~10.
+with them it converges in ~10. A proximal piece of shaft (no femoral head to fix its place)
+is refitted again from 5 and 10 mm either way along the shaft, the lowest RMS kept: along a
+shaft that twists, its refit had settled ~1 deg about the shaft from a better fit.
 """
 
 from __future__ import annotations
