@@ -13,8 +13,9 @@ Their point-to-plane steps follow the closest-point directions (``normals="close
 with face normals such a refit of ~29,000 face centres to an MRI atlas crept for 269
 iterations (each plane step raised the RMS), and 23 study runs stopped at a 100-step cap;
 with them it converges in ~10. A proximal piece of shaft (no femoral head to fix its place)
-is refitted again from 5 and 10 mm either way along the shaft, the lowest RMS kept: along a
-shaft that twists, its refit had settled ~1 deg about the shaft from a better fit.
+is refitted again from 5 and 10 mm either way along the shaft, the lowest converged RMS
+kept: along a shaft that twists, its refit had settled ~1 deg about the shaft from a better
+fit.
 """
 
 from __future__ import annotations
@@ -54,10 +55,11 @@ REFIT_MARGIN_MM = 30.0
 #: ... and is not trusted when it ends closer than this to that region's edge (mm)
 EDGE_MM = 10.0
 #: a proximal piece of shaft's refit (no femoral head to fix its place) is also restarted
-#: this far (mm) along the atlas's shaft from where it settled, the lowest RMS kept: the
-#: shaft twists along its length, so a refit settles in a valley a few mm and ~1 deg from a
-#: better one (seed 0's MC22_r c1 against the mirrored MC22_l: 1.0 deg off the intact femurs'
-#: own fit, 0.009 mm RMS above it; issue #10's contralateral target missed by 5 of 30 cases)
+#: this far (mm) along the atlas's shaft from where it settled, the lowest converged RMS
+#: kept: the shaft twists along its length, so a refit settles in a valley a few mm and ~1
+#: deg from a better one (seed 0's MC22_r c1 against the mirrored MC22_l: 1.0 deg off the
+#: intact femurs' own fit, 0.009 mm RMS above it; issue #10's contralateral target missed
+#: by 5 of 30 cases)
 AXIAL_RESTARTS_MM = (-10.0, -5.0, 5.0, 10.0)
 
 
@@ -106,7 +108,8 @@ def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> d
     the area-weighted face centres of the bone surfaces, and step 2 redone from them.
     Each fit starts where the sampled one ended; its convergence replaces the sampled
     one's in the verdict. Without the femoral head in view (``head=False``) the proximal
-    refit is also restarted :data:`AXIAL_RESTARTS_MM` along the shaft, the lowest RMS kept.
+    refit, once converged, is also restarted :data:`AXIAL_RESTARTS_MM` along the shaft, the
+    lowest converged RMS kept.
     A refit whose scales leave :data:`SCALE_RANGE` raises."""
     model = b["model"]
     bone = ~end_fracture_faces(prox, A, "distal", b["T9"], near_planar=near_planar)
@@ -120,6 +123,7 @@ def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> d
     start = scale_matrix(1.0 / b["s"]) @ b["T9"]  # the sampled fit's rigid part
     # started at the sampled fit itself, composed with its rigid part as before
     model = ScaledRigidModel(model.free_axes, about=start)
+
     def fit(init):
         res = icp(X, A_prox, init=init, model=model, weights=w,
                   max_iterations=MAX_ITERATIONS, tolerance=TOLERANCE, normals=FIT_NORMALS)
@@ -127,12 +131,13 @@ def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> d
         return settled(res, X, A_prox, model, weights=w)
 
     res9 = fit(b["T9"])
-    for dz in () if head else AXIAL_RESTARTS_MM:
+    # a creeping refit is rejected anyway (its restarts would creep as long): not polished
+    for dz in () if head or not res9.converged else AXIAL_RESTARTS_MM:
         try:
             other = fit(_shifted(res9.transform, dz))
         except KneenavError:  # a degenerate restart is no rival
             continue
-        if other.rms < res9.rms - 1e-6:  # (a tie keeps the first)
+        if other.converged and other.rms < res9.rms - 1e-6:  # (a tie keeps the first)
             res9 = other
     z = apply(res9.transform, X)[:, 2]
     a_lo, a_hi = A.bounds[0, 2], A.bounds[1, 2]  # the atlas's own ends are no crop edge
