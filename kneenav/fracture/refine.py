@@ -28,7 +28,7 @@ from ..registration import icp
 from ..registration.damped import DAMPED_RIGID
 from ..registration.scaled import ScaledRigidModel, axis_scales
 from ..surface import Surface
-from ..transforms import apply, invert
+from ..transforms import apply, from_rotation_translation, invert
 from .align import FIT_NORMALS, crop, face_samples, settled
 from .frame import end_fracture_faces, full_section_level, section_area, section_centroid
 from .simulate import FULL_SECTION_OFFSET_MM
@@ -96,20 +96,14 @@ def into_frame(prox, dist, A: Surface, T9: np.ndarray, s: np.ndarray,
             "area_p": section_area(prox_w, [0, 0, level_p], [0, 0, 1])}
 
 
-def _shifted(T: np.ndarray, dz: float) -> np.ndarray:
-    """Pose ``T`` moved ``dz`` mm along the atlas frame's z (its shaft axis)."""
-    S = np.eye(4)
-    S[2, 3] = dz
-    return S @ T
-
-
 def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> dict:
     """The chosen candidate ``b`` (see ``malalignment._fit``) with both fits repeated on
     the area-weighted face centres of the bone surfaces, and step 2 redone from them.
     Each fit starts where the sampled one ended; its convergence replaces the sampled
     one's in the verdict. Without the femoral head in view (``head=False``) the proximal
-    refit, once converged, is also restarted :data:`AXIAL_RESTARTS_MM` along the shaft, the
-    lowest converged RMS kept.
+    refit, once converged, is also restarted :data:`AXIAL_RESTARTS_MM` (atlas mm) along the
+    shaft from where it settled; a restart that converges inside the region at plausible
+    scales with a lower RMS replaces it.
     A refit whose scales leave :data:`SCALE_RANGE` raises."""
     model = b["model"]
     bone = ~end_fracture_faces(prox, A, "distal", b["T9"], near_planar=near_planar)
@@ -130,18 +124,27 @@ def refine(b: dict, prox, dist, A: Surface, near_planar, head: bool = True) -> d
         # composed about ``start`` whatever it starts from: a continuation is the same fit
         return settled(res, X, A_prox, model, weights=w)
 
+    a_lo, a_hi = A.bounds[0, 2], A.bounds[1, 2]  # the atlas's own ends are no crop edge
+
+    def slid(res) -> bool:
+        z = apply(res.transform, X)[:, 2]
+        return bool((lo > a_lo and z.min() < lo + EDGE_MM)
+                    or (hi < a_hi and z.max() > hi - EDGE_MM))
+
     res9 = fit(b["T9"])
+    settled_at = res9.transform
     # a creeping refit is rejected anyway (its restarts would creep as long): not polished
     for dz in () if head or not res9.converged else AXIAL_RESTARTS_MM:
         try:
-            other = fit(_shifted(res9.transform, dz))
+            other = fit(from_rotation_translation(np.eye(3), (0.0, 0.0, dz)) @ settled_at)
         except KneenavError:  # a degenerate restart is no rival
             continue
-        if other.converged and other.rms < res9.rms - 1e-6:  # (a tie keeps the first)
+        # a rival converged inside the region, at plausible scales, with a lower RMS (a tie
+        # keeps the first): a restart that slid or left the scales does not reject the fit
+        if (other.converged and other.rms < res9.rms - 1e-6 and not slid(other)
+                and within_scale_range(axis_scales(other.transform, start))):
             res9 = other
-    z = apply(res9.transform, X)[:, 2]
-    a_lo, a_hi = A.bounds[0, 2], A.bounds[1, 2]  # the atlas's own ends are no crop edge
-    if (lo > a_lo and z.min() < lo + EDGE_MM) or (hi < a_hi and z.max() > hi - EDGE_MM):
+    if slid(res9):
         raise KneenavError("the proximal fragment's refit slid to the edge of the atlas region "
                            f"around its sampled fit (within {EDGE_MM:g} mm): its place along "
                            "the shaft is not determined")
