@@ -244,7 +244,9 @@ def ceiling(cases: list[dict]) -> dict:
         floor = {k: shortest_turn_deg(v) if k.endswith("_deg") else v
                  for k, v in floor.items()}
         fw = all(abs(floor[k]) <= t for k, t in SHAPE_TOLERANCES.items())
-        rw = all(abs(c["error"][k]) <= t for k, t in study.FIVE_TOLERANCES.items())
+        err = {k: shortest_turn_deg(v) if k.endswith("_deg") else v
+               for k, v in c["error"].items()}
+        rw = all(abs(err[k]) <= t for k, t in study.FIVE_TOLERANCES.items())
         out["n"] += 1
         out["floor_within"] += fw
         out["run_within"] += rw
@@ -324,18 +326,18 @@ def main(argv=None) -> int:
                     help="the study's arm (contralateral: 6 cases; LHDL: 27)")
     ap.add_argument("--json", default=None, help="also write the cases here")
     ap.add_argument("--report", default=None, metavar="JSON",
-                    help="print the report of a saved --json file instead of measuring")
+                    help="print the report of a saved --json file instead of measuring "
+                         "(its own seed and arm)")
     a = ap.parse_args(argv)
     if a.report:
         try:
             saved = json.loads(Path(a.report).read_text())
             people = saved.pop("people")
-            saved["cases"]  # noqa: B018 (a file of another kind fails here)
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-            print(f"error: {a.report} is not a saved --json file of this study ({exc}); "
+            report(saved, people)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+            print(f"error: {a.report} is not a saved --json file of this study ({exc!r}); "
                   "give the file this script wrote with --json", file=sys.stderr)
             return 2
-        report(saved, people)
         return 0
     try:
         res = assess(a.seed, a.arm, lambda x: tqdm(x, desc=f"{a.arm} cases"))

@@ -9,7 +9,8 @@ the MC22_r atlas measured with the head in view (rep 0, every completed run, and
 cases both accepted), the mean and max |rotation error| of
 
 * each atlas alone;
-* the lower proximal RMS (``rms``, what ``--atlas`` twice does between two accepted);
+* the lower proximal RMS (``rms``; on the pairs both accepted this is what ``--atlas`` twice
+  keeps, ``kneenav.fracture.atlas_choice.atlas_rank``, before its agreement rule);
 * the smaller |version difference| (``version``: measured on the patient's *intact* femur,
   which a fracture case does not have: the most a version-aware choice could gain);
 * the smaller rotation error (``best``: an oracle, the floor of any choice of one of them);
@@ -23,42 +24,39 @@ and the same over the cases whose patient derives from neither atlas's bone
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from kneenav.errors import KneenavError
-from kneenav.evaluation.store import ResultStore
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import fracture_malalignment as study  # noqa: E402
+
+from kneenav.errors import KneenavError  # noqa: E402
+from kneenav.evaluation.store import ResultStore  # noqa: E402
 
 ATLASES = ("LHDL", "MC22_r")
 CHOICES = ("LHDL", "MC22_r", "rms", "version", "best")
-
-
-def _study():
-    path = Path(__file__).resolve().parent / "fracture_malalignment.py"
-    spec = importlib.util.spec_from_file_location("fracture_malalignment_study", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def pairs(records: list[dict]) -> list[dict]:
     """Per case both atlases completed with the femoral head in view (rep 0): each atlas's
     |rotation error|, proximal RMS, |version difference|, verdict, and whether the patient
     derives from neither atlas's bone."""
-    independent = _study()._independent
+    from kneenav.fracture.decompose import shortest_turn_deg
+
+    independent = study._independent
     by: dict = {}
     for r in records:
         if r.get("ok") and r.get("rep") == 0 and r.get("arm") in ATLASES:
-            by.setdefault((r.get("seed"), r["patient"], r["config"]), {})[r["arm"]] = r
+            by.setdefault((r.get("study"), r["patient"], r["config"]), {})[r["arm"]] = r
     out = []
     for key, d in sorted(by.items(), key=lambda kv: str(kv[0])):
         if set(d) != set(ATLASES) or not all(r["femoral_head_in_view"] for r in d.values()):
             continue
         out.append({"case": key, "independent": all(independent(r) for r in d.values()),
-                    **{a: {"rotation": abs(float(r["error"]["rotation_deg"])),
+                    **{a: {"rotation": abs(shortest_turn_deg(float(r["error"]["rotation_deg"]))),
                            "rms": float(r["proximal_rms_mm"]),
                            "version": abs(float(r["patient_version_deg"])
                                           - float(r["atlas_version_deg"])),
@@ -96,12 +94,12 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     records = []
     try:
-        for i, d in enumerate(a.studies):
-            path = Path(d) / "results.jsonl"
+        for d in dict.fromkeys(Path(x).resolve() for x in a.studies):  # each folder once
+            path = d / "results.jsonl"
             if not path.exists():
                 raise KneenavError(f"{path} does not exist: give the --out folder of a "
                                    "finished studies/fracture_malalignment.py run")
-            records += [{**r, "seed": i} for r in ResultStore(path).records()]
+            records += [{**r, "study": str(d)} for r in ResultStore(path).records()]
         ps = pairs(records)
         if not ps:
             raise KneenavError("no case was measured by both the LHDL and the MC22_r atlas "

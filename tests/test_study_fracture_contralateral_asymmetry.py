@@ -209,10 +209,11 @@ def test_a_saved_report_is_printed_and_a_wrong_file_is_one_error(tmp_path, capsy
     out = capsys.readouterr().out
     assert "within the clinical tolerances in x, y, FE, VV: 1 of 1" in out
     bad = tmp_path / "bad.json"
-    bad.write_text("[1, 2]")
-    assert mod.main(["--report", str(bad)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error:") and err.count("\n") == 1 and "--json" in err
+    for text in ("[1, 2]", '{"people": {}, "cases": [{"patient": "p"}]}', "not json"):
+        bad.write_text(text)
+        assert mod.main(["--report", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and err.count("\n") == 1 and "--json" in err
     assert mod.main(["--report", str(tmp_path / "missing.json")]) == 2
 
 
@@ -238,12 +239,15 @@ def test_a_degenerate_three_scale_fit_falls_back_to_one_scale(femur, monkeypatch
 
 
 def test_an_atlas_no_start_can_scale_to_is_one_error(femur):
+    """An atlas 0.72 x the patient's size (it would need 1.39, over 1.25): every start's fit
+    leaves the plausible scales or degenerates, and the error says so, naming the last."""
     s, lm = femur
     mod = _module()
     case = _case(femur, NO_MOTION)
-    S = np.diag([0.6, 0.6, 0.6, 1.0])
+    S = np.diag([0.72, 0.72, 0.72, 1.0])  # the patient needs 1.39 (> 1.25)
     tiny = Atlas(s.transformed(S), lm.transformed(S), "tiny")
-    with pytest.raises(mod.KneenavError, match="could not be fitted.*scales"):
+    with pytest.raises(mod.KneenavError,
+                       match=r"could not be fitted within the atlas's scale range from any"):
         mod.intact_asymmetry(case, s, lm, tiny, head=True, turns=[0], shifts=[0])
 
 
