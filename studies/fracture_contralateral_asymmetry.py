@@ -135,14 +135,17 @@ def intact_asymmetry(case, surface, lm, atlas, head: bool, turns=None, shifts=No
 def _turned(T, turn_deg: float, X, shift_mm: float = 0.0) -> np.ndarray:
     """``T`` followed by a turn about the frame's z through the centroid of ``X`` (already in
     the frame, deg) and a shift along z (mm)."""
-    from scipy.spatial.transform import Rotation
+    from kneenav.transforms import from_rotation_translation, rotation_about_axis
 
-    c = np.asarray(X, float).mean(axis=0)
-    R = np.eye(4)
-    R[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.radians(turn_deg)]).as_matrix()
-    R[:2, 3] = c[:2] - R[:2, :2] @ c[:2]
-    R[2, 3] = shift_mm
-    return R @ T
+    turn = rotation_about_axis((0.0, 0.0, 1.0), turn_deg, np.asarray(X, float).mean(axis=0))
+    return from_rotation_translation(np.eye(3), (0.0, 0.0, shift_mm)) @ turn @ T
+
+
+def _wrapped(d: dict) -> dict:
+    """Per-DOF values with the angles as the shortest turn (within +-180 deg)."""
+    from kneenav.fracture.decompose import shortest_turn_deg
+
+    return {k: shortest_turn_deg(v) if k.endswith("_deg") else v for k, v in d.items()}
 
 
 def as_floor(a: dict, run: dict) -> dict:
@@ -233,19 +236,14 @@ def ceiling(cases: list[dict]) -> dict:
     within ``SHAPE_TOLERANCES``, against the run's own error within them and leg length's.
     Counts over the measured cases (failed and unconverged left out); ``outside``: the cases
     whose floor alone is outside (patient, configuration, the DOFs)."""
-    from kneenav.fracture.decompose import shortest_turn_deg
-
     out = {"n": 0, "floor_within": 0, "run_within": 0, "both": 0, "accepted": 0,
            "accepted_floor_within": 0, "outside": []}
     for c in cases:
         if "failed" in c or not c["asymmetry_converged"]:
             continue
-        floor = {k: c["error"][k] - c["residual"][k] for k in SHAPE_TOLERANCES}
-        floor = {k: shortest_turn_deg(v) if k.endswith("_deg") else v
-                 for k, v in floor.items()}
+        floor = _wrapped({k: c["error"][k] - c["residual"][k] for k in SHAPE_TOLERANCES})
         fw = all(abs(floor[k]) <= t for k, t in SHAPE_TOLERANCES.items())
-        err = {k: shortest_turn_deg(v) if k.endswith("_deg") else v
-               for k, v in c["error"].items()}
+        err = _wrapped(c["error"])
         rw = all(abs(err[k]) <= t for k, t in study.FIVE_TOLERANCES.items())
         out["n"] += 1
         out["floor_within"] += fw
@@ -260,8 +258,6 @@ def ceiling(cases: list[dict]) -> dict:
 
 
 def report(res: dict, people: dict) -> None:
-    from kneenav.fracture.decompose import shortest_turn_deg
-
     print(f"arm {res['arm']}, seed {res['seed']}: {len(res['cases'])} cases")
     for name, c in people.items():
         print(f"  {name}: version {c['version_deg']:.1f} deg, neck-shaft "
@@ -278,8 +274,7 @@ def report(res: dict, people: dict) -> None:
     for c in res["cases"]:
         asym = " ".join(f"{c['asymmetry'][k]:6.1f}" for k in DOF5)
         f = c["floor_minus_asymmetry"]
-        fl = "   n/a" * 5 if f is None else " ".join(
-            f"{shortest_turn_deg(f[k]) if k.endswith('_deg') else f[k]:6.2f}" for k in DOF5)
+        fl = "   n/a" * 5 if f is None else " ".join(f"{_wrapped(f)[k]:6.2f}" for k in DOF5)
         rs = " ".join(f"{c['residual'][k]:6.2f}" for k in DOF5)
         print(f"  {c['patient']:>12} c{c['config']} {c['head']!s:>5} {c['accepted']!s:>5} |"
               f"{asym} |{fl} |{rs} | {c['within']}")

@@ -40,16 +40,27 @@ ATLASES = ("LHDL", "MC22_r")
 CHOICES = ("LHDL", "MC22_r", "rms", "version", "best")
 
 
+#: recorded since the study measured version on the neck axis (2026-12-24; the records
+#: before hold a landmark proxy under the same version keys, which did not follow torsion)
+NECK_VERSION_FIELD = "axial_correction_mm"
+
+
 def pairs(records: list[dict]) -> list[dict]:
     """Per case both atlases completed with the femoral head in view (rep 0): each atlas's
     |rotation error|, proximal RMS, |version difference|, verdict, and whether the patient
-    derives from neither atlas's bone."""
+    derives from neither atlas's bone. Records without the neck-axis version, or without a
+    field this needs, raise."""
     from kneenav.fracture.decompose import shortest_turn_deg
 
     independent = study._independent
     by: dict = {}
     for r in records:
         if r.get("ok") and r.get("rep") == 0 and r.get("arm") in ATLASES:
+            if NECK_VERSION_FIELD not in r:
+                raise KneenavError(
+                    f"{r.get('key', 'a record')} predates the neck-axis femoral version (its "
+                    "version is the landmark proxy, which does not follow torsion): rerun "
+                    "studies/fracture_malalignment.py into a new --out folder")
             by.setdefault((r.get("study"), r["patient"], r["config"]), {})[r["arm"]] = r
     out = []
     for key, d in sorted(by.items(), key=lambda kv: str(kv[0])):
@@ -100,7 +111,13 @@ def main(argv=None) -> int:
                 raise KneenavError(f"{path} does not exist: give the --out folder of a "
                                    "finished studies/fracture_malalignment.py run")
             records += [{**r, "study": str(d)} for r in ResultStore(path).records()]
-        ps = pairs(records)
+        try:
+            ps = pairs(records)
+        except KneenavError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise KneenavError(f"a record lacks what this needs ({exc!r}): give folders "
+                               "written by studies/fracture_malalignment.py") from None
         if not ps:
             raise KneenavError("no case was measured by both the LHDL and the MC22_r atlas "
                                "with the femoral head in view: nothing to compare")

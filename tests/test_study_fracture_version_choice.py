@@ -24,7 +24,8 @@ def _rec(patient, arm, rotation, rms, version_diff, *, config=0, head=True, acce
             "base": base or patient, "config": config, "arm": arm, "atlas": arm, "rep": rep,
             "femoral_head_in_view": head, "accepted": accepted,
             "error": {"rotation_deg": rotation}, "proximal_rms_mm": rms,
-            "patient_version_deg": 10.0, "atlas_version_deg": 10.0 + version_diff}
+            "patient_version_deg": 10.0, "atlas_version_deg": 10.0 + version_diff,
+            "axial_correction_mm": 0.0}
 
 
 def _records():
@@ -88,3 +89,20 @@ def test_the_command_prints_the_table_and_says_what_is_missing(tmp_path, capsys)
     ResultStore(e / "results.jsonl").extend([_rec("P4", "LHDL", 5.0, 0.1, 1.0)])
     assert mod.main([str(e)]) == 2
     assert "nothing to compare" in capsys.readouterr().err
+
+
+def test_records_with_the_proxy_version_or_missing_fields_are_refused(tmp_path, capsys):
+    """Study records from before the neck-axis version carry a landmark proxy under the same
+    keys: they are refused, as is a record missing a field, each with one error line."""
+    mod = _module()
+    old = [{k: v for k, v in r.items() if k != "axial_correction_mm"} for r in _records()]
+    with pytest.raises(mod.KneenavError, match="predates the neck-axis"):
+        mod.pairs(old)
+    for name, recs in (("old", old), ("broken", [{**_records()[0], "error": {}},
+                                                 *_records()[1:]])):
+        d = tmp_path / name
+        d.mkdir()
+        ResultStore(d / "results.jsonl").extend(recs)
+        assert mod.main([str(d)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and err.count("\n") == 1
