@@ -21,7 +21,9 @@ from its floor carried through its displacement (``propagated_floor``), femoral
 version of patient and atlas (the neck axis against the posterior condylar line,
 :mod:`kneenav.anatomy.neck`) beside the rotation error, time per case, and a
 figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
-OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore).
+OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore); a
+folder written with another seed, another number of synthetic femurs or other kneenav code
+is refused (one ``error:`` line), never mixed in.
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
@@ -32,12 +34,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from kneenav.evaluation.runner import ResultStore, run_jobs
+from kneenav.errors import KneenavError
+from kneenav.evaluation.runner import ResultStore, check_resumable, fingerprint, run_jobs
 from kneenav.fracture.atlas_agreement import disagreement
 from kneenav.fracture.atlas_choice import atlas_rank
 from kneenav.fracture.decompose import shortest_turn_deg
@@ -105,6 +109,7 @@ class CaseJob:
         self.pid, self.config, self.arm, self.atlas_name = pid, config, arm, atlas_name
         self.n_synthetic, self.seed, self.rep = n_synthetic, seed, rep
         self.key = f"{pid}/c{config}/{arm}/r{rep}"
+        self.fingerprint = study_fingerprint(n_synthetic, seed)
 
     def __call__(self) -> list[dict]:
         from kneenav.errors import KneenavError
@@ -118,8 +123,9 @@ class CaseJob:
                                                   case_rng(self.seed, self.config, self.pid))
         case = _CACHE[ckey]
         atlas = atlas_for(self.atlas_name, pat)
-        rec = {"key": self.key, "patient": self.pid, "base": base, "config": self.config,
-               "arm": self.arm, "atlas": self.atlas_name, "rep": self.rep, "side": lm.side,
+        rec = {"key": self.key, "fingerprint": self.fingerprint, "patient": self.pid,
+               "base": base, "config": self.config, "arm": self.arm,
+               "atlas": self.atlas_name, "rep": self.rep, "side": lm.side,
                "gap_mm": case.truth["gap_mm"], "oblique_deg": case.truth["oblique_deg"],
                "shortest_visible_mm": case.truth["shortest_visible_mm"],
                "truth": {k: case.truth[k] for k in DOFS},
@@ -183,6 +189,14 @@ def _moved(mesh, T):
     m = mesh.copy()
     m.apply_transform(T)
     return m
+
+
+def study_fingerprint(n_synthetic: int, seed: int) -> str:
+    """What a record's numbers depend on besides its key: the seed, the number of
+    synthetic femurs (their shapes follow it) and the code (``fingerprint``'s provenance):
+    a folder of another seed or of other code is refused, not resumed into."""
+    return fingerprint(study="studies/fracture_malalignment", seed=int(seed),
+                       synthetic=int(n_synthetic))
 
 
 def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
@@ -653,7 +667,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out / "results.jsonl")
-    todo = [j for j in jobs(args.synthetic, args.seed, args.quick) if j.key not in store]
+    try:
+        todo = [j for j in jobs(args.synthetic, args.seed, args.quick)
+                if not check_resumable(store, j.key, j.fingerprint)]
+    except KneenavError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.repeatability:
         reps = {(j.pid, j.config) for j in todo if j.rep}
         todo = [j for j in todo if j.arm == "LHDL" and (j.pid, j.config) in reps]

@@ -173,6 +173,13 @@ def test_cohort_resume_refuses_another_configuration(manifest, tmp_path, monkeyp
             m.setattr(where, name, value)
             with pytest.raises(KneenavError, match="other registration defaults"):
                 cohort_study(entries, atlas, store=store, **kw)
+    # results of other kneenav code (the version string unchanged): refused, saying so
+    from kneenav.evaluation import provenance
+
+    with monkeypatch.context() as m:
+        m.setattr(provenance, "code_fingerprint", lambda: "0123456789abcdef")
+        with pytest.raises(KneenavError, match="other kneenav code.*now 0123456789abcdef"):
+            cohort_study(entries, atlas, store=store, **kw)
     # identical settings: resumed, identical
     again = cohort_study(entries, atlas, store=store, **kw)
     pd.testing.assert_frame_equal(again.results, first.results)

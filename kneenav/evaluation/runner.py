@@ -22,7 +22,8 @@ once (``client.scatter(..., broadcast=True)``), and each job carries only their 
 Every record carries a configuration ``fingerprint`` (:func:`fingerprint`: a short hash of
 everything that determines its numbers: seed, points, noise, registration options,
 perturbation, model, atlas mesh and landmarks, patient mesh and landmarks, and the kneenav
-version and registration defaults, which every record also stores in plain text);
+version, registration defaults and code fingerprint (:mod:`.provenance`), which every record
+also stores in plain text);
 :func:`check_resumable` refuses to reuse a stored record whose key matches but whose
 fingerprint does not. :func:`registration_record` is the one builder of result records.
 """
@@ -42,6 +43,7 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import KneenavError
 from ..surface import Surface
+from .provenance import provenance, registration_defaults
 from .store import ResultStore
 from .tre import TRE_FIELDS
 
@@ -128,32 +130,11 @@ def points_hash(points) -> str:
     return hashlib.sha1(np.ascontiguousarray(points, dtype=float).tobytes()).hexdigest()
 
 
-def registration_defaults() -> dict:
-    """The defaults that shape every registration's numbers when a study leaves them unset:
-    ICP tolerance and iteration limit, the method's acceptance policy and its basin search,
-    as JSON-able values."""
-    from ..method import DEFAULT_POLICY
-    from ..method.basin import DEFAULT_BASIN_SEARCH
-    from ..method.pipeline import COARSE_POINTS
-    from ..registration.icp import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
-
-    return {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS,
-            "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH),
-            **({"coarse_points": COARSE_POINTS} if COARSE_POINTS else {})}
-
-
-def provenance() -> dict:
-    """What wrote a record, besides its configuration: kneenav version and defaults."""
-    from .. import __version__
-
-    return {"kneenav_version": __version__,
-            "registration_defaults": json.dumps(registration_defaults(), sort_keys=True)}
-
-
 def fingerprint(**parts) -> str:
     """A short (16 hex digit) hash of a study configuration given as JSON-able keywords,
-    together with :func:`provenance` (kneenav version, registration defaults), so records of
-    another kneenav or other defaults are never resumed as if they were this run's.
+    together with :func:`provenance` (kneenav version, registration defaults, code
+    fingerprint), so records of another kneenav, other defaults or other code are never
+    resumed as if they were this run's.
 
     Floats hash by their exact value; keyword order does not matter.
     """
@@ -182,6 +163,10 @@ def check_resumable(store: ResultStore | None, key: str, fp: str) -> bool:
                 "registration_defaults"]:
             why = (f"they were computed with other registration defaults "
                    f"({rec['registration_defaults']}; now {now['registration_defaults']})")
+        elif rec.get("kneenav_code") != now["kneenav_code"]:
+            why = ("they were written by other kneenav code (code fingerprint "
+                   f"{rec.get('kneenav_code', 'not recorded: older')}, now "
+                   f"{now['kneenav_code']}: the package changed since); the numbers may differ")
         raise KneenavError(
             f"{store.path} holds results of another configuration for {key!r} "
             f"(fingerprint {old or 'missing'}, this run {fp}): {why}; refusing to mix them "

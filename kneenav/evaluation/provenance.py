@@ -1,0 +1,69 @@
+"""What wrote a study record: the kneenav version, the registration defaults and the code.
+
+The version string changes only at a release, and the registration defaults do not cover
+the fracture pipeline's own rules; a study folder resumed after the code changed would mix
+the answers of two programs. :func:`code_fingerprint` hashes the package's code itself
+(every module, docstrings and comments left out, so an edit of the text alone keeps it),
+and :func:`provenance` stamps it into every record beside the version and defaults.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+
+__all__ = ["code_fingerprint", "provenance", "registration_defaults"]
+
+_DOCUMENTED = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+
+
+def registration_defaults() -> dict:
+    """The defaults that shape every registration's numbers when a study leaves them unset:
+    ICP tolerance and iteration limit, the method's acceptance policy and its basin search,
+    as JSON-able values."""
+    from ..method import DEFAULT_POLICY
+    from ..method.basin import DEFAULT_BASIN_SEARCH
+    from ..method.pipeline import COARSE_POINTS
+    from ..registration.icp import DEFAULT_MAX_ITERATIONS, DEFAULT_TOLERANCE
+
+    return {"tolerance": DEFAULT_TOLERANCE, "max_iterations": DEFAULT_MAX_ITERATIONS,
+            "policy": repr(DEFAULT_POLICY), "basin_search": repr(DEFAULT_BASIN_SEARCH),
+            **({"coarse_points": COARSE_POINTS} if COARSE_POINTS else {})}
+
+
+def _code(source: str) -> str:
+    """A module's code without its docstrings and comments (``ast.unparse`` of the tree)."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, _DOCUMENTED) and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.unparse(tree)
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint(root: Path | None = None) -> str:
+    """A 16-hex-digit hash of the code of every module of the kneenav package (or of the
+    ``.py`` files under ``root``), by path: the same for any edit of docstrings, comments
+    or layout, different for any change to what the code does."""
+    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0")
+        h.update(_code(path.read_text(encoding="utf-8")).encode() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def provenance() -> dict:
+    """What wrote a record, besides its configuration: kneenav version, registration
+    defaults and the code's fingerprint."""
+    from .. import __version__
+
+    return {"kneenav_version": __version__,
+            "registration_defaults": json.dumps(registration_defaults(), sort_keys=True),
+            "kneenav_code": code_fingerprint()}
