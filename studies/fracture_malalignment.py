@@ -166,6 +166,7 @@ class CaseJob:
                    fits_converged=r.fits_converged, accepted=r.accepted,
                    unreliable=list(r.unreliable), reasons=list(r.reasons),
                    femoral_head_in_view=r.femoral_head_in_view,
+                   side_check=d["side_check"],
                    # what propagated_floor() needs: the measured frame and displacement,
                    # the true motion of the distal piece in this run's scan coordinates
                    input_to_frame=d["input_to_frame"], displacement=d["displacement"],

@@ -60,7 +60,7 @@ def _measured(reasons=(), ambiguous=False, converged=True, rotation_deg=2.0, hea
     r = SimpleNamespace(reasons=tuple(reasons), rotation_ambiguous=ambiguous,
                         fits_converged=converged, proximal_rms_mm=proximal_rms_mm,
                         distal_rms_mm=0.5, femoral_head_in_view=head,
-                        scales=(1.0, 1.0, 1.0), timings={},
+                        scales=(1.0, 1.0, 1.0), timings={}, side_check=None,
                         malalignment=SimpleNamespace(rotation_deg=rotation_deg))
     return SimpleNamespace(result=r)
 

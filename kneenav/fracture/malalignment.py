@@ -63,6 +63,7 @@ from .frame import (
     full_section_level,
     section_area,
 )
+from .handedness import SideCheck, other_side_rms
 from .leg_length import atlas_leg_length_mm, cap_plane, leg_length_mm, mesh_volume_mm3
 from .malalignment_result import MAX_SHAFT_RMS_MM, MalalignmentResult, score, verdict
 from .refine import DISTAL_MARGIN_MM, SCALE_RANGE, into_frame, refine, within_scale_range
@@ -219,13 +220,20 @@ def malalignment(
     timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
+    side_check = None
+    if head:  # the femoral head and neck tell the side: fitted mirrored as well
+        t = time.perf_counter()
+        side_check = SideCheck(side, "femoral head", float(proximal_candidates[0][0].rms),
+                               other_side_rms(Pp, cd, A, A_coarse, A_pts, levels, n_angles,
+                                              proximal_up=True))
+        timings["side_check_s"] = time.perf_counter() - t
     if not head:  # a piece of shaft: its bow, not the RMS alone, tells its periaxial angle
         proximal_candidates, _ = bow_checked(proximal_candidates, prox, Pp, A, diaphysis(A))
     best, failure, hint = None, None, {}
     for rigid, _ in proximal_candidates:
         try:
             out = _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
-                       rng, timings, hint, near_planar, refined)
+                       rng, timings, hint, near_planar, refined, side)
         except KneenavError as exc:
             failure = exc
             continue
@@ -253,7 +261,8 @@ def malalignment(
                                   timings.get("refine_failed"),
                                   # calibrated on the refit's area-weighted RMS; with
                                   # refined=False it is the sampled fit's
-                                  None if head else b["res9"].rms)
+                                  None if head else b["res9"].rms,
+                                  side_check or best.get("side_check"))
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]
@@ -286,6 +295,7 @@ def malalignment(
         unreliable=unreliable,
         reasons=reasons,
         femoral_head_in_view=bool(head),
+        side_check=side_check or best.get("side_check"),
     )
 
 
@@ -318,7 +328,7 @@ def _turn_deg(Ta, Tb) -> float:
 
 
 def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
-         timings, hint, near_planar=False, refined=False) -> dict:
+         timings, hint, near_planar=False, refined=False, side="right") -> dict:
     """Steps 1 (9 DOF) to 3 from one rigid proximal alignment; its cost decides between
     proximal candidates. ``hint`` carries the first candidate's distal fit (in input
     coordinates) to start the next candidates' distal fits from. With ``refined`` the
@@ -405,8 +415,8 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         rigid_d = icp(Pd, A_dist, init=init, model=RIGID, max_iterations=60,
                       trim_fraction=SCREEN_TRIM, tolerance=1e-6)
     else:
-        cand = starts(Pd, prox_w.vertices.mean(axis=0),
-                      A_dist.sample(4000, np.random.default_rng(2)), levels, n_angles,
+        Ad_pts = A_dist.sample(4000, np.random.default_rng(2))
+        cand = starts(Pd, prox_w.vertices.mean(axis=0), Ad_pts, levels, n_angles,
                       proximal_up=False)
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
@@ -424,6 +434,13 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         # in varus/valgus)
         rivals = [] if anchored else _rivals(found)
         hint["distal_anchored"] = anchored
+        if condyles and not head:  # the condyles tell the side (no head in view)
+            t_side = time.perf_counter()
+            hint["side_check"] = SideCheck(
+                side, "condyles", float(found[0][0].rms),
+                other_side_rms(Pd, prox_w.vertices.mean(axis=0), A_dist, A_dist_coarse,
+                               Ad_pts, levels, n_angles, proximal_up=False))
+            timings["side_check_s"] = time.perf_counter() - t_side
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)
     bone_d = ~end_fracture_faces(dist_w, A_w, "proximal", rigid_d.transform,
@@ -455,6 +472,7 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             mismatch = 0.0
     timings["distal_s"] = timings.get("distal_s", 0.0) + time.perf_counter() - t
     return {"cost": res9.rms**2 + res_d.rms**2 + (mismatch / AXIAL_SIGMA_MM) ** 2,
+            "side_check": hint.get("side_check"),
             "distal_ambiguous": bool(hint.get("distal_ambiguous", False)),
             "axial_mismatch_mm": mismatch, "bow_ok": bow_ok,
             "bow_turn": [None if d is None else round(d, 1) for d in turns], "res9": res9,

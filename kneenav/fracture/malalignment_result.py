@@ -14,6 +14,7 @@ import numpy as np
 from ..errors import KneenavError
 from .collision import Contact
 from .decompose import DOF, TOLERANCES, Malalignment, shortest_turn_deg
+from .handedness import SideCheck
 
 __all__ = ["MalalignmentResult", "score", "verdict", "verdict_with_contact", "KEYS"]
 
@@ -58,13 +59,19 @@ MAX_SHAFT_RMS_MM = 0.75
 
 def verdict(rotation_ambiguous: bool, fits_converged: bool, after: Contact,
             rotation_deg: float = 0.0, fit_rms_mm: tuple = (),
-            refit_failure: str | None = None, shaft_rms_mm: float | None = None) -> tuple:
+            refit_failure: str | None = None, shaft_rms_mm: float | None = None,
+            side_check: SideCheck | None = None) -> tuple:
     """``(unreliable DOFs, reasons)`` of a measurement from its own signals (no truth);
     ``fit_rms_mm``: the (proximal, distal) fits' RMS; ``refit_failure``: why the
     whole-surface refit (:mod:`kneenav.fracture.refine`) failed, if it did;
     ``shaft_rms_mm``: the proximal fit's RMS when that fragment shows no femoral head
-    (see ``MAX_SHAFT_RMS_MM``), None when the head is seen."""
+    (see ``MAX_SHAFT_RMS_MM``), None when the head is seen; ``side_check``: the femoral
+    head or condyles fitted as given and mirrored (:mod:`kneenav.fracture.handedness`),
+    None when neither is in view."""
     bad, why = set(), []
+    if side_check is not None and side_check.other_side:  # every DOF's sign and frame
+        bad |= set(KEYS)
+        why.append(side_check.reason())
     if shaft_rms_mm is not None and not shaft_rms_mm <= MAX_SHAFT_RMS_MM:  # NaN too
         bad |= set(KEYS)
         why.append(f"the proximal fragment shows no femoral head (a piece of shaft, or its "
@@ -167,6 +174,9 @@ class MalalignmentResult:
     #: its top cut by the field of view): its periaxial angle then rests on its
     #: cross-sections alone (see ``MAX_SHAFT_RMS_MM``)
     femoral_head_in_view: bool = True
+    #: the femoral head (or, without it, the condyles) fitted as given and mirrored: the
+    #: side given checked (:mod:`kneenav.fracture.handedness`); None when neither is in view
+    side_check: SideCheck | None = None
 
     @property
     def accepted(self) -> bool:
@@ -204,6 +214,7 @@ class MalalignmentResult:
             "reasons": list(self.reasons),
             "rotation_ambiguous": self.rotation_ambiguous,
             "femoral_head_in_view": self.femoral_head_in_view,
+            "side_check": None if self.side_check is None else self.side_check.to_dict(),
             "fits_converged": self.fits_converged,
             "time_s": self.time_s,
             "timings": dict(self.timings),
@@ -215,7 +226,7 @@ def verdict_with_contact(r: MalalignmentResult, after: Contact) -> tuple:
     reduced fragments (a plan's pose instead of the measurement's)."""
     return verdict(r.rotation_ambiguous, r.fits_converged, after, r.malalignment.rotation_deg,
                    (r.proximal_rms_mm, r.distal_rms_mm), r.timings.get("refine_failed"),
-                   None if r.femoral_head_in_view else r.proximal_rms_mm)
+                   None if r.femoral_head_in_view else r.proximal_rms_mm, r.side_check)
 
 
 def score(estimate: dict, truth: dict) -> dict:

@@ -1,0 +1,78 @@
+"""Is the fracture the side the user said? The epiphysis in view against its mirror image.
+
+``--side`` decides whether the pieces are mirrored onto the atlas. A proximal piece of shaft
+looks almost the same mirrored (the femur's anterior bow lies in the sagittal plane, which
+the mirror keeps), so the wrong side can pass every fit check and turn x, varus/valgus and
+rotation into good-looking wrong numbers (measured: a right femur declared left, MC22 right
+as the atlas, seed 0 of the study: 2 of 24 cases accepted, 26 mm and 68 mm off in x, 11 and
+19 deg in varus/valgus; the others rejected only because the wrong fit happened to turn
+beyond 90 deg or past an RMS limit). The femoral head and neck and the condyles are not
+mirror-symmetric: the fragment that shows one is fitted, by the same automatic multi-start,
+as given and mirrored, and when the mirror image fits clearly better the side is wrong.
+A case whose two fragments both end in shaft has nothing to tell the side by.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import KneenavError
+from ..surface import Surface
+from .align import multistart, starts
+
+__all__ = ["OTHER_SIDE_RATIO", "SideCheck", "other_side_rms"]
+
+#: the mirrored fragment must fit at less than this fraction of the RMS of the fragment as
+#: given for the side to be called wrong. Measured (study seeds 0-1, LHDL and MC22_r
+#: atlases, every case run with its side and with the other): the femoral head's ratio
+#: (mirrored / given) was 1.11 or more with the right side, 0.91 or less with the wrong
+#: one; the condyles' (a distal fragment often cut by the field of view, fitted rigidly)
+#: 0.98 or more with the right side, 0.54-1.19 with the wrong one
+OTHER_SIDE_RATIO = {"femoral head": 0.95, "condyles": 0.8}
+
+_MIRROR = np.array([-1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SideCheck:
+    """The side given, the fragment end that tells it (``"femoral head"`` or
+    ``"condyles"``), and the automatic multi-start's RMS (mm) of that fragment as given and
+    mirrored."""
+
+    side: str
+    end: str
+    given_rms_mm: float
+    mirrored_rms_mm: float
+
+    @property
+    def other_side(self) -> bool:
+        """True when the mirrored fragment fits clearly better: the side given is wrong."""
+        return bool(self.mirrored_rms_mm < OTHER_SIDE_RATIO[self.end] * self.given_rms_mm)
+
+    def reason(self) -> str:
+        other = {"left": "right", "right": "left"}.get(self.side, "other")
+        return (f"the {self.end} in view fit the atlas mirrored ({self.mirrored_rms_mm:.2f} "
+                f"mm RMS) better than as given ({self.given_rms_mm:.2f} mm): this looks like "
+                f"a {other} femur, not a {self.side} one; check --side")
+
+    def to_dict(self) -> dict:
+        return {"side": self.side, "end": self.end, "given_rms_mm": self.given_rms_mm,
+                "mirrored_rms_mm": self.mirrored_rms_mm, "other_side": self.other_side}
+
+
+def other_side_rms(points: np.ndarray, away_from, surface: Surface, screen: Surface,
+                   atlas_points: np.ndarray, levels, n_angles: int,
+                   proximal_up: bool) -> float:
+    """The automatic multi-start's RMS (mm) of ``points`` mirrored (x -> -x), with the same
+    starts, screening and refinement as the fragment as given (``align.starts`` and
+    ``align.multistart``, one final fit); NaN when no start registers it."""
+    P = np.asarray(points, float) * _MIRROR
+    try:
+        cand = starts(P, np.asarray(away_from, float) * _MIRROR, atlas_points, levels,
+                      n_angles, proximal_up=proximal_up)
+        return float(multistart(P[:150], P, surface, cand, screen_surface=screen, keep=5,
+                                final=1)[0][0].rms)
+    except KneenavError:
+        return float("nan")
