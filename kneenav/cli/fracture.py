@@ -200,6 +200,13 @@ def run_malalignment(args: argparse.Namespace) -> int:
               f"{np.mean(d['section_areas_voxels_mm2']):.0f} mm^2); from the meshes "
               f"{d['leg_length_mm']:.2f} mm (atlas profile), {d['leg_length_sections_mm']:.2f}"
               " mm (two sections)")
+    sc = r.side_check
+    if sc is None:
+        print(f"side: {r.side} as given (no femoral head or condyles in view to check it by)")
+    else:
+        print(f"side: the {sc.end} fit the atlas at {sc.given_rms_mm:.2f} mm RMS as {r.side}, "
+              f"{sc.mirrored_rms_mm:.2f} mm mirrored"
+              + (": WRONG SIDE?" if sc.other_side else f": {r.side} confirmed"))
     a = r.after_reduction
     state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")
