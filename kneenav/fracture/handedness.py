@@ -3,9 +3,9 @@
 ``--side`` decides whether the pieces are mirrored onto the atlas. A proximal piece of shaft
 looks almost the same mirrored (the femur's anterior bow lies in the sagittal plane, which
 the mirror keeps), so the wrong side can pass every fit check and turn x, varus/valgus and
-rotation into good-looking wrong numbers (measured: a right femur declared left, MC22 right
-as the atlas, seed 0 of the study: 2 of 24 cases accepted, 26 mm and 68 mm off in x, 11 and
-19 deg in varus/valgus; the others rejected only because the wrong fit happened to turn
+rotation into good-looking wrong numbers (measured: seed 0 of the study with the MC22 right
+atlas, every case declared the other side: 2 of 24 accepted, 68 and 26 mm off in x, 11 and
+19 deg in varus/valgus; several others rejected only because the wrong fit happened to turn
 beyond 90 deg or past an RMS limit). The femoral head and neck and the condyles are not
 mirror-symmetric: the fragment that shows one is fitted, by the same automatic multi-start,
 as given and mirrored, and when the mirror image fits clearly better the side is wrong.
@@ -25,11 +25,13 @@ from .align import multistart, starts
 __all__ = ["OTHER_SIDE_RATIO", "SideCheck", "other_side_rms"]
 
 #: the mirrored fragment must fit at less than this fraction of the RMS of the fragment as
-#: given for the side to be called wrong. Measured (study seeds 0-1, LHDL and MC22_r
-#: atlases, every case run with its side and with the other): the femoral head's ratio
-#: (mirrored / given) was 1.11 or more with the right side, 0.91 or less with the wrong
-#: one; the condyles' (a distal fragment often cut by the field of view, fitted rigidly)
-#: 0.98 or more with the right side, 0.54-1.19 with the wrong one
+#: given for the side to be called wrong. Chosen on study seeds 0-1 (LHDL and MC22_r
+#: atlases, every case run with its side and with the other: the femoral head's ratio,
+#: mirrored / given, 1.11 or more with the right side, 0.91 or less with the wrong one; the
+#: condyles', a distal fragment often cut by the field of view and fitted rigidly, 0.98 or
+#: more and 0.54-1.19); held out, seeds 2-4: 1.10 or more and 0.93 or less; 0.85 or more
+#: and 0.14-1.24 (``studies/fracture_side_check.py``). No right side flagged; every wrong
+#: side no other check rejected flagged (7 runs in five seeds, ratios 0.18-0.71)
 OTHER_SIDE_RATIO = {"femoral head": 0.95, "condyles": 0.8}
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])

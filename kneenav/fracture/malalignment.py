@@ -24,7 +24,9 @@ Crookshank et al. (Comput Aided Surg 2014), without their manual alignment:
    fragments are checked for interpenetration (python-fcl).
 
 A left fracture is mirrored onto a right atlas (and back): the clinical signs keep their
-meaning on either side.
+meaning on either side. The side given is checked where the scan can tell it: the proximal
+fragment with the femoral head in view, else a distal fragment showing the condyles, is
+fitted as given and mirrored by the same multi-start (:mod:`kneenav.fracture.handedness`).
 """
 
 from __future__ import annotations
