@@ -22,8 +22,9 @@ version of patient and atlas (the neck axis against the posterior condylar line,
 :mod:`kneenav.anatomy.neck`) beside the rotation error, time per case, and a
 figure (error vs gap per DOF, one colour per atlas). Resumable: records go to
 OUT/results.jsonl as they finish (kneenav.evaluation.runner.run_jobs / ResultStore); a
-folder written with another seed, another number of synthetic femurs or other kneenav code
-is refused (one ``error:`` line), never mixed in.
+folder written with another seed, another number of synthetic femurs, other code (this
+script's or kneenav's) or other femur files is refused (one ``error:`` line), never mixed
+in.
 
     python studies/fracture_malalignment.py --out results/fracture            # 27 cases
     python studies/fracture_malalignment.py --out results/fracture-q --quick  # 3 cases
@@ -33,6 +34,7 @@ is refused (one ``error:`` line), never mixed in.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -194,10 +196,25 @@ def _moved(mesh, T):
 
 def study_fingerprint(n_synthetic: int, seed: int) -> str:
     """What a record's numbers depend on besides its key: the seed, the number of
-    synthetic femurs (their shapes follow it) and the code (``fingerprint``'s provenance):
-    a folder of another seed or of other code is refused, not resumed into."""
-    return fingerprint(study="studies/fracture_malalignment", seed=int(seed),
-                       synthetic=int(n_synthetic))
+    synthetic femurs (their shapes follow it), this script's code, the femur files (the
+    shared ones and the embedded atlas) and kneenav's code (``fingerprint``'s provenance):
+    a folder of another seed, other code or other femurs is refused, not resumed into."""
+    key = ("fingerprint", int(n_synthetic), int(seed))
+    if key not in _CACHE:
+        from kneenav.atlas import DEFAULT_ATLAS_MESH, data_path
+        from kneenav.cohort.synthetic import FEMURS
+        from kneenav.evaluation.provenance import code_text
+
+        files = sorted(FEMURS.glob("*.ply")) + [data_path(DEFAULT_ATLAS_MESH)]
+        femurs = hashlib.sha256()
+        for f in files:
+            femurs.update(f.name.encode() + b"\0" + f.read_bytes())
+        script = hashlib.sha256(code_text(Path(__file__).read_text(encoding="utf-8"))
+                                .encode()).hexdigest()[:16]
+        _CACHE[key] = fingerprint(study="studies/fracture_malalignment", seed=int(seed),
+                                  synthetic=int(n_synthetic), script=script,
+                                  femurs=femurs.hexdigest()[:16])
+    return _CACHE[key]
 
 
 def jobs(n_synthetic: int, seed: int, quick: bool) -> list[CaseJob]:
@@ -241,6 +258,7 @@ def analyse(records: list[dict], out: Path) -> dict:
              "accepted": not _unreliable(r),
              "version_diff_deg": r["atlas_version_deg"] - r["patient_version_deg"],
              "head": bool(r.get("femoral_head_in_view", False)),
+             "other_side": bool((r.get("side_check") or {}).get("other_side", False)),
              "truth_x_mm": r["truth"]["x_mm"], "truth_y_mm": r["truth"]["y_mm"],
              # angle errors as the shortest turn also in records stored before score()
              # wrapped them (the results file is resumable)
@@ -259,11 +277,13 @@ def analyse(records: list[dict], out: Path) -> dict:
     best["arm"] = "best"
     # as the CLI's --atlas A --atlas B: where both accepted and disagree beyond a tolerance,
     # nothing is measured (kneenav.fracture.atlas_agreement)
+    # ... and where either atlas's side check found the other side (with_side_agreement)
     for i in best.index:
-        g = two[(two.patient == best.patient[i]) & (two.config == best.config[i])
-                & two.accepted]
-        if disagreement([(arm, {k: g.loc[j, f"est_{k}"] for k in DOFS})
-                         for j, arm in zip(g.index, g.arm, strict=True)]):
+        pair = two[(two.patient == best.patient[i]) & (two.config == best.config[i])]
+        g = pair[pair.accepted]
+        if pair.other_side.any() or disagreement(
+                [(arm, {k: g.loc[j, f"est_{k}"] for k in DOFS})
+                 for j, arm in zip(g.index, g.arm, strict=True)]):
             best.loc[i, [f"{k}_measured" for k in DOFS]] = False
             best.loc[i, "accepted"] = False
     # best of two is independent only where neither atlas is the patient's base bone

@@ -81,8 +81,9 @@ def report(records: list[dict]) -> dict:
             "flagged": len(side_reason),
             "flagged_alone": sum(len(x["reasons"]) == 1 for x in side_reason),
             "no_end_in_view": sum(x["side_check"] is None for x in runs),
-            "ratios": {e: (float(np.min(v)), float(np.max(v)), len(v))
-                       for e, v in ratios.items()},
+            # a mirrored fit that failed (NaN) is no evidence: left out of the range
+            "ratios": {e: (float(np.nanmin(v)), float(np.nanmax(v)),
+                           int(np.isfinite(v).sum())) for e, v in ratios.items()},
             "accepted_errors": [
                 {"patient": r["patient"], "config": r["config"],
                  **{k: round(v, 1) for k, v in r[name]["error"].items()}}

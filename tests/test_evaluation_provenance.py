@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from kneenav.evaluation.provenance import code_fingerprint, provenance
+from kneenav.evaluation.provenance import code_fingerprint, provenance, tree_fingerprint
 
 CODE = '''"""A module."""
 
@@ -33,8 +33,8 @@ def _tree(tmp_path: Path, name: str, text: str) -> Path:
     lambda s: s.replace('"""A module."""\n', ""),
 ])
 def test_an_edit_of_the_text_alone_keeps_the_fingerprint(tmp_path, edit):
-    assert (code_fingerprint(_tree(tmp_path, "a", CODE))
-            == code_fingerprint(_tree(tmp_path, "b", edit(CODE))))
+    assert (tree_fingerprint(_tree(tmp_path, "a", CODE))
+            == tree_fingerprint(_tree(tmp_path, "b", edit(CODE))))
 
 
 @pytest.mark.parametrize("edit", [
@@ -43,18 +43,18 @@ def test_an_edit_of_the_text_alone_keeps_the_fingerprint(tmp_path, edit):
     lambda s: s + "\nEXTRA = 1\n",
 ])
 def test_a_change_to_what_the_code_does_changes_it(tmp_path, edit):
-    assert (code_fingerprint(_tree(tmp_path, "a", CODE))
-            != code_fingerprint(_tree(tmp_path, "b", edit(CODE))))
+    assert (tree_fingerprint(_tree(tmp_path, "a", CODE))
+            != tree_fingerprint(_tree(tmp_path, "b", edit(CODE))))
 
 
 def test_a_module_moved_or_added_changes_it(tmp_path):
     a = _tree(tmp_path, "a", CODE)
     b = _tree(tmp_path, "b", CODE)
     (b / "sub" / "verdict.py").rename(b / "sub" / "policy.py")
-    assert code_fingerprint(a) != code_fingerprint(b)
+    assert tree_fingerprint(a) != tree_fingerprint(b)
     c = _tree(tmp_path, "c", CODE)
     (c / "more.py").write_text("X = 1\n")
-    assert code_fingerprint(a) != code_fingerprint(c)
+    assert tree_fingerprint(a) != tree_fingerprint(c)
 
 
 def test_every_record_names_the_package_code():
@@ -62,4 +62,5 @@ def test_every_record_names_the_package_code():
 
     p = provenance()
     assert len(p["kneenav_code"]) == 16
-    assert p["kneenav_code"] == code_fingerprint(Path(kneenav.__file__).resolve().parent)
+    assert p["kneenav_code"] == code_fingerprint()
+    assert code_fingerprint() == tree_fingerprint(Path(kneenav.__file__).resolve().parent)

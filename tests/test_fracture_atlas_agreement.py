@@ -121,3 +121,32 @@ def test_the_disagreement_does_not_depend_on_the_order_or_a_common_shift():
             assert (k in why) == (apart > TOLERANCES[k])
 
     check()
+
+
+def test_a_side_any_atlas_found_wrong_rejects_the_kept_result():
+    # review (2026-12-24): with two atlases, one rejected for the wrong side and the other
+    # not flagged, the choice kept the other's accepted answer; the side is the scan's
+    from dataclasses import replace
+
+    from kneenav.fracture.atlas_agreement import with_side_agreement
+    from kneenav.fracture.atlas_choice import choose_atlas
+    from kneenav.fracture.handedness import SideCheck
+
+    wrong = SideCheck("right", "condyles", 1.5, 0.6)
+    flagged = replace(_result("A", unreliable=KEYS), side_check=wrong)
+    kept = replace(_result("B"), side_check=SideCheck("right", "condyles", 1.2, 1.3))
+    judged = with_side_agreement(kept, [flagged, kept])
+    assert not judged.accepted and set(judged.unreliable) == set(KEYS)
+    assert judged.reasons[-1].startswith("with the atlas A: the condyles in view fit")
+    assert "check --side" in judged.reasons[-1]
+    assert all(v is None for v in judged.within_tolerance.values())
+    assert with_side_agreement(kept, [kept, _result("C")]) is kept  # nothing found
+    by_name = {"A": flagged, "B": kept}
+
+    class Named:
+        def __init__(self, name):
+            self.name = name
+
+    r, trials = choose_atlas(lambda a: by_name[a.name], [Named("A"), Named("B")],
+                             veto=with_side_agreement)
+    assert r.atlas == "B" and not r.accepted and [t.accepted for t in trials] == [False, True]

@@ -40,8 +40,9 @@ def test_simulate_then_measure(tmp_path, capsys):
     for k in DOF:  # the patient's own femur as the atlas: the oracle
         assert abs(est[k] - truth[k]) <= 0.5
     assert (out / "malalignment.png").stat().st_size > 10_000
-    # the femoral head in view confirms the side given
-    assert "side: the femoral head fit the atlas at" in text and "right confirmed" in text
+    # the femoral head in view is checked against the side given
+    assert "side: the femoral head fit the atlas at" in text
+    assert "nothing says it is not right" in text
     assert est["side_check"]["end"] == "femoral head" and not est["side_check"]["other_side"]
 
 

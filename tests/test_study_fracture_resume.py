@@ -49,8 +49,27 @@ def test_a_folder_of_other_code_is_refused_saying_so(tmp_path, capsys, monkeypat
     from kneenav.evaluation import provenance
 
     monkeypatch.setattr(provenance, "code_fingerprint", lambda: "0123456789abcdef")
+    study._CACHE.clear()  # the fingerprint is kept per process
     assert study.main(["--out", str(out), "--quick"]) == 2
     assert "other kneenav code" in capsys.readouterr().err
+
+
+def test_other_femur_files_or_script_code_are_another_configuration(tmp_path, monkeypatch):
+    study = _study()
+    before = study.study_fingerprint(7, 0)
+    study._CACHE.clear()
+    import kneenav.cohort.synthetic as synthetic
+
+    monkeypatch.setattr(synthetic, "FEMURS", tmp_path)  # no shared femurs there
+    assert study.study_fingerprint(7, 0) != before
+    monkeypatch.undo()
+    study._CACHE.clear()
+    assert study.study_fingerprint(7, 0) == before
+    from kneenav.evaluation import provenance
+
+    monkeypatch.setattr(provenance, "code_text", lambda source: source + "\nX = 1")
+    study._CACHE.clear()
+    assert study.study_fingerprint(7, 0) != before
 
 
 def test_a_record_of_the_same_run_is_resumed_not_rerun(tmp_path):

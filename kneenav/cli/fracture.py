@@ -138,7 +138,7 @@ def _check_truth(truth, path: str) -> None:
 
 def run_malalignment(args: argparse.Namespace) -> int:
     from ..atlas import load_atlas, load_default_atlas
-    from ..fracture.atlas_agreement import with_agreement
+    from ..fracture.atlas_agreement import with_agreement, with_side_agreement
     from ..fracture.atlas_choice import choose_atlas
     from ..fracture.malalignment import malalignment
     from ..fracture.plot import plot_reduction
@@ -171,7 +171,8 @@ def run_malalignment(args: argparse.Namespace) -> int:
                                              proximal=args.label_proximal,
                                              distal=args.label_distal,
                                              comminution=args.label_comminution),
-            atlases, rms=lambda lr: lr.result.proximal_rms_mm, agree=with_agreement)
+            atlases, rms=lambda lr: lr.result.proximal_rms_mm, agree=with_agreement,
+            veto=with_side_agreement)
         r, d = lr.result, lr.as_dict()
         prox, dist, comm = lr.pieces.proximal, lr.pieces.distal, list(lr.pieces.comminution)
         print(f"labels {lr.pieces.labels}: {len(comm)} comminution piece(s), voxels "
@@ -180,7 +181,7 @@ def run_malalignment(args: argparse.Namespace) -> int:
         prox, dist = read_mesh(args.proximal), read_mesh(args.distal)
         comm = [read_mesh(c) for c in args.comminution or []]
         r, trials = choose_atlas(lambda atlas: malalignment(prox, dist, comm, args.side, atlas),
-                                 atlases, agree=with_agreement)
+                                 atlases, agree=with_agreement, veto=with_side_agreement)
         d = r.as_dict()
     if len(atlases) > 1:
         d["atlas_choice"] = [t.to_dict() for t in trials]
@@ -204,9 +205,11 @@ def run_malalignment(args: argparse.Namespace) -> int:
     if sc is None:
         print(f"side: {r.side} as given (no femoral head or condyles in view to check it by)")
     else:
+        mirrored = ("no mirrored fit" if not np.isfinite(sc.mirrored_rms_mm)
+                    else f"{sc.mirrored_rms_mm:.2f} mm mirrored")
         print(f"side: the {sc.end} fit the atlas at {sc.given_rms_mm:.2f} mm RMS as {r.side}, "
-              f"{sc.mirrored_rms_mm:.2f} mm mirrored"
-              + (": WRONG SIDE?" if sc.other_side else f": {r.side} confirmed"))
+              f"{mirrored}" + (": WRONG SIDE?" if sc.other_side
+                               else f": nothing says it is not {r.side}"))
     a = r.after_reduction
     state = f"INTERPENETRATING by {a.depth_mm:.1f} mm" if a.overlap else "no overlap"
     print(f"after reduction: {state}, gap {a.gap_mm:.1f} mm")

@@ -4,7 +4,8 @@ The version string changes only at a release, and the registration defaults do n
 the fracture pipeline's own rules; a study folder resumed after the code changed would mix
 the answers of two programs. :func:`code_fingerprint` hashes the package's code itself
 (every module, docstrings and comments left out, so an edit of the text alone keeps it),
-and :func:`provenance` stamps it into every record beside the version and defaults.
+and :func:`provenance` stamps it into every record beside the version and defaults. A
+study script adds its own code and data files to its configuration's fingerprint.
 """
 
 from __future__ import annotations
@@ -12,10 +13,12 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import sys
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["code_fingerprint", "provenance", "registration_defaults"]
+__all__ = ["code_fingerprint", "code_text", "provenance", "registration_defaults",
+           "tree_fingerprint"]
 
 _DOCUMENTED = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
 
@@ -34,7 +37,7 @@ def registration_defaults() -> dict:
             **({"coarse_points": COARSE_POINTS} if COARSE_POINTS else {})}
 
 
-def _code(source: str) -> str:
+def code_text(source: str) -> str:
     """A module's code without its docstrings and comments (``ast.unparse`` of the tree)."""
     tree = ast.parse(source)
     for node in ast.walk(tree):
@@ -46,17 +49,26 @@ def _code(source: str) -> str:
     return ast.unparse(tree)
 
 
-@lru_cache(maxsize=1)
-def code_fingerprint(root: Path | None = None) -> str:
-    """A 16-hex-digit hash of the code of every module of the kneenav package (or of the
-    ``.py`` files under ``root``), by path: the same for any edit of docstrings, comments
-    or layout, different for any change to what the code does."""
-    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
-    h = hashlib.sha256()
+def tree_fingerprint(root: Path | str) -> str:
+    """A 16-hex-digit hash of the code of every ``.py`` file under ``root``, by path, as
+    this Python's ``ast.unparse`` writes it (its minor version is hashed too: another
+    Python may write the same code otherwise): the same for any edit of docstrings,
+    comments or layout, different for any change to the statements. Data files, the
+    installed dependencies and code outside ``root`` are not in it."""
+    root = Path(root)
+    h = hashlib.sha256(f"python {sys.version_info[0]}.{sys.version_info[1]}\0".encode())
     for path in sorted(root.rglob("*.py")):
         h.update(path.relative_to(root).as_posix().encode() + b"\0")
-        h.update(_code(path.read_text(encoding="utf-8")).encode() + b"\0")
+        h.update(code_text(path.read_text(encoding="utf-8")).encode() + b"\0")
     return h.hexdigest()[:16]
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """:func:`tree_fingerprint` of the kneenav package, once per process (a study's main
+    process stamps it; edit the package during a run and its records are stamped with
+    the code it started with)."""
+    return tree_fingerprint(Path(__file__).resolve().parents[1])
 
 
 def provenance() -> dict:

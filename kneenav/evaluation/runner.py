@@ -155,7 +155,8 @@ def check_resumable(store: ResultStore | None, key: str, fp: str) -> bool:
     old = rec.get("fingerprint")
     if old != fp:
         now = provenance()
-        why = "seed, points, noise, registration options, perturbation, model, atlas or patient"
+        why = ("seed, cohort size, points, noise, registration options, perturbation, model, "
+               "atlas or patient")
         if rec.get("kneenav_version", "unknown") != now["kneenav_version"]:
             why = (f"they were written by kneenav {rec.get('kneenav_version', 'unknown (older)')}"
                    f", this is kneenav {now['kneenav_version']}; the numbers may differ")

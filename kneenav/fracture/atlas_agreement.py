@@ -21,7 +21,7 @@ from itertools import combinations
 from .decompose import LABELS, TOLERANCES, shortest_turn_deg
 from .malalignment_result import KEYS, MalalignmentResult
 
-__all__ = ["disagreement", "with_agreement"]
+__all__ = ["disagreement", "with_agreement", "with_side_agreement"]
 
 
 def disagreement(estimates: Sequence[tuple[str, Mapping]]) -> tuple[str, ...]:
@@ -55,6 +55,22 @@ def with_agreement(kept, accepted: Sequence):
         judged = with_agreement(kept.result, [a.result for a in accepted])
         return kept if judged is kept.result else replace(kept, result=judged)
     why = disagreement([(r.atlas, r.as_dict()) for r in accepted])
+    if not why:
+        return kept
+    return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + why,
+                   within_tolerance={k: None for k in kept.within_tolerance})
+
+
+def with_side_agreement(kept, results: Sequence):
+    """``kept`` (as in :func:`with_agreement`) rejected whole when any atlas's measurement
+    (accepted or not, kept among them) found the other side's femoral head or condyles
+    (:mod:`kneenav.fracture.handedness`): which side the scan shows is a fact about the
+    scan, not about one atlas; unchanged otherwise."""
+    if not isinstance(kept, MalalignmentResult):
+        judged = with_side_agreement(kept.result, [r.result for r in results])
+        return kept if judged is kept.result else replace(kept, result=judged)
+    why = tuple(f"with the atlas {r.atlas}: {r.side_check.reason()}" for r in results
+                if r is not kept and r.side_check is not None and r.side_check.other_side)
     if not why:
         return kept
     return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + why,

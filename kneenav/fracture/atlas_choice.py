@@ -42,14 +42,18 @@ def atlas_rank(accepted: bool, proximal_rms_mm: float) -> tuple:
 
 def choose_atlas(measure: Callable, atlases: Sequence, *,
                  rms: Callable = lambda r: r.proximal_rms_mm,
-                 agree: Callable | None = None) -> tuple[object, tuple]:
+                 agree: Callable | None = None,
+                 veto: Callable | None = None) -> tuple[object, tuple]:
     """Run ``measure(atlas)`` for each atlas; return (the accepted result with the lowest
     proximal RMS, else the rejected one with the lowest; the :class:`AtlasTrial` of every
     atlas in the order given). A result's ``accepted`` attribute is its verdict (none:
     accepted). An atlas whose run raises a :class:`KneenavError` is recorded and skipped; if
     every one fails, the first failure is raised with all the reasons. ``agree(kept,
     accepted results)``, called when two or more were accepted, returns the kept result
-    judged against the others (:func:`kneenav.fracture.atlas_agreement.with_agreement`)."""
+    judged against the others (:func:`kneenav.fracture.atlas_agreement.with_agreement`);
+    ``veto(kept, every result)``, called when two or more atlases measured, returns the kept
+    result judged by what any of them found about the scan itself
+    (:func:`kneenav.fracture.atlas_agreement.with_side_agreement`)."""
     if not atlases:
         raise KneenavError("give at least one atlas")
     if len(atlases) == 1:  # nothing to choose: its own errors, unchanged
@@ -57,7 +61,7 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
         return result, (AtlasTrial(str(getattr(atlases[0], "name", "atlas")),
                                    float(rms(result)), None,
                                    bool(getattr(result, "accepted", True))),)
-    best, best_rank, trials, accepted = None, None, [], []
+    best, best_rank, trials, accepted, results = None, None, [], [], []
     for atlas in atlases:
         name = str(getattr(atlas, "name", "atlas"))
         try:
@@ -65,6 +69,7 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
         except KneenavError as exc:
             trials.append(AtlasTrial(name, None, str(exc)))
             continue
+        results.append(result)
         ok = bool(getattr(result, "accepted", True))
         trials.append(AtlasTrial(name, float(rms(result)), None, ok))
         if ok:
@@ -77,4 +82,6 @@ def choose_atlas(measure: Callable, atlases: Sequence, *,
                            + "; ".join(f"{t.atlas}: {t.error}" for t in trials))
     if agree is not None and len(accepted) > 1:
         best = agree(best, accepted)
+    if veto is not None and len(results) > 1:
+        best = veto(best, results)
     return best, tuple(trials)

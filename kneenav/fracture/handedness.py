@@ -65,16 +65,17 @@ class SideCheck:
 
 
 def other_side_rms(points: np.ndarray, away_from, surface: Surface, screen: Surface,
-                   atlas_points: np.ndarray, levels, n_angles: int,
-                   proximal_up: bool) -> float:
+                   atlas_points: np.ndarray, levels, n_angles: int, proximal_up: bool,
+                   final: int = 1) -> float:
     """The automatic multi-start's RMS (mm) of ``points`` mirrored (x -> -x), with the same
     starts, screening and refinement as the fragment as given (``align.starts`` and
-    ``align.multistart``, one final fit); NaN when no start registers it."""
+    ``align.multistart``; ``final``: its number of full fits, as the fragment's own had:
+    the lowest is compared); NaN when no start registers it."""
     P = np.asarray(points, float) * _MIRROR
     try:
         cand = starts(P, np.asarray(away_from, float) * _MIRROR, atlas_points, levels,
                       n_angles, proximal_up=proximal_up)
         return float(multistart(P[:150], P, surface, cand, screen_surface=screen, keep=5,
-                                final=1)[0][0].rms)
+                                final=final)[0][0].rms)
     except KneenavError:
         return float("nan")

@@ -214,8 +214,9 @@ def malalignment(
     cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
     # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
+    final_p = 1 if head else 3
     proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
-                                     keep=5, final=1 if head else 3)
+                                     keep=5, final=final_p)
     if unsure and apply(proximal_candidates[0][0].transform, Pp)[:, 2].max() > \
             z_hi - FLUSH_MM:
         head, proximal_candidates = True, proximal_candidates[:1]
@@ -227,7 +228,7 @@ def malalignment(
         t = time.perf_counter()
         side_check = SideCheck(side, "femoral head", float(proximal_candidates[0][0].rms),
                                other_side_rms(Pp, cd, A, A_coarse, A_pts, levels, n_angles,
-                                              proximal_up=True))
+                                              proximal_up=True, final=final_p))
         timings["side_check_s"] = time.perf_counter() - t
     if not head:  # a piece of shaft: its bow, not the RMS alone, tells its periaxial angle
         proximal_candidates, _ = bow_checked(proximal_candidates, prox, Pp, A, diaphysis(A))
@@ -424,8 +425,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                              h_p + DISTAL_MARGIN_MM)
         # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
         # atlas's where its fit was 110 deg off; so not used here)
+        final_d = 1 if anchored and not unsure else 3
         found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                           keep=5, final=1 if anchored and not unsure else 3)
+                           keep=5, final=final_d)
         if unsure:
             anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
@@ -436,12 +438,14 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
         # in varus/valgus)
         rivals = [] if anchored else _rivals(found)
         hint["distal_anchored"] = anchored
-        if condyles and not head:  # the condyles tell the side (no head in view)
+        # the condyles tell the side (no head in view); a voxel label's widened metaphysis
+        # only where its fit reached the atlas's end (as for ``anchored`` above)
+        if (anchored if unsure else condyles) and not head:
             t_side = time.perf_counter()
             hint["side_check"] = SideCheck(
                 side, "condyles", float(found[0][0].rms),
                 other_side_rms(Pd, prox_w.vertices.mean(axis=0), A_dist, A_dist_coarse,
-                               Ad_pts, levels, n_angles, proximal_up=False))
+                               Ad_pts, levels, n_angles, proximal_up=False, final=final_d))
             timings["side_check_s"] = time.perf_counter() - t_side
         rigid_d, _ = found[0]
         timings["distal_starts"] = len(cand)

@@ -101,7 +101,8 @@ class FractureJob:
                    fits_converged=r.fits_converged,
                    overlap_after=r.after_reduction.overlap, time_s=r.time_s,
                    accepted=r.accepted, unreliable=list(r.unreliable),
-                   reasons=list(r.reasons), femoral_head_in_view=r.femoral_head_in_view)
+                   reasons=list(r.reasons), femoral_head_in_view=r.femoral_head_in_view,
+                   side_check=d["side_check"])
         return [rec]
 
 
