@@ -25,13 +25,14 @@ from .align import multistart, starts
 __all__ = ["OTHER_SIDE_RATIO", "SideCheck", "other_side_rms"]
 
 #: the mirrored fragment must fit at less than this fraction of the RMS of the fragment as
-#: given for the side to be called wrong. Chosen on study seeds 0-1 (LHDL and MC22_r
-#: atlases, every case run with its side and with the other: the femoral head's ratio,
-#: mirrored / given, 1.11 or more with the right side, 0.91 or less with the wrong one; the
-#: condyles', a distal fragment often cut by the field of view and fitted rigidly, 0.98 or
-#: more and 0.54-1.19); held out, seeds 2-4: 1.10 or more and 0.93 or less; 0.85 or more
-#: and 0.14-1.24 (``studies/fracture_side_check.py``). No right side flagged; every wrong
-#: side no other check rejected flagged (7 runs in five seeds, ratios 0.18-0.71)
+#: given for the side to be called wrong. Chosen on study seeds 0-1 with a first version of
+#: the check; measured with this one (``studies/fracture_side_check.py``, seeds 0-4, LHDL
+#: and MC22_r atlases, every case run with its side and with the other): the ratio
+#: (mirrored / given) of the femoral head 1.01 or more with the right side (92 runs), 0.04-
+#: 0.93 with the wrong one; of the condyles (a distal fragment often cut by the field of
+#: view, fitted rigidly) 0.82 or more (1.02 or more where the run was accepted; 127 runs)
+#: and 0.14-1.24. No right side flagged; the 7 wrong sides that every other check passed
+#: flagged (head 0.42-0.46, condyles 0.18-0.71)
 OTHER_SIDE_RATIO = {"femoral head": 0.95, "condyles": 0.8}
 
 _MIRROR = np.array([-1.0, 1.0, 1.0])
