@@ -60,7 +60,8 @@ def test_other_femur_files_or_script_code_are_another_configuration(tmp_path, mo
     study._CACHE.clear()
     import kneenav.cohort.synthetic as synthetic
 
-    monkeypatch.setattr(synthetic, "FEMURS", tmp_path)  # no shared femurs there
+    (tmp_path / "other_femur.ply").write_bytes(b"ply\n")  # other femur files
+    monkeypatch.setattr(synthetic, "FEMURS", tmp_path)
     assert study.study_fingerprint(7, 0) != before
     monkeypatch.undo()
     study._CACHE.clear()
