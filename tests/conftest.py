@@ -12,6 +12,17 @@ from kneenav import Surface
 FEMURS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "femurs"
 
 
+def study_module(script: str, name: str):
+    """A script of ``studies/`` (``script``: its file name) imported as module ``name``."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "studies" / script
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def femur_path(name: str) -> Path:
     p = FEMURS / name
     if not p.exists():

@@ -2,13 +2,11 @@
 patient's own femur, a known twist of the atlas's distal part recovered as that rotation,
 and a displaced case's error predicted from it."""
 
-import importlib.util
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import femur_path
+from conftest import femur_path, study_module
 from scipy.spatial.transform import Rotation
 
 from kneenav import Surface
@@ -17,14 +15,9 @@ from kneenav.atlas import Atlas
 from kneenav.fracture.decompose import DOF, Malalignment
 from kneenav.fracture.simulate import simulate_fracture
 
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_contralateral_asymmetry.py"
-
 
 def _module():
-    spec = importlib.util.spec_from_file_location("fracture_contralateral_asymmetry", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_contralateral_asymmetry.py", "fracture_contralateral_asymmetry")
 
 
 @pytest.fixture(scope="module")

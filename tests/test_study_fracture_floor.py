@@ -2,22 +2,16 @@
 exactly the floor run's fit moved by the true motion leaves no residual (also through a
 mirrored frame); one moved otherwise does."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
+from conftest import study_module
 from scipy.spatial.transform import Rotation
 
 from kneenav.fracture.decompose import decompose
 
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_malalignment.py"
-
 
 def _study():
-    spec = importlib.util.spec_from_file_location("fracture_malalignment_floor", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_malalignment.py", "fracture_malalignment_floor")
 
 
 def _rigid(rng, deg, mm):

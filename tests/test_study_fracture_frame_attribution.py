@@ -2,23 +2,17 @@
 a frame tilted and turned from the patient's is exact in the patient's frame, and the
 true-z frame removes exactly the tilt."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
+from conftest import study_module
 from scipy.spatial.transform import Rotation
 
 from kneenav.fracture.decompose import DOF, Malalignment, displacement
 from kneenav.transforms import invert
 
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_frame_attribution.py"
-
 
 def _module():
-    spec = importlib.util.spec_from_file_location("fracture_frame_attribution", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_frame_attribution.py", "fracture_frame_attribution")
 
 
 def _rigid(rotvec_deg, t):

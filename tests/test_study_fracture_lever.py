@@ -1,21 +1,15 @@
 """The fracture study's rotation-lever analysis: an x/y error made only by the rotation
 error turning the true shift is explained entirely; one made otherwise is not."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_malalignment.py"
+from conftest import study_module
 
 
 def _study():
-    spec = importlib.util.spec_from_file_location("fracture_malalignment_study", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_malalignment.py", "fracture_malalignment_study")
 
 
 def _rows(rng, n, lever: bool):

@@ -3,20 +3,14 @@ another number of synthetic femurs or other code is refused with one error line,
 nothing is run (regression: its keys do not hold the seed, and it resumed any record
 whose key matched, so a folder of seed 0 resumed with --seed 1 mixed the two)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
-
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_malalignment.py"
+from conftest import study_module
 
 
 def _study():
-    spec = importlib.util.spec_from_file_location("fracture_malalignment_resume", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_malalignment.py", "fracture_malalignment_resume")
 
 
 def _folder(tmp_path, study, **fp):

@@ -1,21 +1,15 @@
 """What a version-aware atlas choice could gain: each rule keeps the atlas it says, on
 constructed study records with known rotation errors, RMS and version differences."""
 
-import importlib.util
-from pathlib import Path
 
 import pytest
+from conftest import study_module
 
 from kneenav.evaluation.store import ResultStore
 
-_PATH = Path(__file__).resolve().parents[1] / "studies" / "fracture_version_choice.py"
-
 
 def _module():
-    spec = importlib.util.spec_from_file_location("fracture_version_choice", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return study_module("fracture_version_choice.py", "fracture_version_choice")
 
 
 def _rec(patient, arm, rotation, rms, version_diff, *, config=0, head=True, accepted=True,
