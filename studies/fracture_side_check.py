@@ -9,6 +9,11 @@ RMS ratios (the check's evidence); with the wrong side also the accepted runs' l
 errors, the wrong answers that would look right.
 
     python studies/fracture_side_check.py --seed S [--arm LHDL|MC22_r] [--json FILE]
+    python studies/fracture_side_check.py --report FILE [FILE ...] [--plot side.png]
+
+``--report`` re-prints saved ``--json`` files (no fit) and ``--plot`` draws every run's
+mirrored / given ratio, per end in view, the right side against the wrong one, with the
+thresholds.
 """
 
 from __future__ import annotations
@@ -92,9 +97,8 @@ def report(records: list[dict]) -> dict:
     return out
 
 
-def print_report(s: dict, seed: int, arm: str) -> None:
-    print(f"arm {arm}, seed {seed}: {s['given']['runs']} cases, each with its side and the "
-          "other")
+def print_report(s: dict, what: str) -> None:
+    print(f"{what}: {s['given']['runs']} cases, each with its side and the other")
     for name, label in (("given", "the patient's side"), ("other", "the other side")):
         g = s[name]
         ratios = "; ".join(f"{e} {lo:.2f}-{hi:.2f} ({n})" for e, (lo, hi, n) in
@@ -106,6 +110,37 @@ def print_report(s: dict, seed: int, arm: str) -> None:
         print(f"  ACCEPTED with the wrong side: {e}")
 
 
+def plot(records: list[dict], path: Path) -> None:
+    """Every run's mirrored / given RMS ratio per end in view (log scale), the patient's
+    side against the other, and the thresholds below which the check calls the side wrong."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from kneenav.fracture.handedness import OTHER_SIDE_RATIO
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, end in zip(axes, ("femoral head", "condyles"), strict=True):
+        for x, (name, label, colour) in enumerate((("given", "patient's side", "tab:blue"),
+                                                   ("other", "other side", "tab:red"))):
+            q = [r[name]["side_check"]["mirrored_rms_mm"] / r[name]["side_check"]["given_rms_mm"]
+                 for r in records if (r[name].get("side_check") or {}).get("end") == end]
+            jitter = np.random.default_rng(x).uniform(-0.15, 0.15, len(q))
+            ax.scatter(x + jitter, q, s=12, color=colour, alpha=0.6, label=f"{label} ({len(q)})")
+        ax.axhline(OTHER_SIDE_RATIO[end], color="k", lw=1, ls="--",
+                   label=f"threshold {OTHER_SIDE_RATIO[end]:g}")
+        ax.set_yscale("log")
+        ax.set_xticks([0, 1], ["patient's side", "other side"])
+        ax.set_title(f"{end} in view")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("mirrored / given RMS of the automatic multi-start")
+    fig.suptitle("the side check: below the line the side given is called wrong")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     from tqdm import tqdm
 
@@ -113,15 +148,35 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the fracture study's --seed")
     ap.add_argument("--arm", default="LHDL", choices=("LHDL", "MC22_r"))
     ap.add_argument("--json", default=None, help="also write the records here")
+    ap.add_argument("--report", nargs="+", default=None, metavar="JSON",
+                    help="re-print saved --json files together instead of measuring")
+    ap.add_argument("--plot", default=None, metavar="PNG", help="also draw the ratios")
     a = ap.parse_args(argv)
     try:
-        recs = measure(a.seed, a.arm, lambda x: tqdm(x, desc=f"{a.arm} cases"))
+        if a.report:
+            recs = []
+            for f in a.report:
+                try:
+                    got = json.loads(Path(f).read_text())
+                    if not isinstance(got, list) or not all("given" in r and "other" in r
+                                                            for r in got):
+                        raise ValueError("not a list of case records")
+                except (OSError, ValueError, TypeError) as exc:
+                    raise KneenavError(f"{f} is not a saved --json file of this script "
+                                       f"({exc}): give the files it wrote") from None
+                recs += got
+            print_report(report(recs), f"{len(a.report)} saved file(s)")
+        else:
+            recs = measure(a.seed, a.arm, lambda x: tqdm(x, desc=f"{a.arm} cases"))
+            print_report(report(recs), f"arm {a.arm}, seed {a.seed}")
     except KneenavError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print_report(report(recs), a.seed, a.arm)
-    if a.json:
+    if a.json and not a.report:
         Path(a.json).write_text(json.dumps(recs, indent=1))
+    if a.plot:
+        plot(recs, Path(a.plot))
+        print(f"{a.plot} written")
     return 0
 
 
