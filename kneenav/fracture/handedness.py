@@ -2,11 +2,13 @@
 
 ``--side`` decides whether the pieces are mirrored onto the atlas. A proximal piece of shaft
 looks almost the same mirrored (the femur's anterior bow lies in the sagittal plane, which
-the mirror keeps), so the wrong side can pass every fit check and turn x, varus/valgus and
-rotation into good-looking wrong numbers (measured: seed 0 of the study with the MC22 right
-atlas, every case declared the other side: 2 of 24 accepted, 68 and 26 mm off in x, 11 and
-19 deg in varus/valgus; several others rejected only because the wrong fit happened to turn
-beyond 90 deg or past an RMS limit). The femoral head and neck and the condyles are not
+the mirror keeps), and another person's atlas fits a whole proximal femur at 2-3.5 mm RMS
+either way, so the wrong side can pass every fit check and turn the DOFs into good-looking
+wrong numbers (measured: the study's LHDL and MC22_r cases of five seeds, each declared the
+other side: 7 of 255 accepted, 3 pieces of shaft and 4 with the femoral head in view, up to
+68.8 mm off in x, 109.6 mm in y, 38.0 deg in varus/valgus; many others rejected only
+because the wrong fit happened to turn beyond 90 deg or past an RMS limit). The femoral
+head and neck and the condyles are not
 mirror-symmetric: the fragment that shows one is fitted, by the same automatic multi-start,
 as given and mirrored, and when the mirror image fits clearly better the side is wrong.
 A case whose two fragments both end in shaft has nothing to tell the side by.
