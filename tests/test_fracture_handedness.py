@@ -38,14 +38,26 @@ def test_the_verdict_rejects_every_dof_when_the_side_is_wrong():
     assert verdict(False, True, APART, 10.0, (1.0, 1.0), None, None, None) == ((), ())
 
 
-def test_a_fragment_no_start_registers_mirrored_has_no_rms():
-    from kneenav.atlas import load_default_atlas
+def test_the_same_search_runs_on_the_mirror_image_and_a_failed_one_has_no_rms():
+    from types import SimpleNamespace
 
-    A = load_default_atlas().surface
-    P = np.random.default_rng(0).normal(size=(300, 3)) * [5.0, 5.0, 60.0]
-    far = A.vertices[:, 2].max() + 1e4  # no atlas slab at that level
-    assert np.isnan(other_side_rms(P, P.mean(0) - [0, 0, 100], A, A, A.vertices, [far], 8,
-                                   proximal_up=True))
+    from kneenav.errors import KneenavError
+
+    P = np.random.default_rng(0).normal(size=(300, 3)) * [5.0, 5.0, 60.0] + [30.0, 2.0, 0.0]
+    seen = {}
+
+    def search(points, away):
+        seen["points"], seen["away"] = points, away
+        return [(SimpleNamespace(rms=0.7), None)]
+
+    assert other_side_rms(search, P, [40.0, 1.0, -100.0]) == 0.7
+    np.testing.assert_allclose(seen["points"], P * [-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(seen["away"], [-40.0, 1.0, -100.0])
+
+    def fails(points, away):
+        raise KneenavError("every automatic start failed to register the fragment")
+
+    assert np.isnan(other_side_rms(fails, P, [0.0, 0.0, -100.0]))
 
 
 @pytest.fixture(scope="module")

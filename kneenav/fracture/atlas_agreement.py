@@ -14,7 +14,7 @@ of them and no answer within them.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from itertools import combinations
 
@@ -47,18 +47,26 @@ def disagreement(estimates: Sequence[tuple[str, Mapping]]) -> tuple[str, ...]:
     return tuple(why)
 
 
+def _judged(kept, results: Sequence, reasons: Callable):
+    """``kept`` (a :class:`MalalignmentResult`, or a result holding one as ``.result``, as
+    the label input's) rejected whole with ``reasons(kept, results)``, if any; else
+    ``kept`` itself."""
+    if not isinstance(kept, MalalignmentResult):
+        judged = _judged(kept.result, [r.result for r in results], reasons)
+        return kept if judged is kept.result else replace(kept, result=judged)
+    why = reasons(kept, results)
+    if not why:
+        return kept
+    return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + tuple(why),
+                   within_tolerance={k: None for k in kept.within_tolerance})
+
+
 def with_agreement(kept, accepted: Sequence):
     """``kept`` (a :class:`MalalignmentResult`, or a result holding one as ``.result``, as
     the label input's) rejected whole, with the reasons, when the ``accepted`` measurements
     (kept among them) disagree; unchanged when they agree."""
-    if not isinstance(kept, MalalignmentResult):
-        judged = with_agreement(kept.result, [a.result for a in accepted])
-        return kept if judged is kept.result else replace(kept, result=judged)
-    why = disagreement([(r.atlas, r.as_dict()) for r in accepted])
-    if not why:
-        return kept
-    return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + why,
-                   within_tolerance={k: None for k in kept.within_tolerance})
+    return _judged(kept, accepted,
+                   lambda _, rs: disagreement([(r.atlas, r.as_dict()) for r in rs]))
 
 
 def with_side_agreement(kept, results: Sequence):
@@ -66,12 +74,6 @@ def with_side_agreement(kept, results: Sequence):
     (accepted or not, kept among them) found the other side's femoral head or condyles
     (:mod:`kneenav.fracture.handedness`): which side the scan shows is a fact about the
     scan, not about one atlas; unchanged otherwise."""
-    if not isinstance(kept, MalalignmentResult):
-        judged = with_side_agreement(kept.result, [r.result for r in results])
-        return kept if judged is kept.result else replace(kept, result=judged)
-    why = tuple(f"with the atlas {r.atlas}: {r.side_check.reason()}" for r in results
-                if r is not kept and r.side_check is not None and r.side_check.other_side)
-    if not why:
-        return kept
-    return replace(kept, unreliable=KEYS, reasons=tuple(kept.reasons) + why,
-                   within_tolerance={k: None for k in kept.within_tolerance})
+    return _judged(kept, results, lambda k, rs: [
+        f"with the atlas {r.atlas}: {r.side_check.reason()}" for r in rs
+        if r is not k and r.side_check is not None and r.side_check.other_side])

@@ -8,21 +8,22 @@ wrong numbers (measured: the study's LHDL and MC22_r cases of five seeds, each d
 other side: 7 of 255 accepted, 3 pieces of shaft and 4 with the femoral head in view, up to
 68.8 mm off in x, 109.6 mm in y, 38.0 deg in varus/valgus; many others rejected only
 because the wrong fit happened to turn beyond 90 deg or past an RMS limit). The femoral
-head and neck and the condyles are not
-mirror-symmetric: the fragment that shows one is fitted, by the same automatic multi-start,
-as given and mirrored, and when the mirror image fits clearly better the side is wrong.
+head and neck and the condyles are not mirror-symmetric: the fragment that shows one is
+fitted, by the same automatic multi-start, as given and mirrored, and when the mirror image
+fits clearly better the side is wrong.
 A case whose two fragments both end in shaft has nothing to tell the side by.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..anatomy.mirror import reflection
 from ..errors import KneenavError
-from ..surface import Surface
-from .align import multistart, starts
+from ..transforms import apply
 
 __all__ = ["OTHER_SIDE_RATIO", "SideCheck", "other_side_rms"]
 
@@ -36,9 +37,6 @@ __all__ = ["OTHER_SIDE_RATIO", "SideCheck", "other_side_rms"]
 #: and 0.14-1.24. No right side flagged; the 7 wrong sides that every other check passed
 #: flagged (head 0.42-0.46, condyles 0.18-0.71)
 OTHER_SIDE_RATIO = {"femoral head": 0.95, "condyles": 0.8}
-
-_MIRROR = np.array([-1.0, 1.0, 1.0])
-
 
 @dataclass(frozen=True)
 class SideCheck:
@@ -67,18 +65,14 @@ class SideCheck:
                 "mirrored_rms_mm": self.mirrored_rms_mm, "other_side": self.other_side}
 
 
-def other_side_rms(points: np.ndarray, away_from, surface: Surface, screen: Surface,
-                   atlas_points: np.ndarray, levels, n_angles: int, proximal_up: bool,
-                   final: int = 1) -> float:
-    """The automatic multi-start's RMS (mm) of ``points`` mirrored (x -> -x), with the same
-    starts, screening and refinement as the fragment as given (``align.starts`` and
-    ``align.multistart``; ``final``: its number of full fits, as the fragment's own had:
-    the lowest is compared); NaN when no start registers it."""
-    P = np.asarray(points, float) * _MIRROR
+def other_side_rms(search: Callable, points: np.ndarray, away_from) -> float:
+    """The RMS (mm) of ``search(points, away_from)``, the automatic multi-start that fitted
+    the fragment as given (``align.starts`` and ``align.multistart``: it returns their
+    fits, lowest RMS first), run on the fragment mirrored (x -> -x); NaN when no start
+    registers it."""
+    M = reflection((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
     try:
-        cand = starts(P, np.asarray(away_from, float) * _MIRROR, atlas_points, levels,
-                      n_angles, proximal_up=proximal_up)
-        return float(multistart(P[:150], P, surface, cand, screen_surface=screen, keep=5,
-                                final=final)[0][0].rms)
+        return float(search(apply(M, points), apply(M, np.asarray(away_from, float)[None])[0])
+                     [0][0].rms)
     except KneenavError:
         return float("nan")

@@ -211,24 +211,27 @@ def malalignment(
     unsure = head and near_planar is not False
     head = head and not unsure
     levels = _levels(z_lo, z_hi, u_len, "top", head)
-    cand = starts(Pp, cd, A_pts, levels, n_angles, proximal_up=True)
     # with the femoral head in view the proximal fit is unambiguous; a piece of shaft
     # alone leaves candidates whose distal fits decide (lowest combined RMS wins)
     final_p = 1 if head else 3
-    proximal_candidates = multistart(Pp[:150], Pp, A, cand, screen_surface=A_coarse,
-                                     keep=5, final=final_p)
+
+    def proximal_search(P, away):  # also for the side check, on the mirrored fragment
+        cand = starts(P, away, A_pts, levels, n_angles, proximal_up=True)
+        timings.setdefault("proximal_starts", len(cand))  # the given fragment's
+        return multistart(P[:150], P, A, cand, screen_surface=A_coarse, keep=5,
+                          final=final_p)
+
+    proximal_candidates = proximal_search(Pp, cd)
     if unsure and apply(proximal_candidates[0][0].transform, Pp)[:, 2].max() > \
             z_hi - FLUSH_MM:
         head, proximal_candidates = True, proximal_candidates[:1]
-    timings["proximal_starts"] = len(cand)
     timings["proximal_multistart_s"] = time.perf_counter() - t
     ambiguous = _ambiguous(proximal_candidates)
     side_check = None
     if head:  # the femoral head and neck tell the side: fitted mirrored as well
         t = time.perf_counter()
         side_check = SideCheck(side, "femoral head", float(proximal_candidates[0][0].rms),
-                               other_side_rms(Pp, cd, A, A_coarse, A_pts, levels, n_angles,
-                                              proximal_up=True, final=final_p))
+                               other_side_rms(proximal_search, Pp, cd))
         timings["side_check_s"] = time.perf_counter() - t
     if not head:  # a piece of shaft: its bow, not the RMS alone, tells its periaxial angle
         proximal_candidates, _ = bow_checked(proximal_candidates, prox, Pp, A, diaphysis(A))
@@ -236,7 +239,7 @@ def malalignment(
     for rigid, _ in proximal_candidates:
         try:
             out = _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles,
-                       rng, timings, hint, near_planar, refined, side)
+                       rng, timings, hint, near_planar, refined, side=side)
         except KneenavError as exc:
             failure = exc
             continue
@@ -253,6 +256,7 @@ def malalignment(
         except KneenavError as exc:  # the whole surface disagrees with the samples' fit
             timings["refine_failed"] = str(exc)
     timings["refine_s"] = time.perf_counter() - t
+    side_check = side_check or best.get("side_check")  # the head's, else the condyles'
     t = time.perf_counter()
     b = _measure(best, atlas_side, near_planar)
     timings["measure_s"] = time.perf_counter() - t
@@ -264,8 +268,7 @@ def malalignment(
                                   timings.get("refine_failed"),
                                   # calibrated on the refit's area-weighted RMS; with
                                   # refined=False it is the sampled fit's
-                                  None if head else b["res9"].rms,
-                                  side_check or best.get("side_check"))
+                                  None if head else b["res9"].rms, side_check)
     ok = {k: None if k in unreliable else abs(getattr(b["m"], k)) <= TOLERANCES[k]
           for k in DOF}
     Tc = b["Tc"]
@@ -298,7 +301,7 @@ def malalignment(
         unreliable=unreliable,
         reasons=reasons,
         femoral_head_in_view=bool(head),
-        side_check=side_check or best.get("side_check"),
+        side_check=side_check,
     )
 
 
@@ -331,7 +334,7 @@ def _turn_deg(Ta, Tb) -> float:
 
 
 def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng,
-         timings, hint, near_planar=False, refined=False, side="right") -> dict:
+         timings, hint, near_planar=False, refined=False, *, side: str) -> dict:
     """Steps 1 (9 DOF) to 3 from one rigid proximal alignment; its cost decides between
     proximal candidates. ``hint`` carries the first candidate's distal fit (in input
     coordinates) to start the next candidates' distal fits from. With ``refined`` the
@@ -419,15 +422,19 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
                       trim_fraction=SCREEN_TRIM, tolerance=1e-6)
     else:
         Ad_pts = A_dist.sample(4000, np.random.default_rng(2))
-        cand = starts(Pd, prox_w.vertices.mean(axis=0), Ad_pts, levels, n_angles,
-                      proximal_up=False)
         A_dist_coarse = crop(A_coarse.transformed(_scale(1.0 / s)), -np.inf,
                              h_p + DISTAL_MARGIN_MM)
         # (the bow of a distal piece of shaft, 60-110 mm, measured: turned 35 deg from the
         # atlas's where its fit was 110 deg off; so not used here)
         final_d = 1 if anchored and not unsure else 3
-        found = multistart(Pd[:150], Pd, A_dist, cand, screen_surface=A_dist_coarse,
-                           keep=5, final=final_d)
+
+        def distal_search(P, away):  # also for the side check, on the mirrored fragment
+            cand = starts(P, away, Ad_pts, levels, n_angles, proximal_up=False)
+            timings.setdefault("distal_starts", len(cand))  # the given fragment's
+            return multistart(P[:150], P, A_dist, cand, screen_surface=A_dist_coarse,
+                              keep=5, final=final_d)
+
+        found = distal_search(Pd, prox_w.vertices.mean(axis=0))
         if unsure:
             anchored = bool(apply(found[0][0].transform, Pd)[:, 2].min() < zd_lo + FLUSH_MM)
         # a distal piece of shaft (no condyles) leaves its periaxial angle as ambiguous
@@ -444,11 +451,9 @@ def _fit(rigid, prox, dist, comm, Pp, A, A_coarse, head, n_points, n_angles, rng
             t_side = time.perf_counter()
             hint["side_check"] = SideCheck(
                 side, "condyles", float(found[0][0].rms),
-                other_side_rms(Pd, prox_w.vertices.mean(axis=0), A_dist, A_dist_coarse,
-                               Ad_pts, levels, n_angles, proximal_up=False, final=final_d))
+                other_side_rms(distal_search, Pd, prox_w.vertices.mean(axis=0)))
             timings["side_check_s"] = time.perf_counter() - t_side
         rigid_d, _ = found[0]
-        timings["distal_starts"] = len(cand)
     bone_d = ~end_fracture_faces(dist_w, A_w, "proximal", rigid_d.transform,
                                  near_planar=near_planar)
     Pd_bone = sample(dist_w, n_points, rng, bone_d)
