@@ -114,7 +114,6 @@ class CaseJob:
         self.fingerprint = study_fingerprint(n_synthetic, seed)
 
     def __call__(self) -> list[dict]:
-        from kneenav.errors import KneenavError
         from kneenav.fracture.malalignment import malalignment, score
 
         pat = patients(self.n_synthetic, self.seed)[self.pid]
